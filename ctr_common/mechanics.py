@@ -1,0 +1,481 @@
+"""Tip-loaded Cosserat model of a concentric tube robot (MODEL.md §3), with snapping.
+
+``Model(robot).solve(q, force)`` returns the equilibrium shape of the robot for joint values
+``q = [beta_1..n, alpha_1..n]`` (m, rad) under a tip force (N, world frame). The world frame has
+its origin at the entry point ``s = 0`` and its z axis along the insertion direction; the part
+``s < 0`` is held straight by the entry guide.
+
+Branches and snapping
+---------------------
+The robot is multistable, so a solve is always *continued* from a known equilibrium:
+
+* warm (``guess=`` a previous solution's ``guess``): Newton from the previous unknowns; if that
+  fails, or converges with a non-positive margin, or jumps too far, the previous solution is
+  continued to the new configuration in adaptive steps;
+* cold (no guess): continued from the aligned, unloaded configuration of the same betas (all
+  alpha equal, no twist: its equilibrium is known exactly) along the shortest rotation.
+
+The stability margin is ``det(B) / det(B_aligned)``, B the exact residual Jacobian of the
+shooting problem: 1 at the aligned configuration, positive on the branch connected to it, zero
+at a fold. When a continuation meets a fold, the branch is lost: the robot snaps. With
+``recover=True`` the model then finds the stable equilibria reachable by continuation from the
+aligned configuration along the other windings of the relative base rotations (each path keeping
+margin > 0) and lands on the one with the least potential energy, reporting ``snapped=True``
+and the tip jump. With ``recover=False`` the solve reports ``converged=False`` and why.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ctr_common import shooting as _k
+from ctr_common.robot import Robot
+
+__all__ = ["BatchSolution", "Guess", "Model", "Solution"]
+
+_NO_GRID = np.empty(0, dtype=np.int64)
+
+
+@dataclass(frozen=True, slots=True)
+class Guess:
+    """Warm-start state: shooting unknowns and the configuration they solve.
+
+    ``z`` holds ``uz_1..n(0)`` (1/m) and ``(R^T m)_xy(0) / sum kb`` (1/m; zero when unloaded).
+    """
+
+    z: np.ndarray
+    q: np.ndarray
+    force: np.ndarray
+    tip: np.ndarray
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class Solution:
+    """An equilibrium of the robot (or the reason none was found).
+
+    Frames and units: world frame (origin at the entry point, z along insertion), metres,
+    radians, newtons, joules. ``backbone[k]`` is the centreline at arc length ``s[k]``; tube i's
+    exposed part is ``backbone[: tube_end_index[i] + 1]``.
+    """
+
+    converged: bool
+    reason: str
+    q: np.ndarray
+    force: np.ndarray
+    tip: np.ndarray
+    tip_rotation: np.ndarray
+    s: np.ndarray
+    backbone: np.ndarray
+    twist: np.ndarray          # psi_i(s), rad, (N, n)
+    torsion: np.ndarray        # uz_i(s), 1/m, (N, n)
+    moment_body: np.ndarray    # R^T m (s), N m, (N, 3)
+    tube_end_index: tuple[int, ...]
+    margin: float
+    energy: float              # elastic energy, J (includes the straightened parts behind s = 0)
+    potential: float           # energy - F . tip, J
+    iterations: int
+    residual: float
+    grid: np.ndarray           # RK4 steps per segment (pass back as grid= to reuse)
+    guess: Guess | None
+    snapped: bool = False
+    tip_jump: float = 0.0      # m, tip displacement of the snap
+    details: dict = field(default_factory=dict)
+
+    def tube_backbone(self, i: int) -> np.ndarray:
+        """Exposed centreline of tube ``i`` (0-based, 0 innermost), (M, 3) m."""
+        return self.backbone[: self.tube_end_index[i] + 1]
+
+    def summary(self) -> dict:
+        """JSON-ready summary (tip in mm)."""
+        return {
+            "converged": self.converged,
+            "reason": self.reason,
+            "q": [float(v) for v in self.q],
+            "force_n": [float(v) for v in self.force],
+            "tip_mm": [float(v) * 1e3 for v in self.tip],
+            "margin": float(self.margin),
+            "energy_j": float(self.energy),
+            "potential_j": float(self.potential),
+            "iterations": int(self.iterations),
+            "residual_per_m": float(self.residual),
+            "snapped": bool(self.snapped),
+            "tip_jump_mm": float(self.tip_jump) * 1e3,
+        }
+
+
+class BatchSolution(Sequence):
+    """Solutions of a batch: a sequence of :class:`Solution` with stacked array views."""
+
+    def __init__(self, solutions: list[Solution]):
+        self._sols = solutions
+        self.tips = np.array([s.tip for s in solutions]).reshape(len(solutions), 3)
+        self.converged = np.array([s.converged for s in solutions], dtype=bool)
+        self.margins = np.array([s.margin for s in solutions], dtype=float)
+
+    def __len__(self) -> int:
+        return len(self._sols)
+
+    def __getitem__(self, i):  # type: ignore[override]
+        return self._sols[i]
+
+    def __iter__(self) -> Iterator[Solution]:
+        return iter(self._sols)
+
+
+class Model:
+    """Shooting solver of the tip-loaded CTR model for one robot design.
+
+    Parameters: ``step_m`` the longest RK4 step (m; the tip moves < 1e-5 mm when it is halved at
+    the default), ``tol`` the Newton tolerance on the residuals (1/m), ``max_iter`` the Newton
+    iteration cap, ``recover`` whether a lost branch is followed to the equilibrium the robot
+    snaps to (else the solve reports the loss).
+    """
+
+    def __init__(self, robot: Robot | None = None, *, step_m: float = 4e-3, tol: float = 1e-9,
+                 max_iter: int = 30, recover: bool = True, max_step_per_m: float = 30.0,
+                 max_jump_per_m: float = 2.0, min_continuation_step: float = 1.0 / 4096):
+        self.robot = robot or Robot.default()
+        if not (step_m > 0 and tol > 0 and max_iter >= 1):
+            raise ValueError("step_m and tol must be > 0 and max_iter >= 1")
+        self.n = self.robot.n
+        self.step_m = float(step_m)
+        self.tol = float(tol)
+        self.max_iter = int(max_iter)
+        self.recover = bool(recover)
+        self.max_step = float(max_step_per_m)
+        self.max_jump = float(max_jump_per_m)
+        self.min_dt = float(min_continuation_step)
+        r = self.robot
+        self._tubes = _k.tube_table(r.kb, r.kt, r.kappa, r.lengths, r.curved_lengths)
+        self._lengths = r.lengths
+        self._lengths_list = r.lengths.tolist()
+        self._kb = r.kb
+        self._kt = r.kt
+        self._kappa = r.kappa
+        self._lc = r.curved_lengths
+
+    # ------------------------------------------------------------------ validation
+    def check_q(self, q) -> np.ndarray:
+        """Validate joint values; returns them as a float array or raises ValueError."""
+        n = self.n
+        try:
+            qa = np.asarray(q, dtype=float).reshape(-1)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"q must be {2 * n} numbers [beta_1..{n}, alpha_1..{n}]") from exc
+        if qa.shape[0] != 2 * n:
+            raise ValueError(
+                f"q has {qa.shape[0]} values; this {n}-tube robot needs {2 * n} "
+                f"[beta_1..{n} (m), alpha_1..{n} (rad)]"
+            )
+        vals = qa.tolist()
+        if not all(math.isfinite(v) for v in vals):
+            bad = [f"q[{i}]" for i in range(2 * n) if not math.isfinite(vals[i])]
+            raise ValueError(f"q has non-finite values: {', '.join(bad)}")
+        lengths = self._lengths_list
+        tips = [vals[i] + lengths[i] for i in range(n)]
+        for i in range(n):
+            if vals[i] > 0.0:
+                raise ValueError(
+                    f"beta_{i + 1} = {vals[i]:.6g} m > 0: tube {i + 1}'s base would be past the "
+                    "entry point"
+                )
+        if tips[0] <= 0.0:
+            raise ValueError(
+                f"tube 1's tip is at s = {tips[0]:.6g} m, behind the entry point: nothing is exposed"
+            )
+        for i in range(n - 1):
+            if tips[i + 1] > tips[i] + 1e-12:
+                raise ValueError(
+                    f"tips out of order: tube {i + 2}'s tip at s = {tips[i + 1]:.6g} m is beyond "
+                    f"tube {i + 1}'s tip at s = {tips[i]:.6g} m (need beta_i + L_i non-increasing)"
+                )
+        return qa
+
+    @staticmethod
+    def check_force(force) -> np.ndarray:
+        """Validate a tip force (N, world frame); returns a float array or raises ValueError."""
+        try:
+            f = np.asarray(force, dtype=float).reshape(-1)
+        except (TypeError, ValueError) as exc:
+            raise ValueError("force must be 3 numbers (N, world frame)") from exc
+        if f.shape[0] != 3:
+            raise ValueError(f"force has {f.shape[0]} values; it must be (Fx, Fy, Fz) in N")
+        if not all(math.isfinite(v) for v in f.tolist()):
+            raise ValueError(f"force has non-finite values: {f.tolist()}")
+        return f
+
+    # ------------------------------------------------------------------ public API
+    def solve(self, q, force=(0.0, 0.0, 0.0), guess: Guess | None = None, *,
+              recover: bool | None = None, grid: np.ndarray | None = None) -> Solution:
+        """Equilibrium at joint values q (m, rad) under a world-frame tip force (N).
+
+        ``guess`` (a previous ``Solution.guess``) warm-starts and defines the branch followed;
+        ``grid`` (a previous ``Solution.grid``) reuses its integration grid. Never raises for a
+        configuration the model cannot solve: the result has ``converged=False`` and a reason.
+        """
+        qa = self.check_q(q)
+        f = self.check_force(force)
+        rec = self.recover if recover is None else bool(recover)
+        g = _NO_GRID if grid is None else np.ascontiguousarray(grid, dtype=np.int64)
+        if guess is not None:
+            return self._solve_warm(qa, f, guess, rec, g)
+        return self._solve_cold(qa, f, g)
+
+    def solve_batch(self, Q, forces=None, guess: Guess | Sequence[Guess] | None = None, *,
+                    recover: bool | None = None, grid: np.ndarray | None = None) -> BatchSolution:
+        """Solve many configurations: Q (B, 2n) m/rad, forces None or (B, 3) N.
+
+        All are warm-started from ``guess`` (one shared, or one per row) in one compiled call;
+        any row whose direct Newton solve does not stay on its branch is finished like
+        :meth:`solve` (continuation, snap handling). Equal to solving the rows one by one.
+        """
+        Q = np.asarray(Q, dtype=float)
+        if Q.ndim != 2 or Q.shape[1] != 2 * self.n:
+            raise ValueError(f"Q must have shape (B, {2 * self.n}), got {Q.shape}")
+        nb = Q.shape[0]
+        Qv = np.array([self.check_q(row) for row in Q]).reshape(nb, 2 * self.n)
+        if forces is None:
+            Fs = np.zeros((nb, 3))
+        else:
+            Fs = np.asarray(forces, dtype=float)
+            if Fs.shape != (nb, 3):
+                raise ValueError(f"forces must have shape ({nb}, 3), got {Fs.shape}")
+            Fs = np.array([self.check_force(f) for f in Fs]).reshape(nb, 3)
+        rec = self.recover if recover is None else bool(recover)
+        g = _NO_GRID if grid is None else np.ascontiguousarray(grid, dtype=np.int64)
+        if guess is None or nb == 0:
+            return BatchSolution([self.solve(Qv[b], Fs[b], None, grid=grid) for b in range(nb)])
+        guesses = [guess] * nb if isinstance(guess, Guess) else list(guess)
+        if len(guesses) != nb:
+            raise ValueError(f"{len(guesses)} guesses for {nb} configurations")
+        Z = np.array([self._z_from(gs) for gs in guesses])
+        out = self._run(Qv, Fs, Z.copy(), g)
+        sols = []
+        for b in range(nb):
+            sol = self._direct_result(out, b, Qv[b], Fs[b], Z[b], guesses[b])
+            if sol is None:
+                sol = self._solve_warm(Qv[b], Fs[b], guesses[b], rec, g, skip_direct=True)
+            sols.append(sol)
+        return BatchSolution(sols)
+
+    # ------------------------------------------------------------------ kernels
+    def _buffers(self, nb: int, Q: np.ndarray, grid: np.ndarray):
+        n = self.n
+        if grid.shape[0]:
+            mp = int(grid.sum()) + 1
+        else:
+            tip = float(np.max(Q[:, 0])) + self._lengths[0]
+            mp = _k.max_points(tip, self.step_m, n)
+        return (np.empty((nb, mp)), np.empty((nb, mp, 3)), np.empty((nb, mp, 2 * n + 3)),
+                np.zeros((nb, 2 * n + 1), dtype=np.int64), np.empty((nb, 3, 3)),
+                np.empty((nb, _k.N_INFO)))
+
+    def _run(self, Q: np.ndarray, Fs: np.ndarray, Z: np.ndarray, grid: np.ndarray):
+        """One compiled call over the batch; Z (B, n+2) warm starts, updated in place."""
+        bufs = self._buffers(Q.shape[0], Q, grid)
+        _k.solve_many(self._tubes, Q, Fs, Z, self.step_m, grid, self.tol, self.max_iter,
+                      self.max_step, *bufs)
+        return (Z, *bufs)
+
+    def _run_one(self, q: np.ndarray, f: np.ndarray, z: np.ndarray, grid: np.ndarray):
+        return self._run(q[None, :], f[None, :], z[None, :].copy(), grid)
+
+    def _z_from(self, guess: Guess) -> np.ndarray:
+        z = np.zeros(self.n + 2)
+        gz = np.asarray(guess.z, dtype=float).reshape(-1)
+        if gz.shape[0] not in (self.n, self.n + 2) or not np.all(np.isfinite(gz)):
+            raise ValueError(f"guess.z must hold {self.n + 2} finite unknowns")
+        z[: gz.shape[0]] = gz
+        return z
+
+    def _margin(self, info: np.ndarray) -> float:
+        det, ref = info[_k.I_DET], info[_k.I_DETREF]
+        if not (math.isfinite(det) and math.isfinite(ref)) or ref == 0.0:
+            return math.nan
+        return det / ref
+
+    def _ok(self, out, b: int, z_start: np.ndarray) -> bool:
+        """Converged, on a stable branch (margin > 0), and no jump in the unknowns."""
+        Z, info = out[0], out[6]
+        if int(info[b, _k.I_STATUS]) != _k.CONVERGED:
+            return False
+        m = self._margin(info[b])
+        if not (m > 0.0):
+            return False
+        return float(np.max(np.abs(Z[b] - z_start))) <= self.max_jump
+
+    def _make(self, out, b: int, q: np.ndarray, f: np.ndarray, *, snapped: bool = False,
+              tip_jump: float = 0.0, details: dict | None = None) -> Solution:
+        Z, rs, rr, rx, steps, R, info = out
+        n = self.n
+        npts = int(info[b, _k.I_NPTS])
+        nseg = int(info[b, _k.I_NSEG])
+        s = rs[b, :npts].copy()
+        backbone = rr[b, :npts].copy()
+        x = rx[b, :npts]
+        tip = backbone[-1].copy()
+        ends = tuple(int(v) for v in info[b, _k.I_END0:_k.I_END0 + n])
+        energy = float(info[b, _k.I_ENERGY])
+        z = Z[b].copy()
+        if not np.any(f):
+            z[n:] = 0.0
+        return Solution(
+            converged=True, reason="converged", q=q.copy(), force=f.copy(), tip=tip,
+            tip_rotation=R[b].copy(), s=s, backbone=backbone,
+            twist=x[:, :n].copy(), torsion=x[:, n:2 * n].copy(),
+            moment_body=x[:, 2 * n:2 * n + 3].copy(), tube_end_index=ends,
+            margin=self._margin(info[b]), energy=energy, potential=energy - float(f @ tip),
+            iterations=int(info[b, _k.I_ITERS]), residual=float(info[b, _k.I_RESID]),
+            grid=steps[b, :nseg].copy(), guess=Guess(z=z, q=q.copy(), force=f.copy(), tip=tip),
+            snapped=snapped, tip_jump=tip_jump, details=details or {},
+        )
+
+    def _failed(self, q: np.ndarray, f: np.ndarray, reason: str, guess: Guess | None,
+                iterations: int = 0, residual: float = math.nan) -> Solution:
+        nan3 = np.full(3, math.nan)
+        n = self.n
+        return Solution(
+            converged=False, reason=reason, q=q.copy(), force=f.copy(), tip=nan3,
+            tip_rotation=np.full((3, 3), math.nan), s=np.empty(0), backbone=np.empty((0, 3)),
+            twist=np.empty((0, n)), torsion=np.empty((0, n)), moment_body=np.empty((0, 3)),
+            tube_end_index=(0,) * n, margin=math.nan, energy=math.nan, potential=math.nan,
+            iterations=iterations, residual=residual, grid=_NO_GRID, guess=guess,
+        )
+
+    def _direct_result(self, out, b, q, f, z0, guess) -> Solution | None:
+        if not self._ok(out, b, z0):
+            return None
+        return self._make(out, b, q, f)
+
+    # ------------------------------------------------------------------ continuation
+    def _continue(self, z: np.ndarray, q0: np.ndarray, f0: np.ndarray, q1: np.ndarray,
+                  f1: np.ndarray, grid: np.ndarray, dt0: float = 1.0):
+        """Follow the branch through z at (q0, f0) to (q1, f1) in adaptive steps.
+
+        Returns (out, None) on success, or (None, info) with the fraction reached, the last
+        stable state's tip and why it stopped (a fold: margin -> 0, or Newton failure).
+        """
+        t, dt = 0.0, min(1.0, dt0)
+        z = z.copy()
+        last_out = None
+        last_margin = 1.0
+        why = ""
+        while t < 1.0:
+            dt = min(dt, 1.0 - t)
+            tn = 1.0 if dt >= 1.0 - t else t + dt
+            qt = q0 + tn * (q1 - q0)
+            ft = f0 + tn * (f1 - f0)
+            out = self._run_one(qt, ft, z, grid)
+            if self._ok(out, 0, z):
+                t = tn
+                z = out[0][0].copy()
+                last_out = out
+                last_margin = self._margin(out[6][0])
+                dt = min(2.0 * dt, 0.5)
+                continue
+            info = out[6][0]
+            st = int(info[_k.I_STATUS])
+            if st != _k.CONVERGED:
+                why = _k.STATUS_TEXT[st]
+            elif not (self._margin(info) > 0.0):
+                why = f"converged onto an unstable branch (margin {self._margin(info):.3g})"
+            else:
+                why = "the unknowns jumped (another branch)"
+            dt *= 0.5
+            if dt < self.min_dt:
+                tip = None if last_out is None else last_out[2][0, int(last_out[6][0, _k.I_NPTS]) - 1]
+                return None, {"reached": t, "why": why, "last_tip": tip,
+                              "last_margin": last_margin}
+        return last_out, None
+
+    def _aligned_start(self, q: np.ndarray, f: np.ndarray, winding: Sequence[int]):
+        """Start and end of a cold continuation: aligned and unloaded -> q, f."""
+        n = self.n
+        alpha = q[n:]
+        rel = np.array([_wrap(alpha[i] - alpha[0]) + 2.0 * math.pi * winding[i - 1]
+                        for i in range(1, n)])
+        q_end = q.copy()
+        q_end[n + 1:] = alpha[0] + rel
+        q_start = q_end.copy()
+        q_start[n:] = alpha[0]
+        return q_start, q_end
+
+    def _from_aligned(self, q: np.ndarray, f: np.ndarray, winding: Sequence[int],
+                      grid: np.ndarray):
+        q_start, q_end = self._aligned_start(q, f, winding)
+        z0 = np.zeros(self.n + 2)
+        out, fail = self._continue(z0, q_start, np.zeros(3), q_end, f, grid, dt0=0.25)
+        return out, fail
+
+    def _windings(self) -> list[tuple[int, ...]]:
+        ws = list(itertools.product((0, -1, 1), repeat=self.n - 1))
+        ws.sort(key=lambda w: sum(abs(v) for v in w))
+        return ws
+
+    def _stable_candidates(self, q, f, grid, skip=()) -> list[tuple[float, tuple, object]]:
+        cands = []
+        for w in self._windings():
+            if w in skip:
+                continue
+            out, _fail = self._from_aligned(q, f, w, grid)
+            if out is not None:
+                sol = self._make(out, 0, q, f)
+                cands.append((sol.potential, w, out))
+        cands.sort(key=lambda c: c[0])
+        return cands
+
+    def _solve_cold(self, q: np.ndarray, f: np.ndarray, grid: np.ndarray) -> Solution:
+        w0 = (0,) * (self.n - 1)
+        out, fail = self._from_aligned(q, f, w0, grid)
+        if out is not None:
+            return self._make(out, 0, q, f, details={"winding": list(w0)})
+        cands = self._stable_candidates(q, f, grid, skip=(w0,))
+        if cands:
+            _, w, out = cands[0]
+            return self._make(out, 0, q, f, details={"winding": list(w)})
+        return self._failed(q, f, "no stable equilibrium reached from the aligned configuration: "
+                            f"{fail['why']} at {100 * fail['reached']:.1f} % of the way", None)
+
+    def _solve_warm(self, q: np.ndarray, f: np.ndarray, guess: Guess, recover: bool,
+                    grid: np.ndarray, skip_direct: bool = False) -> Solution:
+        z0 = self._z_from(guess)
+        if not skip_direct:
+            out = self._run_one(q, f, z0, grid)
+            if self._ok(out, 0, z0):
+                return self._make(out, 0, q, f)
+        gq = np.asarray(guess.q, dtype=float)
+        gf = np.asarray(guess.force, dtype=float)
+        if gq.shape != q.shape or gf.shape != (3,):
+            return self._solve_cold(q, f, grid)
+        out, fail = self._continue(z0, gq, gf, q, f, grid, dt0=0.5)
+        if out is not None:
+            return self._make(out, 0, q, f)
+        reason = (f"lost the stable branch at {100 * fail['reached']:.1f} % of the step from the "
+                  f"previous configuration: {fail['why']} (last margin {fail['last_margin']:.3g})")
+        if not recover:
+            return self._failed(q, f, reason, guess)
+        cands = self._stable_candidates(q, f, grid)
+        if not cands:
+            return self._failed(q, f, reason + "; no stable equilibrium found after the snap",
+                                guess)
+        _, w, out = cands[0]
+        sol = self._make(out, 0, q, f)
+        before = fail["last_tip"] if fail["last_tip"] is not None else np.asarray(guess.tip)
+        jump = float(np.linalg.norm(sol.tip - before))
+        return self._make(out, 0, q, f, snapped=True, tip_jump=jump,
+                          details={"winding": list(w), "snap": reason,
+                                   "tip_before": np.asarray(before).tolist()})
+
+
+def _wrap(a: float) -> float:
+    """Angle wrapped to (-pi, pi]."""
+    w = math.fmod(a + math.pi, 2.0 * math.pi)
+    if w <= 0.0:
+        w += 2.0 * math.pi
+    return w - math.pi
+
