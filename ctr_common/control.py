@@ -129,9 +129,10 @@ def _finite(name: str, a: Any, shape: tuple[int, ...], what: str = "") -> np.nda
 
 
 def _task_velocity(
-    J: Any, x: Any, xd: Any, xd_dot: Any, gains: ControlGains
-) -> tuple[np.ndarray, np.ndarray]:
-    """Checked J and the commanded tip velocity ``xd_dot + K (xd - x)`` (m/s, world frame)."""
+    J: Any, x: Any, xd: Any, xd_dot: Any, gains: ControlGains, cost_grad: Any
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """Checked J, the commanded tip velocity ``xd_dot + K (xd - x)`` (m/s, world frame) and the
+    checked cost gradient (None if not given; checked even by the laws that do not use it)."""
     J_arr = np.asarray(J, dtype=float)
     if J_arr.ndim != 2 or J_arr.shape[0] != 3 or J_arr.shape[1] == 0:
         raise ValueError(f"J must be 3 x 2n, got shape {J_arr.shape}")
@@ -139,7 +140,10 @@ def _task_velocity(
     x = _finite("x", x, (3,), "measured tip")
     xd = _finite("xd", xd, (3,), "desired tip")
     xd_dot = _finite("xd_dot", xd_dot, (3,), "desired tip velocity")
-    return J_arr, xd_dot + gains.K @ (xd - x)
+    grad = None
+    if cost_grad is not None:
+        grad = _finite("cost_grad", cost_grad, (J_arr.shape[1],), "manipulability cost gradient")
+    return J_arr, xd_dot + gains.K @ (xd - x), grad
 
 
 def _checked_command(q_dot: np.ndarray, law: str) -> np.ndarray:
@@ -156,8 +160,8 @@ def jacobian_law(
     gains: ControlGains,
     cost_grad: np.ndarray | None = None,
 ) -> np.ndarray:
-    """Eq. 6: ``q_dot = J+ (xd_dot + K (xd - x))``; ``cost_grad`` is ignored."""
-    J, v = _task_velocity(J, x, xd, xd_dot, gains)
+    """Eq. 6: ``q_dot = J+ (xd_dot + K (xd - x))``; ``cost_grad`` is unused (only checked)."""
+    J, v, _ = _task_velocity(J, x, xd, xd_dot, gains, cost_grad)
     return _checked_command(np.linalg.pinv(J) @ v, "jacobian")
 
 
@@ -175,10 +179,9 @@ def reshaping_law(
     the manipulability cost (``manipulability.cost_gradient``) and is required. The null-space
     term is evaluated as ``q0_dot - J+ (J q0_dot)``: it does not move the tip to first order.
     """
-    J, v = _task_velocity(J, x, xd, xd_dot, gains)
-    if cost_grad is None:
+    J, v, grad = _task_velocity(J, x, xd, xd_dot, gains, cost_grad)
+    if grad is None:
         raise ControlStop("reshaping law needs cost_grad (d cost / d q), got None")
-    grad = _finite("cost_grad", cost_grad, (J.shape[1],), "manipulability cost gradient")
     J_pinv = np.linalg.pinv(J)
     q0_dot = -gains.upsilon * grad
     return _checked_command(J_pinv @ v + (q0_dot - J_pinv @ (J @ q0_dot)), "reshaping")
@@ -192,12 +195,12 @@ def dls_law(
     gains: ControlGains,
     cost_grad: np.ndarray | None = None,
 ) -> np.ndarray:
-    """Eq. 16: ``q_dot = (J^T J + lambda^2 I)^-1 J^T v``; ``cost_grad`` is ignored.
+    """Eq. 16: ``q_dot = (J^T J + lambda^2 I)^-1 J^T v``; ``cost_grad`` is unused (only checked).
 
     Evaluated in the equivalent 3x3 form ``J^T (J J^T + lambda^2 I)^-1 v``; at ``lambda = 0``
     it is the pseudo-inverse law (the limit lambda -> 0 for any J).
     """
-    J, v = _task_velocity(J, x, xd, xd_dot, gains)
+    J, v, _ = _task_velocity(J, x, xd, xd_dot, gains, cost_grad)
     lam2 = gains.dls_lambda**2
     if lam2 == 0.0:
         return _checked_command(np.linalg.pinv(J) @ v, "dls")
@@ -327,7 +330,7 @@ def enforce_limits(
     if not _satisfies_limits(q_now[:n], robot):
         reasons.append(
             f"q_now beta = {np.array2string(q_now[:n], precision=6)} m violates the joint "
-            "limits (eq. 17 / tip order); command projected anyway"
+            "limits (eq. 17 / tip order); the command is made safe regardless"
         )
     requested = q_cmd[:n].copy()
     if _satisfies_limits(requested, robot):

@@ -52,6 +52,7 @@ class Guess:
     q: np.ndarray
     force: np.ndarray
     tip: np.ndarray
+    margin: float = 1.0
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -138,7 +139,8 @@ class Model:
 
     def __init__(self, robot: Robot | None = None, *, step_m: float = 4e-3, tol: float = 1e-9,
                  max_iter: int = 30, recover: bool = True, max_step_per_m: float = 30.0,
-                 max_jump_per_m: float = 2.0, min_continuation_step: float = 1.0 / 4096):
+                 max_jump_per_m: float = 2.0, min_continuation_step: float = 1.0 / 4096,
+                 continuation_iter: int = 8, budget: int = 800):
         self.robot = robot or Robot.default()
         if not (step_m > 0 and tol > 0 and max_iter >= 1):
             raise ValueError("step_m and tol must be > 0 and max_iter >= 1")
@@ -150,6 +152,9 @@ class Model:
         self.max_step = float(max_step_per_m)
         self.max_jump = float(max_jump_per_m)
         self.min_dt = float(min_continuation_step)
+        self.cont_iter = int(continuation_iter)
+        self.budget = int(budget)
+        self._calls = 0
         r = self.robot
         self._tubes = _k.tube_table(r.kb, r.kt, r.kappa, r.lengths, r.curved_lengths)
         self._lengths = r.lengths
@@ -186,7 +191,8 @@ class Model:
                 )
         if tips[0] <= 0.0:
             raise ValueError(
-                f"tube 1's tip is at s = {tips[0]:.6g} m, behind the entry point: nothing is exposed"
+                f"tube 1's tip is at s = {tips[0]:.6g} m, behind the entry point: "
+                "nothing is exposed"
             )
         for i in range(n - 1):
             if tips[i + 1] > tips[i] + 1e-12:
@@ -211,17 +217,30 @@ class Model:
 
     # ------------------------------------------------------------------ public API
     def solve(self, q, force=(0.0, 0.0, 0.0), guess: Guess | None = None, *,
-              recover: bool | None = None, grid: np.ndarray | None = None) -> Solution:
+              recover: bool | None = None, grid: np.ndarray | None = None,
+              newton_only: bool = False) -> Solution:
         """Equilibrium at joint values q (m, rad) under a world-frame tip force (N).
 
         ``guess`` (a previous ``Solution.guess``) warm-starts and defines the branch followed;
         ``grid`` (a previous ``Solution.grid``) reuses its integration grid. Never raises for a
         configuration the model cannot solve: the result has ``converged=False`` and a reason.
+        ``newton_only`` (with a guess) runs Newton from the guess and nothing else: no
+        continuation and no stability checks, so that unstable equilibria can be studied.
         """
         qa = self.check_q(q)
         f = self.check_force(force)
         rec = self.recover if recover is None else bool(recover)
         g = _NO_GRID if grid is None else np.ascontiguousarray(grid, dtype=np.int64)
+        self._calls = 0
+        if newton_only:
+            if guess is None:
+                raise ValueError("newton_only needs a guess")
+            out = self._run_one(qa, f, self._z_from(guess), g)
+            info = out[6][0]
+            if int(info[_k.I_STATUS]) != _k.CONVERGED:
+                return self._failed(qa, f, _k.STATUS_TEXT[int(info[_k.I_STATUS])], guess,
+                                    int(info[_k.I_ITERS]), float(info[_k.I_RESID]))
+            return self._make(out, 0, qa, f)
         if guess is not None:
             return self._solve_warm(qa, f, guess, rec, g)
         return self._solve_cold(qa, f, g)
@@ -259,6 +278,7 @@ class Model:
         for b in range(nb):
             sol = self._direct_result(out, b, Qv[b], Fs[b], Z[b], guesses[b])
             if sol is None:
+                self._calls = 0
                 sol = self._solve_warm(Qv[b], Fs[b], guesses[b], rec, g, skip_direct=True)
             sols.append(sol)
         return BatchSolution(sols)
@@ -275,15 +295,18 @@ class Model:
                 np.zeros((nb, 2 * n + 1), dtype=np.int64), np.empty((nb, 3, 3)),
                 np.empty((nb, _k.N_INFO)))
 
-    def _run(self, Q: np.ndarray, Fs: np.ndarray, Z: np.ndarray, grid: np.ndarray):
+    def _run(self, Q: np.ndarray, Fs: np.ndarray, Z: np.ndarray, grid: np.ndarray,
+             max_iter: int | None = None):
         """One compiled call over the batch; Z (B, n+2) warm starts, updated in place."""
         bufs = self._buffers(Q.shape[0], Q, grid)
-        _k.solve_many(self._tubes, Q, Fs, Z, self.step_m, grid, self.tol, self.max_iter,
-                      self.max_step, *bufs)
+        _k.solve_many(self._tubes, Q, Fs, Z, self.step_m, grid, self.tol,
+                      self.max_iter if max_iter is None else max_iter, self.max_step, *bufs)
+        self._calls += Q.shape[0]
         return (Z, *bufs)
 
-    def _run_one(self, q: np.ndarray, f: np.ndarray, z: np.ndarray, grid: np.ndarray):
-        return self._run(q[None, :], f[None, :], z[None, :].copy(), grid)
+    def _run_one(self, q: np.ndarray, f: np.ndarray, z: np.ndarray, grid: np.ndarray,
+                 max_iter: int | None = None):
+        return self._run(q[None, :], f[None, :], z[None, :].copy(), grid, max_iter)
 
     def _z_from(self, guess: Guess) -> np.ndarray:
         z = np.zeros(self.n + 2)
@@ -299,13 +322,21 @@ class Model:
             return math.nan
         return det / ref
 
-    def _ok(self, out, b: int, z_start: np.ndarray) -> bool:
-        """Converged, on a stable branch (margin > 0), and no jump in the unknowns."""
+    def _ok(self, out, b: int, z_start: np.ndarray, margin_start: float) -> bool:
+        """Converged, on a stable branch (margin > 0), and continuous with the start.
+
+        Continuity: the unknowns move by at most ``max_jump`` (1/m) and the margin by at most a
+        factor 4, so that a step cannot hop to another branch or across two folds at once.
+        """
         Z, info = out[0], out[6]
         if int(info[b, _k.I_STATUS]) != _k.CONVERGED:
             return False
         m = self._margin(info[b])
         if not (m > 0.0):
+            return False
+        if math.isfinite(margin_start) and margin_start > 0.0 and not (
+            0.25 * margin_start <= m <= 4.0 * margin_start
+        ):
             return False
         return float(np.max(np.abs(Z[b] - z_start))) <= self.max_jump
 
@@ -331,7 +362,8 @@ class Model:
             moment_body=x[:, 2 * n:2 * n + 3].copy(), tube_end_index=ends,
             margin=self._margin(info[b]), energy=energy, potential=energy - float(f @ tip),
             iterations=int(info[b, _k.I_ITERS]), residual=float(info[b, _k.I_RESID]),
-            grid=steps[b, :nseg].copy(), guess=Guess(z=z, q=q.copy(), force=f.copy(), tip=tip),
+            grid=steps[b, :nseg].copy(), guess=Guess(z=z, q=q.copy(), force=f.copy(), tip=tip,
+                        margin=self._margin(info[b])),
             snapped=snapped, tip_jump=tip_jump, details=details or {},
         )
 
@@ -348,30 +380,34 @@ class Model:
         )
 
     def _direct_result(self, out, b, q, f, z0, guess) -> Solution | None:
-        if not self._ok(out, b, z0):
+        if not self._ok(out, b, z0, guess.margin):
             return None
         return self._make(out, b, q, f)
 
     # ------------------------------------------------------------------ continuation
     def _continue(self, z: np.ndarray, q0: np.ndarray, f0: np.ndarray, q1: np.ndarray,
-                  f1: np.ndarray, grid: np.ndarray, dt0: float = 1.0):
+                  f1: np.ndarray, grid: np.ndarray, dt0: float = 1.0, margin0: float = 1.0):
         """Follow the branch through z at (q0, f0) to (q1, f1) in adaptive steps.
 
         Returns (out, None) on success, or (None, info) with the fraction reached, the last
-        stable state's tip and why it stopped (a fold: margin -> 0, or Newton failure).
+        stable state's tip and why it stopped (a fold: margin -> 0, Newton failure, or the
+        solve's budget of integrations spent).
         """
         t, dt = 0.0, min(1.0, dt0)
         z = z.copy()
         last_out = None
-        last_margin = 1.0
+        last_margin = margin0
         why = ""
         while t < 1.0:
+            if self._calls >= self.budget:
+                why = f"budget of {self.budget} Newton solves spent"
+                break
             dt = min(dt, 1.0 - t)
             tn = 1.0 if dt >= 1.0 - t else t + dt
             qt = q0 + tn * (q1 - q0)
             ft = f0 + tn * (f1 - f0)
-            out = self._run_one(qt, ft, z, grid)
-            if self._ok(out, 0, z):
+            out = self._run_one(qt, ft, z, grid, self.cont_iter)
+            if self._ok(out, 0, z, last_margin):
                 t = tn
                 z = out[0][0].copy()
                 last_out = out
@@ -380,18 +416,22 @@ class Model:
                 continue
             info = out[6][0]
             st = int(info[_k.I_STATUS])
+            m = self._margin(info)
             if st != _k.CONVERGED:
                 why = _k.STATUS_TEXT[st]
-            elif not (self._margin(info) > 0.0):
-                why = f"converged onto an unstable branch (margin {self._margin(info):.3g})"
+            elif not (m > 0.0):
+                why = f"converged onto an unstable branch (margin {m:.3g})"
+            elif not (0.25 * last_margin <= m <= 4.0 * last_margin):
+                why = f"the margin jumped from {last_margin:.3g} to {m:.3g}"
             else:
                 why = "the unknowns jumped (another branch)"
             dt *= 0.5
             if dt < self.min_dt:
-                tip = None if last_out is None else last_out[2][0, int(last_out[6][0, _k.I_NPTS]) - 1]
-                return None, {"reached": t, "why": why, "last_tip": tip,
-                              "last_margin": last_margin}
-        return last_out, None
+                break
+        else:
+            return last_out, None
+        tip = None if last_out is None else last_out[2][0, int(last_out[6][0, _k.I_NPTS]) - 1]
+        return None, {"reached": t, "why": why, "last_tip": tip, "last_margin": last_margin}
 
     def _aligned_start(self, q: np.ndarray, f: np.ndarray, winding: Sequence[int]):
         """Start and end of a cold continuation: aligned and unloaded -> q, f."""
@@ -446,13 +486,13 @@ class Model:
         z0 = self._z_from(guess)
         if not skip_direct:
             out = self._run_one(q, f, z0, grid)
-            if self._ok(out, 0, z0):
+            if self._ok(out, 0, z0, guess.margin):
                 return self._make(out, 0, q, f)
         gq = np.asarray(guess.q, dtype=float)
         gf = np.asarray(guess.force, dtype=float)
         if gq.shape != q.shape or gf.shape != (3,):
             return self._solve_cold(q, f, grid)
-        out, fail = self._continue(z0, gq, gf, q, f, grid, dt0=0.5)
+        out, fail = self._continue(z0, gq, gf, q, f, grid, dt0=0.5, margin0=guess.margin)
         if out is not None:
             return self._make(out, 0, q, f)
         reason = (f"lost the stable branch at {100 * fail['reached']:.1f} % of the step from the "

@@ -79,8 +79,9 @@ class JointLimits:
     """Translation limits of the paper's eq. 17 (the rotations are unbounded).
 
     ``q_min = [-beta_min, beta_1 + eps, ..., beta_{n-1} + eps]``,
-    ``q_max = [beta_2 - eps, ..., beta_n - eps, 0]``: the bases never pass the entry point, never
-    come closer than ``eps`` to each other, and tube 1's base stays within ``beta_min`` of the entry.
+    ``q_max = [beta_2 - eps, ..., beta_n - eps, 0]``: the bases never pass the entry point,
+    never come closer than ``eps`` to each other, and tube 1's base stays within ``beta_min``
+    of the entry.
     """
 
     beta_min_m: float
@@ -154,7 +155,9 @@ class Robot:
             raise RobotFileError(f"{source}: 'name' must be a non-empty string")
         raw_tubes = data.get("tubes")
         if not isinstance(raw_tubes, list) or not raw_tubes:
-            raise RobotFileError(f"{source}: missing '[[tubes]]' (one table per tube, innermost first)")
+            raise RobotFileError(
+                f"{source}: missing '[[tubes]]' (one table per tube, innermost first)"
+            )
         if len(raw_tubes) > 3:
             raise RobotFileError(f"{source}: {len(raw_tubes)} tubes; 1 to 3 are supported")
         tubes = tuple(
@@ -205,7 +208,8 @@ class Robot:
     def curved_lengths(self) -> np.ndarray:
         return np.array([t.curved_length_m for t in self.tubes])
 
-    def with_moduli(self, e_scale: np.ndarray, g_scale: np.ndarray, name: str | None = None) -> Robot:
+    def with_moduli(self, e_scale: np.ndarray, g_scale: np.ndarray,
+                    name: str | None = None) -> Robot:
         """The same design with each tube's E and G multiplied by the given factors."""
         e_scale = np.broadcast_to(np.asarray(e_scale, float), (self.n,))
         g_scale = np.broadcast_to(np.asarray(g_scale, float), (self.n,))
@@ -222,7 +226,7 @@ class Robot:
         return replace(self, tubes=tubes, name=name or self.name)
 
     def perturbed(self, seed: int, fraction: float = 0.10) -> Robot:
-        """A plant: E and G of each tube scaled by factors drawn uniformly in [1-f, 1+f] (seeded)."""
+        """A plant: E and G of each tube scaled by factors uniform in [1-f, 1+f] (seeded)."""
         rng = np.random.default_rng(seed)
         e = rng.uniform(1.0 - fraction, 1.0 + fraction, self.n)
         g = rng.uniform(1.0 - fraction, 1.0 + fraction, self.n)

@@ -111,12 +111,13 @@ def segments(tubes, beta, step_m, steps_override, bounds, steps, present, keff):
         if use_override:
             steps[k] = steps_override[k]
         else:
-            steps[k] = max(2, int(math.ceil((b - a) / step_m - 1e-9)))
+            steps[k] = max(2, int(math.ceil((b - a) / step_m - 1e-9)))  # noqa: RUF046
         mid = 0.5 * (a + b)
         for i in range(n):
             tip = beta[i] + tubes[i, LEN]
             present[k, i] = mid < tip
-            keff[k, i] = tubes[i, KAPPA] if (present[k, i] and mid > tip - tubes[i, LCURVED]) else 0.0
+            curved = present[k, i] and mid > tip - tubes[i, LCURVED]
+            keff[k, i] = tubes[i, KAPPA] if curved else 0.0
     return nseg
 
 

@@ -89,7 +89,7 @@ def test_pseudo_inverse_laws_give_first_order_error_dynamics(name: str) -> None:
     A, x0 = plant(rng)
     K = np.diag([5.0, 3.0, 8.0])
     gains = ControlGains(K=K)
-    line = Line(x0 + [0.01, 0.0, 0.0], x0 + [0.02, 0.03, -0.01], duration_s=10.0)
+    line = Line(x0 + np.array([0.01, 0.0, 0.0]), x0 + np.array([0.02, 0.03, -0.01]), 10.0)
     q = rng.normal(scale=0.1, size=6)
     for k in range(20):
         xd, xd_dot = line.at(k * T)
@@ -161,8 +161,6 @@ def test_non_finite_inputs_stop(name: str, arg: str, match: str) -> None:
     rng = np.random.default_rng(23)
     args = dict(J=rng.normal(size=(3, 6)), x=rng.normal(size=3), xd=rng.normal(size=3),
                 xd_dot=rng.normal(size=3), cost_grad=rng.normal(size=6))
-    if arg == "cost_grad" and name != "reshaping":
-        pytest.skip("only the reshaping law uses the gradient")
     bad = args[arg].copy()
     bad.flat[1] = np.nan if arg != "J" else np.inf
     args[arg] = bad
@@ -210,7 +208,7 @@ near = st.floats(min_value=-0.6, max_value=0.3, allow_nan=False)
 )
 def test_enforce_limits_always_returns_a_safe_configuration(beta, alpha, beta_now) -> None:
     q_cmd = np.array(beta + alpha, dtype=float)
-    q_now = np.array(beta_now + [0.0, 0.0, 0.0])
+    q_now = np.array([*beta_now, 0.0, 0.0, 0.0])
     out, reasons = enforce_limits(q_cmd, q_now, ROBOT)
     assert satisfies_limits(out)
     assert np.array_equal(out[3:], q_cmd[3:])                            # rotations untouched

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from ctr_common import manipulability as M
+from ctr_common import manipulability as mp
 from ctr_common.robot import JointLimits
 
 LIMITS = JointLimits(beta_min_m=0.300, eps_m=0.010)
@@ -31,21 +31,21 @@ def test_cost_zero_at_target(scale: float) -> None:
     rng = np.random.default_rng(1)
     for _ in range(20):
         mu = random_spd(rng, scale)
-        assert abs(M.cost(mu, mu)) <= 1e-12
+        assert abs(mp.cost(mu, mu)) <= 1e-12
 
 
 def test_cost_known_value() -> None:
     # log det(diag(2.5, 1, 1)) - 1/2 log det(diag(4, 1, 1)) = log(2.5 / 2)
-    assert M.cost(np.diag([4.0, 1.0, 1.0]), np.eye(3)) == pytest.approx(math.log(1.25), abs=1e-15)
+    assert mp.cost(np.diag([4.0, 1.0, 1.0]), np.eye(3)) == pytest.approx(math.log(1.25), abs=1e-15)
 
 
 def test_cost_positive_symmetric_and_matches_eigenvalue_formula() -> None:
     rng = np.random.default_rng(2)
     for _ in range(50):
         mu, mu_d = random_spd(rng), random_spd(rng)
-        c = M.cost(mu, mu_d)
+        c = mp.cost(mu, mu_d)
         assert c > 1e-6
-        assert M.cost(mu_d, mu) == c
+        assert mp.cost(mu_d, mu) == c
         assert c == pytest.approx(stein_from_eigenvalues(mu, mu_d), rel=1e-9)
 
 
@@ -55,8 +55,8 @@ def test_cost_affine_invariant() -> None:
         mu, mu_d = random_spd(rng), random_spd(rng)
         A = rng.normal(size=(3, 3)) + 2.0 * np.eye(3)
         assert abs(np.linalg.det(A)) > 0.1
-        c = M.cost(mu, mu_d)
-        ca = M.cost(A @ mu @ A.T, A @ mu_d @ A.T)
+        c = mp.cost(mu, mu_d)
+        ca = mp.cost(A @ mu @ A.T, A @ mu_d @ A.T)
         assert ca == pytest.approx(c, rel=1e-8, abs=1e-10)
 
 
@@ -64,8 +64,8 @@ def test_cost_depends_on_shape_only_with_default_scale() -> None:
     # With mu_d = s I and s = det(mu)^(1/3), scaling mu does not change the cost.
     rng = np.random.default_rng(4)
     mu = random_spd(rng)
-    c1 = M.cost(mu, M.desired_isotropic(M.default_scale(mu)))
-    c2 = M.cost(37.0 * mu, M.desired_isotropic(M.default_scale(37.0 * mu)))
+    c1 = mp.cost(mu, mp.desired_isotropic(mp.default_scale(mu)))
+    c2 = mp.cost(37.0 * mu, mp.desired_isotropic(mp.default_scale(37.0 * mu)))
     assert c1 > 1e-3
     assert c2 == pytest.approx(c1, rel=1e-10)
 
@@ -76,18 +76,18 @@ def _spd_path(rng: np.random.Generator, m: int):
     Bk = rng.normal(size=(m, 3, 3))
     Sk = rng.normal(size=(m, 3, 3))
 
-    def B(q):
+    def b_of(q):
         return B0 + np.einsum("k,kij->ij", q, Bk) + np.einsum("k,kij->ij", np.sin(q), Sk)
 
-    def dB(q):
+    def db_of(q):
         return Bk + np.cos(q)[:, None, None] * Sk
 
     def mu(q):
-        b = B(q)
+        b = b_of(q)
         return b @ b.T + 0.3 * np.eye(3)
 
     def dmu(q):
-        b, db = B(q), dB(q)
+        b, db = b_of(q), db_of(q)
         return db @ b.T + b @ np.transpose(db, (0, 2, 1))
 
     return mu, dmu
@@ -100,10 +100,10 @@ def test_cost_gradient_matches_finite_differences() -> None:
     mu_d = random_spd(rng)
     for _ in range(5):
         q = rng.normal(scale=0.5, size=m)
-        grad = M.cost_gradient(mu(q), mu_d, dmu(q))
+        grad = mp.cost_gradient(mu(q), mu_d, dmu(q))
         h = 1e-6
         fd = np.array([
-            (M.cost(mu(q + h * e), mu_d) - M.cost(mu(q - h * e), mu_d)) / (2 * h)
+            (mp.cost(mu(q + h * e), mu_d) - mp.cost(mu(q - h * e), mu_d)) / (2 * h)
             for e in np.eye(m)
         ])
         assert np.linalg.norm(grad) > 1e-2
@@ -114,26 +114,26 @@ def test_cost_gradient_zero_at_target() -> None:
     rng = np.random.default_rng(6)
     mu, dmu = _spd_path(rng, 4)
     q = rng.normal(size=4)
-    grad = M.cost_gradient(mu(q), mu(q), dmu(q))
+    grad = mp.cost_gradient(mu(q), mu(q), dmu(q))
     assert np.max(np.abs(grad)) <= 1e-12 * np.max(np.abs(dmu(q)))
 
 
 def test_logdet_spd_matches_slogdet_and_rejects_bad_input() -> None:
     rng = np.random.default_rng(7)
     A = random_spd(rng, 1e-7)
-    assert M.logdet_spd(A) == pytest.approx(np.linalg.slogdet(A)[1], rel=1e-12)
+    assert mp.logdet_spd(A) == pytest.approx(np.linalg.slogdet(A)[1], rel=1e-12)
     with pytest.raises(ValueError, match="not positive definite"):
-        M.logdet_spd(np.diag([1.0, -1.0, 2.0]))
+        mp.logdet_spd(np.diag([1.0, -1.0, 2.0]))
     with pytest.raises(ValueError, match="not positive definite"):
-        M.logdet_spd(np.zeros((3, 3)))
+        mp.logdet_spd(np.zeros((3, 3)))
     with pytest.raises(ValueError, match="not finite"):
-        M.logdet_spd(np.diag([1.0, np.nan, 2.0]))
+        mp.logdet_spd(np.diag([1.0, np.nan, 2.0]))
     with pytest.raises(ValueError, match="not symmetric"):
-        M.logdet_spd(np.array([[2.0, 1.0, 0.0], [0.0, 2.0, 0.0], [0.0, 0.0, 2.0]]))
+        mp.logdet_spd(np.array([[2.0, 1.0, 0.0], [0.0, 2.0, 0.0], [0.0, 0.0, 2.0]]))
     with pytest.raises(ValueError, match="square"):
-        M.logdet_spd(np.ones((3, 2)))
+        mp.logdet_spd(np.ones((3, 2)))
     with pytest.raises(ValueError, match="mu_d"):
-        M.cost(np.eye(3), -np.eye(3))
+        mp.cost(np.eye(3), -np.eye(3))
 
 
 # ------------------------------------------------------------------------------- penalty
@@ -141,9 +141,9 @@ def test_penalty_mid_range_limits_and_sweep() -> None:
     beta1, beta3 = -0.28, -0.05
     lo, hi = beta1 + LIMITS.eps_m, beta3 - LIMITS.eps_m   # bounds of beta_2 (eq. 17)
 
-    def p2(b2: float, k_c: float = M.DEFAULT_K_C) -> float:
+    def p2(b2: float, k_c: float = mp.DEFAULT_K_C) -> float:
         q = np.array([beta1, b2, beta3, 0.3, -1.0, 2.0])
-        return float(M.joint_penalty(q, k_c, limits=LIMITS)[1])
+        return float(mp.joint_penalty(q, k_c, limits=LIMITS)[1])
 
     assert p2(0.5 * (lo + hi)) == pytest.approx(1.0, abs=1e-12)
     assert p2(lo) == 0.0
@@ -158,31 +158,31 @@ def test_penalty_mid_range_limits_and_sweep() -> None:
 
 
 def test_penalty_rotations_are_one_and_each_beta_uses_its_own_bounds() -> None:
-    P = M.joint_penalty(Q_START, limits=LIMITS)
+    P = mp.joint_penalty(Q_START, limits=LIMITS)
     assert np.array_equal(P[3:], np.ones(3))
     lo, hi = LIMITS.bounds(Q_START[:3])
     g = 4 * (Q_START[:3] - lo) * (hi - Q_START[:3]) / (hi - lo) ** 2
-    k = M.DEFAULT_K_C
+    k = mp.DEFAULT_K_C
     np.testing.assert_allclose(P[:3], (1 - np.exp(-k * g)) / (1 - np.exp(-k)), rtol=1e-12)
     # beta_1 at its upper limit (beta_2 - eps): then beta_2 is at its lower one (beta_1 + eps)
     q = Q_START.copy()
     q[0] = q[1] - LIMITS.eps_m
-    P = M.joint_penalty(q, limits=LIMITS)
+    P = mp.joint_penalty(q, limits=LIMITS)
     assert P[0] == 0.0 and P[1] <= 1e-12 and 0.9 < P[2] < 1.0
     # beta_3 at the entry point
     q = Q_START.copy()
     q[2] = 0.0
-    P = M.joint_penalty(q, limits=LIMITS)
+    P = mp.joint_penalty(q, limits=LIMITS)
     assert P[2] == 0.0 and 0.9 < P[0] < 1.0 and 0.9 < P[1] < 1.0
     with pytest.raises(ValueError, match="k_c"):
-        M.joint_penalty(Q_START, 0.0, limits=LIMITS)
+        mp.joint_penalty(Q_START, 0.0, limits=LIMITS)
 
 
 def test_constrained_jacobian_scales_columns() -> None:
     rng = np.random.default_rng(8)
     J = rng.normal(size=(3, 6))
-    Jc = M.constrained_jacobian(J, Q_START, LIMITS)
-    np.testing.assert_array_equal(Jc, J * M.joint_penalty(Q_START, limits=LIMITS))
+    Jc = mp.constrained_jacobian(J, Q_START, LIMITS)
+    np.testing.assert_array_equal(Jc, J * mp.joint_penalty(Q_START, limits=LIMITS))
     np.testing.assert_array_equal(Jc[:, 3:], J[:, 3:])
     assert np.all(np.abs(Jc[:, 0]) < np.abs(J[:, 0]))
 
@@ -194,12 +194,12 @@ def test_ume_is_spd_and_axes_reproduce_it() -> None:
         Jc = rng.normal(size=(3, 6))
         C = random_spd(rng, 0.05)
         Lam = np.diag([0.0015, 0.002, 0.001]) + 1e-4 * rng.normal(size=(3, 3))
-        mu = M.ume(Jc, C, Lam)
+        mu = mp.ume(Jc, C, Lam)
         direct = C.T @ Lam.T @ Jc @ Jc.T @ Lam @ C
         np.testing.assert_allclose(mu, direct, rtol=1e-12, atol=1e-12 * np.abs(direct).max())
         assert np.array_equal(mu, mu.T)
         assert np.min(np.linalg.eigvalsh(mu)) > 0
-        lengths, Z = M.ume_axes(Jc, C, Lam)
+        lengths, Z = mp.ume_axes(Jc, C, Lam)
         assert np.all(np.diff(lengths) <= 0) and lengths[-1] > 0
         np.testing.assert_allclose(Z.T @ Z, np.eye(3), atol=1e-12)
         np.testing.assert_allclose(Z @ np.diag(lengths**2) @ Z.T, mu, rtol=1e-10,
@@ -212,27 +212,27 @@ def test_ume_is_spd_and_axes_reproduce_it() -> None:
 def test_ume_scalar_lambda_is_identity_times_scalar() -> None:
     rng = np.random.default_rng(10)
     Jc, C = rng.normal(size=(3, 6)), random_spd(rng)
-    np.testing.assert_allclose(M.ume(Jc, C, 0.0015), M.ume(Jc, C, 0.0015 * np.eye(3)), rtol=1e-14)
-    np.testing.assert_allclose(M.ume(Jc, C), M.ume(Jc, C, M.PAPER_LAMBDA), rtol=0)
+    np.testing.assert_allclose(mp.ume(Jc, C, 0.0015), mp.ume(Jc, C, 0.0015 * np.eye(3)), rtol=1e-14)
+    np.testing.assert_allclose(mp.ume(Jc, C), mp.ume(Jc, C, mp.PAPER_LAMBDA), rtol=0)
 
 
 def test_isotropy() -> None:
     J = np.zeros((3, 6))
     J[0, 0], J[1, 3], J[2, 5] = 2.0, -1.0, 0.5
-    assert M.isotropy(J) == pytest.approx(0.25, rel=1e-14)
+    assert mp.isotropy(J) == pytest.approx(0.25, rel=1e-14)
     R = np.linalg.qr(np.random.default_rng(11).normal(size=(3, 3)))[0]
-    assert M.isotropy(7.0 * R @ J) == pytest.approx(0.25, rel=1e-12)
-    assert M.isotropy(np.zeros((3, 6))) == 0.0
+    assert mp.isotropy(7.0 * R @ J) == pytest.approx(0.25, rel=1e-12)
+    assert mp.isotropy(np.zeros((3, 6))) == 0.0
     with pytest.raises(ValueError, match="not finite"):
-        M.isotropy(np.full((3, 6), np.nan))
+        mp.isotropy(np.full((3, 6), np.nan))
 
 
 # ------------------------------------------------------------------------------- desired mu
 def test_desired_force_eigenstructure() -> None:
     a = np.array([1.0, -2.0, 0.5])
     a_hat = a / np.linalg.norm(a)
-    s, nu = 3.7e-6, M.PAPER_NU
-    mu_d = M.desired_force(a, nu, s)
+    s, nu = 3.7e-6, mp.PAPER_NU
+    mu_d = mp.desired_force(a, nu, s)
     np.testing.assert_allclose(mu_d @ a_hat, nu * s * a_hat, rtol=1e-12)
     p1 = np.cross(a_hat, [0.0, 0.0, 1.0])
     p1 /= np.linalg.norm(p1)
@@ -250,67 +250,71 @@ def test_desired_force_eigenstructure() -> None:
 )
 def test_desired_force_rejects_bad_input(a: list[float], nu: float, match: str) -> None:
     with pytest.raises(ValueError, match=match):
-        M.desired_force(np.array(a, dtype=float), nu, 1.0)
+        mp.desired_force(np.array(a, dtype=float), nu, 1.0)
 
 
 def test_desired_isotropic_and_default_scale() -> None:
-    np.testing.assert_array_equal(M.desired_isotropic(2.5), 2.5 * np.eye(3))
+    np.testing.assert_array_equal(mp.desired_isotropic(2.5), 2.5 * np.eye(3))
     with pytest.raises(ValueError, match="scale"):
-        M.desired_isotropic(0.0)
+        mp.desired_isotropic(0.0)
     R = np.linalg.qr(np.random.default_rng(12).normal(size=(3, 3)))[0]
     mu = R @ np.diag([1.0, 8.0, 27.0]) @ R.T
-    assert M.default_scale(mu) == pytest.approx(6.0, rel=1e-12)
+    assert mp.default_scale(mu) == pytest.approx(6.0, rel=1e-12)
 
 
 # ------------------------------------------------------------------------------- d mu / d q
 def _synthetic_model(rng: np.random.Generator):
-    """A smooth J(q) (3x6) and SPD C(q) (3x3), standing in for the mechanics model."""
+    """A smooth jac(q) (3x6) and SPD comp(q) (3x3), standing in for the mechanics model."""
     J0, J1, J2 = rng.normal(size=(3, 6)), rng.normal(size=(6, 3, 6)), rng.normal(size=(6, 3, 6))
     C0, C1 = rng.normal(size=(3, 3)), rng.normal(size=(6, 3, 3))
 
-    def J(q):
+    def jac(q):
         return J0 + np.einsum("k,kij->ij", q, J1) + np.einsum("k,kij->ij", np.cos(3 * q), J2)
 
-    def C(q):
+    def comp(q):
         b = 0.05 * (C0 + np.einsum("k,kij->ij", np.sin(q), C1))
         return b @ b.T + 0.01 * np.eye(3)
 
-    return J, C
+    return jac, comp
 
 
-def _mu(J, C, q, k_c=M.DEFAULT_K_C):
-    return M.ume(M.constrained_jacobian(J(q), q, LIMITS, k_c), C(q), M.PAPER_LAMBDA)
+def _mu(jac, comp, q, k_c=mp.DEFAULT_K_C):
+    return mp.ume(mp.constrained_jacobian(jac(q), q, LIMITS, k_c), comp(q), mp.PAPER_LAMBDA)
 
 
-def _ume_derivative_at(J, C, q, dq, k_c=M.DEFAULT_K_C):
-    q_plus, q_minus = M.central_configurations(q, dq)
-    return M.ume_derivative(
-        np.stack([J(qq) for qq in q_plus]), np.stack([C(qq) for qq in q_plus]),
-        np.stack([J(qq) for qq in q_minus]), np.stack([C(qq) for qq in q_minus]),
-        q_plus, q_minus, dq, LIMITS, M.PAPER_LAMBDA, k_c,
+def _ume_derivative_at(jac, comp, q, dq, k_c=mp.DEFAULT_K_C):
+    q_plus, q_minus = mp.central_configurations(q, dq)
+    return mp.ume_derivative(
+        np.stack([jac(qq) for qq in q_plus]), np.stack([comp(qq) for qq in q_plus]),
+        np.stack([jac(qq) for qq in q_minus]), np.stack([comp(qq) for qq in q_minus]),
+        q_plus, q_minus, dq, LIMITS, mp.PAPER_LAMBDA, k_c,
     )
 
 
 def test_ume_derivative_matches_high_order_finite_difference() -> None:
     rng = np.random.default_rng(13)
-    J, C = _synthetic_model(rng)
+    jac, comp = _synthetic_model(rng)
     q = Q_START.copy()
     q[0] = q[1] - LIMITS.eps_m - 0.004    # beta_1 4 mm from its limit: the penalty varies fast
-    dmu = _ume_derivative_at(J, C, q, 1e-6)
+    dmu = _ume_derivative_at(jac, comp, q, 1e-6)
     # five-point stencil on mu(q) with a much larger step (error O(h^4))
     h = 1e-4
+
+    def mu_at(qq):
+        return _mu(jac, comp, qq)
+
     ref = np.stack([
-        (-_mu(J, C, q + 2 * h * e) + 8 * _mu(J, C, q + h * e) - 8 * _mu(J, C, q - h * e)
-         + _mu(J, C, q - 2 * h * e)) / (12 * h)
+        (-mu_at(q + 2 * h * e) + 8 * mu_at(q + h * e) - 8 * mu_at(q - h * e)
+         + mu_at(q - 2 * h * e)) / (12 * h)
         for e in np.eye(6)
     ])
     scale = np.abs(ref).max()
     np.testing.assert_allclose(dmu, ref, rtol=1e-5, atol=1e-6 * scale)
     # the penalty's dependence on q matters here: freezing P at q gets d mu / d beta_1 wrong
-    P = M.joint_penalty(q, limits=LIMITS)
+    P = mp.joint_penalty(q, limits=LIMITS)
 
     def mu_frozen(qq):
-        return M.ume(J(qq) * P, C(qq), M.PAPER_LAMBDA)
+        return mp.ume(jac(qq) * P, comp(qq), mp.PAPER_LAMBDA)
 
     e0 = np.eye(6)[0]
     frozen = (mu_frozen(q + h * e0) - mu_frozen(q - h * e0)) / (2 * h)
@@ -319,24 +323,27 @@ def test_ume_derivative_matches_high_order_finite_difference() -> None:
 
 def test_cost_gradient_through_ume_derivative_matches_cost_differences() -> None:
     rng = np.random.default_rng(14)
-    J, C = _synthetic_model(rng)
+    jac, comp = _synthetic_model(rng)
     q = Q_START + np.r_[0.0, 0.01, -0.02, 0.3, -0.2, 0.1]
-    mu_d = M.desired_force([0.0, 0.0, 1.0], M.PAPER_NU, M.default_scale(_mu(J, C, q)))
-    grad = M.cost_gradient(_mu(J, C, q), mu_d, _ume_derivative_at(J, C, q, 1e-6))
+    mu_d = mp.desired_force([0.0, 0.0, 1.0], mp.PAPER_NU, mp.default_scale(_mu(jac, comp, q)))
+    grad = mp.cost_gradient(_mu(jac, comp, q), mu_d, _ume_derivative_at(jac, comp, q, 1e-6))
     h = 1e-5
-    fd = np.array([(M.cost(_mu(J, C, q + h * e), mu_d) - M.cost(_mu(J, C, q - h * e), mu_d))
-                   / (2 * h) for e in np.eye(6)])
+    fd = np.array([
+        (mp.cost(_mu(jac, comp, q + h * e), mu_d) - mp.cost(_mu(jac, comp, q - h * e), mu_d))
+        / (2 * h)
+        for e in np.eye(6)
+    ])
     assert np.linalg.norm(grad) > 1e-2
     np.testing.assert_allclose(grad, fd, rtol=1e-5, atol=1e-7 * np.linalg.norm(grad))
 
 
 def test_ume_derivative_rejects_inconsistent_steps() -> None:
     rng = np.random.default_rng(15)
-    J, C = _synthetic_model(rng)
-    q_plus, q_minus = M.central_configurations(Q_START, 1e-6)
-    args = [np.stack([J(qq) for qq in q_plus]), np.stack([C(qq) for qq in q_plus]),
-            np.stack([J(qq) for qq in q_minus]), np.stack([C(qq) for qq in q_minus])]
+    jac, comp = _synthetic_model(rng)
+    q_plus, q_minus = mp.central_configurations(Q_START, 1e-6)
+    args = [np.stack([jac(qq) for qq in q_plus]), np.stack([comp(qq) for qq in q_plus]),
+            np.stack([jac(qq) for qq in q_minus]), np.stack([comp(qq) for qq in q_minus])]
     with pytest.raises(ValueError, match="not 2 dq"):
-        M.ume_derivative(*args, q_plus, q_minus, 2e-6, LIMITS)
+        mp.ume_derivative(*args, q_plus, q_minus, 2e-6, LIMITS)
     with pytest.raises(ValueError, match="shape"):
-        M.ume_derivative(*args, q_plus[:5], q_minus, 1e-6, LIMITS)
+        mp.ume_derivative(*args, q_plus[:5], q_minus, 1e-6, LIMITS)
