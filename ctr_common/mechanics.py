@@ -169,7 +169,7 @@ class Model:
         """Validate joint values; returns them as a float array or raises ValueError."""
         n = self.n
         try:
-            qa = np.asarray(q, dtype=float).reshape(-1)
+            qa = np.array(q, dtype=float).reshape(-1)
         except (TypeError, ValueError) as exc:
             raise ValueError(f"q must be {2 * n} numbers [beta_1..{n}, alpha_1..{n}]") from exc
         if qa.shape[0] != 2 * n:
@@ -206,7 +206,7 @@ class Model:
     def check_force(force) -> np.ndarray:
         """Validate a tip force (N, world frame); returns a float array or raises ValueError."""
         try:
-            f = np.asarray(force, dtype=float).reshape(-1)
+            f = np.array(force, dtype=float).reshape(-1)
         except (TypeError, ValueError) as exc:
             raise ValueError("force must be 3 numbers (N, world frame)") from exc
         if f.shape[0] != 3:
@@ -289,7 +289,7 @@ class Model:
         if grid.shape[0]:
             mp = int(grid.sum()) + 1
         else:
-            tip = float(np.max(Q[:, 0])) + self._lengths[0]
+            tip = float(Q[:, 0].max()) + self._lengths_list[0]
             mp = _k.max_points(tip, self.step_m, n)
         return (np.empty((nb, mp)), np.empty((nb, mp, 3)), np.empty((nb, mp, 2 * n + 3)),
                 np.zeros((nb, 2 * n + 1), dtype=np.int64), np.empty((nb, 3, 3)),
@@ -309,11 +309,16 @@ class Model:
         return self._run(q[None, :], f[None, :], z[None, :].copy(), grid, max_iter)
 
     def _z_from(self, guess: Guess) -> np.ndarray:
-        z = np.zeros(self.n + 2)
         gz = np.asarray(guess.z, dtype=float).reshape(-1)
-        if gz.shape[0] not in (self.n, self.n + 2) or not np.all(np.isfinite(gz)):
-            raise ValueError(f"guess.z must hold {self.n + 2} finite unknowns")
-        z[: gz.shape[0]] = gz
+        if gz.shape[0] == self.n + 2:
+            z = gz.copy()
+        elif gz.shape[0] == self.n:
+            z = np.zeros(self.n + 2)
+            z[: self.n] = gz
+        else:
+            raise ValueError(f"guess.z must hold {self.n + 2} unknowns, got {gz.shape[0]}")
+        if not math.isfinite(float(z.sum())):
+            raise ValueError("guess.z has non-finite values")
         return z
 
     def _margin(self, info: np.ndarray) -> float:
@@ -338,32 +343,34 @@ class Model:
             0.25 * margin_start <= m <= 4.0 * margin_start
         ):
             return False
-        return float(np.max(np.abs(Z[b] - z_start))) <= self.max_jump
+        return float(np.abs(Z[b] - z_start).max()) <= self.max_jump
 
     def _make(self, out, b: int, q: np.ndarray, f: np.ndarray, *, snapped: bool = False,
               tip_jump: float = 0.0, details: dict | None = None) -> Solution:
+        # views into buffers allocated for this call only: nothing else writes to them
         Z, rs, rr, rx, steps, R, info = out
         n = self.n
-        npts = int(info[b, _k.I_NPTS])
-        nseg = int(info[b, _k.I_NSEG])
-        s = rs[b, :npts].copy()
-        backbone = rr[b, :npts].copy()
+        row = info[b].tolist()
+        npts = int(row[_k.I_NPTS])
+        backbone = rr[b, :npts]
         x = rx[b, :npts]
-        tip = backbone[-1].copy()
-        ends = tuple(int(v) for v in info[b, _k.I_END0:_k.I_END0 + n])
-        energy = float(info[b, _k.I_ENERGY])
-        z = Z[b].copy()
-        if not np.any(f):
+        tip = backbone[-1]
+        energy = row[_k.I_ENERGY]
+        det, ref = row[_k.I_DET], row[_k.I_DETREF]
+        margin = det / ref if ref != 0.0 else math.nan
+        z = Z[b]
+        if f[0] == 0.0 and f[1] == 0.0 and f[2] == 0.0:
             z[n:] = 0.0
         return Solution(
-            converged=True, reason="converged", q=q.copy(), force=f.copy(), tip=tip,
-            tip_rotation=R[b].copy(), s=s, backbone=backbone,
-            twist=x[:, :n].copy(), torsion=x[:, n:2 * n].copy(),
-            moment_body=x[:, 2 * n:2 * n + 3].copy(), tube_end_index=ends,
-            margin=self._margin(info[b]), energy=energy, potential=energy - float(f @ tip),
-            iterations=int(info[b, _k.I_ITERS]), residual=float(info[b, _k.I_RESID]),
-            grid=steps[b, :nseg].copy(), guess=Guess(z=z, q=q.copy(), force=f.copy(), tip=tip,
-                        margin=self._margin(info[b])),
+            converged=True, reason="converged", q=q, force=f, tip=tip,
+            tip_rotation=R[b], s=rs[b, :npts], backbone=backbone,
+            twist=x[:, :n], torsion=x[:, n:2 * n], moment_body=x[:, 2 * n:2 * n + 3],
+            tube_end_index=tuple(int(v) for v in row[_k.I_END0:_k.I_END0 + n]),
+            margin=margin, energy=energy,
+            potential=energy - (f[0] * tip[0] + f[1] * tip[1] + f[2] * tip[2]),
+            iterations=int(row[_k.I_ITERS]), residual=row[_k.I_RESID],
+            grid=steps[b, :int(row[_k.I_NSEG])],
+            guess=Guess(z=z, q=q, force=f, tip=tip, margin=margin),
             snapped=snapped, tip_jump=tip_jump, details=details or {},
         )
 

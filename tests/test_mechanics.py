@@ -287,3 +287,17 @@ def test_unsolvable_configuration_reports_instead_of_raising(model):
     assert not sol.converged
     assert "no stable equilibrium" in sol.reason
     assert np.all(np.isnan(sol.tip)) and sol.backbone.shape == (0, 3)
+
+
+@pytest.mark.parametrize("force", [(0.0, 0.0, 0.0), (0.03, -0.02, 0.01), (0.0, 0.05, -0.02)])
+def test_agrees_with_independent_world_frame_scipy_model(model, force):
+    """Same physics, other formulation (world-frame m, adaptive DOP853, MINPACK): 1e-4 mm."""
+    from ctr_common.reference_model import ReferenceModel
+
+    ref = ReferenceModel(KHADEM)
+    for q in (TWISTED, np.array([-0.2858, -0.2025, -0.0945, 1.57, 2.5, 0.0])):
+        sol = model.solve(q, force)
+        # start the reference a little off the solution so that it really solves
+        r = ref.solve(q, force, sol.guess.z[:3] + 0.05)
+        assert sol.converged and r.converged
+        assert np.linalg.norm(r.tip - sol.tip) < 1e-7
