@@ -30,6 +30,7 @@ import itertools
 import math
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 
@@ -39,6 +40,20 @@ from ctr_common.robot import Robot
 __all__ = ["BatchSolution", "Guess", "Model", "Solution"]
 
 _NO_GRID = np.empty(0, dtype=np.int64)
+_NO_B = np.empty((0, 0))
+
+
+class _Out(NamedTuple):
+    """Buffers of one compiled batch call (row b is configuration b)."""
+
+    Z: np.ndarray      # (B, n+2) unknowns
+    s: np.ndarray      # (B, N) arc length of the recorded nodes
+    r: np.ndarray      # (B, N, 3) backbone
+    x: np.ndarray      # (B, N, 2n+3) psi, uz, mb at the nodes
+    steps: np.ndarray  # (B, 2n+1) RK4 steps per segment
+    R: np.ndarray      # (B, 3, 3) tip frame
+    B: np.ndarray      # (B, n+2, n+2) residual Jacobian at the solution (NaN if not computed)
+    info: np.ndarray   # (B, N_INFO)
 
 
 @dataclass(frozen=True, slots=True)
@@ -53,6 +68,7 @@ class Guess:
     force: np.ndarray
     tip: np.ndarray
     margin: float = 1.0
+    B: np.ndarray | None = None   # residual Jacobian at the solution (chord steps reuse it)
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -236,7 +252,7 @@ class Model:
             if guess is None:
                 raise ValueError("newton_only needs a guess")
             out = self._run_one(qa, f, self._z_from(guess), g)
-            info = out[6][0]
+            info = out.info[0]
             if int(info[_k.I_STATUS]) != _k.CONVERGED:
                 return self._failed(qa, f, _k.STATUS_TEXT[int(info[_k.I_STATUS])], guess,
                                     int(info[_k.I_ITERS]), float(info[_k.I_RESID]))
@@ -283,6 +299,44 @@ class Model:
             sols.append(sol)
         return BatchSolution(sols)
 
+    def solve_tips(self, Q, forces, guess: Guess, *, grid: np.ndarray | None = None
+                   ) -> tuple[np.ndarray, np.ndarray]:
+        """Tips of many configurations near one equilibrium, for finite differences.
+
+        Q (B, 2n) m/rad, forces (B, 3) N; every row is warm-started from ``guess`` and solved
+        in the n+2-unknown (loaded) formulation with chord steps that reuse the guess's exact
+        residual Jacobian, so that a row costs about three integrations without tangents; a row
+        whose chord steps do not converge falls back to full Newton. No continuation and no
+        margin: the rows must lie within a small step of the guess. Returns tips (B, 3) m and
+        ok (B,) (converged, on the same branch).
+        """
+        Q = np.ascontiguousarray(Q, dtype=float)
+        Fs = np.ascontiguousarray(forces, dtype=float)
+        nb = Q.shape[0]
+        if Q.ndim != 2 or Q.shape[1] != 2 * self.n or Fs.shape != (nb, 3):
+            raise ValueError(f"Q must be (B, {2 * self.n}) and forces (B, 3); got {Q.shape}, "
+                             f"{Fs.shape}")
+        if not (np.isfinite(Q).all() and np.isfinite(Fs).all()):
+            raise ValueError("Q and forces must be finite")
+        g = _NO_GRID if grid is None else np.ascontiguousarray(grid, dtype=np.int64)
+        z0 = self._z_from(guess)
+        Bc = guess.B
+        if Bc is None or Bc.shape != (self.n + 2, self.n + 2):
+            # exact B of the loaded formulation at the guess: Newton converges at iteration 0
+            gq = np.asarray(guess.q, dtype=float)[None, :]
+            gf = np.asarray(guess.force, dtype=float)[None, :]
+            c = self._run(gq, gf, z0[None, :].copy(), g, loaded_form=True, margin=False)
+            Bc = c.B[0] if int(c.info[0, _k.I_STATUS]) == _k.CONVERGED else _NO_B
+            if Bc.size and not np.isfinite(Bc).all():
+                Bc = _NO_B
+        out = self._run(Q, Fs, np.tile(z0, (nb, 1)), g, loaded_form=True,
+                        chord=np.ascontiguousarray(Bc), margin=False)
+        last = out.info[:, _k.I_NPTS].astype(np.int64) - 1
+        tips = out.r[np.arange(nb), last]
+        ok = (out.info[:, _k.I_STATUS] == _k.CONVERGED) & (
+            np.abs(out.Z - z0).max(axis=1) <= self.max_jump)
+        return tips, ok
+
     # ------------------------------------------------------------------ kernels
     def _buffers(self, nb: int, Q: np.ndarray, grid: np.ndarray):
         n = self.n
@@ -293,19 +347,21 @@ class Model:
             mp = _k.max_points(tip, self.step_m, n)
         return (np.empty((nb, mp)), np.empty((nb, mp, 3)), np.empty((nb, mp, 2 * n + 3)),
                 np.zeros((nb, 2 * n + 1), dtype=np.int64), np.empty((nb, 3, 3)),
-                np.empty((nb, _k.N_INFO)))
+                np.full((nb, n + 2, n + 2), math.nan), np.empty((nb, _k.N_INFO)))
 
     def _run(self, Q: np.ndarray, Fs: np.ndarray, Z: np.ndarray, grid: np.ndarray,
-             max_iter: int | None = None):
+             max_iter: int | None = None, *, loaded_form: bool = False,
+             chord: np.ndarray = _NO_B, margin: bool = True) -> _Out:
         """One compiled call over the batch; Z (B, n+2) warm starts, updated in place."""
         bufs = self._buffers(Q.shape[0], Q, grid)
         _k.solve_many(self._tubes, Q, Fs, Z, self.step_m, grid, self.tol,
-                      self.max_iter if max_iter is None else max_iter, self.max_step, *bufs)
+                      self.max_iter if max_iter is None else max_iter, self.max_step,
+                      loaded_form, chord, margin, *bufs)
         self._calls += Q.shape[0]
-        return (Z, *bufs)
+        return _Out(Z, *bufs)
 
     def _run_one(self, q: np.ndarray, f: np.ndarray, z: np.ndarray, grid: np.ndarray,
-                 max_iter: int | None = None):
+                 max_iter: int | None = None) -> _Out:
         return self._run(q[None, :], f[None, :], z[None, :].copy(), grid, max_iter)
 
     def _z_from(self, guess: Guess) -> np.ndarray:
@@ -333,7 +389,7 @@ class Model:
         Continuity: the unknowns move by at most ``max_jump`` (1/m) and the margin by at most a
         factor 4, so that a step cannot hop to another branch or across two folds at once.
         """
-        Z, info = out[0], out[6]
+        Z, info = out.Z, out.info
         if int(info[b, _k.I_STATUS]) != _k.CONVERGED:
             return False
         m = self._margin(info[b])
@@ -348,7 +404,7 @@ class Model:
     def _make(self, out, b: int, q: np.ndarray, f: np.ndarray, *, snapped: bool = False,
               tip_jump: float = 0.0, details: dict | None = None) -> Solution:
         # views into buffers allocated for this call only: nothing else writes to them
-        Z, rs, rr, rx, steps, R, info = out
+        Z, rs, rr, rx, steps, R, Bs, info = out
         n = self.n
         row = info[b].tolist()
         npts = int(row[_k.I_NPTS])
@@ -370,7 +426,7 @@ class Model:
             potential=energy - (f[0] * tip[0] + f[1] * tip[1] + f[2] * tip[2]),
             iterations=int(row[_k.I_ITERS]), residual=row[_k.I_RESID],
             grid=steps[b, :int(row[_k.I_NSEG])],
-            guess=Guess(z=z, q=q, force=f, tip=tip, margin=margin),
+            guess=Guess(z=z, q=q, force=f, tip=tip, margin=margin, B=_computed_B(Bs[b], n)),
             snapped=snapped, tip_jump=tip_jump, details=details or {},
         )
 
@@ -416,12 +472,12 @@ class Model:
             out = self._run_one(qt, ft, z, grid, self.cont_iter)
             if self._ok(out, 0, z, last_margin):
                 t = tn
-                z = out[0][0].copy()
+                z = out.Z[0].copy()
                 last_out = out
-                last_margin = self._margin(out[6][0])
+                last_margin = self._margin(out.info[0])
                 dt = min(2.0 * dt, 0.5)
                 continue
-            info = out[6][0]
+            info = out.info[0]
             st = int(info[_k.I_STATUS])
             m = self._margin(info)
             if st != _k.CONVERGED:
@@ -437,7 +493,8 @@ class Model:
                 break
         else:
             return last_out, None
-        tip = None if last_out is None else last_out[2][0, int(last_out[6][0, _k.I_NPTS]) - 1]
+        tip = (None if last_out is None
+               else last_out.r[0, int(last_out.info[0, _k.I_NPTS]) - 1])
         return None, {"reached": t, "why": why, "last_tip": tip, "last_margin": last_margin}
 
     def _aligned_start(self, q: np.ndarray, f: np.ndarray, winding: Sequence[int]):
@@ -517,6 +574,13 @@ class Model:
         return self._make(out, 0, q, f, snapped=True, tip_jump=jump,
                           details={"winding": list(w), "snap": reason,
                                    "tip_before": np.asarray(before).tolist()})
+
+
+def _computed_B(Bb: np.ndarray, n: int) -> np.ndarray | None:
+    """The filled block of a (n+2, n+2) B buffer: n+2 (loaded form), n, or None."""
+    if math.isnan(Bb[0, 0]):
+        return None
+    return Bb if not math.isnan(Bb[n + 1, n + 1]) else Bb[:n, :n]
 
 
 def _wrap(a: float) -> float:

@@ -122,9 +122,12 @@ def segments(tubes, beta, step_m, steps_override, bounds, steps, present, keff):
 
 
 @njit(cache=_CACHE, error_model="numpy")
-def integrate(tubes, alpha, beta, F, loaded, z, nz, nseg, bounds, steps, present, keff,
+def integrate(tubes, alpha, beta, F, loaded, z, nres, nz, nseg, bounds, steps, present, keff,
               record, rec_s, rec_r, rec_x, ends, res, B, y, Y, KS, T, TY, TK):
-    """Integrate one configuration from s = 0 to the tip; fills res (nz,) and B (nz, nz).
+    """Integrate one configuration from s = 0 to the tip; fills res (nres,) and B.
+
+    ``nres`` is the number of unknowns (n, or n + 2 when loaded); ``nz`` the number of tangent
+    rows integrated: nres for Newton (B filled), 0 for a chord step (residuals only).
 
     With ``record`` the grid nodes are written to rec_s (m), rec_r (world position, m) and rec_x
     (psi, uz, mb per node) and ends[i] is the node of tube i's tip (0 for a tube that does not
@@ -372,16 +375,19 @@ def integrate(tubes, alpha, beta, F, loaded, z, nz, nseg, bounds, steps, present
             for i in range(n):
                 if abs(beta[i] + tubes[i, LEN] - bounds[g + 1]) <= 2.0 * MIN_SEGMENT_M:
                     ends[i] = npts - 1
-    # residuals: distal torsions (frozen since each tube's end) and the tip moment
-    if nz == 0:
-        return npts
+    # residuals: distal torsions (frozen since each tube's end) and the tip moment; B only
+    # when the tangent rows were integrated (nz == nres)
     for i in range(n):
         res[i] = y[n + i]
-        for k in range(nz):
-            B[i, k] = T[k, n + i]
     if loaded:
         res[n] = y[MB] / Ksc
         res[n + 1] = y[MB + 1] / Ksc
+    if nz != nres:
+        return npts
+    for i in range(n):
+        for k in range(nz):
+            B[i, k] = T[k, n + i]
+    if loaded:
         for k in range(nz):
             B[n, k] = T[k, MB] / Ksc
             B[n + 1, k] = T[k, MB + 1] / Ksc
@@ -439,46 +445,21 @@ def _det(A, M):
 
 
 @njit(cache=_CACHE)
-def solve_one(tubes, q, F, z, step_m, steps_override, tol, max_iter, max_step,
-              rec_s, rec_r, rec_x, steps_out, tip_R, info):
-    """Newton shooting for one configuration, warm-started from z (updated in place).
+def _newton(tubes, alpha, beta, F, loaded, z, nz, ntan, Bfix, nseg, bounds, steps, present, keff,
+            tol, max_iter, max_step, rec_s, rec_r, rec_x, ends, res, B, y, Y, KS, T, TY, TK,
+            out3):
+    """Damped Newton (ntan == nz: exact B each step) or chord (ntan == 0: fixed Bfix).
 
-    q = [beta (n), alpha (n)] (m, rad); F (3,) world-frame tip force (N). Fills info (see I_*),
-    the recorded grid (rec_*), the per-segment step counts ``steps_out`` and, on success, the
-    stability margin ingredients det(B) at the solution and det(B) at the aligned, unloaded
-    configuration of the same betas (same formulation, same grid).
+    z is updated in place to the last accepted iterate; out3 = (status, iterations, |res|);
+    returns the number of recorded nodes.
     """
-    n = tubes.shape[0]
-    beta = q[:n]
-    alpha = q[n:]
-    loaded = F[0] != 0.0 or F[1] != 0.0 or F[2] != 0.0
-    nz = n + 2 if loaded else n
-    D = 4 * n + 19
-    TD = 2 * n + 6
-    y = np.empty(D)
-    Y = np.empty(D)
-    KS = np.empty((4, D))
-    T = np.empty((nz, TD))
-    TY = np.empty((nz, TD))
-    TK = np.empty((4, nz, TD))
-    bounds = np.empty(2 * n + 2)
-    steps = np.empty(2 * n + 1, dtype=np.int64)
-    present = np.zeros((2 * n + 1, n), dtype=np.bool_)
-    keff = np.zeros((2 * n + 1, n))
-    nseg = segments(tubes, beta, step_m, steps_override, bounds, steps, present, keff)
-    info[I_NSEG] = nseg
-    for g in range(nseg):
-        steps_out[g] = steps[g]
-    res = np.empty(nz)
-    B = np.empty((nz, nz))
-    ends = np.zeros(n, dtype=np.int64)
     dz = np.empty(nz)
     zt = np.empty(nz)
     M = np.empty((nz, nz + 1))
     negres = np.empty(nz)
-
-    npts = integrate(tubes, alpha, beta, F, loaded, z, nz, nseg, bounds, steps, present, keff,
-                     True, rec_s, rec_r, rec_x, ends, res, B, y, Y, KS, T, TY, TK)
+    J = B if ntan == nz else Bfix
+    npts = integrate(tubes, alpha, beta, F, loaded, z, nz, ntan, nseg, bounds, steps, present,
+                     keff, True, rec_s, rec_r, rec_x, ends, res, B, y, Y, KS, T, TY, TK)
     nrm = 0.0
     for j in range(nz):
         nrm += res[j] * res[j]
@@ -501,7 +482,7 @@ def solve_one(tubes, q, F, z, step_m, steps_override, tol, max_iter, max_step,
         it += 1
         for j in range(nz):
             negres[j] = -res[j]
-        d = lu_solve(B, negres, dz, M)
+        d = lu_solve(J, negres, dz, M)
         if d == 0.0 or not math.isfinite(d):
             status = SINGULAR
             break
@@ -516,10 +497,10 @@ def solve_one(tubes, q, F, z, step_m, steps_override, tol, max_iter, max_step,
                 dz[j] *= max_step / big
         t = 1.0
         accepted = False
-        for _ls in range(12):
+        for _ls in range(12 if ntan == nz else 1):
             for j in range(nz):
                 zt[j] = z[j] + t * dz[j]
-            npts = integrate(tubes, alpha, beta, F, loaded, zt, nz, nseg, bounds, steps,
+            npts = integrate(tubes, alpha, beta, F, loaded, zt, nz, ntan, nseg, bounds, steps,
                              present, keff, True, rec_s, rec_r, rec_x, ends, res, B,
                              y, Y, KS, T, TY, TK)
             nt = 0.0
@@ -536,9 +517,73 @@ def solve_one(tubes, q, F, z, step_m, steps_override, tol, max_iter, max_step,
         if not accepted:
             status = LINESEARCH
             break
+    out3[0] = status
+    out3[1] = it
+    out3[2] = nrm
+    return npts
+
+
+@njit(cache=_CACHE)
+def solve_one(tubes, q, F, z, step_m, steps_override, tol, max_iter, max_step, form_loaded,
+              Bchord, want_margin, rec_s, rec_r, rec_x, steps_out, tip_R, B_out, info):
+    """Newton shooting for one configuration, warm-started from z (updated in place).
+
+    q = [beta (n), alpha (n)] (m, rad); F (3,) world-frame tip force (N). ``form_loaded``
+    forces the loaded formulation (n + 2 unknowns) even at F = 0. With ``Bchord`` of the right
+    size (a nearby solution's residual Jacobian) chord steps are tried first, integrating no
+    tangents, and full Newton only if they fail. Fills info (see I_*), the recorded grid
+    (rec_*), the per-segment step counts, the tip frame, B_out (the exact residual Jacobian at
+    the solution, when computed) and, with ``want_margin``, the margin ingredients det(B) and
+    det(B) at the aligned, unloaded configuration of the same betas (same formulation, grid).
+    """
+    n = tubes.shape[0]
+    beta = q[:n]
+    alpha = q[n:]
+    loaded = form_loaded or F[0] != 0.0 or F[1] != 0.0 or F[2] != 0.0
+    nz = n + 2 if loaded else n
+    D = 4 * n + 19
+    TD = 2 * n + 6
+    y = np.empty(D)
+    Y = np.empty(D)
+    KS = np.empty((4, D))
+    T = np.empty((nz, TD))
+    TY = np.empty((nz, TD))
+    TK = np.empty((4, nz, TD))
+    bounds = np.empty(2 * n + 2)
+    steps = np.empty(2 * n + 1, dtype=np.int64)
+    present = np.zeros((2 * n + 1, n), dtype=np.bool_)
+    keff = np.zeros((2 * n + 1, n))
+    nseg = segments(tubes, beta, step_m, steps_override, bounds, steps, present, keff)
+    info[I_NSEG] = nseg
+    for g in range(nseg):
+        steps_out[g] = steps[g]
+    res = np.empty(nz)
+    B = np.empty((nz, nz))
+    ends = np.zeros(n, dtype=np.int64)
+    out3 = np.empty(3)
+    have_B = False
+    status = MAX_ITER
+    npts = 0
+    if Bchord.shape[0] == nz and Bchord.shape[1] == nz:
+        z_keep = z[:nz].copy()
+        npts = _newton(tubes, alpha, beta, F, loaded, z, nz, 0, Bchord, nseg, bounds, steps,
+                       present, keff, tol, 8, max_step, rec_s, rec_r, rec_x, ends, res, B,
+                       y, Y, KS, T, TY, TK, out3)
+        status = int(out3[0])
+        if status != CONVERGED:
+            for j in range(nz):
+                z[j] = z_keep[j]
+    iters = 0
+    if status != CONVERGED:
+        npts = _newton(tubes, alpha, beta, F, loaded, z, nz, nz, B, nseg, bounds, steps,
+                       present, keff, tol, max_iter, max_step, rec_s, rec_r, rec_x, ends, res,
+                       B, y, Y, KS, T, TY, TK, out3)
+        status = int(out3[0])
+        have_B = True
+    iters += int(out3[1])
     info[I_STATUS] = status
-    info[I_ITERS] = it
-    info[I_RESID] = nrm
+    info[I_ITERS] = iters
+    info[I_RESID] = out3[2]
     info[I_NPTS] = npts
     for i in range(n):
         info[I_END0 + i] = ends[i]
@@ -547,9 +592,24 @@ def solve_one(tubes, q, F, z, step_m, steps_override, tol, max_iter, max_step,
     for a in range(3):
         for b in range(3):
             tip_R[a, b] = y[RO + 3 * a + b]
-    if status == CONVERGED:
+    info[I_DET] = math.nan
+    info[I_DETREF] = math.nan
+    if have_B:
+        for a in range(nz):
+            for b in range(nz):
+                B_out[a, b] = B[a, b]
+    if status == CONVERGED and want_margin:
+        M = np.empty((nz, nz + 1))
+        if not have_B:
+            # chord converged: one more integration for the exact B at the solution
+            integrate(tubes, alpha, beta, F, loaded, z, nz, nz, nseg, bounds, steps, present,
+                      keff, False, rec_s, rec_r, rec_x, ends, res, B, Y.copy(), Y, KS, T, TY,
+                      TK)
+            for a in range(nz):
+                for b in range(nz):
+                    B_out[a, b] = B[a, b]
         info[I_DET] = _det(B, M)
-        # reference: aligned (all alpha = alpha_1), zero twist, zero load, same grid and formulation
+        # reference: aligned (all alpha = alpha_1), zero twist, zero load, same grid and form
         alpha_ref = np.empty(n)
         for i in range(n):
             alpha_ref[i] = alpha[0]
@@ -558,22 +618,20 @@ def solve_one(tubes, q, F, z, step_m, steps_override, tol, max_iter, max_step,
         Bref = np.empty((nz, nz))
         resref = np.empty(nz)
         y2 = np.empty(D)
-        integrate(tubes, alpha_ref, beta, F0, loaded, z0, nz, nseg, bounds, steps, present, keff,
-                  False, rec_s, rec_r, rec_x, ends, resref, Bref, y2, Y, KS, T, TY, TK)
+        integrate(tubes, alpha_ref, beta, F0, loaded, z0, nz, nz, nseg, bounds, steps, present,
+                  keff, False, rec_s, rec_r, rec_x, ends, resref, Bref, y2, Y, KS, T, TY, TK)
         info[I_DETREF] = _det(Bref, M)
-    else:
-        info[I_DET] = math.nan
-        info[I_DETREF] = math.nan
     return npts
 
 
 @njit(cache=_CACHE)
-def solve_many(tubes, Q, Fs, Z, step_m, steps_override, tol, max_iter, max_step,
-               rec_s, rec_r, rec_x, steps_out, tip_R, info):
-    """solve_one over a batch: Q (B, 2n), Fs (B, 3), Z (B, nz) warm starts (updated in place)."""
+def solve_many(tubes, Q, Fs, Z, step_m, steps_override, tol, max_iter, max_step, form_loaded,
+               Bchord, want_margin, rec_s, rec_r, rec_x, steps_out, tip_R, B_out, info):
+    """solve_one over a batch: Q (B, 2n), Fs (B, 3), Z (B, n + 2) warm starts (in place)."""
     for b in range(Q.shape[0]):
         solve_one(tubes, Q[b], Fs[b], Z[b], step_m, steps_override, tol, max_iter, max_step,
-                  rec_s[b], rec_r[b], rec_x[b], steps_out[b], tip_R[b], info[b])
+                  form_loaded, Bchord, want_margin, rec_s[b], rec_r[b], rec_x[b],
+                  steps_out[b], tip_R[b], B_out[b], info[b])
 
 
 def tube_table(kb: np.ndarray, kt: np.ndarray, kappa: np.ndarray, length: np.ndarray,

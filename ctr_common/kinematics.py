@@ -1,0 +1,129 @@
+"""Jacobian (eq. 4) and compliance (eq. 11) of the tip by central differences of the model.
+
+Every perturbed configuration is fully re-solved (MODEL.md §4: holding the shooting unknowns
+fixed gives wrong columns), warm-started from the nominal equilibrium on the same integration
+grid, and all of them go to the solver as one batch (:meth:`Model.solve_tips`), so the same rows
+can be spread over worker processes. Units: J is m/m for the beta columns and m/rad for the
+alpha columns, C is m/N; both in the world frame.
+
+The step sizes come from the convergence study in ``benchmarks/bench_kinematics.py``
+(kept as a test too): central differences are flat to ~1e-7 relative from 1e-6 to 1e-4 m
+(beta), 1e-5 to 1e-3 rad (alpha) and 1e-5 to 1e-3 N (force).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ctr_common.mechanics import Model, Solution
+
+__all__ = [
+    "KinematicsError",
+    "Stencil",
+    "Steps",
+    "compliance",
+    "jacobian",
+    "jacobian_and_compliance",
+]
+
+
+class KinematicsError(RuntimeError):
+    """A perturbed configuration of a central difference could not be solved."""
+
+
+@dataclass(frozen=True, slots=True)
+class Steps:
+    """Full central-difference steps: x(q + h/2) - x(q - h/2) over h (the paper's eq. 4)."""
+
+    beta_m: float = 2e-5
+    alpha_rad: float = 2e-4
+    force_n: float = 2e-4
+
+    def joint(self, n: int) -> np.ndarray:
+        return np.array([self.beta_m] * n + [self.alpha_rad] * n)
+
+
+DEFAULT_STEPS = Steps()
+
+
+@dataclass(frozen=True)
+class Stencil:
+    """The 4n + 6 perturbed rows of J and C around one configuration (q, force).
+
+    Row order: for each joint k, q + h_k/2 e_k then q - h_k/2 e_k; then for each force axis j,
+    F + h_f/2 e_j then F - h_f/2 e_j.
+    """
+
+    q: np.ndarray
+    force: np.ndarray
+    steps: Steps = DEFAULT_STEPS
+
+    @property
+    def n_rows(self) -> int:
+        return 2 * self.q.shape[0] + 6
+
+    def rows(self) -> tuple[np.ndarray, np.ndarray]:
+        m = self.q.shape[0]
+        h = self.steps.joint(m // 2)
+        Q = np.tile(self.q, (2 * m + 6, 1))
+        F = np.tile(self.force, (2 * m + 6, 1))
+        for k in range(m):
+            Q[2 * k, k] += 0.5 * h[k]
+            Q[2 * k + 1, k] -= 0.5 * h[k]
+        for j in range(3):
+            F[2 * m + 2 * j, j] += 0.5 * self.steps.force_n
+            F[2 * m + 2 * j + 1, j] -= 0.5 * self.steps.force_n
+        return Q, F
+
+    def assemble(self, tips: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """J (3, 2n) and C (3, 3) from the tips of :meth:`rows` (m)."""
+        m = self.q.shape[0]
+        h = self.steps.joint(m // 2)
+        d = tips[0:2 * m:2] - tips[1:2 * m:2]
+        J = (d / h[:, None]).T
+        dc = tips[2 * m::2] - tips[2 * m + 1::2]
+        C = (dc / self.steps.force_n).T
+        return J, C
+
+
+def _center(model: Model, q, force, sol: Solution | None) -> Solution:
+    if sol is not None and sol.converged:
+        return sol
+    center = model.solve(q, force)
+    if not center.converged:
+        raise KinematicsError(f"the nominal configuration does not solve: {center.reason}")
+    return center
+
+
+def jacobian_and_compliance(model: Model, q, force=None, *, sol: Solution | None = None,
+                            steps: Steps = DEFAULT_STEPS
+                            ) -> tuple[np.ndarray, np.ndarray, Solution]:
+    """J (3, 2n) and C (3, 3) at (q, force) from one batch of 4n + 6 solves.
+
+    ``sol`` is the equilibrium at (q, force) if the caller has it (it defines the branch);
+    otherwise it is solved. Raises :class:`KinematicsError` if a perturbed row fails.
+    """
+    f = np.zeros(3) if force is None else model.check_force(force)
+    qa = model.check_q(q)
+    center = _center(model, qa, f, sol)
+    st = Stencil(qa, f, steps)
+    Q, F = st.rows()
+    tips, ok = model.solve_tips(Q, F, center.guess, grid=center.grid)
+    if not ok.all():
+        bad = np.flatnonzero(~ok).tolist()
+        raise KinematicsError(f"perturbed solves {bad} of the central differences did not "
+                              "converge on the nominal branch (too close to a fold?)")
+    J, C = st.assemble(tips)
+    return J, C, center
+
+
+def jacobian(model: Model, q, force=None, **kw) -> np.ndarray:
+    """Tip Jacobian dx/dq (3, 2n): m/m (beta), m/rad (alpha), world frame."""
+    return jacobian_and_compliance(model, q, force, **kw)[0]
+
+
+def compliance(model: Model, q, force=None, **kw) -> np.ndarray:
+    """Tip compliance dx/dF (3, 3), m/N, world frame."""
+    return jacobian_and_compliance(model, q, force, **kw)[1]
