@@ -20,6 +20,7 @@ import numpy as np
 from ctr_common.mechanics import Model, Solution
 
 __all__ = [
+    "GradientStencil",
     "KinematicsError",
     "Stencil",
     "Steps",
@@ -88,6 +89,52 @@ class Stencil:
         return J, C
 
 
+DEFAULT_OUTER = Steps(beta_m=1e-4, alpha_rad=1e-3, force_n=0.0)
+
+
+@dataclass(frozen=True)
+class GradientStencil:
+    """All rows of one reshaping control step: J and C at q, and at q +- H_k/2 e_k.
+
+    The exact derivative of mu (MODEL.md §5) needs J and C at the 4n configurations
+    ``q +- H_k / 2 e_k`` (H = ``outer``): 1 + 4n stencils of 4n + 6 rows each, 234 rows for three
+    tubes, solved as one batch (or split across workers) and assembled here.
+    """
+
+    q: np.ndarray
+    force: np.ndarray
+    steps: Steps = DEFAULT_STEPS
+    outer: Steps = DEFAULT_OUTER
+
+    def centers(self) -> tuple[np.ndarray, np.ndarray]:
+        """q_plus, q_minus (2n, 2n): row k is q +- H_k/2 e_k."""
+        h = 0.5 * self.outer.joint(self.q.shape[0] // 2)
+        step = np.diag(h)
+        return self.q[None, :] + step, self.q[None, :] - step
+
+    def stencils(self) -> list[Stencil]:
+        qp, qm = self.centers()
+        return [Stencil(self.q, self.force, self.steps)] + [
+            Stencil(c, self.force, self.steps) for c in (*qp, *qm)]
+
+    def rows(self) -> tuple[np.ndarray, np.ndarray]:
+        parts = [st.rows() for st in self.stencils()]
+        return np.vstack([p[0] for p in parts]), np.vstack([p[1] for p in parts])
+
+    def assemble(self, tips: np.ndarray):
+        """(J, C, J_plus, C_plus, J_minus, C_minus): J (3, 2n), J_plus (2n, 3, 2n), ..."""
+        sts = self.stencils()
+        r = sts[0].n_rows
+        pieces = [st.assemble(tips[i * r:(i + 1) * r]) for i, st in enumerate(sts)]
+        m = self.q.shape[0]
+        J, C = pieces[0]
+        Jp = np.array([p[0] for p in pieces[1:1 + m]])
+        Cp = np.array([p[1] for p in pieces[1:1 + m]])
+        Jm = np.array([p[0] for p in pieces[1 + m:]])
+        Cm = np.array([p[1] for p in pieces[1 + m:]])
+        return J, C, Jp, Cp, Jm, Cm
+
+
 def _center(model: Model, q, force, sol: Solution | None) -> Solution:
     if sol is not None and sol.converged:
         return sol
@@ -110,7 +157,7 @@ def jacobian_and_compliance(model: Model, q, force=None, *, sol: Solution | None
     center = _center(model, qa, f, sol)
     st = Stencil(qa, f, steps)
     Q, F = st.rows()
-    tips, ok = model.solve_tips(Q, F, center.guess, grid=center.grid)
+    tips, ok, _ = model.solve_tips(Q, F, center.guess, grid=center.grid)
     if not ok.all():
         bad = np.flatnonzero(~ok).tolist()
         raise KinematicsError(f"perturbed solves {bad} of the central differences did not "

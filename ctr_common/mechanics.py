@@ -299,16 +299,19 @@ class Model:
             sols.append(sol)
         return BatchSolution(sols)
 
-    def solve_tips(self, Q, forces, guess: Guess, *, grid: np.ndarray | None = None
-                   ) -> tuple[np.ndarray, np.ndarray]:
+    def solve_tips(self, Q, forces, guess: Guess, *, grid: np.ndarray | None = None,
+                   starts: np.ndarray | None = None
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Tips of many configurations near one equilibrium, for finite differences.
 
         Q (B, 2n) m/rad, forces (B, 3) N; every row is warm-started from ``guess`` and solved
         in the n+2-unknown (loaded) formulation with chord steps that reuse the guess's exact
         residual Jacobian, so that a row costs about three integrations without tangents; a row
         whose chord steps do not converge falls back to full Newton. No continuation and no
-        margin: the rows must lie within a small step of the guess. Returns tips (B, 3) m and
-        ok (B,) (converged, on the same branch).
+        margin: the rows must lie within a small step of the guess. ``starts`` (B, n+2)
+        optionally gives each row a closer starting point for its unknowns than the guess's.
+        Returns tips (B, 3) m, ok (B,) (converged, on the same branch) and the unknowns
+        (B, n+2), which can start the rows of a next, nearby batch.
         """
         Q = np.ascontiguousarray(Q, dtype=float)
         Fs = np.ascontiguousarray(forces, dtype=float)
@@ -329,22 +332,27 @@ class Model:
             Bc = c.B[0] if int(c.info[0, _k.I_STATUS]) == _k.CONVERGED else _NO_B
             if Bc.size and not np.isfinite(Bc).all():
                 Bc = _NO_B
-        out = self._run(Q, Fs, np.tile(z0, (nb, 1)), g, loaded_form=True,
+        if starts is None:
+            Z0 = np.tile(z0, (nb, 1))
+        else:
+            Z0 = np.array(starts, dtype=float)
+            if Z0.shape != (nb, self.n + 2) or not np.isfinite(Z0).all():
+                raise ValueError(f"starts must be finite, shape ({nb}, {self.n + 2})")
+        out = self._run(Q, Fs, Z0.copy(), g, loaded_form=True,
                         chord=np.ascontiguousarray(Bc), margin=False)
         last = out.info[:, _k.I_NPTS].astype(np.int64) - 1
         tips = out.r[np.arange(nb), last]
         ok = (out.info[:, _k.I_STATUS] == _k.CONVERGED) & (
-            np.abs(out.Z - z0).max(axis=1) <= self.max_jump)
-        return tips, ok
+            np.abs(out.Z - Z0).max(axis=1) <= self.max_jump)
+        return tips, ok, out.Z
 
     # ------------------------------------------------------------------ kernels
     def _buffers(self, nb: int, Q: np.ndarray, grid: np.ndarray):
         n = self.n
-        if grid.shape[0]:
-            mp = int(grid.sum()) + 1
-        else:
-            tip = float(Q[:, 0].max()) + self._lengths_list[0]
-            mp = _k.max_points(tip, self.step_m, n)
+        # an upper bound whatever the grid: a row whose segments differ from ``grid`` makes
+        # its own (the kernel also refuses to write past the buffer)
+        tip = float(Q[:, 0].max()) + self._lengths_list[0]
+        mp = max(_k.max_points(tip, self.step_m, n), int(grid.sum()) + 1)
         return (np.empty((nb, mp)), np.empty((nb, mp, 3)), np.empty((nb, mp, 2 * n + 3)),
                 np.zeros((nb, 2 * n + 1), dtype=np.int64), np.empty((nb, 3, 3)),
                 np.full((nb, n + 2, n + 2), math.nan), np.empty((nb, _k.N_INFO)))

@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["JointLimits", "Robot", "RobotFileError", "Tube"]
+__all__ = ["JointLimits", "Robot", "RobotFileError", "TranslationBounds", "Tube"]
 
 
 class RobotFileError(ValueError):
@@ -96,6 +96,31 @@ class JointLimits:
         lo[1:] = beta[:-1] + self.eps_m
         hi[:-1] = beta[1:] - self.eps_m
         hi[-1] = 0.0
+        return lo, hi
+
+
+@dataclass(frozen=True, slots=True)
+class TranslationBounds:
+    """Eq. 17 tightened by the tip order ``beta_i + L_i >= beta_{i+1} + L_{i+1}``.
+
+    The model is only valid with ordered tips, so these are the bounds a command must keep;
+    giving them (instead of eq. 17 alone) to the penalty of eq. 15 lets the controller see the
+    tip-order limit coming instead of running into a clamp it cannot anticipate.
+    """
+
+    limits: JointLimits
+    lengths_m: tuple[float, ...]
+
+    def bounds(self, beta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Lower and upper bounds (m) of each ``beta_i`` given the others."""
+        beta = np.asarray(beta, dtype=float)
+        lo, hi = self.limits.bounds(beta)
+        L = self.lengths_m
+        for i in range(beta.shape[0]):
+            if i > 0:
+                hi[i] = min(hi[i], beta[i - 1] + L[i - 1] - L[i])
+            if i < beta.shape[0] - 1:
+                lo[i] = max(lo[i], beta[i + 1] + L[i + 1] - L[i])
         return lo, hi
 
 
@@ -199,6 +224,11 @@ class Robot:
     def kappa(self) -> np.ndarray:
         """Precurvatures (1/m), shape (n,)."""
         return np.array([t.precurvature_per_m for t in self.tubes])
+
+    @property
+    def translation_bounds(self) -> TranslationBounds:
+        """Eq. 17 and the tip order together (see :class:`TranslationBounds`)."""
+        return TranslationBounds(self.limits, tuple(t.length_m for t in self.tubes))
 
     @property
     def lengths(self) -> np.ndarray:

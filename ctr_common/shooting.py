@@ -364,7 +364,7 @@ def integrate(tubes, alpha, beta, F, loaded, z, nres, nz, nseg, bounds, steps, p
                 for j in range(TD):
                     T[k, j] += h6 * (TK[0, k, j] + 2.0 * TK[1, k, j] + 2.0 * TK[2, k, j]
                                      + TK[3, k, j])
-            if record:
+            if record and npts < rec_s.shape[0]:
                 rec_s[npts] = bounds[g] + (st + 1) * h
                 for j in range(3):
                     rec_r[npts, j] = y[RP + j]

@@ -1,0 +1,231 @@
+"""One control step of the paper's controllers, from a measured tip to a joint command.
+
+``Steering.step`` does what the controller of Fig. 2 does every period T: solve the nominal
+model at the current joints, get J and C by central differences (and, for manipulability
+reshaping, J and C at q +- H_k/2 e_k for the exact derivative of mu), evaluate the unified
+manipulability ellipsoid and the log-det cost, apply the chosen law (eq. 6, 7-8 or 16),
+integrate over one period and make the command safe (eq. 17, tip order). The batch of perturbed
+solves goes through a ``RowSolver`` so that a service can spread it over worker processes;
+the default solves it in this process.
+
+Frames and units: world frame, m, rad, N, s. ``q = [beta_1..n, alpha_1..n]``.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ctr_common import manipulability as um
+from ctr_common.control import LAWS, ControlGains, ControlStop, enforce_limits
+from ctr_common.kinematics import DEFAULT_OUTER, DEFAULT_STEPS, GradientStencil, Stencil, Steps
+from ctr_common.mechanics import Guess, Model, Solution
+
+__all__ = ["RowSolver", "Steering", "SteeringConfig", "StepReport"]
+
+# (Q, F, guess, grid, starts) -> (tips (B, 3), ok (B,), unknowns (B, n+2))
+RowSolver = Callable[[np.ndarray, np.ndarray, Guess, np.ndarray, "np.ndarray | None"],
+                     tuple[np.ndarray, np.ndarray, np.ndarray]]
+
+
+@dataclass(frozen=True)
+class SteeringConfig:
+    """Controller settings (paper values by default).
+
+    ``law``: "reshaping" (eq. 7-8), "jacobian" (eq. 6) or "dls" (eq. 16). ``stiffness_n_per_m``:
+    Lambda = s I of eq. 10. ``force_direction``: unit vector of a force task (world frame);
+    None gives the isotropic desired ellipsoid. ``nu``: minor axis of the force-task ellipsoid
+    (eq. 13). ``mu_scale``: size s of the desired ellipsoid; None freezes the geometric mean of
+    mu's eigenvalues at the first step (the paper gives no value). ``penalise_tip_order``: the
+    penalty of eq. 15 also sees the tip-order limit (beyond the paper, which penalises eq. 17
+    only; the tip order is enforced on every command either way). ``max_speed_*``: joint speed
+    limits; a faster command is scaled down as a whole (its direction, and so its null-space
+    part, is kept) and the scaling reported.
+    """
+
+    law: str = "reshaping"
+    gains: ControlGains = field(default_factory=ControlGains)
+    period_s: float = 0.05
+    stiffness_n_per_m: float = um.PAPER_LAMBDA
+    k_c: float = um.DEFAULT_K_C
+    force_direction: tuple[float, float, float] | None = None
+    nu: float = um.PAPER_NU
+    mu_scale: float | None = None
+    steps: Steps = DEFAULT_STEPS
+    outer: Steps = DEFAULT_OUTER
+    penalise_tip_order: bool = True
+    max_speed_beta_m_s: float = 0.025
+    max_speed_alpha_rad_s: float = 1.5
+
+    def __post_init__(self) -> None:
+        if self.law not in LAWS:
+            raise ValueError(f"unknown control law {self.law!r}; choose one of {sorted(LAWS)}")
+        if not (self.period_s > 0):
+            raise ValueError(f"period_s must be > 0, got {self.period_s}")
+        if not (self.stiffness_n_per_m > 0):
+            raise ValueError(f"stiffness_n_per_m must be > 0, got {self.stiffness_n_per_m}")
+
+
+@dataclass
+class StepReport:
+    """What one control step computed and commanded (world frame, SI units)."""
+
+    q_cmd: np.ndarray          # safe commanded joints for the end of the period
+    q_dot: np.ndarray          # law's joint velocity before limiting
+    x_model: np.ndarray        # nominal model's tip at q_now
+    error_m: float             # |xd - x_measured|
+    J: np.ndarray
+    C: np.ndarray
+    mu: np.ndarray
+    mu_desired: np.ndarray
+    cost: float
+    isotropy: float
+    margin: float              # nominal model's stability margin at q_now
+    cost_grad: np.ndarray | None
+    limited: list[str]         # why the command was clamped (empty if it was not)
+    timings_ms: dict[str, float]
+
+
+class Steering:
+    """The controller's computations for one period; keeps the model's warm start and mu_d."""
+
+    def __init__(self, model: Model, config: SteeringConfig | None = None,
+                 row_solver: RowSolver | None = None):
+        self.model = model
+        self.robot = model.robot
+        self.config = config or SteeringConfig()
+        self.law = LAWS[self.config.law]
+        self.rows: RowSolver = row_solver or self._local_rows
+        self._sol: Solution | None = None
+        self.mu_desired: np.ndarray | None = None
+
+    def _local_rows(self, Q, F, guess, grid, starts):
+        return self.model.solve_tips(Q, F, guess, grid=grid, starts=starts)
+
+    # ------------------------------------------------------------------ pieces
+    def nominal(self, q_now: np.ndarray) -> Solution:
+        """Nominal model at q_now, warm-started from the previous step."""
+        guess = self._sol.guess if self._sol is not None else None
+        sol = self.model.solve(q_now, guess=guess)
+        if not sol.converged:
+            raise ControlStop(f"nominal model does not solve at q = {q_now.tolist()}: "
+                              f"{sol.reason}")
+        self._sol = sol
+        return sol
+
+    def kinematics(self, sol: Solution, with_gradient: bool):
+        """J, C at q (and J, C at q +- H/2 e_k when ``with_gradient``), via the row solver."""
+        q, f, cfg = sol.q, sol.force, self.config
+        if not with_gradient:
+            st = Stencil(q, f, cfg.steps)
+            Q, F = st.rows()
+            tips, ok, _ = self.rows(Q, F, sol.guess, sol.grid, None)
+            self._check(ok, "J and C")
+            J, C = st.assemble(tips)
+            return J, C, None
+        gs = GradientStencil(q, f, cfg.steps, cfg.outer)
+        qp, qm = gs.centers()
+        centers = np.vstack([qp, qm])
+        _, okc, Zc = self.rows(centers, np.tile(f, (centers.shape[0], 1)), sol.guess, sol.grid,
+                               None)
+        self._check(okc, "the gradient's centres")
+        Q, F = gs.rows()
+        per = 2 * q.shape[0] + 6
+        starts = np.vstack([np.tile(sol.guess.z, (per, 1))]
+                           + [np.tile(z, (per, 1)) for z in Zc])
+        tips, ok, _ = self.rows(Q, F, sol.guess, sol.grid, starts)
+        self._check(ok, "the gradient's stencils")
+        J, C, Jp, Cp, Jm, Cm = gs.assemble(tips)
+        return J, C, (Jp, Cp, Jm, Cm, qp, qm, 0.5 * cfg.outer.joint(q.shape[0] // 2))
+
+    def _speed_limited(self, q_dot: np.ndarray) -> tuple[np.ndarray, list[str]]:
+        n = q_dot.shape[0] // 2
+        cap = np.array([self.config.max_speed_beta_m_s] * n
+                       + [self.config.max_speed_alpha_rad_s] * n)
+        ratio = np.abs(q_dot) / cap
+        k = int(np.argmax(ratio))
+        if ratio[k] <= 1.0:
+            return q_dot, []
+        name = f"beta_{k + 1}" if k < n else f"alpha_{k - n + 1}"
+        unit = "m/s" if k < n else "rad/s"
+        return q_dot / ratio[k], [f"speed: command scaled by {1 / ratio[k]:.3g} ({name} asked "
+                                  f"{q_dot[k]:.4g} {unit}, limit {cap[k]:g} {unit})"]
+
+    @staticmethod
+    def _check(ok: np.ndarray, what: str) -> None:
+        if not np.all(ok):
+            bad = np.flatnonzero(~ok).tolist()
+            raise ControlStop(f"perturbed solves {bad[:8]} for {what} did not converge on the "
+                              "nominal branch (the model is at a fold)")
+
+    def _desired(self, mu: np.ndarray) -> np.ndarray:
+        if self.mu_desired is None:
+            cfg = self.config
+            s = cfg.mu_scale if cfg.mu_scale is not None else um.default_scale(mu)
+            if cfg.force_direction is None:
+                self.mu_desired = um.desired_isotropic(s)
+            else:
+                self.mu_desired = um.desired_force(np.asarray(cfg.force_direction), cfg.nu, s)
+        return self.mu_desired
+
+    # ------------------------------------------------------------------ the step
+    def step(self, q_now, x_measured, xd, xd_dot) -> StepReport:
+        """Joint command for the end of this period. Raises ControlStop (never commands
+        motion) if a measurement is not finite or the model cannot be evaluated."""
+        t0 = time.perf_counter()
+        q_now = np.asarray(q_now, dtype=float)
+        for name, v in (("q_now", q_now), ("x_measured", x_measured), ("xd", xd),
+                        ("xd_dot", xd_dot)):
+            a = np.asarray(v, dtype=float)
+            if not np.all(np.isfinite(a)):
+                raise ControlStop(f"non-finite {name}: {a.tolist()}")
+        x = np.asarray(x_measured, dtype=float)
+        cfg = self.config
+        try:
+            sol = self.nominal(q_now)
+        except ValueError as exc:  # q_now itself invalid (model's own check)
+            raise ControlStop(f"invalid joint state: {exc}") from exc
+        t1 = time.perf_counter()
+        reshaping = cfg.law == "reshaping"
+        J, C, grad_in = self.kinematics(sol, with_gradient=reshaping)
+        t2 = time.perf_counter()
+        limits = (self.robot.translation_bounds if cfg.penalise_tip_order
+                  else self.robot.limits)
+        Jc = um.constrained_jacobian(J, q_now, limits, cfg.k_c)
+        mu = um.ume(Jc, C, cfg.stiffness_n_per_m)
+        if self.mu_desired is None and not np.all(np.linalg.eigvalsh(mu) > 0):
+            raise ControlStop("the manipulability ellipsoid is singular at the start; "
+                              "cannot size the desired ellipsoid")
+        mu_d = self._desired(mu)
+        # the penalty of eq. 15 zeroes columns at the joint limits and can make mu singular;
+        # a floor of 1e-6 of the desired size keeps the log-det cost and its gradient finite
+        floor = 1e-6 * float(np.trace(mu_d)) / 3.0 * np.eye(3)
+        mu_r = mu + floor
+        try:
+            cost = um.cost(mu_r, mu_d)
+            grad = None
+            if grad_in is not None:
+                Jp, Cp, Jm, Cm, qp, qm, dq = grad_in
+                dmu = um.ume_derivative(Jp, Cp, Jm, Cm, qp, qm, dq, limits,
+                                        cfg.stiffness_n_per_m, cfg.k_c)
+                grad = um.cost_gradient(mu_r, mu_d, dmu)
+        except ValueError as exc:
+            raise ControlStop(f"manipulability cost undefined: {exc}") from exc
+        t3 = time.perf_counter()
+        q_dot = self.law(J, x, np.asarray(xd, float), np.asarray(xd_dot, float), cfg.gains, grad)
+        q_dot_safe, limited = self._speed_limited(q_dot)
+        q_cmd, clamped = enforce_limits(q_now + cfg.period_s * q_dot_safe, q_now, self.robot)
+        limited += clamped
+        t4 = time.perf_counter()
+        return StepReport(
+            q_cmd=q_cmd, q_dot=q_dot, x_model=sol.tip.copy(),
+            error_m=float(np.linalg.norm(np.asarray(xd, float) - x)), J=J, C=C, mu=mu,
+            mu_desired=mu_d, cost=cost, isotropy=um.isotropy(J), margin=sol.margin,
+            cost_grad=grad, limited=limited,
+            timings_ms={"model": 1e3 * (t1 - t0), "kinematics": 1e3 * (t2 - t1),
+                        "manipulability": 1e3 * (t3 - t2), "law": 1e3 * (t4 - t3),
+                        "total": 1e3 * (t4 - t0)},
+        )

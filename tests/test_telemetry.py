@@ -1,0 +1,259 @@
+"""Telemetry: a short synthetic run is recorded to an .rrd and read back with RrdReader."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from rerun.chunk import RrdReader
+
+from ctr_common.telemetry import (
+    ENTITY,
+    TIMELINE_SIM_TIME,
+    TIMELINE_TICK,
+    RunRecorder,
+    ellipsoid_from_mu,
+    joint_entity,
+    joint_names,
+    read_entities,
+    read_text_log,
+    read_timelines,
+    scalar_entity,
+    tube_entity,
+)
+
+K = 20
+N_TUBES = 3
+PERIOD_S = 0.05
+TUBE_RADII_M = (0.00058, 0.00081, 0.00117)
+SNAP_TICK = 12
+
+
+def _rotation(axis: np.ndarray, angle: float) -> np.ndarray:
+    a = np.asarray(axis, dtype=float) / np.linalg.norm(axis)
+    K_ = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+    return np.eye(3) + math.sin(angle) * K_ + (1 - math.cos(angle)) * K_ @ K_
+
+
+def _quat_to_matrix(q: np.ndarray) -> np.ndarray:
+    x, y, z, w = q
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def _circle(k: int) -> np.ndarray:
+    """Tip on a 20 mm radius circle at z = 0.1 m (m, base frame)."""
+    th = 2 * math.pi * k / K
+    return np.array([0.02 * math.cos(th), 0.02 * math.sin(th), 0.1])
+
+
+def _backbones(tip: np.ndarray) -> list[np.ndarray]:
+    """Three nested straight-ish backbones from the base to the tip (m)."""
+    s = np.linspace(0.0, 1.0, 15)[:, None]
+    full = s * tip[None, :]
+    return [full, full[:11], full[:6]]
+
+
+def _record(path, *, bad_every_step: bool = False) -> None:
+    R = _rotation(np.array([1.0, 2.0, 0.5]), 0.7)
+    mu = R @ np.diag([4.0, 1.0, 0.25]) @ R.T
+    with RunRecorder(path, recording_id="test-run", tube_radii_m=TUBE_RADII_M) as rec:
+        rec.log_static_path(np.array([_circle(k) for k in range(K + 1)]))
+        for k in range(K):
+            tip = _circle(k)
+            events = [("WARN", "snap: tip jumped 12.3 mm")] if k == SNAP_TICK else []
+            q = np.r_[-0.28, -0.20, -0.09, 1.5, 1.6, 1.7] + 0.001 * k
+            rec.log_step(
+                k,
+                k * PERIOD_S,
+                tip_true=tip,
+                tip_measured=tip + 1e-4,
+                tip_desired=_circle(k + 1),
+                backbones=_backbones(tip),
+                mu=mu,
+                mu_scale_m=0.01,
+                scalars={
+                    "tip_error_mm": 0.1 * k,
+                    "isotropy": 0.03,
+                    "cost": 1.0 / (k + 1),
+                    "margin": 0.5,
+                    "step_ms": 4.0,
+                },
+                joints=q,
+                events=events,
+            )
+
+
+@pytest.fixture(scope="module")
+def good_rrd(tmp_path_factory):
+    path = tmp_path_factory.mktemp("rrd") / "run.rrd"
+    _record(path)
+    return path
+
+
+def test_entity_paths_match_the_brief():
+    assert ENTITY["tip_true"] == "world/tip/true"
+    assert ENTITY["tip_measured"] == "world/tip/measured"
+    assert ENTITY["tip_desired"] == "world/tip/desired"
+    assert ENTITY["desired_path"] == "world/desired_path"
+    assert ENTITY["ume"] == "world/ume"
+    assert ENTITY["events"] == "log/events"
+    assert tube_entity(1) == "world/tubes/1"
+    assert scalar_entity("tip_error_mm") == ENTITY["tip_error_mm"] == "plots/tip_error_mm"
+    assert joint_names(3) == ["beta_1", "beta_2", "beta_3", "alpha_1", "alpha_2", "alpha_3"]
+    assert joint_entity("alpha_3") == "plots/joints/alpha_3"
+    with pytest.raises(TypeError):
+        ENTITY["x"] = "y"  # type: ignore[index]
+
+
+def test_recording_has_one_row_per_step(good_rrd):
+    temporal = read_entities(good_rrd, static=False)
+    per_step = [
+        ENTITY["tip_true"],
+        ENTITY["tip_measured"],
+        ENTITY["tip_desired"],
+        ENTITY["ume"],
+        *(tube_entity(i) for i in range(1, N_TUBES + 1)),
+        *(scalar_entity(n) for n in ("tip_error_mm", "isotropy", "cost", "margin", "step_ms")),
+        *(joint_entity(n) for n in joint_names(N_TUBES)),
+    ]
+    for entity in per_step:
+        assert temporal.get(entity) == K, (entity, temporal.get(entity))
+    assert temporal[ENTITY["events"]] == 1  # the snap, and no WARN for bad input
+    static = read_entities(good_rrd, static=True)
+    assert static[ENTITY["desired_path"]] == 1
+    assert ENTITY["desired_path"] not in temporal
+
+
+def test_timelines_present(good_rrd):
+    timelines = read_timelines(good_rrd)
+    for entity in (ENTITY["tip_true"], tube_entity(2), ENTITY["isotropy"], ENTITY["events"]):
+        assert {TIMELINE_TICK, TIMELINE_SIM_TIME} <= timelines[entity]
+
+
+def test_snap_event_and_tick(good_rrd):
+    assert read_text_log(good_rrd) == [(SNAP_TICK, "WARN", "snap: tip jumped 12.3 mm")]
+
+
+def test_recording_id_and_blueprint_stored(good_rrd):
+    reader = RrdReader(good_rrd)
+    (recording,) = reader.recordings()
+    assert recording.recording_id == "test-run"
+    assert recording.application_id == "ctr"
+    (blueprint,) = reader.blueprints()
+    chunks = list(reader.stream(store=blueprint))
+    bp_entities = {str(c.entity_path) for c in chunks}
+    assert "/viewport" in bp_entities
+    # 3D scene, tip error, isotropy, cost, margin, beta, alpha, loop step, text log
+    assert sum(p.startswith("/view/") and p.count("/") == 2 for p in bp_entities) == 9
+    queries = []
+    for c in chunks:
+        batch = c.to_record_batch()
+        if "ViewContents:query" in batch.schema.names:
+            queries += batch.column(batch.schema.names.index("ViewContents:query")).to_pylist()[0]
+    assert {f"/{joint_entity(n)}" for n in joint_names(N_TUBES)} <= set(queries)
+
+
+def test_file_has_footer(good_rrd):
+    # LazyStore needs the footer written on close
+    assert "chunks" in repr(RrdReader(good_rrd).store())
+
+
+def test_nan_and_bad_shapes_are_skipped_with_warn(tmp_path):
+    path = tmp_path / "bad.rrd"
+    with RunRecorder(path, recording_id="bad-run", tube_radii_m=TUBE_RADII_M) as rec:
+        rec.log_static_path(np.full((5, 3), np.nan))
+        for k in range(4):
+            tip = _circle(k)
+            rec.log_step(
+                k,
+                k * PERIOD_S,
+                tip_true=tip,
+                tip_measured=np.array([np.nan, 0.0, 0.0]),
+                tip_desired=np.zeros(2),
+                backbones=[_backbones(tip)[0], np.zeros((4, 2)), _backbones(tip)[2]],
+                mu=np.diag([1.0, np.nan, 1.0]),
+                scalars={"isotropy": float("nan"), "cost": 2.0},
+                joints=np.array([-0.2, np.nan, -0.1, 0.0, 0.1, 0.2]),
+            )
+        rec.log_step(4, 0.2, tip_true=_circle(4), mu=-np.eye(3), joints=np.zeros(5))
+        rec.log_step(5, float("nan"), tip_true=_circle(5))
+    temporal = read_entities(path, static=False)
+    # good items still logged
+    assert temporal[ENTITY["tip_true"]] == 6
+    assert temporal[tube_entity(1)] == 4
+    assert temporal[tube_entity(3)] == 4
+    assert temporal[ENTITY["cost"]] == 4
+    assert temporal[joint_entity("beta_1")] == 4
+    assert temporal[joint_entity("alpha_3")] == 4
+    # bad ones skipped
+    for entity in (
+        ENTITY["tip_measured"],
+        ENTITY["tip_desired"],
+        ENTITY["ume"],
+        ENTITY["isotropy"],
+        tube_entity(2),
+        joint_entity("beta_2"),
+    ):
+        assert entity not in temporal, entity
+    assert ENTITY["desired_path"] not in read_entities(path, static=True)
+    # ... each with a WARN naming it
+    log = read_text_log(path)
+    assert all(level == "WARN" for _, level, _ in log)
+    texts = [text for _, _, text in log]
+    for name in (
+        "desired_path",
+        "tip_measured",
+        "tip_desired",
+        "tubes/2",
+        "ume",
+        "isotropy",
+        "joints/beta_2",
+        "joints skipped",
+        "sim_time",
+    ):
+        hits = [t for t in texts if name in t]
+        assert hits, f"no WARN naming {name}: {texts}"
+    assert sum("tip_measured" in t for t in texts) == 4
+    assert any("positive definite" in t for t in texts)
+
+
+def test_close_is_idempotent_and_blocks_logging(tmp_path):
+    rec = RunRecorder(tmp_path / "c.rrd", recording_id="c")
+    rec.log_step(0, 0.0, scalars={"cost": 1.0})
+    rec.close()
+    rec.close()
+    assert rec.closed
+    with pytest.raises(RuntimeError):
+        rec.log_step(1, 0.05)
+    assert read_entities(tmp_path / "c.rrd", static=False)[ENTITY["cost"]] == 1
+
+
+def test_ellipsoid_axes_and_orientation():
+    R = _rotation(np.array([0.3, -1.0, 2.0]), 2.1)
+    w = np.array([9.0, 4.0, 1.0])
+    mu = R @ np.diag(w) @ R.T
+    half, quat = ellipsoid_from_mu(mu, 0.02)
+    assert np.isclose(np.linalg.norm(quat), 1.0)
+    assert np.isclose(half.max(), 0.02)
+    np.testing.assert_allclose(np.sort(half), np.sort(np.sqrt(w) / 3.0 * 0.02), rtol=1e-9)
+    Q = _quat_to_matrix(quat)
+    assert np.isclose(np.linalg.det(Q), 1.0)
+    # the drawn ellipsoid's shape matrix is mu up to scale
+    shape = Q @ np.diag(half**2) @ Q.T
+    np.testing.assert_allclose(shape / shape.max(), mu / mu.max(), atol=1e-9)
+
+
+@pytest.mark.parametrize(
+    "mu",
+    [np.eye(2), np.diag([1.0, -1.0, 1.0]), np.array([[1.0, 1.0, 0], [0, 1.0, 0], [0, 0, 1.0]])],
+)
+def test_ellipsoid_rejects_bad_mu(mu):
+    with pytest.raises(ValueError):
+        ellipsoid_from_mu(mu)
