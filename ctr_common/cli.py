@@ -62,6 +62,121 @@ def _fk(args: argparse.Namespace) -> int:
     return 0 if sol.converged else 1
 
 
+# ---------------------------------------------------------------------------- simulate
+def _simulate_args(p: argparse.ArgumentParser) -> None:
+    from ctr_common.control import TRAJECTORIES
+
+    p.add_argument("--controller", choices=("reshaping", "jacobian", "dls"), default="reshaping")
+    p.add_argument("--trajectory", choices=sorted(TRAJECTORIES), default="circle",
+                   help="circle: the study's circle; others: around the start tip")
+    p.add_argument("--duration", type=float, default=18.0, metavar="S")
+    p.add_argument("--period", type=float, default=0.05, metavar="S", help="control period T")
+    p.add_argument("--upsilon", type=float, default=0.05, help="null-space gain (eq. 8)")
+    p.add_argument("--noise-mm", type=float, default=0.0, help="tip sensor noise (std, mm)")
+    p.add_argument("--seed", type=int, default=1, help="plant perturbation seed")
+    p.add_argument("--run-dir", default=None, help="folder for results.json and run.rrd")
+    p.add_argument("--robot", default=None, help="robot design TOML (default: khadem2019)")
+    p.add_argument("--no-progress", action="store_true")
+
+
+def trajectory_for(name: str, robot, duration: float):
+    """A trajectory of the given kind that starts at the paper's initial tip."""
+    import numpy as np
+
+    from ctr_common.control import TRAJECTORIES
+    from ctr_common.mechanics import Model
+    from ctr_common.simulation import PAPER_Q0
+    from ctr_common.study import study_circle
+
+    if name == "circle":
+        return study_circle(robot, period_s=duration)
+    x0 = Model(robot).solve(PAPER_Q0).tip
+    cls = TRAJECTORIES[name]
+    presets = {
+        "line": dict(start=x0, end=x0 + np.array([-0.010, 0.010, 0.005]), duration_s=duration),
+        "step": dict(start=x0, target=x0 + np.array([-0.010, 0.008, 0.004]), t_step=0.0),
+        "sinusoid": dict(center=x0, amplitude=np.array([0.0, 0.010, 0.0]),
+                         period_s=duration / 2, velocity=np.array([-0.0005, 0.0, 0.0])),
+        "helix": dict(center=x0 + np.array([0.0, 0.008, 0.0]), radius=0.008,
+                      normal=np.array([0.0, 0.0, 1.0]), period_s=duration / 2,
+                      pitch=0.002, phase=-np.pi / 2),
+    }
+    return cls(**presets[name])
+
+
+@command("simulate", "single-process closed-loop simulation on the perturbed plant",
+         _simulate_args)
+def _simulate(args: argparse.Namespace) -> int:
+    import json
+    import uuid
+    from dataclasses import replace
+    from pathlib import Path
+
+    from ctr_common.control import ControlGains
+    from ctr_common.simulation import Scenario, run_closed_loop, summarize, text_progress
+    from ctr_common.steering import SteeringConfig
+    from ctr_common.telemetry import RunRecorder
+
+    if not (args.duration > 0 and args.period > 0 and args.noise_mm >= 0):
+        raise ValueError("--duration and --period must be > 0, --noise-mm >= 0")
+    robot = load_robot(args.robot)
+    traj = trajectory_for(args.trajectory, robot, args.duration)
+    cfg = SteeringConfig(law=args.controller, period_s=args.period,
+                         gains=ControlGains(K=5.0, upsilon=args.upsilon, dls_lambda=0.5))
+    sc = Scenario(trajectory=traj, controller=cfg, duration_s=args.duration,
+                  plant_seed=args.seed, noise_std_m=1e-3 * args.noise_mm)
+    run_dir = Path(args.run_dir) if args.run_dir else None
+    recorder = None
+    if run_dir is not None:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        recorder = RunRecorder(run_dir / "run.rrd", recording_id=str(uuid.uuid4()),
+                               tube_radii_m=[t.outer_diameter_m / 2 for t in robot.tubes])
+    try:
+        log = run_closed_loop(replace(sc), robot, recorder=recorder,
+                              progress=None if args.no_progress else text_progress(
+                                  args.controller))
+    finally:
+        if recorder is not None:
+            recorder.close()
+    summary = summarize(log)
+    if run_dir is not None:
+        (run_dir / "results.json").write_text(json.dumps(
+            {"controllers": {args.controller: summary}}, indent=2))
+    print(f"{args.controller}: RMSE {summary['rmse_mm']:.3f} mm, max {summary['max_error_mm']:.3f}"
+          f" mm, isotropy min {summary['isotropy_min']:.4f} mean {summary['isotropy_mean']:.4f},"
+          f" snaps {summary['snaps']}, limit clamps {summary['limit_clamps']}, step "
+          f"{summary['step_ms_median']:.2f} ms (median)")
+    if summary["stopped"]:
+        print(summary["stopped"])
+    return 0
+
+
+# ---------------------------------------------------------------------------- study
+def _study_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("which", choices=("circle",), help="the paper's Section V study")
+    p.add_argument("--run-dir", default="runs/study-circle")
+    p.add_argument("--duration", type=float, default=18.0, metavar="S")
+    p.add_argument("--seed", type=int, default=1, help="plant perturbation seed")
+    p.add_argument("--upsilon", type=float, default=0.05)
+    p.add_argument("--also-upsilon", type=float, nargs="*", default=[0.005],
+                   help="extra reshaping runs with these null-space gains")
+    p.add_argument("--no-record", action="store_true", help="skip the Rerun recordings")
+    p.add_argument("--no-progress", action="store_true")
+
+
+@command("study", "the paper's simulation study (Sec. V): three controllers, one plant",
+         _study_args)
+def _study(args: argparse.Namespace) -> int:
+    from ctr_common.study import results_markdown, run_study
+
+    res = run_study(args.run_dir, duration_s=args.duration, plant_seed=args.seed,
+                    upsilon=args.upsilon, record=not args.no_record,
+                    progress=not args.no_progress, extra_upsilon=tuple(args.also_upsilon))
+    print(results_markdown(res))
+    print(f"written to {args.run_dir}")
+    return 0
+
+
 # ---------------------------------------------------------------------------- main
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="ctr", description=__doc__.splitlines()[0])

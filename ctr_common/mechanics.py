@@ -434,7 +434,7 @@ class Model:
             potential=energy - (f[0] * tip[0] + f[1] * tip[1] + f[2] * tip[2]),
             iterations=int(row[_k.I_ITERS]), residual=row[_k.I_RESID],
             grid=steps[b, :int(row[_k.I_NSEG])],
-            guess=Guess(z=z, q=q, force=f, tip=tip, margin=margin, B=_computed_B(Bs[b], n)),
+            guess=Guess(z=z, q=q, force=f, tip=tip, margin=margin, B=_filled_b(Bs[b], n)),
             snapped=snapped, tip_jump=tip_jump, details=details or {},
         )
 
@@ -584,7 +584,7 @@ class Model:
                                    "tip_before": np.asarray(before).tolist()})
 
 
-def _computed_B(Bb: np.ndarray, n: int) -> np.ndarray | None:
+def _filled_b(Bb: np.ndarray, n: int) -> np.ndarray | None:
     """The filled block of a (n+2, n+2) B buffer: n+2 (loaded form), n, or None."""
     if math.isnan(Bb[0, 0]):
         return None

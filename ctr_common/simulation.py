@@ -44,7 +44,7 @@ class Scenario:
 
     @property
     def steps(self) -> int:
-        return int(round(self.duration_s / self.controller.period_s))
+        return round(self.duration_s / self.controller.period_s)
 
 
 def run_closed_loop(scenario: Scenario, robot: Robot | None = None, *, recorder=None,
@@ -53,9 +53,9 @@ def run_closed_loop(scenario: Scenario, robot: Robot | None = None, *, recorder=
 
     The log holds ``t``, ``x_desired``, ``x_true``, ``x_measured``, ``q`` (the joints at the
     start of each period), ``isotropy``, ``cost``, ``margin`` (plant), ``model_margin``,
-    ``error_m`` (|xd - x_true|), ``step_ms`` (controller compute), ``clamps`` (limited
-    commands), ``snapped``, plus ``events`` (snaps, limits, stops as text) and ``stopped``
-    (why the run ended early, or "").
+    ``error_m`` (|xd - x_true|), ``step_ms`` (controller compute), ``clamps`` (joint-limit
+    clamps of the command), ``speed_limited``, ``snapped``, plus ``events`` (snaps, limits,
+    stops as text) and ``stopped`` (why the run ended early, or "").
     """
     robot = robot or Robot.default()
     cfg = scenario.controller
@@ -74,6 +74,7 @@ def run_closed_loop(scenario: Scenario, robot: Robot | None = None, *, recorder=
         "cost": np.full(K, np.nan), "margin": np.full(K, np.nan),
         "model_margin": np.full(K, np.nan), "error_m": np.full(K, np.nan),
         "step_ms": np.full(K, np.nan), "clamps": np.zeros(K, dtype=int),
+        "speed_limited": np.zeros(K, dtype=bool),
         "snapped": np.zeros(K, dtype=bool), "events": [], "stopped": "",
     }
     if recorder is not None:
@@ -111,10 +112,13 @@ def run_closed_loop(scenario: Scenario, robot: Robot | None = None, *, recorder=
         log["model_margin"][k] = rep.margin
         log["error_m"][k] = float(np.linalg.norm(xd - state.tip))
         log["step_ms"][k] = rep.timings_ms["total"]
-        log["clamps"][k] = len(rep.limited)
+        log["clamps"][k] = len(rep.clamped)
+        log["speed_limited"][k] = bool(rep.speed_limited)
         log["snapped"][k] = state.snapped
-        for r in rep.limited:
+        for r in rep.clamped:
             events.append(("INFO", f"limit: {r}"))
+        for r in rep.speed_limited:
+            events.append(("INFO", r))
         log["events"].extend((t, lvl, msg) for lvl, msg in events)
         if recorder is not None:
             recorder.log_step(
@@ -149,6 +153,7 @@ def summarize(log: dict) -> dict:
         "isotropy_mean": float(np.nanmean(iso)) if done else float("nan"),
         "snaps": len(log["snap_events"]),
         "limit_clamps": int(np.sum(log["clamps"][:done] > 0)),
+        "speed_limited_steps": int(np.sum(log["speed_limited"][:done])),
         "step_ms_median": float(np.nanmedian(ms)) if done else float("nan"),
         "steps": int(done),
         "completed": not log["stopped"],

@@ -85,7 +85,8 @@ class StepReport:
     isotropy: float
     margin: float              # nominal model's stability margin at q_now
     cost_grad: np.ndarray | None
-    limited: list[str]         # why the command was clamped (empty if it was not)
+    clamped: list[str]         # joint-limit / tip-order clamps of the command (eq. 17)
+    speed_limited: list[str]   # how the velocity was scaled to the speed limits
     timings_ms: dict[str, float]
 
 
@@ -141,18 +142,30 @@ class Steering:
         J, C, Jp, Cp, Jm, Cm = gs.assemble(tips)
         return J, C, (Jp, Cp, Jm, Cm, qp, qm, 0.5 * cfg.outer.joint(q.shape[0] // 2))
 
-    def _speed_limited(self, q_dot: np.ndarray) -> tuple[np.ndarray, list[str]]:
-        n = q_dot.shape[0] // 2
+    def _speed_limited(self, q_task: np.ndarray, q_null: np.ndarray
+                       ) -> tuple[np.ndarray, list[str]]:
+        """q_task + s q_null with the largest s in [0, 1] within the joint speed limits; if the
+        task part alone is too fast, it is scaled down as a whole (direction kept)."""
+        n = q_task.shape[0] // 2
         cap = np.array([self.config.max_speed_beta_m_s] * n
                        + [self.config.max_speed_alpha_rad_s] * n)
-        ratio = np.abs(q_dot) / cap
+        names = [f"beta_{i + 1}" for i in range(n)] + [f"alpha_{i + 1}" for i in range(n)]
+        ratio = np.abs(q_task) / cap
         k = int(np.argmax(ratio))
-        if ratio[k] <= 1.0:
-            return q_dot, []
-        name = f"beta_{k + 1}" if k < n else f"alpha_{k - n + 1}"
-        unit = "m/s" if k < n else "rad/s"
-        return q_dot / ratio[k], [f"speed: command scaled by {1 / ratio[k]:.3g} ({name} asked "
-                                  f"{q_dot[k]:.4g} {unit}, limit {cap[k]:g} {unit})"]
+        if ratio[k] > 1.0:
+            unit = "m/s" if k < n else "rad/s"
+            return q_task / ratio[k], [
+                f"speed: task command scaled by {1 / ratio[k]:.3g} and null-space motion "
+                f"dropped ({names[k]} asked {q_task[k]:.4g} {unit}, limit {cap[k]:g} {unit})"]
+        full = q_task + q_null
+        if np.all(np.abs(full) <= cap):
+            return full, []
+        s = 1.0
+        for j in range(2 * n):
+            if abs(full[j]) > cap[j] and q_null[j] != 0.0:
+                bound = (np.sign(q_null[j]) * cap[j] - q_task[j]) / q_null[j]
+                s = min(s, max(0.0, float(bound)))
+        return q_task + s * q_null, [f"speed: null-space motion scaled by {s:.3g}"]
 
     @staticmethod
     def _check(ok: np.ndarray, what: str) -> None:
@@ -215,16 +228,18 @@ class Steering:
         except ValueError as exc:
             raise ControlStop(f"manipulability cost undefined: {exc}") from exc
         t3 = time.perf_counter()
-        q_dot = self.law(J, x, np.asarray(xd, float), np.asarray(xd_dot, float), cfg.gains, grad)
-        q_dot_safe, limited = self._speed_limited(q_dot)
+        xd_a, xd_dot_a = np.asarray(xd, float), np.asarray(xd_dot, float)
+        q_dot = self.law(J, x, xd_a, xd_dot_a, cfg.gains, grad)
+        # task priority under the speed limits: the null-space part of eq. 7 is scaled first
+        q_task = LAWS["jacobian"](J, x, xd_a, xd_dot_a, cfg.gains) if reshaping else q_dot
+        q_dot_safe, speed = self._speed_limited(q_task, q_dot - q_task)
         q_cmd, clamped = enforce_limits(q_now + cfg.period_s * q_dot_safe, q_now, self.robot)
-        limited += clamped
         t4 = time.perf_counter()
         return StepReport(
             q_cmd=q_cmd, q_dot=q_dot, x_model=sol.tip.copy(),
             error_m=float(np.linalg.norm(np.asarray(xd, float) - x)), J=J, C=C, mu=mu,
             mu_desired=mu_d, cost=cost, isotropy=um.isotropy(J), margin=sol.margin,
-            cost_grad=grad, limited=limited,
+            cost_grad=grad, clamped=clamped, speed_limited=speed,
             timings_ms={"model": 1e3 * (t1 - t0), "kinematics": 1e3 * (t2 - t1),
                         "manipulability": 1e3 * (t3 - t2), "law": 1e3 * (t4 - t3),
                         "total": 1e3 * (t4 - t0)},

@@ -1,0 +1,140 @@
+"""The controller step and the closed loop: convergence, null space, limits, stops, determinism."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from ctr_common import manipulability as um
+from ctr_common.control import ControlGains, ControlStop, Step
+from ctr_common.kinematics import jacobian_and_compliance
+from ctr_common.mechanics import Model
+from ctr_common.simulation import PAPER_Q0, Scenario, run_closed_loop, summarize
+from ctr_common.steering import Steering, SteeringConfig
+from ctr_common.study import study_circle
+from tests.builders import KHADEM
+
+Q0 = np.array(PAPER_Q0)
+
+
+@pytest.fixture(scope="module")
+def model() -> Model:
+    return Model(KHADEM)
+
+
+def _target(model: Model) -> np.ndarray:
+    """A reachable target: the model's tip at a nearby configuration."""
+    q = Q0 + np.array([0.004, 0.002, -0.003, 0.05, 0.3, -0.2])
+    return model.solve(q, guess=model.solve(Q0).guess).tip
+
+
+@pytest.mark.parametrize(("law", "steps", "dls_lambda"), [
+    ("reshaping", 120, 0.5), ("jacobian", 120, 0.5),
+    # the paper's lambda = 0.5 is large against this robot's singular values (0.01-1): DLS then
+    # crawls along the weak directions; with 0.05 it converges like the others
+    ("dls", 300, 0.05)])
+def test_each_law_drives_the_error_to_zero_on_a_perfect_plant(model, law, steps, dls_lambda):
+    target = _target(model)
+    x0 = model.solve(Q0).tip
+    sc = Scenario(trajectory=Step(start=x0, target=target, t_step=0.0),
+                  controller=SteeringConfig(law=law, gains=ControlGains(dls_lambda=dls_lambda)),
+                  duration_s=steps * 0.05, perturbation=0.0)
+    log = run_closed_loop(sc, KHADEM)
+    err = log["error_m"][: log["steps_done"]]
+    assert not log["stopped"]
+    assert err[0] > 5e-3  # the step is real
+    assert err[-1] < 1e-6  # 1 um
+
+
+def test_nullspace_term_does_not_move_the_tip_to_first_order(model):
+    x = model.solve(Q0).tip
+    xd = x + np.array([0.001, -0.001, 0.0005])
+    reshaping = Steering(model, SteeringConfig(law="reshaping"))
+    jac = Steering(model, SteeringConfig(law="jacobian"))
+    r = reshaping.step(Q0, x, xd, np.zeros(3))
+    j = jac.step(Q0, x, xd, np.zeros(3))
+    assert np.linalg.norm(r.q_dot - j.q_dot) > 1e-3  # the null-space motion is there
+    assert np.linalg.norm(r.J @ (r.q_dot - j.q_dot)) < 1e-10 * np.linalg.norm(r.q_dot - j.q_dot)
+
+
+def test_cost_gradient_matches_differences_of_the_cost(model):
+    q = np.array([-0.2858, -0.2025, -0.0945, 1.57, 2.07, 1.17])
+    st = Steering(model, SteeringConfig(law="reshaping"))
+    x = model.solve(q).tip
+    rep = st.step(q, x, x, np.zeros(3))
+    lim = KHADEM.translation_bounds
+    mu_d = st.mu_desired
+    floor = 1e-6 * np.trace(mu_d) / 3 * np.eye(3)
+
+    def cost(qq):
+        J, C, _ = jacobian_and_compliance(model, qq)
+        mu = um.ume(um.constrained_jacobian(J, qq, lim), C, um.PAPER_LAMBDA)
+        return um.cost(mu + floor, mu_d)
+
+    h = np.array([2e-4] * 3 + [2e-3] * 3)
+    fd = np.array([(cost(q + h[k] * e) - cost(q - h[k] * e)) / (2 * h[k])
+                   for k, e in enumerate(np.eye(6))])
+    np.testing.assert_allclose(rep.cost_grad, fd, rtol=1e-2, atol=1e-2 * np.abs(fd).max())
+
+
+def test_nan_measurement_stops_without_commanding(model):
+    st = Steering(model, SteeringConfig())
+    with pytest.raises(ControlStop, match="non-finite x_measured"):
+        st.step(Q0, [np.nan, 0.0, 0.1], [0.07, 0.0, 0.1], np.zeros(3))
+    with pytest.raises(ControlStop, match="invalid joint state"):
+        st.step(np.array([-0.2, -0.1, 0.05, 0, 0, 0]), [0.07, 0, 0.1], [0.07, 0, 0.1],
+                np.zeros(3))
+
+
+def test_commands_outside_the_limits_are_never_sent(model):
+    """Drive towards an unreachable target: every command still satisfies eq. 17 + tip order."""
+    x0 = model.solve(Q0).tip
+    sc = Scenario(trajectory=Step(start=x0, target=x0 + np.array([0.0, 0.0, 0.2]), t_step=0.0),
+                  controller=SteeringConfig(law="jacobian"), duration_s=4.0, perturbation=0.0)
+    log = run_closed_loop(sc, KHADEM)
+    q = log["q"][: log["steps_done"]]
+    assert log["clamps"].sum() > 0  # the limits were reached
+    lim, L = KHADEM.limits, KHADEM.lengths
+    for row in q:
+        lo, hi = lim.bounds(row[:3])
+        assert np.all(row[:3] >= lo - 1e-12) and np.all(row[:3] <= hi + 1e-12)
+        tips = row[:3] + L
+        assert tips[0] >= tips[1] - 1e-12 and tips[1] >= tips[2] - 1e-12
+
+
+def test_closed_loop_is_deterministic_to_the_last_bit():
+    traj = study_circle(KHADEM)
+    sc = Scenario(trajectory=traj, duration_s=1.0, noise_std_m=1e-4,
+                  controller=SteeringConfig(law="reshaping"))
+    a, b = run_closed_loop(sc, KHADEM), run_closed_loop(sc, KHADEM)
+    for key in ("x_true", "x_measured", "q", "cost", "isotropy"):
+        assert np.array_equal(a[key], b[key]), key
+    other = run_closed_loop(replace(sc, plant_seed=5), KHADEM)
+    assert not np.array_equal(a["x_true"], other["x_true"])
+
+
+def test_speed_limits_keep_the_task_first(model):
+    cfg = SteeringConfig(law="reshaping", gains=ControlGains(upsilon=50.0),
+                         max_speed_beta_m_s=0.01, max_speed_alpha_rad_s=0.5)
+    st = Steering(model, cfg)
+    x = model.solve(Q0).tip
+    xd = x + np.array([0.0005, 0.0, 0.0])
+    rep = st.step(Q0, x, xd, np.zeros(3))
+    q_dot = (rep.q_cmd - Q0) / cfg.period_s
+    assert np.all(np.abs(q_dot[:3]) <= 0.01 + 1e-12) and np.all(np.abs(q_dot[3:]) <= 0.5 + 1e-9)
+    assert rep.speed_limited and "null-space" in rep.speed_limited[0]
+    # the tip still moves as the task asks, to first order
+    v = rep.J @ q_dot
+    np.testing.assert_allclose(v, 5.0 * (xd - x), rtol=1e-6, atol=1e-9)
+
+
+def test_summary_keys(model):
+    sc = Scenario(trajectory=study_circle(KHADEM), duration_s=0.5,
+                  controller=SteeringConfig(law="dls"))
+    s = summarize(run_closed_loop(sc, KHADEM))
+    for key in ("rmse_mm", "max_error_mm", "isotropy_min", "isotropy_mean", "snaps",
+                "limit_clamps", "step_ms_median"):
+        assert key in s and math.isfinite(s[key])
