@@ -177,6 +177,75 @@ def _study(args: argparse.Namespace) -> int:
     return 0
 
 
+# ---------------------------------------------------------------------------- launch
+def _launch_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("deploy", nargs="?", default=None, help="deploy TOML (default: deploy/sim)")
+    p.add_argument("--mode", choices=("lockstep", "realtime"), default=None)
+    p.add_argument("--duration", type=float, default=None, metavar="S")
+    p.add_argument("--run-dir", default=None, help="default: runs/<date-time>")
+    p.add_argument("--viewer", action="store_true", help="open the Rerun viewer at the end")
+    p.add_argument("--quiet", action="store_true", help="no live status line")
+
+
+@command("launch", "run the multiprocess system of a deploy file", _launch_args)
+def _launch(args: argparse.Namespace) -> int:
+    import time
+    from pathlib import Path
+
+    from ctr_common.deploy import load_deploy
+    from services.launcher import Launcher, merge_run_recordings
+
+    if args.duration is not None and not args.duration > 0:
+        raise ValueError("--duration must be > 0")
+    spec = load_deploy(args.deploy).with_overrides(mode=args.mode, duration_s=args.duration)
+    run_dir = Path(args.run_dir or time.strftime("runs/%Y%m%d-%H%M%S"))
+    launcher = Launcher(spec, run_dir, str(Path(args.deploy).resolve()) if args.deploy else None,
+                        status_line=not args.quiet)
+    rc, res = launcher.run(spec.tables["run"]["duration_s"])
+    merged = None
+    if spec.tables["run"]["recording"]:
+        try:
+            merged = merge_run_recordings(run_dir)
+        except (RuntimeError, ImportError) as exc:
+            print(f"ctr launch: could not merge the recordings: {exc}", file=sys.stderr)
+    law = spec.tables["controller"]["law"]
+    s = res["controllers"][law]
+    if s.get("steps"):
+        print(f"{law} ({res['mode']}): RMSE {s['rmse_mm']:.3f} mm, max {s['max_error_mm']:.3f} "
+              f"mm, isotropy min {s['isotropy_min']:.4f} mean {s['isotropy_mean']:.4f}, snaps "
+              f"{s['snaps']}, limit clamps {s['limit_clamps']}, step {s['step_ms_median']:.2f} "
+              f"ms, measurement RMSE {s['measurement_rmse_mm']:.3f} mm, deadline misses "
+              f"{s['deadline_misses']}, {s['steps']} steps")
+    if res["message"]:
+        print(res["message"], file=sys.stderr if rc else sys.stdout)
+    print(f"run folder: {run_dir}" + (f" (recording {merged})" if merged else ""))
+    if args.viewer and merged:
+        import subprocess
+
+        from ctr_common.recordings import rerun_executable
+
+        exe = rerun_executable()
+        if exe is None:
+            print("ctr launch: no rerun viewer found (pip install rerun-sdk)", file=sys.stderr)
+        else:
+            subprocess.run([exe, str(merged)], check=False)
+    return rc
+
+
+# ---------------------------------------------------------------------------- view
+def _view_args(p: argparse.ArgumentParser) -> None:
+    from ctr_common.recordings import view_args
+
+    view_args(p)
+
+
+@command("view", "open a run's Rerun recording, or render it headless to a PNG", _view_args)
+def _view(args: argparse.Namespace) -> int:
+    from ctr_common.recordings import view_command
+
+    return view_command(args)
+
+
 # ---------------------------------------------------------------------------- main
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="ctr", description=__doc__.splitlines()[0])

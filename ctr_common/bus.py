@@ -1,0 +1,218 @@
+"""Zenoh plumbing: sessions from config, the key space, typed inboxes, liveliness, queries.
+
+Facts this is built on (ARCHITECTURE.md, measured here): loopback has no multicast, so every
+session gets explicit endpoints and multicast scouting is off unless asked for; one session
+listens (the launcher's, or a router) and the others connect. Queryables on one key all get
+every query, so work is split by the requester across per-worker keys found through
+liveliness tokens. Sessions are closed by their owners (``with open_session(cfg) as s:``).
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import zenoh
+
+from ctr_common.messages import Message, MessageError, decode
+
+__all__ = ["BusConfig", "Inbox", "Keys", "live_names", "open_session", "request"]
+
+MODES = ("peer", "client", "router")
+
+
+@dataclass(frozen=True)
+class BusConfig:
+    """How a process joins the bus: Zenoh mode and explicit endpoints (``tcp/127.0.0.1:7447``).
+
+    ``listen`` endpoints accept connections, ``connect`` endpoints are dialled; ``multicast``
+    turns scouting on (off by default: loopback has none, and labs' networks often block it).
+    """
+
+    mode: str = "peer"
+    listen: tuple[str, ...] = ()
+    connect: tuple[str, ...] = ()
+    multicast: bool = False
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise ValueError(f"bus mode {self.mode!r} is not one of {', '.join(MODES)}")
+        for ep in (*self.listen, *self.connect):
+            if not isinstance(ep, str) or "/" not in ep:
+                raise ValueError(f"bus endpoint {ep!r} is not like 'tcp/127.0.0.1:7447'")
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> BusConfig:
+        unknown = set(d) - {"mode", "listen", "connect", "multicast"}
+        if unknown:
+            raise ValueError(f"[bus] unknown key(s) {sorted(unknown)}; valid: mode, listen, "
+                             "connect, multicast")
+        return cls(mode=d.get("mode", "peer"), listen=tuple(d.get("listen", ())),
+                   connect=tuple(d.get("connect", ())), multicast=bool(d.get("multicast", False)))
+
+    def to_args(self) -> list[str]:
+        """Command-line form, for the launcher to pass to a service."""
+        return ["--bus", json.dumps({"mode": self.mode, "listen": list(self.listen),
+                                     "connect": list(self.connect),
+                                     "multicast": self.multicast})]
+
+    def zenoh_config(self) -> zenoh.Config:
+        cfg = zenoh.Config()
+        cfg.insert_json5("mode", json.dumps(self.mode))
+        cfg.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
+        cfg.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
+        cfg.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast))
+        return cfg
+
+
+def open_session(cfg: BusConfig) -> zenoh.Session:
+    """Open a session (use it as a context manager so that it is closed)."""
+    return zenoh.open(cfg.zenoh_config())
+
+
+@dataclass(frozen=True)
+class Keys:
+    """Key expressions of one robot, CRTK-style verbs (ARCHITECTURE.md)."""
+
+    robot: str = "ctr1"
+
+    def _k(self, *parts: str) -> str:
+        return "/".join(("ctr", self.robot, *parts))
+
+    @property
+    def servo_jp(self) -> str:
+        return self._k("joints", "servo_jp")
+
+    @property
+    def measured_js(self) -> str:
+        return self._k("joints", "measured_js")
+
+    @property
+    def measured_cp(self) -> str:
+        return self._k("tip", "measured_cp")
+
+    @property
+    def setpoint_cp(self) -> str:
+        return self._k("tip", "setpoint_cp")
+
+    @property
+    def truth(self) -> str:
+        return self._k("plant", "truth")
+
+    @property
+    def clock(self) -> str:
+        return self._k("clock")
+
+    @property
+    def run_control(self) -> str:
+        return self._k("run", "control")
+
+    def solve(self, worker: str) -> str:
+        return self._k("model", worker, "solve")
+
+    def status(self, service: str) -> str:
+        return self._k("status", service)
+
+    def alive(self, service: str) -> str:
+        return self._k("alive", service)
+
+    @property
+    def alive_all(self) -> str:
+        return self._k("alive", "**")
+
+    def worker_alive(self, worker: str) -> str:
+        return self._k("alive", "model_worker", worker)
+
+
+@dataclass
+class Inbox:
+    """A typed subscriber: decodes and validates every sample, keeps the latest good one.
+
+    Rejected payloads (garbage, wrong type or version, NaN) are counted and reported through
+    ``on_reject(reason)``; the subscriber keeps running. ``wait(pred, timeout)`` blocks until
+    a message satisfying ``pred`` has arrived.
+    """
+
+    session: zenoh.Session
+    key: str
+    kind: type[Message]
+    on_reject: Callable[[str], None] = lambda reason: None
+    on_message: Callable[[Message], None] | None = None
+    accept: Callable[[Message], str] | None = None  # returns "" or why the message is refused
+    latest: Message | None = None
+    received_at: float = 0.0
+    rejected: int = 0
+    count: int = 0
+    _cond: threading.Condition = field(default_factory=threading.Condition)
+
+    def __post_init__(self) -> None:
+        self._last_seq = -1
+        self._sub = self.session.declare_subscriber(self.key, self._on_sample)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        try:
+            msg = decode(sample.payload.to_bytes(), self.kind)
+            why = self.accept(msg) if self.accept is not None else ""
+        except MessageError as exc:
+            why = str(exc)
+        except Exception as exc:  # a consumer never dies of a payload
+            why = f"undecodable payload: {type(exc).__name__}: {exc}"
+        if why:
+            with self._cond:
+                self.rejected += 1
+            self.on_reject(f"{self.key}: rejected: {why}")
+            return
+        with self._cond:
+            self.latest = msg
+            self.received_at = time.monotonic()
+            self.count += 1
+            self._cond.notify_all()
+        if self.on_message is not None:
+            self.on_message(msg)
+
+    def wait(self, pred: Callable[[Message], bool], timeout_s: float) -> Message | None:
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            while self.latest is None or not pred(self.latest):
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return None
+                self._cond.wait(left)
+            return self.latest
+
+    def fresh(self, max_age_s: float) -> Message | None:
+        """The latest message if it arrived within ``max_age_s``, else None (stale)."""
+        with self._cond:
+            if self.latest is None or time.monotonic() - self.received_at > max_age_s:
+                return None
+            return self.latest
+
+    def close(self) -> None:
+        self._sub.undeclare()
+
+
+def request(session: zenoh.Session, key: str, payload: bytes, timeout_s: float
+            ) -> list[bytes]:
+    """Send one query and collect every OK reply before the timeout (errors are skipped)."""
+    replies = session.get(key, payload=payload, timeout=timeout_s,
+                          target=zenoh.QueryTarget.ALL,
+                          consolidation=zenoh.ConsolidationMode.NONE)
+    out = []
+    for reply in replies:
+        if reply.ok is not None:
+            out.append(reply.ok.payload.to_bytes())
+    return out
+
+
+def live_names(session: zenoh.Session, prefix: str, timeout_s: float = 1.0) -> list[str]:
+    """Names under ``prefix`` (``ctr/<robot>/alive/model_worker``) with a live token."""
+    names = []
+    for reply in session.liveliness().get(prefix + "/**", timeout=timeout_s):
+        if reply.ok is not None:
+            key = str(reply.ok.key_expr)
+            names.append(key[len(prefix) + 1:])
+    return sorted(set(names))

@@ -1,0 +1,80 @@
+"""Motor-side safety shared by every motor backend (``sim`` here, ``serial`` for hardware).
+
+Whatever it is sent, a driver only moves the axes to configurations that satisfy the joint
+limits of eq. 17 and the tip order, at no more than its speed limits, and holds position
+(FAULT) when no valid command has arrived within its watchdog time.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ctr_common.control import ControlStop, enforce_limits
+from ctr_common.robot import Robot
+
+__all__ = ["DriverSafety"]
+
+
+@dataclass
+class DriverSafety:
+    """Limits, rate limiting and the command watchdog of a motor driver (SI units, s)."""
+
+    robot: Robot
+    q0: np.ndarray
+    max_speed_beta_m_s: float = 0.05
+    max_speed_alpha_rad_s: float = 3.0
+    watchdog_s: float = 0.1
+    state: str = "DISABLED"          # DISABLED (no command yet) / ENABLED / FAULT
+    reason: str = "waiting for the first command"
+    target: np.ndarray = field(init=False)
+    q: np.ndarray = field(init=False)
+    last_command_s: float = -1.0
+    hold_since_s: float = -1.0
+    rejected: int = 0
+
+    def __post_init__(self) -> None:
+        q0 = np.array(self.q0, dtype=float)
+        safe, reasons = enforce_limits(q0, q0, self.robot)
+        if reasons:
+            raise ValueError(f"initial joints violate the limits: {'; '.join(reasons)}")
+        self.q = safe
+        self.target = safe.copy()
+
+    @property
+    def cap(self) -> np.ndarray:
+        n = self.robot.n
+        return np.array([self.max_speed_beta_m_s] * n + [self.max_speed_alpha_rad_s] * n)
+
+    def command(self, q_cmd: np.ndarray, now_s: float) -> list[str]:
+        """Accept a set-point: made safe (eq. 17, tip order); returns why it was changed."""
+        try:
+            safe, reasons = enforce_limits(np.asarray(q_cmd, dtype=float), self.q, self.robot)
+        except (ControlStop, ValueError) as exc:
+            self.rejected += 1
+            return [f"refused: {exc}"]
+        self.target = safe
+        self.last_command_s = now_s
+        if self.state != "ENABLED":
+            self.state, self.reason, self.hold_since_s = "ENABLED", "", -1.0
+        return reasons
+
+    def advance(self, dt_s: float, now_s: float) -> np.ndarray:
+        """Move the axes toward the target for dt_s at the speed limits; the watchdog holds."""
+        if (self.state == "ENABLED" and self.last_command_s >= 0
+                and now_s - self.last_command_s > self.watchdog_s):
+            self.state = "FAULT"
+            self.reason = (f"no valid command for {1e3 * (now_s - self.last_command_s):.0f} ms "
+                           f"(watchdog {1e3 * self.watchdog_s:.0f} ms): holding position")
+            self.hold_since_s = now_s
+            self.target = self.q.copy()
+        if self.state != "ENABLED":
+            return self.q
+        delta = self.target - self.q
+        reach = self.cap * dt_s
+        if np.all(np.abs(delta) <= reach):
+            self.q = self.target.copy()  # reached exactly, no rounding drift
+        else:
+            self.q = self.q + np.clip(delta, -reach, reach)
+        return self.q

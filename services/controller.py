@@ -1,0 +1,237 @@
+"""The controller: one of the three laws at period T, on the measured tip.
+
+Each step it solves the nominal model, sends the batch of perturbed solves (J, C and, for
+reshaping, the exact UME gradient) to the live model workers in shares, re-sends a share
+elsewhere if its worker dies or times out (and solves it itself as a last resort), and
+publishes ``joints/servo_jp`` and ``status/controller`` (error, isotropy, cost, step time,
+why a command was limited). lockstep: step k waits for the measurement of tick k and the
+joints of tick k-1; realtime: a periodic loop that skips a step on a stale measurement and
+counts deadline misses.
+"""
+
+from __future__ import annotations
+
+import sys
+import threading
+import time
+import uuid
+
+import numpy as np
+import zenoh
+
+from ctr_common.bus import Inbox, live_names, request
+from ctr_common.control import ControlGains, ControlStop
+from ctr_common.mechanics import Guess, Model
+from ctr_common.messages import (
+    ControllerStatus,
+    JointCommand,
+    JointState,
+    MessageError,
+    SolveReply,
+    SolveRequest,
+    TipMeasurement,
+    decode,
+    encode,
+)
+from ctr_common.steering import Steering, SteeringConfig
+from ctr_common.study import study_circle
+from services.runtime import Context, main
+
+
+class WorkerPool:
+    """Row solver over the live model workers (found by their liveliness tokens)."""
+
+    def __init__(self, ctx: Context, model: Model, timeout_s: float, max_workers: int = 0):
+        self.ctx = ctx
+        self.model = model
+        self.timeout_s = timeout_s
+        self.max_workers = max_workers
+        self.prefix = ctx.keys.worker_alive("")[:-1].rstrip("/")
+        self.alive: set[str] = set(live_names(ctx.session, self.prefix))
+        self.lock = threading.Lock()
+        self.resent = 0
+        self.local = 0
+        self._sub = ctx.session.liveliness().declare_subscriber(
+            self.prefix + "/**", self._on_token, history=True)
+
+    def _on_token(self, sample: zenoh.Sample) -> None:
+        name = str(sample.key_expr)[len(self.prefix) + 1:]
+        with self.lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self.alive.add(name)
+            else:
+                self.alive.discard(name)
+                self.ctx.log.warning("model worker %s is gone", name)
+
+    def workers(self) -> list[str]:
+        with self.lock:
+            names = sorted(self.alive)
+        return names[: self.max_workers] if self.max_workers > 0 else names
+
+    def _send(self, worker: str, req: SolveRequest):
+        return self.ctx.session.get(self.ctx.keys.solve(worker), payload=encode(req),
+                                    timeout=self.timeout_s, target=zenoh.QueryTarget.ALL,
+                                    consolidation=zenoh.ConsolidationMode.NONE)
+
+    @staticmethod
+    def _collect(handler, expect_rows: int, rid: str) -> SolveReply | None:
+        for reply in handler:
+            if reply.ok is None:
+                continue
+            try:
+                rep = decode(reply.ok.payload.to_bytes(), SolveReply)
+            except MessageError:
+                continue
+            if rep.request_id == rid and rep.tips.shape[0] == expect_rows:
+                return rep
+        return None
+
+    def __call__(self, Q, F, guess: Guess, grid, starts):
+        n_rows = Q.shape[0]
+        names = self.workers()
+        tips = np.full((n_rows, 3), np.nan)
+        ok = np.zeros(n_rows, dtype=bool)
+        Z = np.full((n_rows, self.model.n + 2), np.nan)
+        if not names:
+            self.local += 1
+            return self.model.solve_tips(Q, F, guess, grid=grid, starts=starts)
+        B = guess.B if guess.B is not None else np.zeros((0, 0))
+        shares = np.array_split(np.arange(n_rows), len(names))
+        pending = []
+        for worker, rows in zip(names, shares, strict=True):
+            if rows.size == 0:
+                continue
+            rid = uuid.uuid4().hex
+            req = SolveRequest(Q=Q[rows], F=F[rows], z=guess.z, guess_q=guess.q,
+                               guess_force=guess.force, B=B,
+                               grid=np.asarray(grid if grid is not None else [], dtype=np.int64),
+                               starts=starts[rows] if starts is not None else np.zeros((0, 0)),
+                               request_id=rid)
+            pending.append((worker, rows, req, self._send(worker, req)))
+        for worker, rows, req, handler in pending:
+            rep = self._collect(handler, rows.size, req.request_id)
+            if rep is None:
+                rep = self._resend(worker, rows, req)
+            if rep is None:
+                self.local += 1
+                t, o, z = self.model.solve_tips(Q[rows], F[rows], guess, grid=grid,
+                                                starts=None if starts is None else starts[rows])
+                tips[rows], ok[rows], Z[rows] = t, o, z
+                continue
+            tips[rows], ok[rows], Z[rows] = rep.tips, rep.ok, rep.Z
+        return tips, ok, Z
+
+    def _resend(self, failed: str, rows, req: SolveRequest) -> SolveReply | None:
+        self.ctx.log.warning("model worker %s did not answer its %d rows: re-sending",
+                             failed, rows.size)
+        with self.lock:
+            self.alive.discard(failed)
+        for other in self.workers():
+            self.resent += 1
+            rep = self._collect(self._send(other, req), rows.size, req.request_id)
+            if rep is not None:
+                return rep
+        return None
+
+
+def run(ctx: Context) -> int:
+    cfg = ctx.deploy.section("controller")
+    run_cfg = ctx.deploy.section("run")
+    period = run_cfg["period_s"]
+    robot = ctx.deploy.robot
+    model = Model(robot)
+    steering_cfg = SteeringConfig(
+        law=cfg["law"], period_s=period,
+        gains=ControlGains(K=cfg["K"], upsilon=cfg["upsilon"], dls_lambda=cfg["dls_lambda"]),
+        max_speed_beta_m_s=cfg["max_speed_beta_m_s"],
+        max_speed_alpha_rad_s=cfg["max_speed_alpha_rad_s"])
+    pool = WorkerPool(ctx, model, cfg["query_timeout_s"], cfg["workers"])
+    steering = Steering(model, steering_cfg, row_solver=pool)
+    duration = run_cfg["duration_s"]
+    traj = study_circle(robot, radius_m=ctx.deploy.tables["trajectory"]["radius_m"],
+                        period_s=duration)
+    tips = Inbox(ctx.session, ctx.keys.measured_cp, TipMeasurement, on_reject=ctx.reject)
+    joints = Inbox(ctx.session, ctx.keys.measured_js, JointState, on_reject=ctx.reject)
+    K = round(duration / period)
+    ctx.ready()
+    while not ctx.started.wait(0.05):
+        if ctx.stop.is_set():
+            return 0
+    ctx.log.info("running %s for %d steps (%d model workers)", cfg["law"], K,
+                 len(pool.workers()))
+    misses = 0
+    lockstep = ctx.mode == "lockstep"
+    t_start = time.monotonic()
+    for k in range(K):
+        if ctx.stop.is_set():
+            break
+        t = k * period
+        deadline_missed = False
+        if lockstep:
+            meas = tips.wait(lambda m, k=k: m.tick >= k, 20.0)
+            js = joints.wait(lambda m, k=k: m.tick >= k - 1, 20.0)
+            if meas is None or js is None or meas.tick != k:
+                ctx.log.error("lockstep: no measurement for tick %d", k)
+                return 1
+        else:
+            wake = t_start + t
+            late = time.monotonic() - wake
+            if late > period:
+                deadline_missed = True  # the previous step overran this period
+                misses += 1
+            ctx.stop.wait(max(0.0, wake - time.monotonic()))
+            meas = tips.fresh(cfg["max_measurement_age_s"])
+            js = joints.fresh(cfg["max_measurement_age_s"])
+            if meas is None or js is None:
+                _status(ctx, k, t, None, None, "HOLD", "stale measurement or joint state: "
+                        "no command sent", deadline_missed)
+                continue
+        xd, xd_dot = traj.at(t)
+        t0 = time.perf_counter()
+        try:
+            rep = steering.step(js.q, meas.tip, xd, xd_dot)
+        except ControlStop as exc:
+            ctx.log.error("controller stopped at t = %.2f s: %s", t, exc.reason)
+            _status(ctx, k, t, None, meas, "FAULT", exc.reason, deadline_missed)
+            return 1
+        ctx.publish(ctx.keys.servo_jp, JointCommand(q=rep.q_cmd, tick=k, t_sim=t))
+        step_ms = 1e3 * (time.perf_counter() - t0)
+        if not lockstep and step_ms > 1e3 * period:
+            deadline_missed = True
+            misses += 1
+        st = ControllerStatus(x_desired=xd, x_measured=meas.tip, mu=rep.mu, tick=k, t_sim=t,
+                              state="ENABLED", error_m=rep.error_m, isotropy=rep.isotropy,
+                              cost=rep.cost, margin=rep.margin, step_ms=step_ms,
+                              meas_tick=meas.tick, deadline_missed=deadline_missed,
+                              limited=rep.clamped + rep.speed_limited)
+        ctx.publish(ctx.keys.status("controller"), st)
+        if ctx.recorder is not None:
+            ctx.recorder.log_step(
+                k, t, tip_measured=meas.tip, tip_desired=xd, mu=rep.mu, joints=js.q,
+                scalars={"tip_error_mm": 1e3 * rep.error_m, "isotropy": rep.isotropy,
+                         "cost": rep.cost, "step_ms": step_ms},
+                events=[("INFO", r) for r in rep.clamped])
+    _status(ctx, K, K * period, None, None, "DONE",
+            f"{K} steps, {misses} deadline misses, {pool.resent} shares re-sent, "
+            f"{pool.local} solved locally", False)
+    ctx.stop.wait(2.0)
+    tips.close()
+    joints.close()
+    return 0
+
+
+def _status(ctx: Context, k: int, t: float, rep, meas, state: str, reason: str,
+            missed: bool) -> None:
+    nan3 = np.full(3, np.nan)
+    ctx.publish(ctx.keys.status("controller"), ControllerStatus(
+        x_desired=nan3, x_measured=meas.tip if meas is not None else nan3,
+        mu=np.full((3, 3), np.nan), tick=k, t_sim=t, state=state, error_m=float("nan"),
+        isotropy=float("nan"), cost=float("nan"), margin=float("nan"), step_ms=0.0,
+        meas_tick=meas.tick if meas is not None else -1, deadline_missed=missed, limited=[],
+        reason=reason))
+
+
+__all__ = ["WorkerPool", "request"]
+
+if __name__ == "__main__":
+    sys.exit(main("controller", run))

@@ -1,0 +1,66 @@
+"""A model worker: answers batched solve queries on its own key, announced by a liveliness
+token (``ctr/<robot>/alive/model_worker/<name>``), so that the controller can spread the
+perturbed solves of one control step over the machine's cores (or several machines).
+"""
+
+from __future__ import annotations
+
+import queue
+import sys
+import time
+
+import numpy as np
+
+from ctr_common.mechanics import Guess, Model
+from ctr_common.messages import MessageError, SolveReply, SolveRequest, decode, encode
+from services.runtime import Context, main
+
+
+def solve(model: Model, req: SolveRequest, worker: str) -> SolveReply:
+    t0 = time.perf_counter()
+    n = model.n
+    B = req.B if req.B.size else None
+    guess = Guess(z=req.z, q=req.guess_q, force=req.guess_force, tip=np.zeros(3), B=B)
+    starts = req.starts if req.starts.size else None
+    grid = req.grid if req.grid.size else None
+    try:
+        tips, ok, Z = model.solve_tips(req.Q, req.F, guess, grid=grid, starts=starts)
+    except ValueError:
+        b = req.Q.shape[0]
+        tips, ok, Z = np.full((b, 3), np.nan), np.zeros(b, bool), np.full((b, n + 2), np.nan)
+    return SolveReply(tips=tips, ok=ok, Z=Z, request_id=req.request_id, worker=worker,
+                      compute_ms=1e3 * (time.perf_counter() - t0))
+
+
+def run(ctx: Context) -> int:
+    model = Model(ctx.deploy.robot)
+    model.solve([-0.2858, -0.2025, -0.0945, 1.57, 1.57, 1.57])  # load the compiled code now
+    key = ctx.keys.solve(ctx.name)
+    pending: queue.Queue = queue.Queue()
+    # the callback only queues the query; it is answered (and finalised) in this thread
+    queryable = ctx.session.declare_queryable(key, pending.put)
+    ctx.ready()
+    served = 0
+    while not ctx.stop.is_set():
+        try:
+            query = pending.get(timeout=0.1)
+        except queue.Empty:
+            continue
+        with query:
+            payload = query.payload
+            try:
+                req = decode(payload.to_bytes() if payload is not None else b"", SolveRequest)
+            except MessageError as exc:
+                ctx.reject(f"{key}: rejected: {exc}")
+                query.reply_err(f"rejected: {exc}".encode())
+                continue
+            rep = solve(model, req, ctx.name)
+            query.reply(key, encode(rep))
+            served += 1
+    queryable.undeclare()
+    ctx.log.info("served %d batches", served)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main("model_worker", run))

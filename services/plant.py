@@ -1,0 +1,98 @@
+"""The simulated robot: follows ``joints/measured_js``, publishes ``plant/truth`` and, until
+cameras exist, an ideal tip sensor on ``tip/measured_cp`` (seeded Gaussian noise).
+
+lockstep: tick k+1 is published after the joints of tick k arrive (tick 0 at start);
+realtime: the plant runs at ``[plant] rate_hz`` on the latest joints.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+
+import numpy as np
+
+from ctr_common.bus import Inbox
+from ctr_common.messages import JointState, PlantTruth, TipMeasurement
+from ctr_common.plant import SimulatedPlant, TipSensor
+from ctr_common.simulation import PAPER_Q0
+from services.runtime import Context, main
+
+
+def run(ctx: Context) -> int:
+    cfg = ctx.deploy.section("plant")
+    period = ctx.deploy.tables["run"]["period_s"]
+    robot = ctx.deploy.robot
+    plant = SimulatedPlant(robot, np.array(PAPER_Q0), seed=cfg["seed"],
+                           perturbation=cfg["perturbation"])
+    sensor = TipSensor(cfg["noise_std_m"], cfg["sensor_seed"])
+    k_pub = [0]
+    t0 = [time.monotonic()]
+
+    def publish(tick: int, t_sim: float) -> None:
+        st = plant.state
+        bb = st.backbones[0]
+        ends = np.array([len(b) for b in st.backbones], dtype=np.int64)
+        ctx.publish(ctx.keys.truth, PlantTruth(tip=st.tip, q=st.q, backbone=bb, tube_ends=ends,
+                                               tick=tick, t_sim=t_sim, margin=st.margin,
+                                               snapped=st.snapped, tip_jump_m=st.tip_jump_m,
+                                               fault=st.fault))
+        x = sensor.measure(st)
+        ctx.publish(ctx.keys.measured_cp, TipMeasurement(tip=x, tick=tick, capture_time=t_sim,
+                                                         quality=1.0, source="ideal"))
+        if st.snapped:
+            ctx.log.warning("snap at t = %.3f s: tip jumped %.2f mm", t_sim, 1e3 * st.tip_jump_m)
+        if st.fault:
+            ctx.log.error("plant fault: %s", st.fault)
+        rec = ctx.recorder
+        if rec is not None:
+            events = []
+            if st.snapped:
+                events.append(("WARN", f"snap: tip jumped {1e3 * st.tip_jump_m:.2f} mm"))
+            rec.log_step(tick, t_sim, tip_true=st.tip, backbones=st.backbones,
+                         scalars={"margin": st.margin}, events=events)
+
+    if ctx.mode == "lockstep":
+        def on_joints(msg: JointState) -> None:
+            if msg.tick < 0 or msg.tick + 1 <= k_pub[0] - 1:
+                return  # the driver's initial state, or a replay
+            t_next = (msg.tick + 1) * period
+            plant.move_to(msg.q, t_next)
+            k_pub[0] = msg.tick + 2
+            publish(msg.tick + 1, t_next)
+
+        inbox = Inbox(ctx.session, ctx.keys.measured_js, JointState, on_reject=ctx.reject,
+                      on_message=on_joints)
+        ctx.ready()
+        while not ctx.started.wait(0.05):
+            if ctx.stop.is_set():
+                return 0
+        publish(0, 0.0)
+        k_pub[0] = 1
+        ctx.stop.wait()
+        inbox.close()
+        return 0
+
+    inbox = Inbox(ctx.session, ctx.keys.measured_js, JointState, on_reject=ctx.reject)
+    ctx.ready()
+    while not ctx.started.wait(0.05):
+        if ctx.stop.is_set():
+            return 0
+    dt = 1.0 / cfg["rate_hz"]
+    t0[0] = time.monotonic()
+    k = 0
+    while not ctx.stop.is_set():
+        t = time.monotonic() - t0[0]
+        js = inbox.latest
+        if js is not None and js.tick >= 0:
+            plant.move_to(js.q, t)
+        publish(k, t)
+        k += 1
+        nxt = t0[0] + k * dt
+        ctx.stop.wait(max(0.0, nxt - time.monotonic()))
+    inbox.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main("plant", run))
