@@ -153,6 +153,8 @@ class Launcher:
         self.status_line = status_line
         self.recording_id = str(uuid.uuid4())
         self.interrupted = False
+        self.lost_workers: list[str] = []
+        self.warnings: list[str] = []
 
     # ------------------------------------------------------------------ processes
     def _plan(self) -> list[tuple[str, str]]:
@@ -191,9 +193,20 @@ class Launcher:
         return Child(name, service, proc, log_path)
 
     def dead(self) -> Child | None:
+        """An essential service that has exited; a dead model worker is only reported (the
+        controller moves its share of the solves to the others)."""
         for c in self.children:
-            if c.proc.poll() is not None:
-                return c
+            if c.proc.poll() is None:
+                continue
+            if c.service == "model_worker":
+                if c.name not in self.lost_workers:
+                    self.lost_workers.append(c.name)
+                    msg = (f"model worker {c.name} died (exit {c.proc.returncode}); its work "
+                           "moves to the other workers")
+                    self.warnings.append(msg)
+                    sys.stderr.write(f"\nctr launch: {msg}\n")
+                continue
+            return c
         return None
 
     def stop_all(self, grace_s: float = 5.0) -> None:
@@ -316,7 +329,7 @@ class Launcher:
                "driver_fault": next(({"reason": d.reason, "last_command_s": d.last_command_s,
                                       "hold_since_s": d.hold_since_s}
                                      for d in col.driver if d.state == "FAULT"), None),
-               "rejected_by_launcher": col.rejected}
+               "rejected_by_launcher": col.rejected, "warnings": self.warnings}
         (self.run_dir / "results.json").write_text(json.dumps(res, indent=2, default=str))
         np.savez_compressed(self.run_dir / "run_log.npz",
                             **{k: v for k, v in log.items() if isinstance(v, np.ndarray)})

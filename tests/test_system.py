@@ -1,0 +1,229 @@
+"""The multiprocess system: real processes, real Zenoh sessions over loopback, no mocks."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ctr_common.control import ControlGains
+from ctr_common.simulation import Scenario, run_closed_loop, summarize
+from ctr_common.steering import SteeringConfig
+from ctr_common.study import study_circle
+from ctr_common.telemetry import read_entities, read_timelines
+from tests.builders import KHADEM
+
+ROOT = Path(__file__).resolve().parents[1]
+SIM = (ROOT / "deploy" / "sim.toml").read_text()
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _deploy(tmp: Path, **run) -> tuple[Path, int]:
+    port = _free_port()
+    text = SIM.replace("tcp/127.0.0.1:7447", f"tcp/127.0.0.1:{port}")
+    text = text.replace("model_workers = 0 ", "model_workers = 2 ")
+    for key, value in run.items():
+        lines = text.splitlines()
+        for i, line in enumerate(lines):
+            if line.split("=")[0].strip() == key:
+                lines[i] = f"{key} = {json.dumps(value)}"
+        text = "\n".join(lines) + "\n"
+    path = tmp / f"deploy-{port}.toml"
+    path.write_text(text)
+    return path, port
+
+
+def _launch(deploy: Path, run_dir: Path, *extra: str, timeout: float = 240):
+    return subprocess.Popen([sys.executable, "-m", "ctr_common.cli", "launch", str(deploy),
+                             "--run-dir", str(run_dir), "--quiet", *extra],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _finish(proc: subprocess.Popen, timeout: float = 240) -> tuple[int, str, str]:
+    try:
+        out, err = proc.communicate(timeout=timeout)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    return proc.returncode, out, err
+
+
+def _no_process_left(run_dir: Path) -> None:
+    pids = json.loads((run_dir / "pids.json").read_text())
+    for name, pid in pids.items():
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            continue
+        # a zombie is not running; anything else is left behind
+        stat = Path(f"/proc/{pid}/stat").read_text().split()[2]
+        assert stat == "Z", f"{name} (pid {pid}) is still running"
+
+
+def _wait_for(pred, timeout: float, what: str) -> None:
+    t0 = time.monotonic()
+    while not pred():
+        if time.monotonic() - t0 > timeout:
+            pytest.fail(f"timed out waiting for {what}")
+        time.sleep(0.1)
+
+
+@pytest.fixture(scope="module")
+def lockstep_runs(tmp_path_factory):
+    """Two lockstep runs of the same deploy file (1.5 s, 30 control steps)."""
+    tmp = tmp_path_factory.mktemp("lockstep")
+    dirs = []
+    for i in range(2):
+        deploy, _ = _deploy(tmp, duration_s=1.5)
+        run_dir = tmp / f"run{i}"
+        rc, out, err = _finish(_launch(deploy, run_dir))
+        assert rc == 0, out + err
+        _no_process_left(run_dir)
+        dirs.append(run_dir)
+    return dirs
+
+
+def test_lockstep_equals_single_process_and_repeats_bit_for_bit(lockstep_runs):
+    a, b = (np.load(d / "run_log.npz") for d in lockstep_runs)
+    for key in ("x_true", "x_measured", "q", "isotropy", "cost", "error_m"):
+        assert np.array_equal(a[key], b[key]), key
+    sc = Scenario(trajectory=study_circle(KHADEM, period_s=1.5), duration_s=1.5,
+                  controller=SteeringConfig(law="reshaping", gains=ControlGains(
+                      K=5.0, upsilon=0.05, dls_lambda=0.5)))
+    single = run_closed_loop(sc, KHADEM)
+    assert a["x_true"].shape == single["x_true"].shape == (30, 3)
+    np.testing.assert_allclose(a["x_true"], single["x_true"], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(a["q"], single["q"], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(a["isotropy"], single["isotropy"], rtol=0, atol=1e-9)
+    res = json.loads((lockstep_runs[0] / "results.json").read_text())
+    s = summarize(single)
+    r = res["controllers"]["reshaping"]
+    for key in ("rmse_mm", "max_error_mm", "isotropy_min", "isotropy_mean"):
+        assert abs(r[key] - s[key]) < 1e-9, key
+    assert r["snaps"] == s["snaps"] and r["limit_clamps"] == s["limit_clamps"]
+    assert res["deadline_misses"] == 0 and "measurement_rmse_mm" in res
+
+
+def test_merged_recording_and_headless_screenshot(lockstep_runs, tmp_path):
+    rrd = lockstep_runs[0] / "run.rrd"
+    ents = read_entities(rrd)
+    for e in ("world/tip/true", "world/tip/measured", "world/tip/desired", "world/tubes/1",
+              "world/ume", "plots/tip_error_mm", "plots/isotropy", "plots/cost",
+              "plots/joints/beta_1", "plots/step_ms"):
+        assert e in ents, e
+    assert {"tick", "sim_time"} <= read_timelines(rrd)["world/tip/true"]
+    png = tmp_path / "shot.png"
+    p = subprocess.run([sys.executable, "-m", "ctr_common.cli", "view", str(lockstep_runs[0]),
+                        "--screenshot", str(png), "--width", "800", "--height", "600"],
+                       capture_output=True, text=True, timeout=180)
+    assert p.returncode == 0, p.stdout + p.stderr
+    import cv2
+
+    img = cv2.imread(str(png))
+    assert img is not None and img.shape[:2] == (600, 800)
+    assert len(np.unique(img.reshape(-1, 3), axis=0)) > 200  # not a blank frame
+
+
+def test_realtime_run_counts_deadline_misses(tmp_path):
+    deploy, _ = _deploy(tmp_path, duration_s=10.0)
+    run_dir = tmp_path / "rt"
+    rc, out, err = _finish(_launch(deploy, run_dir, "--mode", "realtime"))
+    assert rc == 0, out + err
+    res = json.loads((run_dir / "results.json").read_text())
+    r = res["controllers"]["reshaping"]
+    assert r["steps"] > 150  # of 200 periods; a stale-measurement period is skipped, not acted on
+    assert isinstance(res["deadline_misses"], int) and res["deadline_misses"] >= 0
+    assert r["rmse_mm"] < 20.0
+    _no_process_left(run_dir)
+
+
+def test_killed_model_worker_work_moves_to_the_others(tmp_path):
+    deploy, _ = _deploy(tmp_path, duration_s=2.0)
+    run_dir = tmp_path / "kill-worker"
+    proc = _launch(deploy, run_dir)
+    log = run_dir / "logs" / "controller.log"
+    _wait_for(lambda: log.exists() and "running" in log.read_text(), 120, "the run to start")
+    time.sleep(0.5)
+    pids = json.loads((run_dir / "pids.json").read_text())
+    os.kill(pids["worker0"], signal.SIGKILL)
+    rc, out, err = _finish(proc)
+    res = json.loads((run_dir / "results.json").read_text())
+    assert rc == 0, out + err
+    assert res["controllers"]["reshaping"]["steps"] == 40
+    text = log.read_text()
+    assert "worker0" in text and ("re-sending" in text or "is gone" in text)
+    _no_process_left(run_dir)
+
+
+def test_killed_controller_driver_holds_and_launcher_names_it(tmp_path):
+    deploy, _ = _deploy(tmp_path, duration_s=20.0)
+    run_dir = tmp_path / "kill-controller"
+    proc = _launch(deploy, run_dir, "--mode", "realtime")
+    log = run_dir / "logs" / "controller.log"
+    _wait_for(lambda: log.exists() and "running" in log.read_text(), 120, "the run to start")
+    time.sleep(3.0)
+    pids = json.loads((run_dir / "pids.json").read_text())
+    os.kill(pids["controller"], signal.SIGKILL)
+    rc, out, err = _finish(proc)
+    assert rc != 0
+    assert "service controller died" in out + err
+    res = json.loads((run_dir / "results.json").read_text())
+    fault = res["driver_fault"]
+    assert fault is not None and "watchdog" in fault["reason"]
+    period = 0.005
+    assert 0.0 < fault["hold_since_s"] - fault["last_command_s"] <= 0.1 + period + 0.002
+    _no_process_left(run_dir)
+
+
+def test_garbage_on_every_key_is_rejected_while_the_run_goes_on(tmp_path, lockstep_runs):
+    import zenoh
+
+    from ctr_common.bus import BusConfig, Keys, open_session
+    from ctr_common.messages import JointCommand, TipMeasurement, encode
+
+    deploy, port = _deploy(tmp_path, duration_s=1.5)
+    run_dir = tmp_path / "garbage"
+    proc = _launch(deploy, run_dir)
+    log = run_dir / "logs" / "controller.log"
+    _wait_for(lambda: log.exists() and "alive" in log.read_text(), 120, "the services")
+    keys = Keys("ctr1")
+    good_cmd = encode(JointCommand(q=np.zeros(6)))
+    wrong_version = good_cmd.replace(b'"v":1', b'"v":9')
+    nan_tip = encode(TipMeasurement(tip=np.zeros(3))).replace(
+        np.zeros(3).tobytes(), np.full(3, np.nan).tobytes())
+    payloads = [b"", b"\x00garbage\xff", wrong_version, nan_tip, b"CTR\x01" + b"\xff" * 40]
+    cfg = BusConfig(mode="client", connect=(f"tcp/127.0.0.1:{port}",))
+    with open_session(cfg) as s:
+        for _ in range(20):
+            for key in (keys.servo_jp, keys.measured_js, keys.measured_cp, keys.run_control):
+                for p in payloads:
+                    s.put(key, p)
+            for w in ("worker0", "worker1"):
+                for p in payloads[:3]:
+                    list(s.get(keys.solve(w), payload=p, timeout=1.0,
+                               target=zenoh.QueryTarget.ALL))
+            time.sleep(0.05)
+    rc, out, err = _finish(proc)
+    assert rc == 0, out + err
+    logs = {p.stem: p.read_text() for p in (run_dir / "logs").glob("*.log")}
+    for service in ("controller", "plant", "motor_driver", "worker0"):
+        assert "rejected" in logs[service], service
+    assert "version 9 not supported" in "".join(logs.values())
+    assert "non-finite" in "".join(logs.values())
+    # the run is not disturbed: same numbers as the clean lockstep run
+    a, b = np.load(run_dir / "run_log.npz"), np.load(lockstep_runs[0] / "run_log.npz")
+    assert np.array_equal(a["x_true"], b["x_true"])
+    _no_process_left(run_dir)
