@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -148,6 +149,7 @@ class Inbox:
     rejected: int = 0
     count: int = 0
     _cond: threading.Condition = field(default_factory=threading.Condition)
+    latency_s: deque = field(default_factory=lambda: deque(maxlen=5000))
 
     def __post_init__(self) -> None:
         self._last_seq = -1
@@ -170,6 +172,7 @@ class Inbox:
             self.latest = msg
             self.received_at = time.monotonic()
             self.count += 1
+            self.latency_s.append(time.time() - msg.stamp)  # same-host clocks only
             self._cond.notify_all()
         if self.on_message is not None:
             self.on_message(msg)
@@ -190,6 +193,14 @@ class Inbox:
             if self.latest is None or time.monotonic() - self.received_at > max_age_s:
                 return None
             return self.latest
+
+    def latency_ms(self) -> tuple[float, float]:
+        """Median and p99 transport latency (publish stamp to delivery, ms; same host)."""
+        with self._cond:
+            lat = sorted(self.latency_s)
+        if not lat:
+            return float("nan"), float("nan")
+        return 1e3 * lat[len(lat) // 2], 1e3 * lat[min(len(lat) - 1, int(0.99 * len(lat)))]
 
     def close(self) -> None:
         self._sub.undeclare()

@@ -69,7 +69,7 @@ def max_points(tip_m: float, step_m: float, n: int) -> int:
     return int(tip_m / step_m) + 4 * n + 4
 
 
-@njit(cache=_CACHE)
+@njit(cache=_CACHE, nogil=True)
 def segments(tubes, beta, step_m, steps_override, bounds, steps, present, keff):
     """Cut [0, tip] at every transition point; returns the number of segments.
 
@@ -121,7 +121,7 @@ def segments(tubes, beta, step_m, steps_override, bounds, steps, present, keff):
     return nseg
 
 
-@njit(cache=_CACHE, error_model="numpy")
+@njit(cache=_CACHE, nogil=True, error_model="numpy")
 def integrate(tubes, alpha, beta, F, loaded, z, nres, nz, nseg, bounds, steps, present, keff,
               record, rec_s, rec_r, rec_x, ends, res, B, y, Y, KS, T, TY, TK):
     """Integrate one configuration from s = 0 to the tip; fills res (nres,) and B.
@@ -394,7 +394,7 @@ def integrate(tubes, alpha, beta, F, loaded, z, nres, nz, nseg, bounds, steps, p
     return npts
 
 
-@njit(cache=_CACHE)
+@njit(cache=_CACHE, nogil=True)
 def lu_solve(A, b, x, M):
     """Solve the m x m system A x = b by Gaussian elimination with partial pivoting.
 
@@ -436,7 +436,7 @@ def lu_solve(A, b, x, M):
     return det
 
 
-@njit(cache=_CACHE)
+@njit(cache=_CACHE, nogil=True)
 def _det(A, M):
     m = A.shape[0]
     b = np.zeros(m)
@@ -444,7 +444,7 @@ def _det(A, M):
     return lu_solve(A, b, x, M)
 
 
-@njit(cache=_CACHE)
+@njit(cache=_CACHE, nogil=True)
 def _newton(tubes, alpha, beta, F, loaded, z, nz, ntan, Bfix, nseg, bounds, steps, present, keff,
             tol, max_iter, max_step, rec_s, rec_r, rec_x, ends, res, B, y, Y, KS, T, TY, TK,
             out3):
@@ -523,7 +523,7 @@ def _newton(tubes, alpha, beta, F, loaded, z, nz, ntan, Bfix, nseg, bounds, step
     return npts
 
 
-@njit(cache=_CACHE)
+@njit(cache=_CACHE, nogil=True)
 def solve_one(tubes, q, F, z, step_m, steps_override, tol, max_iter, max_step, form_loaded,
               Bchord, want_margin, rec_s, rec_r, rec_x, steps_out, tip_R, B_out, info):
     """Newton shooting for one configuration, warm-started from z (updated in place).
@@ -624,7 +624,7 @@ def solve_one(tubes, q, F, z, step_m, steps_override, tol, max_iter, max_step, f
     return npts
 
 
-@njit(cache=_CACHE)
+@njit(cache=_CACHE, nogil=True)
 def solve_many(tubes, Q, Fs, Z, step_m, steps_override, tol, max_iter, max_step, form_loaded,
                Bchord, want_margin, rec_s, rec_r, rec_x, steps_out, tip_R, B_out, info):
     """solve_one over a batch: Q (B, 2n), Fs (B, 3), Z (B, n + 2) warm starts (in place)."""

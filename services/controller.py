@@ -199,6 +199,9 @@ def run(ctx: Context) -> int:
         if not lockstep and step_ms > 1e3 * period:
             deadline_missed = True
             misses += 1
+        if step_ms > 0.5e3 * period:
+            ctx.log.warning("slow step %d: %.1f ms (%s)", k, step_ms, ", ".join(
+                f"{name} {v:.1f}" for name, v in rep.timings_ms.items()))
         st = ControllerStatus(x_desired=xd, x_measured=meas.tip, mu=rep.mu, tick=k, t_sim=t,
                               state="ENABLED", error_m=rep.error_m, isotropy=rep.isotropy,
                               cost=rep.cost, margin=rep.margin, step_ms=step_ms,
@@ -211,9 +214,11 @@ def run(ctx: Context) -> int:
                 scalars={"tip_error_mm": 1e3 * rep.error_m, "isotropy": rep.isotropy,
                          "cost": rep.cost, "step_ms": step_ms},
                 events=[("INFO", r) for r in rep.clamped])
+    lat50, lat99 = tips.latency_ms()
     _status(ctx, K, K * period, None, None, "DONE",
             f"{K} steps, {misses} deadline misses, {pool.resent} shares re-sent, "
-            f"{pool.local} solved locally", False)
+            f"{pool.local} solved locally; measurement transport {lat50:.2f} ms median, "
+            f"{lat99:.2f} ms p99", False)
     ctx.stop.wait(2.0)
     tips.close()
     joints.close()

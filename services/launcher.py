@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import zenoh
 
 from ctr_common.bus import BusConfig, Keys, live_names, open_session
 from ctr_common.deploy import DeploySpec
@@ -233,10 +234,29 @@ class Launcher:
         router = BusConfig(mode="router", listen=bus.listen, connect=bus.connect,
                            multicast=bus.multicast)
         with open_session(router) as session:
-            subs = [session.declare_subscriber(self.keys.status("controller"), collector.on_status),
-                    session.declare_subscriber(self.keys.truth, collector.on_truth),
-                    session.declare_subscriber(self.keys.status("motor_driver"),
-                                               collector.on_driver)]
+            # This session routes everybody's traffic: its subscribers queue samples in
+            # channels drained by a Python thread, so that routing never waits for the GIL
+            # (a Python callback here delayed other services' messages by tens of ms).
+            subs = [(session.declare_subscriber(key, zenoh.handlers.FifoChannel(100_000)), fn)
+                    for key, fn in ((self.keys.status("controller"), collector.on_status),
+                                    (self.keys.truth, collector.on_truth),
+                                    (self.keys.status("motor_driver"), collector.on_driver))]
+            draining = threading.Event()
+
+            def drain() -> None:
+                while not draining.is_set():
+                    idle = True
+                    for sub, fn in subs:
+                        sample = sub.try_recv()
+                        while sample is not None:
+                            idle = False
+                            fn(sample)
+                            sample = sub.try_recv()
+                    if idle:
+                        time.sleep(0.005)
+
+            drainer = threading.Thread(target=drain, daemon=True)
+            drainer.start()
             try:
                 plan = self._plan()
                 self.children = [self._spawn(n, s) for n, s in plan]
@@ -290,8 +310,11 @@ class Launcher:
                 with contextlib.suppress(Exception):  # the stop is also sent by signals below
                     session.put(self.keys.run_control, encode(RunControl(command="stop")))
                 self.stop_all()
-                for s in subs:
-                    s.undeclare()
+                time.sleep(0.05)
+                draining.set()
+                drainer.join(timeout=5)
+                for sub, _fn in subs:
+                    sub.undeclare()
         results = self._results(collector, message, rc)
         return rc, results
 

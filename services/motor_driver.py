@@ -72,6 +72,8 @@ def run(ctx: Context) -> int:
     if ctx.mode == "lockstep":
         ctx.stop.wait()
         inbox.close()
+        lat50, lat99 = inbox.latency_ms()
+        ctx.log.info("command transport %.2f ms median, %.2f ms p99", lat50, lat99)
         return 0
     dt = cfg["period_s"]
     k = 0
@@ -90,6 +92,8 @@ def run(ctx: Context) -> int:
         next_t += dt
         ctx.stop.wait(max(0.0, next_t - time.monotonic()))
     inbox.close()
+    lat50, lat99 = inbox.latency_ms()
+    ctx.log.info("command transport %.2f ms median, %.2f ms p99", lat50, lat99)
     return 0
 
 

@@ -9,6 +9,7 @@ run's recording id).
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import logging
 import signal
@@ -63,6 +64,11 @@ class Context:
         """Announce this service (liveliness token): call once its subscriptions exist, so
         that nothing published after the launcher's start is missed."""
         if self._token is None:
+            # everything allocated so far lives for the whole run: freezing it keeps the
+            # collector's full passes (tens of ms in a process with numba and numpy loaded)
+            # out of the control loop
+            gc.collect()
+            gc.freeze()
             self._token = self.session.liveliness().declare_token(self.alive_key)
             self.log.info("alive as %s (%s mode)", self.alive_key, self.mode)
 
