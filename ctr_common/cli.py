@@ -246,6 +246,24 @@ def _view(args: argparse.Namespace) -> int:
     return view_command(args)
 
 
+# ---------------------------------------------------------------------------- service
+def _service_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("service", choices=("plant", "model_worker", "controller", "motor_driver"))
+    p.add_argument("rest", nargs=argparse.REMAINDER,
+                   help="the service's own arguments (--deploy, --bus, --name, --mode, ...)")
+
+
+@command("service", "run one service in this process (what the launcher starts)",
+         _service_args)
+def _service(args: argparse.Namespace) -> int:
+    import importlib
+
+    mod = importlib.import_module(f"services.{args.service}")
+    from services.runtime import main as service_main
+
+    return service_main(args.service, mod.run, args.rest)
+
+
 # ---------------------------------------------------------------------------- main
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="ctr", description=__doc__.splitlines()[0])

@@ -8,8 +8,9 @@ The JSON header carries ``schema`` (message type), ``v`` (its version), ``seq``,
 (sender's clock, s), the scalar ``fields`` and a table of ``arrays`` (name, dtype, shape,
 offset); the arrays follow as raw little-endian bytes. Small control messages stay readable
 in a packet dump, and the 234-row solve batches of the controller travel without text
-conversion (``benchmarks/bench_messages.py``: for a 234-row solve request the payload is
-2.4x smaller than JSON and encodes plus decodes 20-40x faster; see the README).
+conversion (``benchmarks/bench_messages.py``: a 234-row solve request is 26.8 kB instead of
+68.5 kB of JSON and encodes plus decodes in 0.13 ms instead of 2.7 ms; a small control
+message costs 28 us with full validation, against 10 us for unvalidated JSON).
 
 Decoding validates everything: magic, format, schema and version, required fields and their
 types, array dtypes and shapes, finiteness. A bad payload raises :class:`MessageError` with the
@@ -70,8 +71,21 @@ class Message:
         """Type-specific checks beyond types and shapes (raise MessageError)."""
 
 
+_SPECS: dict[type, list[tuple[str, str]]] = {}
+
+
+def _spec(cls) -> list[tuple[str, str]]:
+    """(field name, type name) of a message class, computed once."""
+    spec = _SPECS.get(cls)
+    if spec is None:
+        spec = [(f.name, f.type if isinstance(f.type, str)
+                 else getattr(f.type, "__name__", str(f.type))) for f in fields(cls)]
+        _SPECS[cls] = spec
+    return spec
+
+
 def _field_names(cls) -> list[str]:
-    return [f.name for f in fields(cls)]
+    return [name for name, _ in _spec(cls)]
 
 
 def encode(msg: Message) -> bytes:
@@ -177,40 +191,42 @@ def decode(payload: bytes | bytearray | memoryview, expect: type[Message] | None
 def _check(msg: Message) -> None:
     cls = type(msg)
     where = cls.SCHEMA
-    for f in fields(cls):
-        v = getattr(msg, f.name)
-        if f.name in cls.ARRAYS:
-            code, ndim = cls.ARRAYS[f.name]
+    arrays = cls.ARRAYS
+    for name, t in _spec(cls):
+        v = getattr(msg, name)
+        if name in arrays:
+            code, ndim = arrays[name]
             a = np.asarray(v)
             if a.ndim != ndim:
-                raise MessageError(f"{where}: {f.name} must have {ndim} dimensions, "
+                raise MessageError(f"{where}: {name} must have {ndim} dimensions, "
                                    f"got shape {a.shape}")
             if code == "f8":
                 if not np.issubdtype(a.dtype, np.number):
-                    raise MessageError(f"{where}: {f.name} must be numeric")
-                if cls.FINITE and a.size and not np.all(np.isfinite(a)):
-                    raise MessageError(f"{where}: {f.name} has non-finite values")
-            setattr(msg, f.name, np.asarray(a, dtype=_DTYPES[code]))
+                    raise MessageError(f"{where}: {name} must be numeric")
+                if cls.FINITE and a.size and not np.isfinite(a).all():
+                    raise MessageError(f"{where}: {name} has non-finite values")
+            if a.dtype != _DTYPES[code]:
+                a = a.astype(_DTYPES[code])
+            setattr(msg, name, a)
             continue
-        t = f.type if isinstance(f.type, str) else getattr(f.type, "__name__", str(f.type))
         if t == "int":
             if isinstance(v, bool) or not isinstance(v, int):
-                raise MessageError(f"{where}: {f.name} must be an integer, got {v!r}")
+                raise MessageError(f"{where}: {name} must be an integer, got {v!r}")
         elif t == "float":
             if isinstance(v, bool) or not isinstance(v, int | float):
-                raise MessageError(f"{where}: {f.name} must be a number, got {v!r}")
+                raise MessageError(f"{where}: {name} must be a number, got {v!r}")
             if cls.FINITE and not math.isfinite(v):
-                raise MessageError(f"{where}: {f.name} is not finite")
-            setattr(msg, f.name, float(v))
+                raise MessageError(f"{where}: {name} is not finite")
+            setattr(msg, name, float(v))
         elif t == "str":
             if not isinstance(v, str):
-                raise MessageError(f"{where}: {f.name} must be a string, got {v!r}")
+                raise MessageError(f"{where}: {name} must be a string, got {v!r}")
         elif t == "bool":
             if not isinstance(v, bool):
-                raise MessageError(f"{where}: {f.name} must be true/false, got {v!r}")
+                raise MessageError(f"{where}: {name} must be true/false, got {v!r}")
         elif t == "list[str]" and (not isinstance(v, list)
                                    or not all(isinstance(x, str) for x in v)):
-            raise MessageError(f"{where}: {f.name} must be a list of strings")
+            raise MessageError(f"{where}: {name} must be a list of strings")
     if msg.seq < 0:
         raise MessageError(f"{where}: seq must be >= 0")
     msg.validate()
