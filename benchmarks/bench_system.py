@@ -21,8 +21,10 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def launch(period: float, duration: float, workers: int, tmp: Path, tag: str) -> dict:
+def launch(period: float, duration: float, workers: int, tmp: Path, tag: str,
+           law: str = "reshaping") -> dict:
     text = (ROOT / "deploy" / "sim.toml").read_text()
+    text = text.replace('law = "reshaping"', f'law = "{law}"')
     text = text.replace("recording = true", "recording = false")
     text = text.replace("period_s = 0.05 ", f"period_s = {period} ")
     text = text.replace("model_workers = 0 ", f"model_workers = {workers} ")
@@ -50,7 +52,8 @@ def launch(period: float, duration: float, workers: int, tmp: Path, tag: str) ->
             "step_ms_p99": float(np.percentile(log["step_ms"], 99)),
             "meas_transport_ms": (float(m1.group(1)), float(m1.group(2))) if m1 else None,
             "cmd_transport_ms": (float(m2.group(1)), float(m2.group(2))) if m2 else None,
-            "rmse_mm": res["controllers"]["reshaping"]["rmse_mm"]}
+            "rate_hz": res["controllers"][law]["achieved_rate_hz"],
+            "rmse_mm": res["controllers"][law]["rmse_mm"]}
 
 
 def main() -> None:
@@ -59,12 +62,15 @@ def main() -> None:
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
-        for period, duration, workers in ((0.05, 10.0, 2), (0.05, 10.0, 0), (0.01, 5.0, 2),
-                                          (0.01, 5.0, 0)):
-            rows = [launch(period, duration, workers, tmp, f"p{period}-w{workers}-{i}")
-                    for i in range(args.runs)]
+        for law, period, duration, workers in (
+                ("reshaping", 0.05, 10.0, 2), ("reshaping", 0.05, 10.0, 0),
+                ("reshaping", 0.01, 5.0, 2), ("reshaping", 0.01, 5.0, 0),
+                ("jacobian", 0.01, 5.0, 2)):
+            rows = [launch(period, duration, workers, tmp, f"{law}-p{period}-w{workers}-{i}",
+                           law) for i in range(args.runs)]
             met = [r["deadlines_met_pct"] for r in rows]
-            print(f"T = {1e3 * period:4.0f} ms, {workers} workers: deadlines met "
+            print(f"{law:<9} T = {1e3 * period:4.0f} ms, {workers} workers: rate "
+                  f"{np.median([r['rate_hz'] for r in rows]):5.1f} Hz, deadlines met "
                   f"{np.median(met):5.1f} % (runs {', '.join(f'{v:.1f}' for v in met)}), "
                   f"step {np.median([r['step_ms_median'] for r in rows]):.1f} ms median, "
                   f"p99 {np.median([r['step_ms_p99'] for r in rows]):.1f} ms; transport "

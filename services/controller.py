@@ -215,6 +215,7 @@ def run(ctx: Context) -> int:
                          "cost": rep.cost, "step_ms": step_ms},
                 events=[("INFO", r) for r in rep.clamped])
     lat50, lat99 = tips.latency_ms()
+    ctx.log.info("measurement transport %.2f ms median, %.2f ms p99", lat50, lat99)
     _status(ctx, K, K * period, None, None, "DONE",
             f"{K} steps, {misses} deadline misses, {pool.resent} shares re-sent, "
             f"{pool.local} solved locally; measurement transport {lat50:.2f} ms median, "

@@ -118,12 +118,14 @@ class Collector:
                    "cost": np.full(K, np.nan), "error_m": np.full(K, np.nan),
                    "step_ms": np.full(K, np.nan), "clamps": np.zeros(K, dtype=int),
                    "speed_limited": np.zeros(K, dtype=bool), "deadline_missed": 0,
+                   "wall_stamp": np.full(K, np.nan),
                    "snap_events": [t for t in self.truth.values() if t.snapped],
                    "stopped": "", "steps_done": K}
             for i, k in enumerate(ticks):
                 st = self.statuses[k]
                 tr = self.truth.get(st.meas_tick)
                 log["t"][i] = st.t_sim
+                log["wall_stamp"][i] = st.stamp
                 log["x_desired"][i] = st.x_desired
                 log["x_measured"][i] = st.x_measured
                 log["isotropy"][i] = st.isotropy
@@ -258,6 +260,7 @@ class Launcher:
             drainer = threading.Thread(target=drain, daemon=True)
             drainer.start()
             try:
+                warm_compiled_code(self.deploy)
                 plan = self._plan()
                 self.children = [self._spawn(n, s) for n, s in plan]
                 (self.run_dir / "pids.json").write_text(json.dumps(
@@ -343,20 +346,37 @@ class Launcher:
         summary["measurement_rmse_mm"] = (float(1e3 * np.sqrt(np.mean(np.sum(dm**2, axis=1))))
                                           if ok.any() else float("nan"))
         summary["deadline_misses"] = int(log["deadline_missed"])
+        ws = log["wall_stamp"]
+        summary["achieved_rate_hz"] = (float((ws.shape[0] - 1) / (ws[-1] - ws[0]))
+                                       if ws.shape[0] > 1 and ws[-1] > ws[0] else float("nan"))
         law = self.deploy.tables["controller"]["law"]
         res = {"controllers": {law: summary}, "mode": self.deploy.mode, "exit": rc,
                "message": message, "recording_id": self.recording_id,
                "measurement_rmse_mm": summary["measurement_rmse_mm"],
                "deadline_misses": summary["deadline_misses"],
                "driver_states": sorted({d.state for d in col.driver}),
+               # the last watchdog hold of the run (with its own timestamps)
                "driver_fault": next(({"reason": d.reason, "last_command_s": d.last_command_s,
                                       "hold_since_s": d.hold_since_s}
-                                     for d in col.driver if d.state == "FAULT"), None),
+                                     for d in reversed(col.driver) if d.state == "FAULT"), None),
+               "driver_faults": len({d.hold_since_s for d in col.driver if d.state == "FAULT"}),
                "rejected_by_launcher": col.rejected, "warnings": self.warnings}
         (self.run_dir / "results.json").write_text(json.dumps(res, indent=2, default=str))
         np.savez_compressed(self.run_dir / "run_log.npz",
                             **{k: v for k, v in log.items() if isinstance(v, np.ndarray)})
         return res
+
+
+def warm_compiled_code(deploy: DeploySpec) -> None:
+    """Compile (or load from the disk cache) the model's kernels once, here, before the
+    services start: on a fresh install they would otherwise all compile at the same time."""
+    from ctr_common.kinematics import jacobian_and_compliance
+    from ctr_common.mechanics import Model
+    from ctr_common.simulation import PAPER_Q0
+
+    model = Model(deploy.robot)
+    jacobian_and_compliance(model, PAPER_Q0)
+    model.solve(PAPER_Q0, (0.01, 0.0, 0.0))
 
 
 class _ServiceDiedError(Exception):
