@@ -43,6 +43,7 @@ def launch(period: float, duration: float, workers: int, tmp: Path, tag: str,
     drv = (run_dir / "logs" / "motor_driver.log").read_text()
     m1 = re.search(r"measurement transport ([\d.]+) ms median, ([\d.]+) ms p99", ctrl)
     m2 = re.search(r"command transport ([\d.]+) ms median, ([\d.]+) ms p99", drv)
+    m3 = re.search(r"excluding compute ([\d.]+) ms median, ([\d.]+) ms p99", ctrl)
     steps = round(duration / period)
     done = int(log["step_ms"].shape[0])
     return {"period_ms": 1e3 * period, "steps_planned": steps, "steps_acted": done,
@@ -52,6 +53,7 @@ def launch(period: float, duration: float, workers: int, tmp: Path, tag: str,
             "step_ms_p99": float(np.percentile(log["step_ms"], 99)),
             "meas_transport_ms": (float(m1.group(1)), float(m1.group(2))) if m1 else None,
             "cmd_transport_ms": (float(m2.group(1)), float(m2.group(2))) if m2 else None,
+            "pipeline_ms": (float(m3.group(1)), float(m3.group(2))) if m3 else None,
             "rate_hz": res["controllers"][law]["achieved_rate_hz"],
             "rmse_mm": res["controllers"][law]["rmse_mm"]}
 
@@ -59,13 +61,14 @@ def launch(period: float, duration: float, workers: int, tmp: Path, tag: str,
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=3)
+    ap.add_argument("--quick", action="store_true", help="only T = 50 ms with workers")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
         for law, period, duration, workers in (
                 ("reshaping", 0.05, 10.0, 2), ("reshaping", 0.05, 10.0, 0),
                 ("reshaping", 0.01, 5.0, 2), ("reshaping", 0.01, 5.0, 0),
-                ("jacobian", 0.01, 5.0, 2)):
+                ("jacobian", 0.01, 5.0, 2))[: 1 if args.quick else None]:
             rows = [launch(period, duration, workers, tmp, f"{law}-p{period}-w{workers}-{i}",
                            law) for i in range(args.runs)]
             met = [r["deadlines_met_pct"] for r in rows]
@@ -74,7 +77,8 @@ def main() -> None:
                   f"{np.median(met):5.1f} % (runs {', '.join(f'{v:.1f}' for v in met)}), "
                   f"step {np.median([r['step_ms_median'] for r in rows]):.1f} ms median, "
                   f"p99 {np.median([r['step_ms_p99'] for r in rows]):.1f} ms; transport "
-                  f"meas {rows[0]['meas_transport_ms']} cmd {rows[0]['cmd_transport_ms']} "
+                  f"meas {rows[0]['meas_transport_ms']} cmd {rows[0]['cmd_transport_ms']}, "
+                  f"measurement->command excl. compute {rows[0]['pipeline_ms']} "
                   f"(median, p99 ms); RMSE {np.median([r['rmse_mm'] for r in rows]):.2f} mm")
 
 

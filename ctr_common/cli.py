@@ -282,6 +282,9 @@ def main(argv: list[str] | None = None) -> int:
     except (RobotFileError, ValueError) as exc:
         print(f"ctr {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    except RuntimeError as exc:
+        print(f"ctr {args.command}: error: {exc}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print(f"ctr {args.command}: interrupted", file=sys.stderr)
         return 130

@@ -160,6 +160,7 @@ def run(ctx: Context) -> int:
     ctx.log.info("running %s for %d steps (%d model workers)", cfg["law"], K,
                  len(pool.workers()))
     misses = 0
+    pipeline_ms: list[float] = []
     lockstep = ctx.mode == "lockstep"
     t_start = time.monotonic()
     for k in range(K):
@@ -196,6 +197,8 @@ def run(ctx: Context) -> int:
             return 1
         ctx.publish(ctx.keys.servo_jp, JointCommand(q=rep.q_cmd, tick=k, t_sim=t))
         step_ms = 1e3 * (time.perf_counter() - t0)
+        # measurement published -> command published, less the controller's computation
+        pipeline_ms.append(1e3 * (time.time() - meas.stamp) - rep.timings_ms["total"])
         if not lockstep and step_ms > 1e3 * period:
             deadline_missed = True
             misses += 1
@@ -216,6 +219,10 @@ def run(ctx: Context) -> int:
                 events=[("INFO", r) for r in rep.clamped])
     lat50, lat99 = tips.latency_ms()
     ctx.log.info("measurement transport %.2f ms median, %.2f ms p99", lat50, lat99)
+    if pipeline_ms:
+        pm = np.percentile(pipeline_ms, [50, 99])
+        ctx.log.info("measurement -> command excluding compute %.2f ms median, %.2f ms p99",
+                     pm[0], pm[1])
     _status(ctx, K, K * period, None, None, "DONE",
             f"{K} steps, {misses} deadline misses, {pool.resent} shares re-sent, "
             f"{pool.local} solved locally; measurement transport {lat50:.2f} ms median, "

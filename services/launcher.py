@@ -235,7 +235,12 @@ class Launcher:
         message = ""
         router = BusConfig(mode="router", listen=bus.listen, connect=bus.connect,
                            multicast=bus.multicast)
-        with open_session(router) as session:
+        try:
+            session_cm = open_session(router)
+        except zenoh.ZError as exc:
+            raise RuntimeError(f"cannot open the run's bus on {', '.join(bus.listen)} (is "
+                               f"another run using it?): {str(exc).split(' at ')[0]}") from exc
+        with session_cm as session:
             # This session routes everybody's traffic: its subscribers queue samples in
             # channels drained by a Python thread, so that routing never waits for the GIL
             # (a Python callback here delayed other services' messages by tens of ms).
