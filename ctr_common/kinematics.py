@@ -6,9 +6,10 @@ grid, and all of them go to the solver as one batch (:meth:`Model.solve_tips`), 
 can be spread over worker processes. Units: J is m/m for the beta columns and m/rad for the
 alpha columns, C is m/N; both in the world frame.
 
-The step sizes come from the convergence study in ``benchmarks/bench_kinematics.py``
-(kept as a test too): central differences are flat to ~1e-7 relative from 1e-6 to 1e-4 m
-(beta), 1e-5 to 1e-3 rad (alpha) and 1e-5 to 1e-3 N (force).
+The step sizes come from a convergence study (kept as
+``tests/test_kinematics.py::test_step_size_convergence_study``): J and C change by less than
+1e-8 relative between steps 0.01x and 1x the defaults and by 2e-7 at 5x (truncation), so the
+defaults sit in the flat middle: 2e-5 m (beta), 2e-4 rad (alpha), 2e-4 N (force).
 """
 
 from __future__ import annotations

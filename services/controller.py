@@ -20,6 +20,7 @@ import numpy as np
 import zenoh
 
 from ctr_common.bus import Inbox, live_names, request
+from ctr_common.clock import make_clock
 from ctr_common.control import ControlGains, ControlStop
 from ctr_common.mechanics import Guess, Model
 from ctr_common.messages import (
@@ -153,21 +154,23 @@ def run(ctx: Context) -> int:
     tips = Inbox(ctx.session, ctx.keys.measured_cp, TipMeasurement, on_reject=ctx.reject)
     joints = Inbox(ctx.session, ctx.keys.measured_js, JointState, on_reject=ctx.reject)
     K = round(duration / period)
-    ctx.ready()
-    while not ctx.started.wait(0.05):
-        if ctx.stop.is_set():
-            return 0
+    if not ctx.wait_for_start():
+        return 0
     ctx.log.info("running %s for %d steps (%d model workers)", cfg["law"], K,
                  len(pool.workers()))
     misses = 0
     pipeline_ms: list[float] = []
     lockstep = ctx.mode == "lockstep"
-    t_start = time.monotonic()
+    clock = make_clock(ctx.mode, period, ctx.stop)
+    clock.start()
+    if ctx.recorder is not None:
+        ctx.recorder.log_static_path(np.array([traj.at(clock.time_of(k))[0] for k in range(K)]))
     for k in range(K):
         if ctx.stop.is_set():
             break
-        t = k * period
-        deadline_missed = False
+        t = clock.time_of(k)
+        _late, deadline_missed = clock.wait(k)
+        misses += int(deadline_missed)
         if lockstep:
             meas = tips.wait(lambda m, k=k: m.tick >= k, 20.0)
             js = joints.wait(lambda m, k=k: m.tick >= k - 1, 20.0)
@@ -175,12 +178,6 @@ def run(ctx: Context) -> int:
                 ctx.log.error("lockstep: no measurement for tick %d", k)
                 return 1
         else:
-            wake = t_start + t
-            late = time.monotonic() - wake
-            if late > period:
-                deadline_missed = True  # the previous step overran this period
-                misses += 1
-            ctx.stop.wait(max(0.0, wake - time.monotonic()))
             meas = tips.fresh(cfg["max_measurement_age_s"])
             js = joints.fresh(cfg["max_measurement_age_s"])
             if meas is None or js is None:
@@ -217,6 +214,7 @@ def run(ctx: Context) -> int:
                 scalars={"tip_error_mm": 1e3 * rep.error_m, "isotropy": rep.isotropy,
                          "cost": rep.cost, "step_ms": step_ms},
                 events=[("INFO", r) for r in rep.clamped])
+    ctx.log.info("loop: %s", clock.summary())
     lat50, lat99 = tips.latency_ms()
     ctx.log.info("measurement transport %.2f ms median, %.2f ms p99", lat50, lat99)
     if pipeline_ms:

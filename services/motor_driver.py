@@ -16,6 +16,7 @@ import time
 import numpy as np
 
 from ctr_common.bus import Inbox
+from ctr_common.clock import make_clock
 from ctr_common.messages import DriverStatus, JointCommand, JointState
 from ctr_common.motors import DriverSafety
 from ctr_common.simulation import PAPER_Q0
@@ -63,10 +64,8 @@ def run(ctx: Context) -> int:
 
     inbox = Inbox(ctx.session, ctx.keys.servo_jp, JointCommand, on_reject=ctx.reject,
                   on_message=on_command)
-    ctx.ready()
-    while not ctx.started.wait(0.05):
-        if ctx.stop.is_set():
-            return 0
+    if not ctx.wait_for_start():
+        return 0
     publish_joints(-1, 0.0)  # the initial state
     status()
     if ctx.mode == "lockstep":
@@ -76,21 +75,25 @@ def run(ctx: Context) -> int:
         ctx.log.info("command transport %.2f ms median, %.2f ms p99", lat50, lat99)
         return 0
     dt = cfg["period_s"]
+    clock = make_clock("realtime", dt, ctx.stop)
+    clock.start()
     k = 0
     last_state = safety.state
-    next_t = time.monotonic()
     while not ctx.stop.is_set():
+        clock.wait(k)
         with lock:
             safety.advance(dt, now())
             publish_joints(k, now())
             if safety.state != last_state or k % 10 == 0:
                 if safety.state == "FAULT" and last_state != "FAULT":
                     ctx.log.error("FAULT: %s", safety.reason)
+                    if ctx.recorder is not None:
+                        ctx.recorder.log_step(k, now(), events=[("ERROR", f"driver FAULT: "
+                                                                 f"{safety.reason}")])
                 last_state = safety.state
                 status()
         k += 1
-        next_t += dt
-        ctx.stop.wait(max(0.0, next_t - time.monotonic()))
+    ctx.log.info("loop: %s", clock.summary())
     inbox.close()
     lat50, lat99 = inbox.latency_ms()
     ctx.log.info("command transport %.2f ms median, %.2f ms p99", lat50, lat99)

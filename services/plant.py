@@ -8,11 +8,11 @@ realtime: the plant runs at ``[plant] rate_hz`` on the latest joints.
 from __future__ import annotations
 
 import sys
-import time
 
 import numpy as np
 
 from ctr_common.bus import Inbox
+from ctr_common.clock import make_clock
 from ctr_common.messages import JointState, PlantTruth, TipMeasurement
 from ctr_common.plant import SimulatedPlant, TipSensor
 from ctr_common.simulation import PAPER_Q0
@@ -27,7 +27,6 @@ def run(ctx: Context) -> int:
                            perturbation=cfg["perturbation"])
     sensor = TipSensor(cfg["noise_std_m"], cfg["sensor_seed"])
     k_pub = [0]
-    t0 = [time.monotonic()]
 
     def publish(tick: int, t_sim: float) -> None:
         st = plant.state
@@ -63,10 +62,8 @@ def run(ctx: Context) -> int:
 
         inbox = Inbox(ctx.session, ctx.keys.measured_js, JointState, on_reject=ctx.reject,
                       on_message=on_joints)
-        ctx.ready()
-        while not ctx.started.wait(0.05):
-            if ctx.stop.is_set():
-                return 0
+        if not ctx.wait_for_start():
+            return 0
         publish(0, 0.0)
         k_pub[0] = 1
         ctx.stop.wait()
@@ -74,22 +71,20 @@ def run(ctx: Context) -> int:
         return 0
 
     inbox = Inbox(ctx.session, ctx.keys.measured_js, JointState, on_reject=ctx.reject)
-    ctx.ready()
-    while not ctx.started.wait(0.05):
-        if ctx.stop.is_set():
-            return 0
-    dt = 1.0 / cfg["rate_hz"]
-    t0[0] = time.monotonic()
+    if not ctx.wait_for_start():
+        return 0
+    clock = make_clock("realtime", 1.0 / cfg["rate_hz"], ctx.stop)
+    clock.start()
     k = 0
     while not ctx.stop.is_set():
-        t = time.monotonic() - t0[0]
+        clock.wait(k)
+        t = clock.now()
         js = inbox.latest
         if js is not None and js.tick >= 0:
             plant.move_to(js.q, t)
         publish(k, t)
         k += 1
-        nxt = t0[0] + k * dt
-        ctx.stop.wait(max(0.0, nxt - time.monotonic()))
+    ctx.log.info("loop: %s", clock.summary())
     inbox.close()
     return 0
 

@@ -60,6 +60,14 @@ class Context:
     def reject(self, reason: str) -> None:
         self.log.warning(reason)
 
+    def wait_for_start(self) -> bool:
+        """Announce the service, then wait for the launcher's start; False if stopped first."""
+        self.ready()
+        while not self.started.wait(0.05):
+            if self.stop.is_set():
+                return False
+        return True
+
     def ready(self) -> None:
         """Announce this service (liveliness token): call once its subscriptions exist, so
         that nothing published after the launcher's start is missed."""
