@@ -211,11 +211,18 @@ def _launch(args: argparse.Namespace) -> int:
     law = spec.tables["controller"]["law"]
     s = res["controllers"][law]
     if s.get("steps"):
-        print(f"{law} ({res['mode']}): RMSE {s['rmse_mm']:.3f} mm, max {s['max_error_mm']:.3f} "
-              f"mm, isotropy min {s['isotropy_min']:.4f} mean {s['isotropy_mean']:.4f}, snaps "
-              f"{s['snaps']}, limit clamps {s['limit_clamps']}, step {s['step_ms_median']:.2f} "
-              f"ms, measurement RMSE {s['measurement_rmse_mm']:.3f} mm, deadline misses "
-              f"{s['deadline_misses']}, {s['steps']} steps")
+        rows = [("controller", f"{law} ({res['mode']})"), ("steps", s["steps"]),
+                ("RMSE (mm)", f"{s['rmse_mm']:.3f}"), ("max error (mm)",
+                                                       f"{s['max_error_mm']:.3f}"),
+                ("isotropy min / mean", f"{s['isotropy_min']:.4f} / {s['isotropy_mean']:.4f}"),
+                ("snaps", s["snaps"]), ("limit clamps", s["limit_clamps"]),
+                ("step (ms, median)", f"{s['step_ms_median']:.2f}"),
+                ("measurement RMSE (mm)", f"{s['measurement_rmse_mm']:.3f}"),
+                ("deadline misses", s["deadline_misses"]),
+                ("rate (Hz)", f"{s.get('achieved_rate_hz', float('nan')):.1f}")]
+        width = max(len(k) for k, _ in rows)
+        for k, v in rows:
+            print(f"{k:<{width}}  {v}")
     if res["message"]:
         print(res["message"], file=sys.stderr if rc else sys.stdout)
     print(f"run folder: {run_dir}" + (f" (recording {merged})" if merged else ""))
