@@ -11,6 +11,7 @@ counts deadline misses.
 
 from __future__ import annotations
 
+import os
 import sys
 import threading
 import time
@@ -52,6 +53,8 @@ class WorkerPool:
         self.lock = threading.Lock()
         self.resent = 0
         self.local = 0
+        self.min_rows_remote = 32  # below this a round trip costs more than the solves
+        self.own_share = (os.cpu_count() or 1) > len(self.alive) + 2
         self._sub = ctx.session.liveliness().declare_subscriber(
             self.prefix + "/**", self._on_token, history=True)
 
@@ -88,16 +91,22 @@ class WorkerPool:
         return None
 
     def __call__(self, Q, F, guess: Guess, grid, starts):
+        """Solve the rows: small batches here; large ones in shares, one for this process
+        (computed while the workers compute theirs) and one per live worker."""
         n_rows = Q.shape[0]
         names = self.workers()
         tips = np.full((n_rows, 3), np.nan)
         ok = np.zeros(n_rows, dtype=bool)
         Z = np.full((n_rows, self.model.n + 2), np.nan)
-        if not names:
-            self.local += 1
+        if not names or n_rows < self.min_rows_remote:
             return self.model.solve_tips(Q, F, guess, grid=grid, starts=starts)
         B = guess.B if guess.B is not None else np.zeros((0, 0))
-        shares = np.array_split(np.arange(n_rows), len(names))
+        # with spare cores the controller takes a share too (on two cores it only adds
+        # contention: measured 91 % of 50 ms deadlines with, 97.5 % without)
+        own = 1 if self.own_share else 0
+        parts = np.array_split(np.arange(n_rows), len(names) + own)
+        mine = parts[0] if own else np.zeros(0, dtype=np.int64)
+        shares = parts[own:]
         pending = []
         for worker, rows in zip(names, shares, strict=True):
             if rows.size == 0:
@@ -109,6 +118,10 @@ class WorkerPool:
                                starts=starts[rows] if starts is not None else np.zeros((0, 0)),
                                request_id=rid)
             pending.append((worker, rows, req, self._send(worker, req)))
+        if mine.size:
+            t, o, z = self.model.solve_tips(Q[mine], F[mine], guess, grid=grid,
+                                            starts=None if starts is None else starts[mine])
+            tips[mine], ok[mine], Z[mine] = t, o, z
         for worker, rows, req, handler in pending:
             rep = self._collect(handler, rows.size, req.request_id)
             if rep is None:
