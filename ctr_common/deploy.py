@@ -30,7 +30,7 @@ class DeployError(ValueError):
 _SCHEMA: dict[str, dict[str, tuple[type | tuple, Any]]] = {
     "run": {"robot_key": (str, "ctr1"), "mode": (str, "lockstep"), "duration_s": (float, 18.0),
             "period_s": (float, 0.05), "start_timeout_s": (float, 90.0),
-            "recording": (bool, True)},
+            "recording": (bool, True), "realtime_priority": (int, 0)},
     "bus": {"mode": (str, "peer"), "listen": (list, ["tcp/127.0.0.1:7447"]),
             "connect": (list, []), "multicast": (bool, False)},
     "robot": {"design": (str, "khadem2019")},

@@ -139,6 +139,7 @@ class FirmwareEmulator:
         self.naks: Counter[str] = Counter()          # by ErrorCode name
         self.requests: Counter[str] = Counter()      # valid frames by type name
         self.dropped_replies = 0
+        self.drop_requests = 0                       # fault injection: ignore the next N
         self.last_valid_s = -math.inf
         self.stopped_at_s = -math.inf                # axes last came to rest (s)
         self._stopping = False                       # decelerating to rest (watchdog/disable)
@@ -226,6 +227,11 @@ class FirmwareEmulator:
     def velocities_counts(self) -> tuple[int, ...]:
         with self._lock:
             return tuple(int(v) for v in np.rint(self._vel))
+
+    def last_valid_frame_s(self) -> float:
+        """Emulator time (s since start) of the last valid frame (-inf if none)."""
+        with self._lock:
+            return self.last_valid_s - self._t0
 
     def event_times(self, what: str) -> list[float]:
         """Emulator times (s since start) of the events named ``what``."""
@@ -366,6 +372,9 @@ class FirmwareEmulator:
             return  # a malformed request does not feed the watchdog
         if frame.type >= 0x80:  # a reply type sent to the board: not a request
             self._nak(frame.type, ErrorCode.UNKNOWN_TYPE, frame.seq)
+            return
+        if self.drop_requests > 0:  # fault injection: the request is lost on the wire
+            self.drop_requests -= 1
             return
         self.last_valid_s = now
         self.requests[type(msg).__name__] += 1

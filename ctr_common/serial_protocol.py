@@ -166,7 +166,10 @@ class FrameParser:
     mismatch (``crc_errors``; a truncated frame followed by more data shows up as one)
     discards only the start byte and the search for the next start byte resumes there
     (``resyncs`` counts every such discard), so a valid frame that follows garbage is still
-    decoded. An incomplete frame at the end of a chunk is kept for the next one.
+    decoded. An incomplete frame at the end of a chunk is kept for the next one; when the
+    line has gone quiet (the receiver's inter-frame gap, or before the driver sends a new
+    request), :meth:`expire` gives up on it: a false start byte whose length claims more bytes
+    than ever came would otherwise hold back the frames behind it.
     """
 
     crc_errors: int = 0
@@ -174,6 +177,7 @@ class FrameParser:
     garbage_bytes: int = 0
     resyncs: int = 0
     frames: int = 0
+    expired: int = 0
     _buf: bytearray = field(default_factory=bytearray, repr=False)
 
     def feed(self, data: bytes | bytearray | memoryview) -> list[Frame]:
@@ -210,6 +214,16 @@ class FrameParser:
             out.append(Frame(msg_type, seq, body[_HEADER.size:]))
             self.frames += 1
             del buf[:total]
+        return out
+
+    def expire(self) -> list[Frame]:
+        """The line went quiet: drop the partial frame's start byte and decode whatever
+        complete frames follow it (repeatedly, until nothing is held back)."""
+        out: list[Frame] = []
+        while self._buf:
+            self.expired += 1
+            self._resync()
+            out += self.feed(b"")
         return out
 
     def _resync(self) -> None:

@@ -54,6 +54,7 @@ class WorkerPool:
         self.resent = 0
         self.local = 0
         self.min_rows_remote = 32  # below this a round trip costs more than the solves
+        self.trace: list[tuple[float, float, float]] = []  # (to worker, compute, back) ms
         self.own_share = (os.cpu_count() or 1) > len(self.alive) + 2
         self._sub = ctx.session.liveliness().declare_subscriber(
             self.prefix + "/**", self._on_token, history=True)
@@ -73,6 +74,7 @@ class WorkerPool:
         return names[: self.max_workers] if self.max_workers > 0 else names
 
     def _send(self, worker: str, req: SolveRequest):
+        req.stamp = time.time()
         return self.ctx.session.get(self.ctx.keys.solve(worker), payload=encode(req),
                                     timeout=self.timeout_s, target=zenoh.QueryTarget.ALL,
                                     consolidation=zenoh.ConsolidationMode.NONE)
@@ -124,6 +126,10 @@ class WorkerPool:
             tips[mine], ok[mine], Z[mine] = t, o, z
         for worker, rows, req, handler in pending:
             rep = self._collect(handler, rows.size, req.request_id)
+            if rep is not None:
+                now = time.time()
+                self.trace.append((1e3 * (rep.stamp - rep.compute_ms / 1e3 - req.stamp),
+                                   rep.compute_ms, 1e3 * (now - rep.stamp)))
             if rep is None:
                 rep = self._resend(worker, rows, req)
             if rep is None:
@@ -228,6 +234,12 @@ def run(ctx: Context) -> int:
                          "cost": rep.cost, "step_ms": step_ms},
                 events=[("INFO", r) for r in rep.clamped])
     ctx.log.info("loop: %s", clock.summary())
+    if pool.trace:
+        tr = np.array(pool.trace)
+        p50, p99 = np.percentile(tr, 50, axis=0), np.percentile(tr, 99, axis=0)
+        ctx.log.info("worker shares (ms): to worker %.2f / %.2f, compute %.2f / %.2f, back "
+                     "%.2f / %.2f (median / p99)", p50[0], p99[0], p50[1], p99[1], p50[2],
+                     p99[2])
     lat50, lat99 = tips.latency_ms()
     ctx.log.info("measurement transport %.2f ms median, %.2f ms p99", lat50, lat99)
     if pipeline_ms:

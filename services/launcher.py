@@ -195,6 +195,25 @@ class Launcher:
         fh.close()
         return Child(name, service, proc, log_path)
 
+    def _realtime_priorities(self) -> None:
+        """In realtime runs, put the control path (controller, driver, workers) under the
+        SCHED_FIFO policy at ``[run] realtime_priority`` so that the plant simulation and
+        everything else on the machine cannot delay a control period; skipped (with a
+        warning) where the OS does not allow it."""
+        prio = self.deploy.tables["run"]["realtime_priority"]
+        if self.deploy.mode != "realtime" or prio <= 0 or not hasattr(os, "sched_setscheduler"):
+            return
+        for c in self.children:
+            if c.service == "plant":
+                continue
+            try:
+                os.sched_setscheduler(c.proc.pid, os.SCHED_FIFO, os.sched_param(prio))
+            except (PermissionError, OSError) as exc:
+                msg = f"could not give {c.name} realtime priority {prio}: {exc}"
+                self.warnings.append(msg)
+                sys.stderr.write(f"ctr launch: {msg}\n")
+                return
+
     def dead(self) -> Child | None:
         """An essential service that has exited; a dead model worker is only reported (the
         controller moves its share of the solves to the others)."""
@@ -268,6 +287,7 @@ class Launcher:
                 warm_compiled_code(self.deploy)
                 plan = self._plan()
                 self.children = [self._spawn(n, s) for n, s in plan]
+                self._realtime_priorities()
                 (self.run_dir / "pids.json").write_text(json.dumps(
                     {c.name: c.proc.pid for c in self.children}, indent=2))
                 expected = {self._alive_name(n, s) for n, s in plan}

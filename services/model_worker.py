@@ -55,6 +55,7 @@ def run(ctx: Context) -> int:
                 query.reply_err(f"rejected: {exc}".encode())
                 continue
             rep = solve(model, req, ctx.name)
+            rep.stamp = time.time()
             if rep.compute_ms > 20.0:
                 ctx.log.warning("slow batch: %d rows in %.1f ms", req.Q.shape[0], rep.compute_ms)
             query.reply(key, encode(rep))
