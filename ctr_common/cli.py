@@ -255,7 +255,7 @@ def _view(args: argparse.Namespace) -> int:
 
 # ---------------------------------------------------------------------------- service
 def _service_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("service", choices=("plant", "model_worker", "controller", "motor_driver"))
+    p.add_argument("service", choices=SERVICE_NAMES)
     p.add_argument("rest", nargs=argparse.REMAINDER,
                    help="the service's own arguments (--deploy, --bus, --name, --mode, ...)")
 
@@ -271,6 +271,26 @@ def _service(args: argparse.Namespace) -> int:
     return service_main(args.service, mod.run, args.rest)
 
 
+# ---------------------------------------------------------------------------- hardware
+def _passthrough(p: argparse.ArgumentParser) -> None:
+    p.add_argument("argv", nargs=argparse.REMAINDER, help="see --help of the command")
+
+
+@command("firmware-emulator", "emulate the motor-controller board on a pseudo-terminal",
+         _passthrough)
+def _firmware_emulator(args: argparse.Namespace) -> int:
+    from ctr_common.firmware_emulator import emulator_main
+
+    return emulator_main(args.argv)
+
+
+@command("find-port", "list serial ports (and probe them for a motor board)", _passthrough)
+def _find_port(args: argparse.Namespace) -> int:
+    from ctr_common.motor_serial import find_port_main
+
+    return find_port_main(args.argv)
+
+
 # ---------------------------------------------------------------------------- main
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="ctr", description=__doc__.splitlines()[0])
@@ -280,9 +300,21 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+PASSTHROUGH = {"firmware-emulator", "find-port", "service"}
+SERVICE_NAMES = ("plant", "model_worker", "controller", "motor_driver")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv and argv[0] in PASSTHROUGH:  # these parse their own arguments
+        args = argparse.Namespace(command=argv[0], argv=argv[1:])
+        if argv[0] == "service":
+            if len(argv) < 2 or argv[1] not in SERVICE_NAMES:
+                parser.error(f"ctr service needs one of {', '.join(SERVICE_NAMES)}")
+            args = argparse.Namespace(command="service", service=argv[1], rest=argv[2:])
+    else:
+        args = parser.parse_args(argv)
     fn = _COMMANDS[args.command][0]
     try:
         return fn(args)

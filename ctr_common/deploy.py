@@ -45,7 +45,9 @@ _SCHEMA: dict[str, dict[str, tuple[type | tuple, Any]]] = {
     "motor_driver": {"backend": (str, "sim"), "period_s": (float, 0.005),
                      "watchdog_s": (float, 0.1), "max_speed_beta_m_s": (float, 0.05),
                      "max_speed_alpha_rad_s": (float, 3.0), "port": (str, ""),
-                     "baud": (int, 115200)},
+                     "baud": (int, 460800), "counts_per_m": (list, [1e6, 1e6, 1e6]),
+                     "counts_per_rad": (list, [32594.93, 32594.93, 32594.93]),
+                     "response_timeout_s": (float, 0.02), "retries": (int, 2)},
 }
 
 
@@ -142,6 +144,14 @@ def _check_values(t: dict[str, dict[str, Any]], where: str) -> None:
             fail(table, key, f"must be > 0, got {v}")
     if t["motor_driver"]["backend"] not in BACKENDS:
         fail("motor_driver", "backend", f"must be one of {', '.join(BACKENDS)}")
+    for key in ("counts_per_m", "counts_per_rad"):
+        v = t["motor_driver"][key]
+        if (len(v) != 3 or not all(isinstance(x, int | float) and not isinstance(x, bool)
+                                   and math.isfinite(x) and x != 0 for x in v)):
+            fail("motor_driver", key, f"must be 3 finite non-zero numbers, got {v!r}")
+    if t["motor_driver"]["backend"] == "serial" and not t["motor_driver"]["port"]:
+        fail("motor_driver", "port", "must name the serial device (or 'emulator') for the "
+             "serial backend")
     bad = [s for s in t["services"]["start"] if s not in SERVICES]
     if bad:
         fail("services", "start", f"has unknown service(s) {bad}; valid: {', '.join(SERVICES)}")

@@ -173,7 +173,30 @@ class Launcher:
                 plan.append((service, service))
         return plan
 
-    def _spawn(self, name: str, service: str) -> Child:
+    def _start_emulator(self) -> str | None:
+        """With ``[motor_driver] backend = "serial"`` and ``port = "emulator"``: start the
+        firmware emulator on a pseudo-terminal and return its device path."""
+        md = self.deploy.tables["motor_driver"]
+        if md["backend"] != "serial" or md["port"] != "emulator":
+            return None
+        logs = self.run_dir / "logs"
+        logs.mkdir(parents=True, exist_ok=True)
+        cmd = [sys.executable, "-m", "ctr_common.cli", "firmware-emulator", "--baud",
+               str(md["baud"])]
+        if self.deploy_path:
+            cmd += ["--scales-from", self.deploy_path]
+        err = (logs / "firmware_emulator.log").open("w")
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=err, text=True,
+                                stdin=subprocess.DEVNULL, start_new_session=True)
+        err.close()
+        self.children.append(Child("firmware_emulator", "firmware_emulator", proc,
+                                   logs / "firmware_emulator.log"))
+        line = proc.stdout.readline().strip() if proc.stdout else ""
+        if not line.startswith("/dev/"):
+            raise RuntimeError(f"the firmware emulator did not start (said {line!r})")
+        return line
+
+    def _spawn(self, name: str, service: str, env: dict | None = None) -> Child:
         logs = self.run_dir / "logs"
         logs.mkdir(parents=True, exist_ok=True)
         log_path = logs / f"{name}.log"
@@ -191,7 +214,8 @@ class Launcher:
             cmd += ["--deploy", self.deploy_path]
         fh = log_path.open("w")
         proc = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT,
-                                stdin=subprocess.DEVNULL, start_new_session=True)
+                                stdin=subprocess.DEVNULL, start_new_session=True,
+                                env={**os.environ, **(env or {})})
         fh.close()
         return Child(name, service, proc, log_path)
 
@@ -232,17 +256,24 @@ class Launcher:
         return None
 
     def stop_all(self, grace_s: float = 5.0) -> None:
-        for c in self.children:
-            if c.proc.poll() is None:
-                c.proc.send_signal(signal.SIGTERM)
-        deadline = time.monotonic() + grace_s
-        for c in self.children:
-            left = max(0.0, deadline - time.monotonic())
-            try:
-                c.proc.wait(timeout=left)
-            except subprocess.TimeoutExpired:
-                c.proc.kill()
-                c.proc.wait(timeout=5)
+        """SIGTERM (then SIGKILL after ``grace_s``) to every child; the emulated board goes
+        last so that the driver does not see its port vanish while it is stopping."""
+        services = [c for c in self.children if c.service != "firmware_emulator"]
+        boards = [c for c in self.children if c.service == "firmware_emulator"]
+        for group in (services, boards):
+            for c in group:
+                if c.proc.poll() is None:
+                    c.proc.send_signal(signal.SIGTERM)
+            deadline = time.monotonic() + grace_s
+            for c in group:
+                left = max(0.0, deadline - time.monotonic())
+                try:
+                    c.proc.wait(timeout=left)
+                except subprocess.TimeoutExpired:
+                    c.proc.kill()
+                    c.proc.wait(timeout=5)
+                if c.proc.stdout is not None:
+                    c.proc.stdout.close()
 
     # ------------------------------------------------------------------ run
     def run(self, duration_s: float) -> tuple[int, dict]:
@@ -286,7 +317,10 @@ class Launcher:
             try:
                 warm_compiled_code(self.deploy)
                 plan = self._plan()
-                self.children = [self._spawn(n, s) for n, s in plan]
+                port = self._start_emulator()
+                env = {"CTR_MOTOR_PORT": port} if port else None
+                self.children += [self._spawn(n, s, env if s == "motor_driver" else None)
+                                  for n, s in plan]
                 self._realtime_priorities()
                 (self.run_dir / "pids.json").write_text(json.dumps(
                     {c.name: c.proc.pid for c in self.children}, indent=2))

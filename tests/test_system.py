@@ -227,3 +227,31 @@ def test_garbage_on_every_key_is_rejected_while_the_run_goes_on(tmp_path, lockst
     a, b = np.load(run_dir / "run_log.npz"), np.load(lockstep_runs[0] / "run_log.npz")
     assert np.array_equal(a["x_true"], b["x_true"])
     _no_process_left(run_dir)
+
+
+def test_hil_lockstep_through_the_emulator_matches_the_sim_backend(tmp_path, lockstep_runs):
+    """`ctr launch deploy/hil.toml`: the serial driver on the emulated board over a real pty."""
+    port = _free_port()
+    hil = (ROOT / "deploy" / "hil.toml").read_text()
+    hil = hil.replace("tcp/127.0.0.1:7447", f"tcp/127.0.0.1:{port}")
+    hil = hil.replace("duration_s = 18.0", "duration_s = 1.5")
+    hil = hil.replace("[services]", "[services]\nmodel_workers = 2")
+    deploy = tmp_path / "hil.toml"
+    deploy.write_text(hil)
+    run_dir = tmp_path / "hil"
+    rc, out, err = _finish(_launch(deploy, run_dir))
+    assert rc == 0, out + err
+    hil_log = np.load(run_dir / "run_log.npz")
+    sim_log = np.load(lockstep_runs[0] / "run_log.npz")
+    # the joints the plant followed are the board's encoder readings: quantised to 1 um and
+    # 3e-5 rad, so the runs agree to the quantisation, not to the bit
+    dq = np.abs(hil_log["q"] - sim_log["q"])
+    assert dq[:, :3].max() < 2e-5 and dq[:, 3:].max() < 2e-3
+    assert not np.array_equal(hil_log["q"], sim_log["q"])
+    r_hil = json.loads((run_dir / "results.json").read_text())["controllers"]["reshaping"]
+    r_sim = json.loads((lockstep_runs[0] / "results.json").read_text())["controllers"][
+        "reshaping"]
+    assert abs(r_hil["rmse_mm"] - r_sim["rmse_mm"]) < 0.05
+    drv = (run_dir / "logs" / "motor_driver.log").read_text()
+    assert "FAULT" not in drv, drv
+    _no_process_left(run_dir)
