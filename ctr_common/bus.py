@@ -101,6 +101,16 @@ class Keys:
         return self._k("tip", "setpoint_cp")
 
     @property
+    def tip_unavailable(self) -> str:
+        return self._k("tip", "unavailable")
+
+    def detection(self, camera_id: str) -> str:
+        return self._k("camera", camera_id, "detection")
+
+    def camera_info(self, camera_id: str) -> str:
+        return self._k("camera", camera_id, "info")
+
+    @property
     def truth(self) -> str:
         return self._k("plant", "truth")
 

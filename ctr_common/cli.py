@@ -291,6 +291,45 @@ def _find_port(args: argparse.Namespace) -> int:
     return find_port_main(args.argv)
 
 
+# ---------------------------------------------------------------------------- cameras
+def _calibrate_args(p: argparse.ArgumentParser) -> None:
+    from ctr_common.vision.calibrate import add_calibrate_arguments
+
+    add_calibrate_arguments(p)
+
+
+@command("calibrate", "camera calibration from asymmetric circle-grid images or a video",
+         _calibrate_args)
+def _calibrate(args: argparse.Namespace) -> int:
+    from ctr_common.vision.calibrate import run_calibrate
+
+    return run_calibrate(args)
+
+
+def _find_cameras_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--max-index", type=int, default=8, help="highest device index to try")
+
+
+@command("find-cameras", "list the cameras OpenCV can open (index, resolution, fps)",
+         _find_cameras_args)
+def _find_cameras(args: argparse.Namespace) -> int:
+    import cv2
+
+    found = 0
+    for i in range(args.max_index + 1):
+        cap = cv2.VideoCapture(i)
+        try:
+            if cap.isOpened():
+                w, h = cap.get(cv2.CAP_PROP_FRAME_WIDTH), cap.get(cv2.CAP_PROP_FRAME_HEIGHT)
+                print(f"device {i}: {w:.0f}x{h:.0f} at {cap.get(cv2.CAP_PROP_FPS):.0f} fps")
+                found += 1
+        finally:
+            cap.release()
+    if not found:
+        print(f"no camera opened at indices 0..{args.max_index}")
+    return 0
+
+
 # ---------------------------------------------------------------------------- main
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="ctr", description=__doc__.splitlines()[0])

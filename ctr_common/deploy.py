@@ -20,7 +20,7 @@ __all__ = ["DeployError", "DeploySpec", "load_deploy"]
 
 MODES = ("lockstep", "realtime")
 BACKENDS = ("sim", "serial")
-SERVICES = ("plant", "model_worker", "controller", "motor_driver")
+SERVICES = ("plant", "model_worker", "controller", "motor_driver", "camera", "triangulation")
 
 
 class DeployError(ValueError):
@@ -36,7 +36,13 @@ _SCHEMA: dict[str, dict[str, tuple[type | tuple, Any]]] = {
     "robot": {"design": (str, "khadem2019")},
     "services": {"start": (list, list(SERVICES)), "model_workers": (int, 0)},
     "plant": {"seed": (int, 1), "perturbation": (float, 0.10), "noise_std_m": (float, 0.0),
-              "sensor_seed": (int, 2), "rate_hz": (float, 100.0)},
+              "sensor_seed": (int, 2), "rate_hz": (float, 100.0), "ideal_sensor": (bool, True)},
+    "cameras": {"ids": (list, ["0", "1"]), "source": (str, "rendered"), "fps": (float, 30.0),
+                "phase_s": (list, [0.0, 0.0137]), "noise_std": (float, 2.0), "seed": (int, 3),
+                "devices": (list, [0, 1]), "width": (int, 1920), "height": (int, 1080),
+                "calibrate_at_start": (bool, True), "calibration_poses": (int, 30),
+                "marker": (str, "green"), "max_age_s": (float, 0.1),
+                "interpolate": (bool, True), "camera_dir": (str, "")},
     "controller": {"law": (str, "reshaping"), "K": (float, 5.0), "upsilon": (float, 0.05),
                    "dls_lambda": (float, 0.5), "max_speed_beta_m_s": (float, 0.025),
                    "max_speed_alpha_rad_s": (float, 1.5), "max_measurement_age_s": (float, 0.1),
@@ -142,6 +148,20 @@ def _check_values(t: dict[str, dict[str, Any]], where: str) -> None:
         v = t[table][key]
         if not (math.isfinite(v) and v > 0):
             fail(table, key, f"must be > 0, got {v}")
+    cams = t["cameras"]
+    if cams["source"] not in ("rendered", "device", "video"):
+        fail("cameras", "source", "must be one of rendered, device, video")
+    if len(cams["ids"]) != 2 or len(set(map(str, cams["ids"]))) != 2:
+        fail("cameras", "ids", f"must name two different cameras, got {cams['ids']!r}")
+    if cams["marker"] not in ("green", "red", "blue", "orange"):
+        fail("cameras", "marker", "must be one of green, red, blue, orange")
+    if len(cams["phase_s"]) != 2:
+        fail("cameras", "phase_s", "must give one phase per camera")
+    uses_cameras = "camera" in t["services"]["start"]
+    if uses_cameras != ("triangulation" in t["services"]["start"]):
+        fail("services", "start", "camera and triangulation go together")
+    if uses_cameras and t["plant"]["ideal_sensor"]:
+        fail("plant", "ideal_sensor", "must be false when the cameras measure the tip")
     if t["motor_driver"]["backend"] not in BACKENDS:
         fail("motor_driver", "backend", f"must be one of {', '.join(BACKENDS)}")
     for key in ("counts_per_m", "counts_per_rad"):

@@ -28,6 +28,8 @@ from typing import Any, ClassVar
 import numpy as np
 
 __all__ = [
+    "CameraDetection",
+    "CameraInfo",
     "ClockTick",
     "ControllerStatus",
     "DriverStatus",
@@ -40,6 +42,7 @@ __all__ = [
     "SolveReply",
     "SolveRequest",
     "TipMeasurement",
+    "TipUnavailable",
     "decode",
     "encode",
 ]
@@ -421,3 +424,52 @@ class SolveReply(Message):
             raise MessageError(f"{self.SCHEMA}: tips, ok and Z must have the same rows")
         if not math.isfinite(self.compute_ms):
             raise MessageError(f"{self.SCHEMA}: compute_ms is not finite")
+
+
+@register
+@dataclass
+class CameraDetection(Message):
+    """``camera/<id>/detection``: the marker in one frame (pixels), or why there is none."""
+
+    SCHEMA: ClassVar[str] = "ctr.camera_detection"
+    FINITE: ClassVar[bool] = False  # no centroid (NaN) unless status is OK
+    ARRAYS: ClassVar[dict] = {"centroid_px": ("f8", 1)}
+    centroid_px: np.ndarray = field(default_factory=lambda: np.full(2, np.nan))
+    camera_id: str = "0"
+    tick: int = 0
+    frame: int = 0
+    capture_time: float = 0.0
+    status: str = "OK"
+    area_px: float = 0.0
+    confidence: float = 0.0
+    reason: str = ""
+
+    def validate(self) -> None:
+        if self.centroid_px.shape != (2,):
+            raise MessageError(f"{self.SCHEMA}: centroid_px must have 2 values")
+        if self.status == "OK" and not np.isfinite(self.centroid_px).all():
+            raise MessageError(f"{self.SCHEMA}: status OK with a non-finite centroid")
+        if not math.isfinite(self.capture_time):
+            raise MessageError(f"{self.SCHEMA}: capture_time is not finite")
+
+
+@register
+@dataclass
+class CameraInfo(Message):
+    """``camera/<id>/info``: the camera's calibrated model (JSON of CameraModel.to_dict)."""
+
+    SCHEMA: ClassVar[str] = "ctr.camera_info"
+    camera_id: str = "0"
+    model_json: str = "{}"
+    calibration: str = ""
+
+
+@register
+@dataclass
+class TipUnavailable(Message):
+    """``tip/unavailable``: no tip for this tick, and why (lockstep: the controller holds)."""
+
+    SCHEMA: ClassVar[str] = "ctr.tip_unavailable"
+    tick: int = 0
+    capture_time: float = 0.0
+    reason: str = ""

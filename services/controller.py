@@ -32,6 +32,7 @@ from ctr_common.messages import (
     SolveReply,
     SolveRequest,
     TipMeasurement,
+    TipUnavailable,
     decode,
     encode,
 )
@@ -171,6 +172,8 @@ def run(ctx: Context) -> int:
     traj = study_circle(robot, radius_m=ctx.deploy.tables["trajectory"]["radius_m"],
                         period_s=duration)
     tips = Inbox(ctx.session, ctx.keys.measured_cp, TipMeasurement, on_reject=ctx.reject)
+    unavailable = Inbox(ctx.session, ctx.keys.tip_unavailable, TipUnavailable,
+                        on_reject=ctx.reject)
     joints = Inbox(ctx.session, ctx.keys.measured_js, JointState, on_reject=ctx.reject)
     K = round(duration / period)
     if not ctx.wait_for_start():
@@ -191,11 +194,15 @@ def run(ctx: Context) -> int:
         _late, deadline_missed = clock.wait(k)
         misses += int(deadline_missed)
         if lockstep:
-            meas = tips.wait(lambda m, k=k: m.tick >= k, 20.0)
             js = joints.wait(lambda m, k=k: m.tick >= k - 1, 20.0)
-            if meas is None or js is None or meas.tick != k:
+            meas = _lockstep_measurement(tips, unavailable, k, 20.0)
+            if js is None or meas is None:
                 ctx.log.error("lockstep: no measurement for tick %d", k)
                 return 1
+            if isinstance(meas, TipUnavailable):  # no tip from bad data: hold, say why
+                ctx.publish(ctx.keys.servo_jp, JointCommand(q=js.q, tick=k, t_sim=t))
+                _status(ctx, k, t, None, None, "HOLD", f"no tip: {meas.reason}", False)
+                continue
         else:
             meas = tips.fresh(cfg["max_measurement_age_s"])
             js = joints.fresh(cfg["max_measurement_age_s"])
@@ -254,6 +261,19 @@ def run(ctx: Context) -> int:
     tips.close()
     joints.close()
     return 0
+
+
+def _lockstep_measurement(tips: Inbox, unavailable: Inbox, k: int, timeout_s: float):
+    """The tip of tick k, or the notice that there is none (whichever arrives)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        m = tips.wait(lambda m: m.tick >= k, 0.02)
+        if m is not None and m.tick == k:
+            return m
+        u = unavailable.latest
+        if u is not None and u.tick == k:
+            return u
+    return None
 
 
 def _status(ctx: Context, k: int, t: float, rep, meas, state: str, reason: str,

@@ -42,6 +42,8 @@ from ctr_common.messages import (
 from ctr_common.simulation import summarize
 
 SERVICE_MODULES = {
+    "camera": "services.camera",
+    "triangulation": "services.triangulation",
     "plant": "services.plant",
     "model_worker": "services.model_worker",
     "controller": "services.controller",
@@ -164,11 +166,14 @@ class Launcher:
         start = self.deploy.tables["services"]["start"]
         n_workers = self.deploy.tables["services"]["model_workers"] or (os.cpu_count() or 1)
         plan: list[tuple[str, str]] = []
-        for service in ("model_worker", "motor_driver", "plant", "controller"):
+        for service in ("model_worker", "motor_driver", "plant", "camera", "triangulation",
+                        "controller"):
             if service not in start:
                 continue
             if service == "model_worker":
                 plan += [(f"worker{i}", "model_worker") for i in range(n_workers)]
+            elif service == "camera":
+                plan += [(f"camera{i}", "camera") for i in self.deploy.tables["cameras"]["ids"]]
             else:
                 plan.append((service, service))
         return plan
@@ -381,7 +386,9 @@ class Launcher:
         return rc, results
 
     def _alive_name(self, name: str, service: str) -> str:
-        return f"model_worker/{name}" if service == "model_worker" else service
+        if service == "model_worker":
+            return f"model_worker/{name}"
+        return name if service == "camera" else service
 
     def _show(self, col: Collector, duration_s: float) -> None:
         if not self.status_line:

@@ -36,9 +36,11 @@ def run(ctx: Context) -> int:
                                                tick=tick, t_sim=t_sim, margin=st.margin,
                                                snapped=st.snapped, tip_jump_m=st.tip_jump_m,
                                                fault=st.fault))
-        x = sensor.measure(st)
-        ctx.publish(ctx.keys.measured_cp, TipMeasurement(tip=x, tick=tick, capture_time=t_sim,
-                                                         quality=1.0, source="ideal"))
+        if cfg["ideal_sensor"]:
+            x = sensor.measure(st)
+            ctx.publish(ctx.keys.measured_cp, TipMeasurement(tip=x, tick=tick,
+                                                             capture_time=t_sim, quality=1.0,
+                                                             source="ideal"))
         if st.snapped:
             ctx.log.warning("snap at t = %.3f s: tip jumped %.2f mm", t_sim, 1e3 * st.tip_jump_m)
         if st.fault:

@@ -120,7 +120,7 @@ def main(service: str, run: Callable[[Context], int], argv: list[str] | None = N
                       stop=stop, log=log, mode=deploy.mode, run_dir=run_dir,
                       recording_id=args.recording_id)
         alive_key = (keys.worker_alive(name) if service == "model_worker"
-                     else keys.alive(service))
+                     else keys.alive(name if service == "camera" else service))
 
         def on_control(sample: zenoh.Sample) -> None:
             from ctr_common.messages import MessageError, decode

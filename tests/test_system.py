@@ -31,10 +31,19 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _deploy(tmp: Path, **run) -> tuple[Path, int]:
+IDEAL = '["plant", "model_worker", "controller", "motor_driver"]'
+CAMERAS = '["plant", "model_worker", "controller", "motor_driver", "camera", "triangulation"]'
+
+
+def _deploy(tmp: Path, cameras: bool = False, **run) -> tuple[Path, int]:
+    """The shipped deploy file on a free port; by default with the plant's ideal sensor."""
     port = _free_port()
     text = SIM.replace("tcp/127.0.0.1:7447", f"tcp/127.0.0.1:{port}")
     text = text.replace("model_workers = 0 ", "model_workers = 2 ")
+    if not cameras:
+        assert CAMERAS in text
+        text = text.replace(CAMERAS, IDEAL).replace("ideal_sensor = false",
+                                                    "ideal_sensor = true")
     for key, value in run.items():
         lines = text.splitlines()
         for i, line in enumerate(lines):
@@ -255,3 +264,29 @@ def test_hil_lockstep_through_the_emulator_matches_the_sim_backend(tmp_path, loc
     drv = (run_dir / "logs" / "motor_driver.log").read_text()
     assert "FAULT" not in drv, drv
     _no_process_left(run_dir)
+
+
+def test_lockstep_through_the_rendered_cameras(tmp_path, lockstep_runs):
+    """The default deploy: the loop closes through two rendered cameras and triangulation."""
+    dirs = []
+    for i in range(2):
+        deploy, _ = _deploy(tmp_path, cameras=True, duration_s=1.5)
+        run_dir = tmp_path / f"cams{i}"
+        rc, out, err = _finish(_launch(deploy, run_dir))
+        assert rc == 0, out + err
+        _no_process_left(run_dir)
+        dirs.append(run_dir)
+    a, b = (np.load(d / "run_log.npz") for d in dirs)
+    for key in ("x_true", "x_measured", "q"):
+        assert np.array_equal(a[key], b[key]), key  # seeded rendering noise: bit for bit
+    res = json.loads((dirs[0] / "results.json").read_text())
+    ideal = json.loads((lockstep_runs[0] / "results.json").read_text())
+    r, ri = res["controllers"]["reshaping"], ideal["controllers"]["reshaping"]
+    assert r["steps"] == 30
+    assert res["measurement_rmse_mm"] < 0.3  # camera measurement against the true tip
+    assert abs(r["rmse_mm"] - ri["rmse_mm"]) < 0.5  # tracks like the ideal-sensor run
+    print(f"cameras: tracking RMSE {r['rmse_mm']:.3f} mm (ideal sensor {ri['rmse_mm']:.3f}), "
+          f"measurement RMSE {res['measurement_rmse_mm']:.3f} mm")
+    tri = (dirs[0] / "logs" / "triangulation.log").read_text()
+    assert "published 30 tips, refused 0" in tri
+    assert (dirs[0] / "camera_0.json").exists() and (dirs[0] / "camera_1.json").exists()
