@@ -34,7 +34,9 @@ _SCHEMA: dict[str, dict[str, tuple[type | tuple, Any]]] = {
     "bus": {"mode": (str, "peer"), "listen": (list, ["tcp/127.0.0.1:7447"]),
             "connect": (list, []), "multicast": (bool, False)},
     "robot": {"design": (str, "khadem2019")},
-    "services": {"start": (list, list(SERVICES)), "model_workers": (int, 0)},
+    # without a [services] table: the ideal tip sensor, no cameras (deploy/sim.toml has them)
+    "services": {"start": (list, ["plant", "model_worker", "controller", "motor_driver"]),
+                 "model_workers": (int, 0)},
     "plant": {"seed": (int, 1), "perturbation": (float, 0.10), "noise_std_m": (float, 0.0),
               "sensor_seed": (int, 2), "rate_hz": (float, 100.0), "ideal_sensor": (bool, True)},
     "cameras": {"ids": (list, ["0", "1"]), "source": (str, "rendered"), "fps": (float, 30.0),
