@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -288,5 +289,8 @@ def test_lockstep_through_the_rendered_cameras(tmp_path, lockstep_runs):
     print(f"cameras: tracking RMSE {r['rmse_mm']:.3f} mm (ideal sensor {ri['rmse_mm']:.3f}), "
           f"measurement RMSE {res['measurement_rmse_mm']:.3f} mm")
     tri = (dirs[0] / "logs" / "triangulation.log").read_text()
-    assert "published 30 tips, refused 0" in tri
+    m = re.search(r"published (\d+) tips, refused (\d+)", tri)
+    # the 30 ticks of the run (and the plant's state after the last command, if it is
+    # rendered before the stop), none refused
+    assert m is not None and int(m.group(1)) >= 30 and int(m.group(2)) == 0, tri
     assert (dirs[0] / "camera_0.json").exists() and (dirs[0] / "camera_1.json").exists()
