@@ -56,14 +56,6 @@ MIN_SEGMENT_M = 1e-9
 _CACHE = True
 
 
-def state_dim(n: int) -> int:
-    return 4 * n + 19
-
-
-def tangent_dim(n: int) -> int:
-    return 2 * n + 6
-
-
 def max_points(tip_m: float, step_m: float, n: int) -> int:
     """Upper bound on the number of grid nodes of one integration (see ``segments``)."""
     return int(tip_m / step_m) + 4 * n + 4

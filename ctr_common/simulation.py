@@ -15,7 +15,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from ctr_common.control import ControlGains, ControlStop, Trajectory
+from ctr_common.control import ControlStop, Trajectory
 from ctr_common.mechanics import Model
 from ctr_common.plant import SimulatedPlant, TipSensor
 from ctr_common.robot import Robot
@@ -180,7 +180,3 @@ def text_progress(label: str, stream=sys.stderr) -> Callable[[int, int, dict], N
         stream.flush()
 
     return show
-
-
-def gains_from(K: float = 5.0, upsilon: float = 0.05, dls_lambda: float = 0.5) -> ControlGains:
-    return ControlGains(K=K, upsilon=upsilon, dls_lambda=dls_lambda)

@@ -20,7 +20,7 @@ import uuid
 import numpy as np
 import zenoh
 
-from ctr_common.bus import Inbox, live_names, request
+from ctr_common.bus import Inbox, live_names
 from ctr_common.clock import make_clock
 from ctr_common.control import ControlGains, ControlStop
 from ctr_common.mechanics import Guess, Model
@@ -286,8 +286,6 @@ def _status(ctx: Context, k: int, t: float, rep, meas, state: str, reason: str,
         meas_tick=meas.tick if meas is not None else -1, deadline_missed=missed, limited=[],
         reason=reason))
 
-
-__all__ = ["WorkerPool", "request"]
 
 if __name__ == "__main__":
     sys.exit(main("controller", run))

@@ -226,14 +226,10 @@ def run_serial(ctx: Context, cfg: dict) -> int:
                 last_state = safety.state
                 status.publish(now())
     ctx.log.info("loop: %s; link %s", clock.summary(), backend.link_stats())
-    with_lock_close(lock, backend)
-    inbox.close()
-    return 0
-
-
-def with_lock_close(lock: threading.Lock, backend) -> None:
     with lock:
         backend.close()
+    inbox.close()
+    return 0
 
 
 if __name__ == "__main__":
