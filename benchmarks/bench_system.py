@@ -26,11 +26,13 @@ def launch(period: float, duration: float, workers: int, tmp: Path, tag: str,
     text = (ROOT / "deploy" / "sim.toml").read_text()
     text = text.replace('law = "reshaping"', f'law = "{law}"')
     text = text.replace("recording = true", "recording = false")
+    # the plant's ideal sensor: the control path alone (the rendered cameras are measured apart)
+    text = text.replace('"motor_driver", "camera", "triangulation"]', '"motor_driver"]')
+    text = text.replace("ideal_sensor = false", "ideal_sensor = true")
     text = text.replace("period_s = 0.05 ", f"period_s = {period} ")
     text = text.replace("model_workers = 0 ", f"model_workers = {workers} ")
     if workers == 0:
-        text = text.replace('start = ["plant", "model_worker", "controller", "motor_driver"]',
-                            'start = ["plant", "controller", "motor_driver"]')
+        text = text.replace('"plant", "model_worker", "controller"', '"plant", "controller"')
     deploy = tmp / f"{tag}.toml"
     deploy.write_text(text)
     run_dir = tmp / tag
