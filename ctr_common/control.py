@@ -455,33 +455,22 @@ class Circle(Trajectory):
 
 
 @dataclass(frozen=True, eq=False)
-class Helix(Trajectory):
+class Helix(Circle):
     """A :class:`Circle` advancing along its normal by ``pitch`` (m) per turn.
 
     ``x = circle(t) + pitch * (t / period_s) * n_hat``; ``pitch`` may be negative (descending).
     """
 
-    center: np.ndarray
-    radius: float
-    normal: np.ndarray
-    period_s: float
-    pitch: float
-    phase: float = 0.0
+    pitch: float = 0.0
 
     def __post_init__(self) -> None:
-        self._vec("center")
-        self._vec("normal", nonzero=True)
-        self._num("radius", positive=True)
-        self._num("period_s", positive=True)
+        super().__post_init__()  # checks and stores the circle's fields
         self._num("pitch")
-        self._num("phase")
-        circle = Circle(self.center, self.radius, self.normal, self.period_s, self.phase)
-        object.__setattr__(self, "_circle", circle)
         object.__setattr__(self, "_axis", _plane_basis(self.normal)[2])
 
     def at(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         t = _time(t)
-        x, x_dot = self._circle.at(t)
+        x, x_dot = super().at(t)
         rate = self.pitch / self.period_s
         return x + rate * t * self._axis, x_dot + rate * self._axis
 
