@@ -29,7 +29,7 @@ from __future__ import annotations
 import itertools
 import math
 from collections.abc import Iterator, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import NamedTuple
 
 import numpy as np
@@ -292,8 +292,9 @@ class Model:
         out = self._run(Qv, Fs, Z.copy(), g)
         sols = []
         for b in range(nb):
-            sol = self._direct_result(out, b, Qv[b], Fs[b], Z[b], guesses[b])
-            if sol is None:
+            if self._ok(out, b, Z[b], guesses[b].margin):
+                sol = self._make(out, b, Qv[b], Fs[b])
+            else:
                 self._calls = 0
                 sol = self._solve_warm(Qv[b], Fs[b], guesses[b], rec, g, skip_direct=True)
             sols.append(sol)
@@ -450,11 +451,6 @@ class Model:
             iterations=iterations, residual=residual, grid=_NO_GRID, guess=guess,
         )
 
-    def _direct_result(self, out, b, q, f, z0, guess) -> Solution | None:
-        if not self._ok(out, b, z0, guess.margin):
-            return None
-        return self._make(out, b, q, f)
-
     # ------------------------------------------------------------------ continuation
     def _continue(self, z: np.ndarray, q0: np.ndarray, f0: np.ndarray, q1: np.ndarray,
                   f1: np.ndarray, grid: np.ndarray, dt0: float = 1.0, margin0: float = 1.0):
@@ -529,27 +525,28 @@ class Model:
         ws.sort(key=lambda w: sum(abs(v) for v in w))
         return ws
 
-    def _stable_candidates(self, q, f, grid, skip=()) -> list[tuple[float, tuple, object]]:
-        cands = []
+    def _least_energy_stable(self, q, f, grid, skip=()) -> Solution | None:
+        """The least potential energy equilibrium among those reached by continuation from
+        the aligned configuration along the windings not in ``skip`` (None if none is)."""
+        best = None
         for w in self._windings():
             if w in skip:
                 continue
             out, _fail = self._from_aligned(q, f, w, grid)
             if out is not None:
-                sol = self._make(out, 0, q, f)
-                cands.append((sol.potential, w, out))
-        cands.sort(key=lambda c: c[0])
-        return cands
+                sol = self._make(out, 0, q, f, details={"winding": list(w)})
+                if best is None or sol.potential < best.potential:
+                    best = sol
+        return best
 
     def _solve_cold(self, q: np.ndarray, f: np.ndarray, grid: np.ndarray) -> Solution:
         w0 = (0,) * (self.n - 1)
         out, fail = self._from_aligned(q, f, w0, grid)
         if out is not None:
             return self._make(out, 0, q, f, details={"winding": list(w0)})
-        cands = self._stable_candidates(q, f, grid, skip=(w0,))
-        if cands:
-            _, w, out = cands[0]
-            return self._make(out, 0, q, f, details={"winding": list(w)})
+        best = self._least_energy_stable(q, f, grid, skip=(w0,))
+        if best is not None:
+            return best
         return self._failed(q, f, "no stable equilibrium reached from the aligned configuration: "
                             f"{fail['why']} at {100 * fail['reached']:.1f} % of the way", None)
 
@@ -571,17 +568,14 @@ class Model:
                   f"previous configuration: {fail['why']} (last margin {fail['last_margin']:.3g})")
         if not recover:
             return self._failed(q, f, reason, guess)
-        cands = self._stable_candidates(q, f, grid)
-        if not cands:
+        landed = self._least_energy_stable(q, f, grid)
+        if landed is None:
             return self._failed(q, f, reason + "; no stable equilibrium found after the snap",
                                 guess)
-        _, w, out = cands[0]
-        sol = self._make(out, 0, q, f)
         before = fail["last_tip"] if fail["last_tip"] is not None else np.asarray(guess.tip)
-        jump = float(np.linalg.norm(sol.tip - before))
-        return self._make(out, 0, q, f, snapped=True, tip_jump=jump,
-                          details={"winding": list(w), "snap": reason,
-                                   "tip_before": np.asarray(before).tolist()})
+        return replace(landed, snapped=True, tip_jump=float(np.linalg.norm(landed.tip - before)),
+                       details={**landed.details, "snap": reason,
+                                "tip_before": np.asarray(before).tolist()})
 
 
 def _filled_b(Bb: np.ndarray, n: int) -> np.ndarray | None:
