@@ -14,20 +14,23 @@ defaults sit in the flat middle: 2e-5 m (beta), 2e-4 rad (alpha), 2e-4 N (force)
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
-from ctr_common.mechanics import Model, Solution
+from ctr_common.mechanics import Guess, Model, Solution
 
 __all__ = [
     "GradientStencil",
     "KinematicsError",
+    "RowSolver",
     "Stencil",
     "Steps",
     "compliance",
     "jacobian",
     "jacobian_and_compliance",
+    "jacobians_around",
 ]
 
 
@@ -136,6 +139,12 @@ class GradientStencil:
         return J, C, Jp, Cp, Jm, Cm
 
 
+# (Q, F, guess, grid, starts) -> (tips (B, 3), ok (B,), unknowns (B, n+2)); the default is
+# Model.solve_tips in this process, a service spreads the rows over worker processes
+RowSolver = Callable[[np.ndarray, np.ndarray, Guess, np.ndarray, "np.ndarray | None"],
+                     tuple[np.ndarray, np.ndarray, np.ndarray]]
+
+
 def _center(model: Model, q, force, sol: Solution | None) -> Solution:
     if sol is not None and sol.converged:
         return sol
@@ -145,26 +154,63 @@ def _center(model: Model, q, force, sol: Solution | None) -> Solution:
     return center
 
 
+def _solved(ok: np.ndarray, what: str) -> None:
+    if not ok.all():
+        bad = np.flatnonzero(~ok).tolist()
+        raise KinematicsError(f"perturbed solves {bad[:8]} of {what} did not converge on the "
+                              "nominal branch (too close to a fold?)")
+
+
+def _local(model: Model) -> RowSolver:
+    return lambda Q, F, guess, grid, starts: model.solve_tips(Q, F, guess, grid=grid,
+                                                               starts=starts)
+
+
 def jacobian_and_compliance(model: Model, q, force=None, *, sol: Solution | None = None,
-                            steps: Steps = DEFAULT_STEPS
+                            steps: Steps = DEFAULT_STEPS, rows: RowSolver | None = None
                             ) -> tuple[np.ndarray, np.ndarray, Solution]:
     """J (3, 2n) and C (3, 3) at (q, force) from one batch of 4n + 6 solves.
 
     ``sol`` is the equilibrium at (q, force) if the caller has it (it defines the branch);
-    otherwise it is solved. Raises :class:`KinematicsError` if a perturbed row fails.
+    otherwise it is solved. ``rows`` solves the batch (default: here). Raises
+    :class:`KinematicsError` if a perturbed row fails.
     """
     f = np.zeros(3) if force is None else model.check_force(force)
     qa = model.check_q(q)
     center = _center(model, qa, f, sol)
+    rows = rows or _local(model)
     st = Stencil(qa, f, steps)
     Q, F = st.rows()
-    tips, ok, _ = model.solve_tips(Q, F, center.guess, grid=center.grid)
-    if not ok.all():
-        bad = np.flatnonzero(~ok).tolist()
-        raise KinematicsError(f"perturbed solves {bad} of the central differences did not "
-                              "converge on the nominal branch (too close to a fold?)")
+    tips, ok, _ = rows(Q, F, model.chord_guess(center.guess, center.grid), center.grid, None)
+    _solved(ok, "J and C")
     J, C = st.assemble(tips)
     return J, C, center
+
+
+def jacobians_around(model: Model, sol: Solution, *, steps: Steps = DEFAULT_STEPS,
+                     outer: Steps = DEFAULT_OUTER, rows: RowSolver | None = None):
+    """J and C at sol.q and at q +- H_k/2 e_k (the exact derivative of mu needs them).
+
+    Two batches: the 4n centres, then their 4n stencils plus the nominal one (234 rows for
+    three tubes), each row started from its centre's unknowns. The guess is upgraded once
+    (:meth:`Model.chord_guess`) so that no solver recomputes its Jacobian. Returns
+    (J, C, J_plus, C_plus, J_minus, C_minus, q_plus, q_minus, dq) with dq = H/2.
+    """
+    rows = rows or _local(model)
+    q, f = sol.q, sol.force
+    guess = model.chord_guess(sol.guess, sol.grid)
+    gs = GradientStencil(q, f, steps, outer)
+    qp, qm = gs.centers()
+    centers = np.vstack([qp, qm])
+    _, okc, Zc = rows(centers, np.tile(f, (centers.shape[0], 1)), guess, sol.grid, None)
+    _solved(okc, "the gradient's centres")
+    Q, F = gs.rows()
+    per = 2 * q.shape[0] + 6
+    starts = np.vstack([np.tile(guess.z, (per, 1))] + [np.tile(z, (per, 1)) for z in Zc])
+    tips, ok, _ = rows(Q, F, guess, sol.grid, starts)
+    _solved(ok, "the gradient's stencils")
+    J, C, Jp, Cp, Jm, Cm = gs.assemble(tips)
+    return J, C, Jp, Cp, Jm, Cm, qp, qm, 0.5 * outer.joint(q.shape[0] // 2)
 
 
 def jacobian(model: Model, q, force=None, **kw) -> np.ndarray:

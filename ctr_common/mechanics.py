@@ -323,16 +323,9 @@ class Model:
         if not (np.isfinite(Q).all() and np.isfinite(Fs).all()):
             raise ValueError("Q and forces must be finite")
         g = _NO_GRID if grid is None else np.ascontiguousarray(grid, dtype=np.int64)
+        guess = self.chord_guess(guess, grid)
         z0 = self._z_from(guess)
-        Bc = guess.B
-        if Bc is None or Bc.shape != (self.n + 2, self.n + 2):
-            # exact B of the loaded formulation at the guess: Newton converges at iteration 0
-            gq = np.asarray(guess.q, dtype=float)[None, :]
-            gf = np.asarray(guess.force, dtype=float)[None, :]
-            c = self._run(gq, gf, z0[None, :].copy(), g, loaded_form=True, margin=False)
-            Bc = c.B[0] if int(c.info[0, _k.I_STATUS]) == _k.CONVERGED else _NO_B
-            if Bc.size and not np.isfinite(Bc).all():
-                Bc = _NO_B
+        Bc = guess.B if guess.B is not None else _NO_B
         if starts is None:
             Z0 = np.tile(z0, (nb, 1))
         else:
@@ -346,6 +339,23 @@ class Model:
         ok = (out.info[:, _k.I_STATUS] == _k.CONVERGED) & (
             np.abs(out.Z - Z0).max(axis=1) <= self.max_jump)
         return tips, ok, out.Z
+
+    def chord_guess(self, guess: Guess, grid: np.ndarray | None = None) -> Guess:
+        """The guess with the exact residual Jacobian of the loaded (n+2-unknown)
+        formulation, which :meth:`solve_tips` reuses for its chord steps. A guess that has it
+        is returned as it is; otherwise one integration at the guess computes it (Newton
+        converges at iteration 0). Upgrade a guess once before sending several batches."""
+        if guess.B is not None and guess.B.shape == (self.n + 2, self.n + 2):
+            return guess
+        g = _NO_GRID if grid is None else np.ascontiguousarray(grid, dtype=np.int64)
+        z0 = self._z_from(guess)
+        gq = np.asarray(guess.q, dtype=float)[None, :]
+        gf = np.asarray(guess.force, dtype=float)[None, :]
+        c = self._run(gq, gf, z0[None, :].copy(), g, loaded_form=True, margin=False)
+        B = c.B[0]
+        if int(c.info[0, _k.I_STATUS]) != _k.CONVERGED or not np.isfinite(B).all():
+            return replace(guess, B=None)  # no chord steps: full Newton per row
+        return replace(guess, B=B.copy())
 
     # ------------------------------------------------------------------ kernels
     def _buffers(self, nb: int, Q: np.ndarray, grid: np.ndarray):

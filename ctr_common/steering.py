@@ -14,22 +14,24 @@ Frames and units: world frame, m, rad, N, s. ``q = [beta_1..n, alpha_1..n]``.
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from ctr_common import manipulability as um
 from ctr_common.control import LAWS, ControlGains, ControlStop, enforce_limits
-from ctr_common.kinematics import DEFAULT_OUTER, DEFAULT_STEPS, GradientStencil, Stencil, Steps
-from ctr_common.mechanics import Guess, Model, Solution
+from ctr_common.kinematics import (
+    DEFAULT_OUTER,
+    DEFAULT_STEPS,
+    KinematicsError,
+    RowSolver,
+    Steps,
+    jacobian_and_compliance,
+    jacobians_around,
+)
+from ctr_common.mechanics import Model, Solution
 
 __all__ = ["RowSolver", "Steering", "SteeringConfig", "StepReport"]
-
-# (Q, F, guess, grid, starts) -> (tips (B, 3), ok (B,), unknowns (B, n+2))
-RowSolver = Callable[[np.ndarray, np.ndarray, Guess, np.ndarray, "np.ndarray | None"],
-                     tuple[np.ndarray, np.ndarray, np.ndarray]]
-
 
 @dataclass(frozen=True)
 class SteeringConfig:
@@ -99,12 +101,9 @@ class Steering:
         self.robot = model.robot
         self.config = config or SteeringConfig()
         self.law = LAWS[self.config.law]
-        self.rows: RowSolver = row_solver or self._local_rows
+        self.rows: RowSolver | None = row_solver  # None: solved in this process
         self._sol: Solution | None = None
         self.mu_desired: np.ndarray | None = None
-
-    def _local_rows(self, Q, F, guess, grid, starts):
-        return self.model.solve_tips(Q, F, guess, grid=grid, starts=starts)
 
     # ------------------------------------------------------------------ pieces
     def nominal(self, q_now: np.ndarray) -> Solution:
@@ -119,28 +118,17 @@ class Steering:
 
     def kinematics(self, sol: Solution, with_gradient: bool):
         """J, C at q (and J, C at q +- H/2 e_k when ``with_gradient``), via the row solver."""
-        q, f, cfg = sol.q, sol.force, self.config
-        if not with_gradient:
-            st = Stencil(q, f, cfg.steps)
-            Q, F = st.rows()
-            tips, ok, _ = self.rows(Q, F, sol.guess, sol.grid, None)
-            self._check(ok, "J and C")
-            J, C = st.assemble(tips)
-            return J, C, None
-        gs = GradientStencil(q, f, cfg.steps, cfg.outer)
-        qp, qm = gs.centers()
-        centers = np.vstack([qp, qm])
-        _, okc, Zc = self.rows(centers, np.tile(f, (centers.shape[0], 1)), sol.guess, sol.grid,
-                               None)
-        self._check(okc, "the gradient's centres")
-        Q, F = gs.rows()
-        per = 2 * q.shape[0] + 6
-        starts = np.vstack([np.tile(sol.guess.z, (per, 1))]
-                           + [np.tile(z, (per, 1)) for z in Zc])
-        tips, ok, _ = self.rows(Q, F, sol.guess, sol.grid, starts)
-        self._check(ok, "the gradient's stencils")
-        J, C, Jp, Cp, Jm, Cm = gs.assemble(tips)
-        return J, C, (Jp, Cp, Jm, Cm, qp, qm, 0.5 * cfg.outer.joint(q.shape[0] // 2))
+        cfg = self.config
+        try:
+            if not with_gradient:
+                J, C, _ = jacobian_and_compliance(self.model, sol.q, sol.force, sol=sol,
+                                                  steps=cfg.steps, rows=self.rows)
+                return J, C, None
+            J, C, *around = jacobians_around(self.model, sol, steps=cfg.steps,
+                                             outer=cfg.outer, rows=self.rows)
+            return J, C, tuple(around)
+        except KinematicsError as exc:
+            raise ControlStop(str(exc)) from exc
 
     def _speed_limited(self, q_task: np.ndarray, q_null: np.ndarray
                        ) -> tuple[np.ndarray, list[str]]:
@@ -166,13 +154,6 @@ class Steering:
                 bound = (np.sign(q_null[j]) * cap[j] - q_task[j]) / q_null[j]
                 s = min(s, max(0.0, float(bound)))
         return q_task + s * q_null, [f"speed: null-space motion scaled by {s:.3g}"]
-
-    @staticmethod
-    def _check(ok: np.ndarray, what: str) -> None:
-        if not np.all(ok):
-            bad = np.flatnonzero(~ok).tolist()
-            raise ControlStop(f"perturbed solves {bad[:8]} for {what} did not converge on the "
-                              "nominal branch (the model is at a fold)")
 
     def _desired(self, mu: np.ndarray) -> np.ndarray:
         if self.mu_desired is None:
