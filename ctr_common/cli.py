@@ -255,7 +255,9 @@ def _view(args: argparse.Namespace) -> int:
 
 # ---------------------------------------------------------------------------- service
 def _service_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("service", choices=SERVICE_NAMES)
+    from ctr_common.deploy import SERVICES
+
+    p.add_argument("service", choices=SERVICES)
     p.add_argument("rest", nargs=argparse.REMAINDER,
                    help="the service's own arguments (--deploy, --bus, --name, --mode, ...)")
 
@@ -340,7 +342,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 PASSTHROUGH = {"firmware-emulator", "find-port", "service"}
-SERVICE_NAMES = ("plant", "model_worker", "controller", "motor_driver")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -349,8 +350,10 @@ def main(argv: list[str] | None = None) -> int:
     if argv and argv[0] in PASSTHROUGH:  # these parse their own arguments
         args = argparse.Namespace(command=argv[0], argv=argv[1:])
         if argv[0] == "service":
-            if len(argv) < 2 or argv[1] not in SERVICE_NAMES:
-                parser.error(f"ctr service needs one of {', '.join(SERVICE_NAMES)}")
+            from ctr_common.deploy import SERVICES
+
+            if len(argv) < 2 or argv[1] not in SERVICES:
+                parser.error(f"ctr service needs one of {', '.join(SERVICES)}")
             args = argparse.Namespace(command="service", service=argv[1], rest=argv[2:])
     else:
         args = parser.parse_args(argv)

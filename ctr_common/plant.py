@@ -9,7 +9,7 @@ can be read by an ideal sensor with Gaussian noise (seeded).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -77,14 +77,13 @@ class SimulatedPlant:
         try:
             qa = self.model.check_q(q)
         except ValueError as exc:
-            self.state = PlantState(**{**self.state.__dict__, "t_s": t_s, "snapped": False,
-                                       "tip_jump_m": 0.0, "fault": f"refused: {exc}"})
+            self.state = replace(self.state, t_s=t_s, snapped=False, tip_jump_m=0.0,
+                                 fault=f"refused: {exc}")
             return self.state
         sol = self.model.solve(qa, self.force_n, guess=self._sol.guess)
         if not sol.converged:
-            self.state = PlantState(**{**self.state.__dict__, "t_s": t_s, "snapped": False,
-                                       "tip_jump_m": 0.0,
-                                       "fault": f"no equilibrium followed: {sol.reason}"})
+            self.state = replace(self.state, t_s=t_s, snapped=False, tip_jump_m=0.0,
+                                 fault=f"no equilibrium followed: {sol.reason}")
             return self.state
         if sol.snapped:
             before = sol.details.get("tip_before", self._sol.tip.tolist())

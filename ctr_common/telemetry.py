@@ -32,8 +32,6 @@ from __future__ import annotations
 
 import logging
 import math
-import shutil
-import sys
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from types import MappingProxyType, TracebackType
@@ -175,15 +173,6 @@ def _default_blueprint(n_tubes: int) -> rrb.Blueprint:
     )
 
 
-def _rerun_executable() -> str | None:
-    """The ``rerun`` viewer binary: on PATH, else next to this Python (the venv's bin)."""
-    found = shutil.which("rerun")
-    if found:
-        return found
-    beside = Path(sys.executable).with_name("rerun")
-    return str(beside) if beside.exists() else None
-
-
 def _as_point(value: Any) -> np.ndarray | None:
     """A finite (3,) float array, or None when ``value`` is not one."""
     try:
@@ -318,7 +307,9 @@ class RunRecorder:
         sinks: list[Any] = [rr.FileSink(str(self.path))]
         if spawn_viewer:
             # the viewer binary ships in the venv; it is not on PATH unless the venv is active
-            rr.spawn(connect=False, executable_path=_rerun_executable(), recording=self.rec)
+            from ctr_common.recordings import rerun_executable
+
+            rr.spawn(connect=False, executable_path=rerun_executable(), recording=self.rec)
             sinks.append(rr.GrpcSink(_DEFAULT_GRPC_URL))
         if viewer_url is not None and not (spawn_viewer and viewer_url == _DEFAULT_GRPC_URL):
             sinks.append(rr.GrpcSink(viewer_url))

@@ -201,13 +201,13 @@ def run(ctx: Context) -> int:
                 return 1
             if isinstance(meas, TipUnavailable):  # no tip from bad data: hold, say why
                 ctx.publish(ctx.keys.servo_jp, JointCommand(q=js.q, tick=k, t_sim=t))
-                _status(ctx, k, t, None, None, "HOLD", f"no tip: {meas.reason}", False)
+                _status(ctx, k, t, None, "HOLD", f"no tip: {meas.reason}", False)
                 continue
         else:
             meas = tips.fresh(cfg["max_measurement_age_s"])
             js = joints.fresh(cfg["max_measurement_age_s"])
             if meas is None or js is None:
-                _status(ctx, k, t, None, None, "HOLD", "stale measurement or joint state: "
+                _status(ctx, k, t, None, "HOLD", "stale measurement or joint state: "
                         "no command sent", deadline_missed)
                 continue
         xd, xd_dot = traj.at(t)
@@ -216,7 +216,7 @@ def run(ctx: Context) -> int:
             rep = steering.step(js.q, meas.tip, xd, xd_dot)
         except ControlStop as exc:
             ctx.log.error("controller stopped at t = %.2f s: %s", t, exc.reason)
-            _status(ctx, k, t, None, meas, "FAULT", exc.reason, deadline_missed)
+            _status(ctx, k, t, meas, "FAULT", exc.reason, deadline_missed)
             return 1
         ctx.publish(ctx.keys.servo_jp, JointCommand(q=rep.q_cmd, tick=k, t_sim=t))
         step_ms = 1e3 * (time.perf_counter() - t0)
@@ -253,7 +253,7 @@ def run(ctx: Context) -> int:
         pm = np.percentile(pipeline_ms, [50, 99])
         ctx.log.info("measurement -> command excluding compute %.2f ms median, %.2f ms p99",
                      pm[0], pm[1])
-    _status(ctx, K, K * period, None, None, "DONE",
+    _status(ctx, K, K * period, None, "DONE",
             f"{K} steps, {misses} deadline misses, {pool.resent} shares re-sent, "
             f"{pool.local} solved locally; measurement transport {lat50:.2f} ms median, "
             f"{lat99:.2f} ms p99", False)
@@ -276,7 +276,7 @@ def _lockstep_measurement(tips: Inbox, unavailable: Inbox, k: int, timeout_s: fl
     return None
 
 
-def _status(ctx: Context, k: int, t: float, rep, meas, state: str, reason: str,
+def _status(ctx: Context, k: int, t: float, meas, state: str, reason: str,
             missed: bool) -> None:
     nan3 = np.full(3, np.nan)
     ctx.publish(ctx.keys.status("controller"), ControllerStatus(

@@ -29,7 +29,7 @@ import numpy as np
 import zenoh
 
 from ctr_common.bus import BusConfig, Keys, live_names, open_session
-from ctr_common.deploy import DeploySpec
+from ctr_common.deploy import SERVICES, DeploySpec
 from ctr_common.messages import (
     ControllerStatus,
     DriverStatus,
@@ -41,14 +41,7 @@ from ctr_common.messages import (
 )
 from ctr_common.simulation import summarize
 
-SERVICE_MODULES = {
-    "camera": "services.camera",
-    "triangulation": "services.triangulation",
-    "plant": "services.plant",
-    "model_worker": "services.model_worker",
-    "controller": "services.controller",
-    "motor_driver": "services.motor_driver",
-}
+SERVICE_MODULES = {name: f"services.{name}" for name in SERVICES}
 
 
 @dataclass
