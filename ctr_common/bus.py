@@ -155,7 +155,8 @@ class Inbox:
     on_message: Callable[[Message], None] | None = None
     accept: Callable[[Message], str] | None = None  # returns "" or why the message is refused
     latest: Message | None = None
-    received_at: float = 0.0
+    received_at: float = 0.0       # monotonic clock, for ages
+    received_stamp: float = 0.0    # wall clock, to compare with the sender's stamp
     rejected: int = 0
     count: int = 0
     _cond: threading.Condition = field(default_factory=threading.Condition)
@@ -181,8 +182,9 @@ class Inbox:
         with self._cond:
             self.latest = msg
             self.received_at = time.monotonic()
+            self.received_stamp = time.time()
             self.count += 1
-            self.latency_s.append(time.time() - msg.stamp)  # same-host clocks only
+            self.latency_s.append(self.received_stamp - msg.stamp)  # same-host clocks only
             self._cond.notify_all()
         if self.on_message is not None:
             self.on_message(msg)
@@ -199,10 +201,14 @@ class Inbox:
 
     def fresh(self, max_age_s: float) -> Message | None:
         """The latest message if it arrived within ``max_age_s``, else None (stale)."""
+        return self.fresh_with_stamp(max_age_s)[0]
+
+    def fresh_with_stamp(self, max_age_s: float) -> tuple[Message | None, float]:
+        """Like :meth:`fresh`, with the wall-clock time the message was received."""
         with self._cond:
             if self.latest is None or time.monotonic() - self.received_at > max_age_s:
-                return None
-            return self.latest
+                return None, 0.0
+            return self.latest, self.received_stamp
 
     def latency_ms(self) -> tuple[float, float]:
         """Median and p99 transport latency (publish stamp to delivery, ms; same host)."""

@@ -1,15 +1,18 @@
 """Time for periodic services: wall clock (realtime) and simulated clock (lockstep), one API.
 
-``clock.wait(k)`` returns when tick k is due and reports how late it is. In ``realtime`` that
-is the wall-clock deadline ``t0 + k T`` (sleeping until then, counting a miss when the
-previous tick overran its period); in ``lockstep`` time is simulated, ``t_k = k T``, and a
-tick is due as soon as its inputs have arrived (the caller waits for those), so ``wait``
-returns at once. Every periodic loop reports its period, jitter and overruns
-(:meth:`summary`).
+A periodic loop asks ``k = clock.next_tick(k)`` for the tick to run next and then does its
+work for tick k. In ``realtime`` that blocks until tick k is due on the wall clock
+(``t0 + k T``, monotonic); a loop that fell behind (its last tick overran, or the machine was
+not running it) gets the latest tick already due instead, and the ticks it skips are counted:
+a controller acts on the newest time, it does not replay the past in a burst. In ``lockstep``
+time is simulated, ``t_k = k T``, and a tick is due as soon as its inputs have arrived (the
+caller waits for those), so ``next_tick`` returns k at once. Every periodic loop reports its
+period, skipped ticks and lateness (:meth:`summary`).
 """
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from dataclasses import dataclass, field
@@ -23,7 +26,7 @@ class Clock:
 
     period_s: float
     stop: threading.Event = field(default_factory=threading.Event)
-    misses: int = 0
+    skipped: int = 0
     ticks: int = 0
     lateness_s: list[float] = field(default_factory=list)
 
@@ -38,46 +41,57 @@ class Clock:
     def start(self) -> None:
         """Tick 0 is now."""
 
-    def wait(self, k: int) -> tuple[float, bool]:
-        """Block until tick k is due; returns (how late it is in s, whether it missed)."""
+    def next_tick(self, k: int) -> int:
+        """Block until tick k is due; return the tick to run (k, or a later one already due)."""
         raise NotImplementedError
 
     def now(self) -> float:
         """Seconds since the start on this clock."""
         raise NotImplementedError
 
+    def wall_of(self, k: int) -> float:
+        """Wall-clock time (``time.time()``, s) at which tick k is due."""
+        raise NotImplementedError
+
     def summary(self) -> dict[str, float]:
         lat = sorted(self.lateness_s)
         pick = (lambda q: 1e3 * lat[min(len(lat) - 1, int(q * len(lat)))]) if lat else (
             lambda q: float("nan"))
-        return {"period_ms": 1e3 * self.period_s, "ticks": self.ticks, "overruns": self.misses,
+        return {"period_ms": 1e3 * self.period_s, "ticks": self.ticks, "skipped": self.skipped,
                 "lateness_ms_median": pick(0.5), "lateness_ms_p99": pick(0.99)}
 
 
 @dataclass
 class RealtimeClock(Clock):
-    """Wall clock (monotonic): sleeps until each deadline; a tick whose start is more than one
-    period late counts as a miss (the previous tick overran)."""
+    """Wall clock (monotonic): sleeps until tick k is due; if later ticks are due already,
+    runs the latest of them and counts the others as skipped."""
 
     _t0: float = 0.0
+    _wall0: float = 0.0
 
     def start(self) -> None:
         self._t0 = time.monotonic()
+        self._wall0 = time.time()
 
     def now(self) -> float:
         return time.monotonic() - self._t0
 
-    def wait(self, k: int) -> tuple[float, bool]:
-        due = self._t0 + k * self.period_s
-        late = time.monotonic() - due
-        if late < 0:
-            self.stop.wait(-late)
-            late = max(0.0, time.monotonic() - due)
-        missed = late > self.period_s
+    def wall_of(self, k: int) -> float:
+        return self._wall0 + k * self.period_s
+
+    def next_tick(self, k: int) -> int:
+        now = time.monotonic() - self._t0
+        latest = math.floor(now / self.period_s + 1e-9)
+        if latest > k:
+            self.skipped += latest - k
+            k = latest
+        else:
+            due = k * self.period_s
+            if due > now:
+                self.stop.wait(due - now)
         self.ticks += 1
-        self.misses += int(missed)
-        self.lateness_s.append(late)
-        return late, missed
+        self.lateness_s.append(max(0.0, time.monotonic() - self._t0 - k * self.period_s))
+        return k
 
 
 @dataclass
@@ -89,10 +103,13 @@ class LockstepClock(Clock):
     def now(self) -> float:
         return self._k * self.period_s
 
-    def wait(self, k: int) -> tuple[float, bool]:
+    def wall_of(self, k: int) -> float:
+        return time.time()  # no wall-clock deadline: a tick is due when it is asked for
+
+    def next_tick(self, k: int) -> int:
         self._k = k
         self.ticks += 1
-        return 0.0, False
+        return k
 
 
 def make_clock(mode: str, period_s: float, stop: threading.Event | None = None) -> Clock:

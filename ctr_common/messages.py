@@ -236,12 +236,10 @@ def _check(msg: Message) -> None:
 
 
 # ---------------------------------------------------------------------------- types
-@register
 @dataclass
-class JointCommand(Message):
-    """``joints/servo_jp``: joint set-point q = [beta (m), alpha (rad)] for tick ``tick``."""
+class _Joints(Message):
+    """Joint values q = [beta (m), alpha (rad)] of tick ``tick`` (base of the joint types)."""
 
-    SCHEMA: ClassVar[str] = "ctr.joint_command"
     ARRAYS: ClassVar[dict] = {"q": ("f8", 1)}
     q: np.ndarray = field(default_factory=lambda: np.zeros(0))
     tick: int = 0
@@ -255,7 +253,24 @@ class JointCommand(Message):
 
 @register
 @dataclass
-class JointState(JointCommand):
+class JointCommand(_Joints):
+    """``joints/servo_jp``: joint set-point for tick ``tick``.
+
+    ``meas_stamp``: when the measurement this command acts on was published (wall clock, s;
+    0 if none); ``held_ms``: how long the controller held that measurement on purpose (waiting
+    for its tick, and computing). A receiver's ``now - meas_stamp - held_ms`` is the messaging
+    latency of the loop: measurement transport + the controller's overhead + command transport.
+    """
+
+    SCHEMA: ClassVar[str] = "ctr.joint_command"
+    VERSION: ClassVar[int] = 2  # 2: meas_stamp, held_ms
+    meas_stamp: float = 0.0
+    held_ms: float = 0.0
+
+
+@register
+@dataclass
+class JointState(_Joints):
     """``joints/measured_js``: where the axes are (m, rad), and the driver's state."""
 
     SCHEMA: ClassVar[str] = "ctr.joint_state"
@@ -310,6 +325,7 @@ class ControllerStatus(Message):
     """``status/controller``: what the last step did and why a command was limited."""
 
     SCHEMA: ClassVar[str] = "ctr.controller_status"
+    VERSION: ClassVar[int] = 2  # 2: due_stamp, lateness_ms
     FINITE: ClassVar[bool] = False
     ARRAYS: ClassVar[dict] = {"x_desired": ("f8", 1), "x_measured": ("f8", 1),
                               "mu": ("f8", 2)}
@@ -325,7 +341,9 @@ class ControllerStatus(Message):
     margin: float = 0.0
     step_ms: float = 0.0
     meas_tick: int = 0                # the plant tick of the measurement used
-    deadline_missed: bool = False
+    deadline_missed: bool = False     # no command, or published more than T after due_stamp
+    due_stamp: float = 0.0            # wall clock (s) when this tick was due
+    lateness_ms: float = 0.0          # command published - due (ms); NaN if none was sent
     limited: list[str] = field(default_factory=list)
     reason: str = ""
 

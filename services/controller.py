@@ -5,8 +5,9 @@ reshaping, the exact UME gradient) to the live model workers in shares, re-sends
 elsewhere if its worker dies or times out (and solves it itself as a last resort), and
 publishes ``joints/servo_jp`` and ``status/controller`` (error, isotropy, cost, step time,
 why a command was limited). lockstep: step k waits for the measurement of tick k and the
-joints of tick k-1; realtime: a periodic loop that skips a step on a stale measurement and
-counts deadline misses.
+joints of tick k-1; realtime: a periodic loop on the wall clock that acts on the newest due
+tick (skipping ticks it is too late for), holds on a stale measurement, and counts a deadline
+missed for every tick whose command was not published within T of its due time.
 """
 
 from __future__ import annotations
@@ -181,18 +182,23 @@ def run(ctx: Context) -> int:
     ctx.log.info("running %s for %d steps (%d model workers)", cfg["law"], K,
                  len(pool.workers()))
     misses = 0
-    pipeline_ms: list[float] = []
+    overhead_ms: list[float] = []  # measurement received -> command published, less compute
+    age_ms: list[float] = []       # how old the measurement was when its step started
     lockstep = ctx.mode == "lockstep"
     clock = make_clock(ctx.mode, period, ctx.stop)
     clock.start()
     if ctx.recorder is not None:
         ctx.recorder.log_static_path(np.array([traj.at(clock.time_of(k))[0] for k in range(K)]))
-    for k in range(K):
-        if ctx.stop.is_set():
+    k = 0
+    while k < K and not ctx.stop.is_set():
+        j = clock.next_tick(k)
+        misses += j - k  # ticks already past when the loop came round: no command for them
+        k = j
+        if k >= K:
             break
         t = clock.time_of(k)
-        _late, deadline_missed = clock.wait(k)
-        misses += int(deadline_missed)
+        due = clock.wall_of(k)
+        recv = 0.0
         if lockstep:
             js = joints.wait(lambda m, k=k: m.tick >= k - 1, 20.0)
             meas = _lockstep_measurement(tips, unavailable, k, 20.0)
@@ -201,30 +207,40 @@ def run(ctx: Context) -> int:
                 return 1
             if isinstance(meas, TipUnavailable):  # no tip from bad data: hold, say why
                 ctx.publish(ctx.keys.servo_jp, JointCommand(q=js.q, tick=k, t_sim=t))
-                _status(ctx, k, t, None, "HOLD", f"no tip: {meas.reason}", False)
+                _status(ctx, k, t, None, "HOLD", f"no tip: {meas.reason}", False, due)
+                k += 1
                 continue
         else:
-            meas = tips.fresh(cfg["max_measurement_age_s"])
+            meas, recv = tips.fresh_with_stamp(cfg["max_measurement_age_s"])
             js = joints.fresh(cfg["max_measurement_age_s"])
             if meas is None or js is None:
+                misses += 1
                 _status(ctx, k, t, None, "HOLD", "stale measurement or joint state: "
-                        "no command sent", deadline_missed)
+                        "no command sent", True, due)
+                k += 1
                 continue
         xd, xd_dot = traj.at(t)
         t0 = time.perf_counter()
+        start_stamp = time.time()
         try:
             rep = steering.step(js.q, meas.tip, xd, xd_dot)
         except ControlStop as exc:
             ctx.log.error("controller stopped at t = %.2f s: %s", t, exc.reason)
-            _status(ctx, k, t, meas, "FAULT", exc.reason, deadline_missed)
+            _status(ctx, k, t, meas, "FAULT", exc.reason, False, due)
             return 1
-        ctx.publish(ctx.keys.servo_jp, JointCommand(q=rep.q_cmd, tick=k, t_sim=t))
+        compute_ms = rep.timings_ms["total"]
+        # held on purpose: the sample's wait for this tick, and the computation
+        held_ms = 1e3 * max(0.0, due - recv) + compute_ms if recv else compute_ms
+        cmd = JointCommand(q=rep.q_cmd, tick=k, t_sim=t, meas_stamp=meas.stamp,
+                           held_ms=held_ms)
+        ctx.publish(ctx.keys.servo_jp, cmd)
         step_ms = 1e3 * (time.perf_counter() - t0)
-        # measurement published -> command published, less the controller's computation
-        pipeline_ms.append(1e3 * (time.time() - meas.stamp) - rep.timings_ms["total"])
-        if not lockstep and step_ms > 1e3 * period:
-            deadline_missed = True
-            misses += 1
+        lateness_ms = 1e3 * (cmd.stamp - due)
+        deadline_missed = not lockstep and lateness_ms > 1e3 * period
+        misses += int(deadline_missed)
+        if recv:
+            overhead_ms.append(1e3 * (recv - meas.stamp) + 1e3 * (cmd.stamp - recv) - held_ms)
+            age_ms.append(1e3 * (start_stamp - meas.stamp))
         if step_ms > 0.5e3 * period:
             ctx.log.warning("slow step %d: %.1f ms (%s)", k, step_ms, ", ".join(
                 f"{name} {v:.1f}" for name, v in rep.timings_ms.items()))
@@ -232,14 +248,16 @@ def run(ctx: Context) -> int:
                               state="ENABLED", error_m=rep.error_m, isotropy=rep.isotropy,
                               cost=rep.cost, margin=rep.margin, step_ms=step_ms,
                               meas_tick=meas.tick, deadline_missed=deadline_missed,
+                              due_stamp=due, lateness_ms=lateness_ms,
                               limited=rep.clamped + rep.speed_limited)
         ctx.publish(ctx.keys.status("controller"), st)
         if ctx.recorder is not None:
             ctx.recorder.log_step(
                 k, t, tip_measured=meas.tip, tip_desired=xd, mu=rep.mu, joints=js.q,
                 scalars={"tip_error_mm": 1e3 * rep.error_m, "isotropy": rep.isotropy,
-                         "cost": rep.cost, "step_ms": step_ms},
+                         "cost": rep.cost, "step_ms": step_ms, "lateness_ms": lateness_ms},
                 events=[("INFO", r) for r in rep.clamped])
+        k += 1
     ctx.log.info("loop: %s", clock.summary())
     if pool.trace:
         tr = np.array(pool.trace)
@@ -249,10 +267,11 @@ def run(ctx: Context) -> int:
                      p99[2])
     lat50, lat99 = tips.latency_ms()
     ctx.log.info("measurement transport %.2f ms median, %.2f ms p99", lat50, lat99)
-    if pipeline_ms:
-        pm = np.percentile(pipeline_ms, [50, 99])
-        ctx.log.info("measurement -> command excluding compute %.2f ms median, %.2f ms p99",
-                     pm[0], pm[1])
+    for what, v in (("measurement received -> command published, less compute", overhead_ms),
+                    ("measurement age when its step started", age_ms)):
+        if v:
+            pm = np.percentile(v, [50, 99])
+            ctx.log.info("%s: %.2f ms median, %.2f ms p99", what, pm[0], pm[1])
     _status(ctx, K, K * period, None, "DONE",
             f"{K} steps, {misses} deadline misses, {pool.resent} shares re-sent, "
             f"{pool.local} solved locally; measurement transport {lat50:.2f} ms median, "
@@ -277,14 +296,14 @@ def _lockstep_measurement(tips: Inbox, unavailable: Inbox, k: int, timeout_s: fl
 
 
 def _status(ctx: Context, k: int, t: float, meas, state: str, reason: str,
-            missed: bool) -> None:
+            missed: bool, due: float = 0.0) -> None:
     nan3 = np.full(3, np.nan)
     ctx.publish(ctx.keys.status("controller"), ControllerStatus(
         x_desired=nan3, x_measured=meas.tip if meas is not None else nan3,
         mu=np.full((3, 3), np.nan), tick=k, t_sim=t, state=state, error_m=float("nan"),
         isotropy=float("nan"), cost=float("nan"), margin=float("nan"), step_ms=0.0,
         meas_tick=meas.tick if meas is not None else -1, deadline_missed=missed, limited=[],
-        reason=reason))
+        due_stamp=due, lateness_ms=float("nan"), reason=reason))
 
 
 if __name__ == "__main__":

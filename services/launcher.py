@@ -102,7 +102,7 @@ class Collector:
         with self.lock:
             self.driver.append(st)
 
-    def log(self, n_joints: int) -> dict:
+    def log(self, n_joints: int, realtime: bool) -> dict:
         """The run log in the form of :func:`ctr_common.simulation.run_closed_loop`."""
         with self.lock:
             ticks = sorted(self.statuses)
@@ -113,14 +113,19 @@ class Collector:
                    "cost": np.full(K, np.nan), "error_m": np.full(K, np.nan),
                    "step_ms": np.full(K, np.nan), "clamps": np.zeros(K, dtype=int),
                    "speed_limited": np.zeros(K, dtype=bool), "deadline_missed": 0,
-                   "wall_stamp": np.full(K, np.nan),
+                   "wall_stamp": np.full(K, np.nan), "due_stamp": np.full(K, np.nan),
+                   "lateness_ms": np.full(K, np.nan), "tick": np.zeros(K, dtype=np.int64),
                    "snap_events": [t for t in self.truth.values() if t.snapped],
                    "stopped": "", "steps_done": K}
+            met = 0
             for i, k in enumerate(ticks):
                 st = self.statuses[k]
                 tr = self.truth.get(st.meas_tick)
                 log["t"][i] = st.t_sim
                 log["wall_stamp"][i] = st.stamp
+                log["due_stamp"][i] = st.due_stamp
+                log["lateness_ms"][i] = st.lateness_ms
+                log["tick"][i] = k
                 log["x_desired"][i] = st.x_desired
                 log["x_measured"][i] = st.x_measured
                 log["isotropy"][i] = st.isotropy
@@ -128,13 +133,18 @@ class Collector:
                 log["step_ms"][i] = st.step_ms
                 log["clamps"][i] = sum(1 for r in st.limited if not r.startswith("speed:"))
                 log["speed_limited"][i] = any(r.startswith("speed:") for r in st.limited)
-                log["deadline_missed"] += int(st.deadline_missed)
+                met += int(not st.deadline_missed)
                 if tr is not None:
                     log["x_true"][i] = tr.tip
                     log["q"][i] = tr.q
                     log["error_m"][i] = float(np.linalg.norm(st.x_desired - tr.tip))
             if self.final is not None and self.final.state == "FAULT":
                 log["stopped"] = f"controller fault: {self.final.reason}"
+            # every tick up to the last one reached is due a command within T: those without
+            # one (skipped, held, late) are misses
+            reached = (self.final.tick if self.final is not None
+                       else (ticks[-1] + 1 if ticks else 0))
+            log["deadline_missed"] = max(0, reached - met) if realtime else 0
         return log
 
 
@@ -226,10 +236,11 @@ class Launcher:
         if self.deploy.mode != "realtime" or prio <= 0 or not hasattr(os, "sched_setscheduler"):
             return
         for c in self.children:
-            if c.service == "plant":
+            if c.service in ("plant", "camera", "triangulation"):
                 continue
-            try:
-                os.sched_setscheduler(c.proc.pid, os.SCHED_FIFO, os.sched_param(prio))
+            try:  # every thread of the process: Zenoh's delivery threads too
+                for tid in os.listdir(f"/proc/{c.proc.pid}/task"):
+                    os.sched_setscheduler(int(tid), os.SCHED_FIFO, os.sched_param(prio))
             except (PermissionError, OSError) as exc:
                 msg = f"could not give {c.name} realtime priority {prio}: {exc}"
                 self.warnings.append(msg)
@@ -319,7 +330,6 @@ class Launcher:
                 env = {"CTR_MOTOR_PORT": port} if port else None
                 self.children += [self._spawn(n, s, env if s == "motor_driver" else None)
                                   for n, s in plan]
-                self._realtime_priorities()
                 (self.run_dir / "pids.json").write_text(json.dumps(
                     {c.name: c.proc.pid for c in self.children}, indent=2))
                 expected = {self._alive_name(n, s) for n, s in plan}
@@ -336,6 +346,7 @@ class Launcher:
                         raise RuntimeError(f"services not alive after {timeout:.0f} s: "
                                            f"{sorted(expected - have)}")
                     time.sleep(0.2)
+                self._realtime_priorities()  # now that their threads exist
                 session.put(self.keys.run_control, encode(RunControl(
                     command="start", mode=self.deploy.mode, run_dir=str(self.run_dir),
                     recording_id=self.recording_id)))
@@ -398,7 +409,7 @@ class Launcher:
 
     def _results(self, col: Collector, message: str, rc: int) -> dict:
         n = self.deploy.robot.n
-        log = col.log(2 * n)
+        log = col.log(2 * n, self.deploy.mode == "realtime")
         summary = summarize(log) if log["steps_done"] else {"steps": 0}
         ok = np.isfinite(log["x_true"]).all(axis=1)
         dm = log["x_measured"][ok] - log["x_true"][ok]

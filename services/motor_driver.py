@@ -21,6 +21,7 @@ import os
 import sys
 import threading
 import time
+from collections import deque
 
 import numpy as np
 
@@ -56,6 +57,34 @@ class _Status:
             rejected=s.rejected + self.inbox_rejected()))
 
 
+class LoopLatency:
+    """Messaging latency of the control loop, seen where a command arrives: measurement
+    published -> command received, less what the controller held on purpose (the sample's
+    wait for its tick and the computation), from the command's own fields (same-host clocks)."""
+
+    def __init__(self) -> None:
+        self.ms: deque = deque(maxlen=20000)
+
+    def add(self, msg: JointCommand) -> None:
+        if msg.meas_stamp > 0:
+            now = time.time()
+            self.ms.append((now, 1e3 * (now - msg.meas_stamp) - msg.held_ms))
+
+    def report(self, ctx: Context) -> None:
+        """Log median and p99; with a run folder, keep (received at, latency ms) per command
+        in ``loop_latency.npy``."""
+        if not self.ms:
+            return
+        a = np.array(self.ms)
+        p50, p99 = np.percentile(a[:, 1], [50, 99])
+        ctx.log.info("loop messaging latency (measurement published -> command received, "
+                     "less compute and the wait for the tick): %.2f ms median, %.2f ms p99 "
+                     "over %d commands", p50, p99, a.shape[0])
+        if ctx.run_dir is not None:
+            ctx.run_dir.mkdir(parents=True, exist_ok=True)
+            np.save(ctx.run_dir / "loop_latency.npy", a)
+
+
 def run_sim(ctx: Context, cfg: dict) -> int:
     period = ctx.deploy.tables["run"]["period_s"]
     robot = ctx.deploy.robot
@@ -71,7 +100,10 @@ def run_sim(ctx: Context, cfg: dict) -> int:
         ctx.publish(ctx.keys.measured_js, JointState(q=safety.q, tick=tick, t_sim=t_sim,
                                                      state=safety.state))
 
+    latency = LoopLatency()
+
     def on_command(msg: JointCommand) -> None:
+        latency.add(msg)
         with lock:
             reasons = safety.command(msg.q, now())
             if reasons:
@@ -96,22 +128,25 @@ def run_sim(ctx: Context, cfg: dict) -> int:
         dt = cfg["period_s"]
         clock = make_clock("realtime", dt, ctx.stop)
         clock.start()
-        k = 0
+        k = k_last = 0
         last_state = safety.state
         while not ctx.stop.is_set():
-            clock.wait(k)
+            k = clock.next_tick(k)
             with lock:
-                safety.advance(dt, now())
+                # the axes move for the time that passed, also over skipped periods
+                safety.advance(dt * max(1, k - k_last), now())
                 publish_joints(k, now())
-                if safety.state != last_state or k % 10 == 0:
+                if safety.state != last_state or k // 10 != k_last // 10:
                     _state_change(ctx, k, now(), last_state, safety.state, safety.reason)
                     last_state = safety.state
                     status.publish(now())
+            k_last = k
             k += 1
         ctx.log.info("loop: %s", clock.summary())
     inbox.close()
     lat50, lat99 = inbox.latency_ms()
     ctx.log.info("command transport %.2f ms median, %.2f ms p99", lat50, lat99)
+    latency.report(ctx)
     return 0
 
 
@@ -149,7 +184,10 @@ def run_serial(ctx: Context, cfg: dict) -> int:
     def now() -> float:  # simulated time in lockstep (the watchdog must not see wall time)
         return sim_now[0] if lockstep else time.monotonic() - t0
 
+    latency = LoopLatency()
+
     def on_command(msg: JointCommand) -> None:
+        latency.add(msg)
         with lock:
             if lockstep:
                 sim_now[0] = msg.t_sim
@@ -180,11 +218,10 @@ def run_serial(ctx: Context, cfg: dict) -> int:
     clock.start()
     k = 0
     last_state = safety.state
-    next_reconnect = 0.0
+    next_reconnect = next_status = 0.0
     per_count = 1.0 / np.abs(scales.per_unit)
     while not ctx.stop.is_set():
-        clock.wait(k)
-        k += 1
+        k = clock.next_tick(k) + 1
         with lock:
             try:
                 if status.link:
@@ -208,7 +245,7 @@ def run_serial(ctx: Context, cfg: dict) -> int:
                                                                      state=safety.state))
                         status.publish(now())
                 else:
-                    board = backend.step(now(), safety, dt).state
+                    board = backend.step(now(), safety).state  # moves for the time passed
                     ctx.publish(ctx.keys.measured_js, JointState(q=board.q, tick=k,
                                                                  t_sim=now(),
                                                                  state=safety.state))
@@ -221,11 +258,13 @@ def run_serial(ctx: Context, cfg: dict) -> int:
                     status.publish(now())
                 next_reconnect = time.monotonic() + 1.0
                 continue
-            if safety.state != last_state or k % 10 == 0:
+            if safety.state != last_state or time.monotonic() >= next_status:
+                next_status = time.monotonic() + 10 * dt
                 _state_change(ctx, k, now(), last_state, safety.state, safety.reason)
                 last_state = safety.state
                 status.publish(now())
     ctx.log.info("loop: %s; link %s", clock.summary(), backend.link_stats())
+    latency.report(ctx)
     with lock:
         backend.close()
     inbox.close()

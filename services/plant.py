@@ -79,7 +79,7 @@ def run(ctx: Context) -> int:
     clock.start()
     k = 0
     while not ctx.stop.is_set():
-        clock.wait(k)
+        k = clock.next_tick(k)  # after a stall: the newest tick, not a burst of old ones
         t = clock.now()
         js = inbox.latest
         if js is not None and js.tick >= 0:

@@ -63,7 +63,7 @@ GOOD = m.encode(m.JointCommand(q=np.zeros(6)))
     (b"XYZ\x01\x00\x00\x00\x00", "bad magic"),
     (b"CTR\x07\x00\x00\x00\x00", "wire format 7"),
     (GOOD[:12], "runs past the payload"),
-    (_with_header(GOOD, {**_header_of(GOOD)[0], "v": 2}), "version 2 not supported"),
+    (_with_header(GOOD, {**_header_of(GOOD)[0], "v": 1}), "version 1 not supported"),
     (_with_header(GOOD, {**_header_of(GOOD)[0], "schema": "ctr.nope"}), "unknown schema"),
     (_with_header(GOOD, {**_header_of(GOOD)[0], "fields": {
         **_header_of(GOOD)[0]["fields"], "tick": "3"}}), "must be an integer"),

@@ -211,7 +211,7 @@ def test_garbage_on_every_key_is_rejected_while_the_run_goes_on(tmp_path, lockst
     _wait_for(lambda: log.exists() and "alive" in log.read_text(), 120, "the services")
     keys = Keys("ctr1")
     good_cmd = encode(JointCommand(q=np.zeros(6)))
-    wrong_version = good_cmd.replace(b'"v":1', b'"v":9')
+    wrong_version = good_cmd.replace(b'"v":2', b'"v":9')
     nan_tip = encode(TipMeasurement(tip=np.zeros(3))).replace(
         np.zeros(3).tobytes(), np.full(3, np.nan).tobytes())
     payloads = [b"", b"\x00garbage\xff", wrong_version, nan_tip, b"CTR\x01" + b"\xff" * 40]
