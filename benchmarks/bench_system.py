@@ -1,22 +1,28 @@
 """The multiprocess system in realtime (issue targets: >= 99 % of 50 ms deadlines met; the
-rate reached at T = 10 ms; measurement -> command transport p99 <= 5 ms).
+rate reached at T = 10 ms; measurement -> command messaging latency p99 <= 5 ms).
 
-    python benchmarks/bench_system.py [--runs 3]
+    python benchmarks/bench_system.py [--runs 3] [--quick]
 
-Runs `ctr launch` (recording off) and reads results.json and the services' logs.
+Runs `ctr launch` (recording off, the plant's ideal sensor) with the probes of
+platform_stalls.py watching the machine, and reports every figure twice: on the wall clock,
+and not counting the time the machine itself was stopped (every CPU stalled at once: a
+virtual machine descheduled by its host). The second is what the software achieves; the
+first is what this machine allowed.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import re
 import subprocess
 import sys
 import tempfile
 from pathlib import Path
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import platform_stalls as ps
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -36,28 +42,52 @@ def launch(period: float, duration: float, workers: int, tmp: Path, tag: str,
     deploy = tmp / f"{tag}.toml"
     deploy.write_text(text)
     run_dir = tmp / tag
-    subprocess.run([sys.executable, "-m", "ctr_common.cli", "launch", str(deploy), "--mode",
-                    "realtime", "--duration", str(duration), "--run-dir", str(run_dir),
-                    "--quiet"], check=True, capture_output=True, timeout=600)
+    probe_dir = tmp / f"{tag}-stalls"
+    probes = ps.start(probe_dir)
+    try:
+        subprocess.run([sys.executable, "-m", "ctr_common.cli", "launch", str(deploy),
+                        "--mode", "realtime", "--duration", str(duration), "--run-dir",
+                        str(run_dir), "--quiet"], check=True, capture_output=True, timeout=600)
+    finally:
+        ps.stop(probes)
     res = json.loads((run_dir / "results.json").read_text())
     log = np.load(run_dir / "run_log.npz")
-    ctrl = (run_dir / "logs" / "controller.log").read_text()
-    drv = (run_dir / "logs" / "motor_driver.log").read_text()
-    m1 = re.search(r"measurement transport ([\d.]+) ms median, ([\d.]+) ms p99", ctrl)
-    m2 = re.search(r"command transport ([\d.]+) ms median, ([\d.]+) ms p99", drv)
-    m3 = re.search(r"excluding compute ([\d.]+) ms median, ([\d.]+) ms p99", ctrl)
+    stops, fifo = ps.machine_stops(probe_dir)
+    if not fifo:
+        print("warning: the stall probes could not run at SCHED_FIFO (not root?): the net "
+              "figures also discount scheduling delays inside the machine", file=sys.stderr)
+    # every planned tick: due on the wall clock, and when its command was published (NaN: none)
     steps = round(duration / period)
-    done = int(log["step_ms"].shape[0])
-    return {"period_ms": 1e3 * period, "steps_planned": steps, "steps_acted": done,
-            "deadline_misses": res["deadline_misses"],
-            "deadlines_met_pct": 100.0 * (1 - (res["deadline_misses"] + steps - done) / steps),
+    wall0 = float(np.median(log["due_stamp"] - log["tick"] * period))
+    due = wall0 + period * np.arange(steps)
+    done = np.full(steps, np.nan)
+    acted = log["tick"] < steps
+    done[log["tick"][acted]] = due[log["tick"][acted]] + 1e-3 * log["lateness_ms"][acted]
+    lat = np.load(run_dir / "loop_latency.npy")
+    lat_net = lat[:, 1] - 1e3 * np.array([ps.stopped_within(stops, t - 1e-3 * v, t)
+                                          for t, v in lat])
+    t_run = (due[0], due[-1] + period)
+    return {"steps_planned": steps, "steps_acted": int(acted.sum()),
+            "met": ps.deadlines_met(due, done, period),
+            "met_net": ps.deadlines_met(due, done, period, stops),
+            "stopped_s": ps.stopped_within(stops, *t_run),
+            "stops_over_T": int(np.sum((stops[:, 1] - stops[:, 0] > period)
+                                       & (stops[:, 0] > t_run[0]) & (stops[:, 1] < t_run[1]))),
             "step_ms_median": float(np.median(log["step_ms"])),
             "step_ms_p99": float(np.percentile(log["step_ms"], 99)),
-            "meas_transport_ms": (float(m1.group(1)), float(m1.group(2))) if m1 else None,
-            "cmd_transport_ms": (float(m2.group(1)), float(m2.group(2))) if m2 else None,
-            "pipeline_ms": (float(m3.group(1)), float(m3.group(2))) if m3 else None,
+            "latency_ms": (float(np.median(lat[:, 1])), float(np.percentile(lat[:, 1], 99))),
+            "latency_net_ms": (float(np.median(lat_net)), float(np.percentile(lat_net, 99))),
             "rate_hz": res["controllers"][law]["achieved_rate_hz"],
-            "rmse_mm": res["controllers"][law]["rmse_mm"]}
+            "rmse_mm": res["controllers"][law]["rmse_mm"],
+            "driver_faults": res["driver_faults"]}
+
+
+def _med(rows: list[dict], key: str, i: int | None = None) -> float:
+    return float(np.median([r[key] if i is None else r[key][i] for r in rows]))
+
+
+def _each(rows: list[dict], key: str) -> str:
+    return ", ".join(f"{r[key]:.1f}" for r in rows)
 
 
 def main() -> None:
@@ -68,20 +98,26 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
         for law, period, duration, workers in (
-                ("reshaping", 0.05, 10.0, 2), ("reshaping", 0.05, 10.0, 0),
-                ("reshaping", 0.01, 5.0, 2), ("reshaping", 0.01, 5.0, 0),
-                ("jacobian", 0.01, 5.0, 2))[: 1 if args.quick else None]:
+                ("reshaping", 0.05, 20.0, 2), ("reshaping", 0.05, 20.0, 0),
+                ("reshaping", 0.01, 10.0, 2), ("reshaping", 0.01, 10.0, 0),
+                ("jacobian", 0.01, 10.0, 2))[: 1 if args.quick else None]:
             rows = [launch(period, duration, workers, tmp, f"{law}-p{period}-w{workers}-{i}",
                            law) for i in range(args.runs)]
-            met = [r["deadlines_met_pct"] for r in rows]
-            print(f"{law:<9} T = {1e3 * period:4.0f} ms, {workers} workers: rate "
-                  f"{np.median([r['rate_hz'] for r in rows]):5.1f} Hz, deadlines met "
-                  f"{np.median(met):5.1f} % (runs {', '.join(f'{v:.1f}' for v in met)}), "
-                  f"step {np.median([r['step_ms_median'] for r in rows]):.1f} ms median, "
-                  f"p99 {np.median([r['step_ms_p99'] for r in rows]):.1f} ms; transport "
-                  f"meas {rows[0]['meas_transport_ms']} cmd {rows[0]['cmd_transport_ms']}, "
-                  f"measurement->command excl. compute {rows[0]['pipeline_ms']} "
-                  f"(median, p99 ms); RMSE {np.median([r['rmse_mm'] for r in rows]):.2f} mm")
+            print(f"{law} T = {1e3 * period:.0f} ms, {workers} workers, {args.runs} runs of "
+                  f"{duration:.0f} s (medians; each run in brackets):")
+            print(f"  deadlines met {_med(rows, 'met'):.1f} % on the wall clock "
+                  f"[{_each(rows, 'met')}], {_med(rows, 'met_net'):.1f} % not counting machine "
+                  f"stops [{_each(rows, 'met_net')}]; the machine stopped "
+                  f"{_med(rows, 'stopped_s'):.2f} s per run, "
+                  f"{_med(rows, 'stops_over_T'):.0f} times longer than T")
+            print(f"  rate {_med(rows, 'rate_hz'):.1f} Hz, step "
+                  f"{_med(rows, 'step_ms_median'):.1f} ms median, p99 "
+                  f"{_med(rows, 'step_ms_p99'):.1f} ms; RMSE {_med(rows, 'rmse_mm'):.2f} mm; "
+                  f"driver watchdog holds {_med(rows, 'driver_faults'):.0f}")
+            print(f"  loop messaging latency {_med(rows, 'latency_ms', 0):.2f} ms median, "
+                  f"{_med(rows, 'latency_ms', 1):.2f} ms p99; not counting machine stops "
+                  f"{_med(rows, 'latency_net_ms', 0):.2f} / "
+                  f"{_med(rows, 'latency_net_ms', 1):.2f} ms", flush=True)
 
 
 if __name__ == "__main__":
