@@ -21,7 +21,7 @@ import zenoh
 
 from ctr_common.messages import Message, MessageError, decode
 
-__all__ = ["BusConfig", "Inbox", "Keys", "live_names", "open_session", "request"]
+__all__ = ["BusConfig", "Inbox", "Keys", "live_names", "open_session", "request", "service_bus"]
 
 MODES = ("peer", "client", "router")
 
@@ -68,6 +68,24 @@ class BusConfig:
         cfg.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
         cfg.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast))
         return cfg
+
+
+def service_bus(run_bus: BusConfig) -> BusConfig:
+    """How a service that the launcher starts joins the run's bus.
+
+    ``run_bus`` is the deploy's ``[bus]``: the launcher's own session is a router on its
+    ``listen`` endpoints, and a service dials ``connect`` (or, without it, those endpoints).
+    Mode ``peer``: the service also listens on an ephemeral port of the same host, learns the
+    other services' endpoints from the router (gossip) and links to each directly, so a
+    message makes one hop. Mode ``client``: every message passes through the router.
+    """
+    if run_bus.mode not in ("peer", "client"):
+        raise ValueError(f"[bus] mode {run_bus.mode!r}: services join as 'peer' or 'client' "
+                         "(the launcher's session is always the router)")
+    listen = (tuple(ep.rsplit(":", 1)[0] + ":0" for ep in run_bus.listen)
+              if run_bus.mode == "peer" else ())
+    return BusConfig(mode=run_bus.mode, listen=listen,
+                     connect=run_bus.connect or run_bus.listen, multicast=run_bus.multicast)
 
 
 def open_session(cfg: BusConfig) -> zenoh.Session:

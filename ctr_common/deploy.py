@@ -13,7 +13,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from ctr_common.bus import BusConfig
+from ctr_common.bus import BusConfig, service_bus
 from ctr_common.robot import Robot
 
 __all__ = ["DeployError", "DeploySpec", "load_deploy"]
@@ -184,6 +184,6 @@ def _check_values(t: dict[str, dict[str, Any]], where: str) -> None:
     if t["trajectory"]["type"] not in ("study_circle",):
         fail("trajectory", "type", "must be 'study_circle'")
     try:
-        BusConfig.from_dict(t["bus"])
+        service_bus(BusConfig.from_dict(t["bus"]))
     except ValueError as exc:
         raise DeployError(f"{where}: {exc}") from exc

@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from ctr_common.bus import BusConfig, Keys, live_names, open_session
+from ctr_common.bus import BusConfig, Keys, live_names, open_session, service_bus
 from ctr_common.deploy import SERVICES, DeploySpec
 from ctr_common.messages import (
     ControllerStatus,
@@ -208,16 +208,11 @@ class Launcher:
         logs = self.run_dir / "logs"
         logs.mkdir(parents=True, exist_ok=True)
         log_path = logs / f"{name}.log"
-        bus = self.deploy.bus
-        connect = list(bus.connect) or list(bus.listen)
-        # the launcher's session is the router on the deploy's endpoints; services are its
-        # clients (a peer without endpoints of its own would reach nobody but the launcher)
         cmd = [sys.executable, "-m", SERVICE_MODULES[service], "--name", name,
                "--mode", self.deploy.mode,
                "--duration", str(self.deploy.tables["run"]["duration_s"]),
                "--run-dir", str(self.run_dir), "--recording-id", self.recording_id,
-               "--bus", json.dumps({"mode": "client", "listen": [], "connect": connect,
-                                    "multicast": bus.multicast})]
+               *service_bus(self.deploy.bus).to_args()]
         if self.deploy_path:
             cmd += ["--deploy", self.deploy_path]
         fh = log_path.open("w")

@@ -31,6 +31,7 @@ def test_shipped_deploy_files_load():
     ("[services]\nstart = ['plant', 'camera9']\n", r"unknown service\(s\) \['camera9'\]"),
     ("[controller]\nlaw = 'pid'\n", r"\[controller\] law must be one of"),
     ("[bus]\nmode = 'mesh'\n", "bus mode 'mesh' is not one of"),
+    ("[bus]\nmode = 'router'\n", "services join as 'peer' or 'client'"),
     ("[bus]\nlisten = ['localhost']\n", "is not like 'tcp/127.0.0.1:7447'"),
     ("not toml [", "not valid TOML"),
 ])
