@@ -258,8 +258,9 @@ class JointCommand(_Joints):
 
     ``meas_stamp``: when the measurement this command acts on was published (wall clock, s;
     0 if none); ``held_ms``: how long the controller held that measurement on purpose (waiting
-    for its tick, and computing). A receiver's ``now - meas_stamp - held_ms`` is the messaging
-    latency of the loop: measurement transport + the controller's overhead + command transport.
+    for its tick or for the step before to finish, and computing). A receiver's
+    ``now - meas_stamp - held_ms`` is the messaging latency of the loop: measurement transport
+    + the controller's overhead + command transport.
     """
 
     SCHEMA: ClassVar[str] = "ctr.joint_command"

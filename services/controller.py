@@ -182,15 +182,19 @@ def run(ctx: Context) -> int:
     ctx.log.info("running %s for %d steps (%d model workers)", cfg["law"], K,
                  len(pool.workers()))
     misses = 0
-    overhead_ms: list[float] = []  # measurement received -> command published, less compute
+    overhead_ms: list[float] = []  # measurement published -> command published, less held
     age_ms: list[float] = []       # how old the measurement was when its step started
+    timings: list[dict[str, float]] = []  # the steps' parts (ms)
     lockstep = ctx.mode == "lockstep"
     clock = make_clock(ctx.mode, period, ctx.stop)
-    clock.start()
     if ctx.recorder is not None:
         ctx.recorder.log_static_path(np.array([traj.at(clock.time_of(k))[0] for k in range(K)]))
+    if not lockstep and not _inputs_live(ctx, tips, joints, run_cfg["start_timeout_s"]):
+        return 1
+    clock.start()
     k = 0
     while k < K and not ctx.stop.is_set():
+        free = time.time()  # the loop is ready for the next tick
         j = clock.next_tick(k)
         misses += j - k  # ticks already past when the loop came round: no command for them
         k = j
@@ -229,8 +233,10 @@ def run(ctx: Context) -> int:
             _status(ctx, k, t, meas, "FAULT", exc.reason, False, due)
             return 1
         compute_ms = rep.timings_ms["total"]
-        # held on purpose: the sample's wait for this tick, and the computation
-        held_ms = 1e3 * max(0.0, due - recv) + compute_ms if recv else compute_ms
+        timings.append(rep.timings_ms)
+        # held on purpose: the sample's wait for its tick (or, when the loop overran, for the
+        # step before to finish), and the computation; the rest is messaging and scheduling
+        held_ms = 1e3 * max(0.0, max(due, free) - recv) + compute_ms if recv else compute_ms
         cmd = JointCommand(q=rep.q_cmd, tick=k, t_sim=t, meas_stamp=meas.stamp,
                            held_ms=held_ms)
         ctx.publish(ctx.keys.servo_jp, cmd)
@@ -239,7 +245,7 @@ def run(ctx: Context) -> int:
         deadline_missed = not lockstep and lateness_ms > 1e3 * period
         misses += int(deadline_missed)
         if recv:
-            overhead_ms.append(1e3 * (recv - meas.stamp) + 1e3 * (cmd.stamp - recv) - held_ms)
+            overhead_ms.append(1e3 * (cmd.stamp - meas.stamp) - held_ms)
             age_ms.append(1e3 * (start_stamp - meas.stamp))
         if step_ms > 0.5e3 * period:
             ctx.log.warning("slow step %d: %.1f ms (%s)", k, step_ms, ", ".join(
@@ -259,6 +265,9 @@ def run(ctx: Context) -> int:
                 events=[("INFO", r) for r in rep.clamped])
         k += 1
     ctx.log.info("loop: %s", clock.summary())
+    if timings:
+        ctx.log.info("step parts (ms, median): %s", ", ".join(
+            f"{name} {np.median([t[name] for t in timings]):.2f}" for name in timings[0]))
     if pool.trace:
         tr = np.array(pool.trace)
         p50, p99 = np.percentile(tr, 50, axis=0), np.percentile(tr, 99, axis=0)
@@ -267,7 +276,8 @@ def run(ctx: Context) -> int:
                      p99[2])
     lat50, lat99 = tips.latency_ms()
     ctx.log.info("measurement transport %.2f ms median, %.2f ms p99", lat50, lat99)
-    for what, v in (("measurement received -> command published, less compute", overhead_ms),
+    for what, v in (("measurement published -> command published, less the wait for the "
+                     "tick and compute", overhead_ms),
                     ("measurement age when its step started", age_ms)):
         if v:
             pm = np.percentile(v, [50, 99])
@@ -280,6 +290,23 @@ def run(ctx: Context) -> int:
     tips.close()
     joints.close()
     return 0
+
+
+def _inputs_live(ctx: Context, tips: Inbox, joints: Inbox, timeout_s: float) -> bool:
+    """realtime: tick 0 is due once the first tip measurement and joint state are in (the
+    cameras may still be calibrating when the run starts); a FAULT if they never come."""
+    t0 = time.monotonic()
+    for inbox, what in ((tips, "tip measurement"), (joints, "joint state")):
+        while inbox.wait(lambda m: True, 0.1) is None:
+            if ctx.stop.is_set():
+                return False
+            if time.monotonic() - t0 > timeout_s:
+                reason = f"no {what} within {timeout_s:.0f} s of the start"
+                ctx.log.error("controller stopped: %s", reason)
+                _status(ctx, 0, 0.0, None, "FAULT", reason, False)
+                return False
+    ctx.log.info("inputs live %.0f ms after the start", 1e3 * (time.monotonic() - t0))
+    return True
 
 
 def _lockstep_measurement(tips: Inbox, unavailable: Inbox, k: int, timeout_s: float):

@@ -60,7 +60,8 @@ class _Status:
 class LoopLatency:
     """Messaging latency of the control loop, seen where a command arrives: measurement
     published -> command received, less what the controller held on purpose (the sample's
-    wait for its tick and the computation), from the command's own fields (same-host clocks)."""
+    wait for its tick or for the step before, and the computation), from the command's own
+    fields (same-host clocks)."""
 
     def __init__(self) -> None:
         self.ms: deque = deque(maxlen=20000)
