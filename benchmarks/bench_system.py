@@ -28,8 +28,10 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def launch(period: float, duration: float, workers: int, tmp: Path, tag: str,
-           law: str = "reshaping") -> dict:
+           law: str = "reshaping", bus: str = "peer", priority: int = 10) -> dict:
     text = (ROOT / "deploy" / "sim.toml").read_text()
+    text = text.replace('mode = "peer" ', f'mode = "{bus}" ')
+    text = text.replace("realtime_priority = 10 ", f"realtime_priority = {priority} ")
     text = text.replace('law = "reshaping"', f'law = "{law}"')
     text = text.replace("recording = true", "recording = false")
     # the plant's ideal sensor: the control path alone (the rendered cameras are measured apart)

@@ -3,9 +3,11 @@
 A virtual machine's vCPUs can be descheduled by the host, so a wall-clock deadline can be
 missed by a program that was not running at all. This probe tells such stalls apart from the
 program's own slowness: one tiny process per CPU, pinned to it at SCHED_FIFO priority (so that
-no task of the guest can delay its wake-ups), sleeps 1 ms at a time and records every gap
+no task of the guest can delay its wake-ups), sleeps 2 ms at a time and records every gap
 between wake-ups longer than ``--threshold-ms``. A gap seen on *every* CPU at once is a time
-when the whole machine was stopped; nothing inside it could have run.
+when the whole machine was stopped; nothing inside it could have run. (Every wake-up costs
+the programs under test a little: at 1 ms the system benchmark's control step took ~20 %
+longer.)
 
     python benchmarks/platform_stalls.py [--seconds 20]    # probe an idle machine, print stats
 
@@ -27,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 THRESHOLD_MS = 4.0
+SLEEP_S = 0.002
 
 
 def probe(cpu: int, out: Path, seconds: float, threshold_ms: float) -> None:
@@ -46,10 +49,10 @@ def probe(cpu: int, out: Path, seconds: float, threshold_ms: float) -> None:
     end = time.time() + seconds
     last = time.time()
     while not stop[0] and last < end:
-        time.sleep(0.001)
+        time.sleep(SLEEP_S)
         now = time.time()
-        if now - last > thr + 0.001:
-            gaps.append((now, now - last - 0.001))
+        if now - last > thr + SLEEP_S:
+            gaps.append((now, now - last - SLEEP_S))
         last = now
     out.write_text(json.dumps({"cpu": cpu, "fifo": fifo, "gaps": gaps}))
 
