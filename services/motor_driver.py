@@ -146,7 +146,8 @@ def run_sim(ctx: Context, cfg: dict) -> int:
         ctx.log.info("loop: %s", clock.summary())
     inbox.close()
     lat50, lat99 = inbox.latency_ms()
-    ctx.log.info("command transport %.2f ms median, %.2f ms p99", lat50, lat99)
+    if np.isfinite(lat50):
+        ctx.log.info("command transport %.2f ms median, %.2f ms p99", lat50, lat99)
     latency.report(ctx)
     return 0
 

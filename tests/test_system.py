@@ -160,6 +160,22 @@ def test_realtime_run_counts_deadline_misses(tmp_path):
     _no_process_left(run_dir)
 
 
+def test_realtime_controller_without_a_sensor_faults_naming_it(tmp_path):
+    """No plant, so no tip is ever measured: the controller commands nothing and stops the
+    run with a FAULT that says what never came."""
+    deploy, _ = _deploy(tmp_path, duration_s=5.0, start_timeout_s=3.0)
+    text = deploy.read_text().replace(IDEAL, '["model_worker", "controller", "motor_driver"]')
+    deploy.write_text(text)
+    run_dir = tmp_path / "no-sensor"
+    rc, out, err = _finish(_launch(deploy, run_dir, "--mode", "realtime"))
+    assert rc == 1
+    assert "no tip measurement within 3 s" in out + err
+    res = json.loads((run_dir / "results.json").read_text())
+    assert res["controllers"]["reshaping"]["steps"] == 0
+    assert res["driver_states"] == ["DISABLED"]  # never commanded
+    _no_process_left(run_dir)
+
+
 def test_killed_model_worker_work_moves_to_the_others(tmp_path):
     deploy, _ = _deploy(tmp_path, duration_s=2.0)
     run_dir = tmp_path / "kill-worker"
