@@ -272,10 +272,26 @@ class JointCommand(_Joints):
 @register
 @dataclass
 class JointState(_Joints):
-    """``joints/measured_js``: where the axes are (m, rad), and the driver's state."""
+    """``joints/measured_js``: where the axes are (m, rad), and the driver's state.
+
+    ``setpoint``: where the driver is moving them (the last command as it accepted it, or the
+    hold position; same layout as ``q``); ``cmd_tick``: the tick of that command (-1: none).
+    A controller integrates its next command from the set-point, not from ``q``, which lags it
+    while the axes move.
+    """
 
     SCHEMA: ClassVar[str] = "ctr.joint_state"
+    VERSION: ClassVar[int] = 2  # 2: setpoint, cmd_tick
+    ARRAYS: ClassVar[dict] = {"q": ("f8", 1), "setpoint": ("f8", 1)}
+    setpoint: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    cmd_tick: int = -1
     state: str = "ENABLED"
+
+    def validate(self) -> None:
+        super().validate()
+        if self.setpoint.shape != self.q.shape:
+            raise MessageError(f"{self.SCHEMA}: setpoint must have the shape of q "
+                               f"{self.q.shape}, got {self.setpoint.shape}")
 
 
 @register

@@ -30,6 +30,7 @@ class DriverSafety:
     reason: str = "waiting for the first command"
     target: np.ndarray = field(init=False)
     q: np.ndarray = field(init=False)
+    target_tick: int = -1  # the command tick of the target (-1: none yet)
     last_command_s: float = -1.0
     hold_since_s: float = -1.0
     rejected: int = 0
@@ -47,14 +48,16 @@ class DriverSafety:
         n = self.robot.n
         return np.array([self.max_speed_beta_m_s] * n + [self.max_speed_alpha_rad_s] * n)
 
-    def command(self, q_cmd: np.ndarray, now_s: float) -> list[str]:
-        """Accept a set-point: made safe (eq. 17, tip order); returns why it was changed."""
+    def command(self, q_cmd: np.ndarray, now_s: float, tick: int = -1) -> list[str]:
+        """Accept a set-point (of command tick ``tick``): made safe (eq. 17, tip order);
+        returns why it was changed."""
         try:
             safe, reasons = enforce_limits(np.asarray(q_cmd, dtype=float), self.q, self.robot)
         except (ControlStop, ValueError) as exc:
             self.rejected += 1
             return [f"refused: {exc}"]
         self.target = safe
+        self.target_tick = tick
         self.last_command_s = now_s
         if self.state != "ENABLED":
             self.state, self.reason, self.hold_since_s = "ENABLED", "", -1.0

@@ -166,13 +166,25 @@ class Steering:
         return self.mu_desired
 
     # ------------------------------------------------------------------ the step
-    def step(self, q_now, x_measured, xd, xd_dot) -> StepReport:
+    def step(self, q_now, x_measured, xd, xd_dot, q_set=None,
+             dt_s: float | None = None) -> StepReport:
         """Joint command for the end of this period. Raises ControlStop (never commands
-        motion) if a measurement is not finite or the model cannot be evaluated."""
+        motion) if a measurement is not finite or the model cannot be evaluated.
+
+        ``q_now``: where the joints are (the model, J and C are evaluated there); ``q_set``:
+        the set-point the axes are heading to, from which the command is integrated (default
+        ``q_now``: axes that reach every command within the period); ``dt_s``: the time the
+        command covers (default the period; more when the loop skipped ticks)."""
         t0 = time.perf_counter()
         q_now = np.asarray(q_now, dtype=float)
-        for name, v in (("q_now", q_now), ("x_measured", x_measured), ("xd", xd),
-                        ("xd_dot", xd_dot)):
+        q_set = q_now if q_set is None else np.asarray(q_set, dtype=float)
+        dt = self.config.period_s if dt_s is None else float(dt_s)
+        if not dt > 0:
+            raise ControlStop(f"dt_s must be > 0, got {dt_s}")
+        if q_set.shape != q_now.shape:
+            raise ControlStop(f"q_set has shape {q_set.shape}, q_now {q_now.shape}")
+        for name, v in (("q_now", q_now), ("q_set", q_set), ("x_measured", x_measured),
+                        ("xd", xd), ("xd_dot", xd_dot)):
             a = np.asarray(v, dtype=float)
             if not np.all(np.isfinite(a)):
                 raise ControlStop(f"non-finite {name}: {a.tolist()}")
@@ -214,7 +226,7 @@ class Steering:
         # task priority under the speed limits: the null-space part of eq. 7 is scaled first
         q_task = LAWS["jacobian"](J, x, xd_a, xd_dot_a, cfg.gains) if reshaping else q_dot
         q_dot_safe, speed = self._speed_limited(q_task, q_dot - q_task)
-        q_cmd, clamped = enforce_limits(q_now + cfg.period_s * q_dot_safe, q_now, self.robot)
+        q_cmd, clamped = enforce_limits(q_set + dt * q_dot_safe, q_set, self.robot)
         t4 = time.perf_counter()
         return StepReport(
             q_cmd=q_cmd, q_dot=q_dot, x_model=sol.tip.copy(),

@@ -193,6 +193,7 @@ def run(ctx: Context) -> int:
         return 1
     clock.start()
     k = 0
+    last: JointCommand | None = None  # the newest command sent
     while k < K and not ctx.stop.is_set():
         free = time.time()  # the loop is ready for the next tick
         j = clock.next_tick(k)
@@ -216,7 +217,7 @@ def run(ctx: Context) -> int:
                 continue
         else:
             meas, recv = tips.fresh_with_stamp(cfg["max_measurement_age_s"])
-            js = joints.fresh(cfg["max_measurement_age_s"])
+            js, js_recv = joints.fresh_with_stamp(cfg["max_measurement_age_s"])
             if meas is None or js is None:
                 misses += 1
                 _status(ctx, k, t, None, "HOLD", "stale measurement or joint state: "
@@ -226,8 +227,12 @@ def run(ctx: Context) -> int:
         xd, xd_dot = traj.at(t)
         t0 = time.perf_counter()
         start_stamp = time.time()
+        if lockstep or last is None:
+            q_set, dt = js.setpoint, period
+        else:
+            q_set, dt = _set_point(js, js_recv, last, k, period)
         try:
-            rep = steering.step(js.q, meas.tip, xd, xd_dot)
+            rep = steering.step(js.q, meas.tip, xd, xd_dot, q_set=q_set, dt_s=dt)
         except ControlStop as exc:
             ctx.log.error("controller stopped at t = %.2f s: %s", t, exc.reason)
             _status(ctx, k, t, meas, "FAULT", exc.reason, False, due)
@@ -240,6 +245,7 @@ def run(ctx: Context) -> int:
         cmd = JointCommand(q=rep.q_cmd, tick=k, t_sim=t, meas_stamp=meas.stamp,
                            held_ms=held_ms)
         ctx.publish(ctx.keys.servo_jp, cmd)
+        last = cmd
         step_ms = 1e3 * (time.perf_counter() - t0)
         lateness_ms = 1e3 * (cmd.stamp - due)
         deadline_missed = not lockstep and lateness_ms > 1e3 * period
@@ -290,6 +296,21 @@ def run(ctx: Context) -> int:
     tips.close()
     joints.close()
     return 0
+
+
+def _set_point(js: JointState, js_recv: float, last: JointCommand, k: int,
+               period: float) -> tuple[np.ndarray, float]:
+    """realtime: the set-point to integrate the command of tick ``k`` from, and the time it
+    covers. The driver's reported set-point, unless the joint state predates our newest
+    command (a step that overran starts before the driver has answered): then that command.
+    The time covers the ticks since the newest command (at most 3: after a longer gap the
+    loop starts again rather than catching up)."""
+    answered = js.cmd_tick >= last.tick or js_recv > last.stamp + _DRIVER_ANSWER_S
+    q_set = js.setpoint if answered else last.q
+    return q_set, period * min(max(k - last.tick, 1), 3)
+
+
+_DRIVER_ANSWER_S = 0.05  # a joint state received this long after a command reflects it
 
 
 def _inputs_live(ctx: Context, tips: Inbox, joints: Inbox, timeout_s: float) -> bool:

@@ -98,15 +98,14 @@ def run_sim(ctx: Context, cfg: dict) -> int:
         return time.monotonic() - t0
 
     def publish_joints(tick: int, t_sim: float) -> None:
-        ctx.publish(ctx.keys.measured_js, JointState(q=safety.q, tick=tick, t_sim=t_sim,
-                                                     state=safety.state))
+        ctx.publish(ctx.keys.measured_js, _joint_state(safety, safety.q, tick, t_sim))
 
     latency = LoopLatency()
 
     def on_command(msg: JointCommand) -> None:
         latency.add(msg)
         with lock:
-            reasons = safety.command(msg.q, now())
+            reasons = safety.command(msg.q, now(), msg.tick)
             if reasons:
                 status.limited.extend(reasons)
                 for r in reasons:
@@ -152,6 +151,12 @@ def run_sim(ctx: Context, cfg: dict) -> int:
     return 0
 
 
+def _joint_state(safety: DriverSafety, q: np.ndarray, tick: int, t: float) -> JointState:
+    """The axes at ``q`` (measured), heading for the set-point the driver accepted."""
+    return JointState(q=q, tick=tick, t_sim=t, setpoint=safety.target,
+                      cmd_tick=safety.target_tick, state=safety.state)
+
+
 def _state_change(ctx: Context, k: int, t: float, old: str, new: str, reason: str) -> None:
     if new == "FAULT" and old != "FAULT":
         ctx.log.error("FAULT: %s", reason)
@@ -193,11 +198,11 @@ def run_serial(ctx: Context, cfg: dict) -> int:
         with lock:
             if lockstep:
                 sim_now[0] = msg.t_sim
-                reasons = safety.command(msg.q, now())
+                reasons = safety.command(msg.q, now(), msg.tick)
                 safety.advance(period, now())
                 pending.append((msg.tick, msg.t_sim, time.monotonic()))
             else:
-                reasons = safety.command(msg.q, now())
+                reasons = safety.command(msg.q, now(), msg.tick)
             if reasons:
                 status.limited.extend(reasons)
 
@@ -213,8 +218,7 @@ def run_serial(ctx: Context, cfg: dict) -> int:
         ctx.log.error("cannot enable the board on %s: %s", port, exc)
         backend.close()
         return 1
-    ctx.publish(ctx.keys.measured_js, JointState(q=board.q, tick=-1, t_sim=0.0,
-                                                 state=safety.state))
+    ctx.publish(ctx.keys.measured_js, _joint_state(safety, board.q, -1, 0.0))
     dt = cfg["period_s"]
     clock = make_clock("realtime", dt, ctx.stop)  # the serial link runs on the wall clock
     clock.start()
@@ -242,15 +246,13 @@ def run_serial(ctx: Context, cfg: dict) -> int:
                              else backend.read_state())
                     if pending and np.all(np.abs(board.q - safety.q) <= 1.5 * per_count):
                         tick, t_sim, _ = pending.pop(0)
-                        ctx.publish(ctx.keys.measured_js, JointState(q=board.q, tick=tick,
-                                                                     t_sim=t_sim,
-                                                                     state=safety.state))
+                        ctx.publish(ctx.keys.measured_js,
+                                    _joint_state(safety, board.q, tick, t_sim))
                         status.publish(now())
                 else:
                     board = backend.step(now(), safety).state  # moves for the time passed
-                    ctx.publish(ctx.keys.measured_js, JointState(q=board.q, tick=k,
-                                                                 t_sim=now(),
-                                                                 state=safety.state))
+                    ctx.publish(ctx.keys.measured_js,
+                                _joint_state(safety, board.q, k, now()))
             except (SerialLinkError, BoardRefusedError, ValueError) as exc:
                 if not status.link:
                     status.link = f"serial link: {exc}"

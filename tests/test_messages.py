@@ -12,7 +12,8 @@ from ctr_common import messages as m
 
 SAMPLES = [
     m.JointCommand(q=np.array([-0.2, -0.1, -0.05, 1.0, 2.0, 3.0]), tick=3, t_sim=0.15),
-    m.JointState(q=np.array([-0.2, -0.1, -0.05, 1.0, 2.0, 3.0]), tick=-1, state="FAULT"),
+    m.JointState(q=np.array([-0.2, -0.1, -0.05, 1.0, 2.0, 3.0]), tick=-1, state="FAULT",
+                 setpoint=np.array([-0.2, -0.1, -0.05, 1.0, 2.0, 3.1]), cmd_tick=7),
     m.TipMeasurement(tip=np.array([0.07, 0.0, 0.1]), tick=2, capture_time=0.1, quality=0.9),
     m.PlantTruth(tip=np.ones(3), q=np.zeros(6), backbone=np.random.default_rng(0).random((40, 3)),
                  tube_ends=np.array([40, 30, 20]), tick=1, snapped=True, tip_jump_m=0.01),
@@ -86,6 +87,8 @@ def test_wrong_type_for_the_key_and_invalid_values():
         m.decode(GOOD, m.TipMeasurement)
     with pytest.raises(m.MessageError, match="q must hold 2n values"):
         m.encode(m.JointCommand(q=np.zeros(5)))
+    with pytest.raises(m.MessageError, match="setpoint must have the shape of q"):
+        m.encode(m.JointState(q=np.zeros(6), setpoint=np.zeros(4)))
     with pytest.raises(m.MessageError, match="not DISABLED, ENABLED or FAULT"):
         m.encode(m.DriverStatus(state="ON"))
     with pytest.raises(m.MessageError, match="F must be"):

@@ -138,3 +138,22 @@ def test_summary_keys(model):
     for key in ("rmse_mm", "max_error_mm", "isotropy_min", "isotropy_mean", "snaps",
                 "limit_clamps", "step_ms_median"):
         assert key in s and math.isfinite(s[key])
+
+
+def test_command_is_integrated_from_the_set_point_over_the_time_it_covers(model):
+    """Moving axes lag their set-point: the command is the set-point plus the law's (limited)
+    velocity times the time covered, while the model is evaluated where the joints are."""
+    x = model.solve(Q0).tip
+    xd = x + np.array([0.0005, -0.0005, 0.0002])
+    steering = Steering(model, SteeringConfig(law="jacobian"))
+    plain = steering.step(Q0, x, xd, np.zeros(3))
+    q_set = Q0 + np.array([0.001, 0.0005, 0.0002, 0.01, -0.02, 0.03])
+    moved = steering.step(Q0, x, xd, np.zeros(3), q_set=q_set, dt_s=0.1)
+    assert not plain.clamped and not moved.clamped
+    np.testing.assert_allclose(moved.q_dot, plain.q_dot, rtol=0, atol=1e-12)  # same q_now
+    np.testing.assert_allclose(moved.q_cmd - q_set, 2.0 * (plain.q_cmd - Q0), rtol=1e-12,
+                               atol=1e-15)
+    with pytest.raises(ControlStop, match="dt_s must be > 0"):
+        steering.step(Q0, x, xd, np.zeros(3), dt_s=0.0)
+    with pytest.raises(ControlStop, match="q_set has shape"):
+        steering.step(Q0, x, xd, np.zeros(3), q_set=q_set[:4])
