@@ -101,8 +101,8 @@ def main() -> None:
         tmp = Path(d)
         for law, period, duration, workers in (
                 ("reshaping", 0.05, 20.0, 2), ("reshaping", 0.05, 20.0, 0),
-                ("reshaping", 0.01, 10.0, 2), ("reshaping", 0.01, 10.0, 0),
-                ("jacobian", 0.01, 10.0, 2))[: 1 if args.quick else None]:
+                ("reshaping", 0.01, 20.0, 2), ("reshaping", 0.01, 20.0, 0),
+                ("jacobian", 0.01, 20.0, 2))[: 1 if args.quick else None]:
             rows = [launch(period, duration, workers, tmp, f"{law}-p{period}-w{workers}-{i}",
                            law) for i in range(args.runs)]
             print(f"{law} T = {1e3 * period:.0f} ms, {workers} workers, {args.runs} runs of "
