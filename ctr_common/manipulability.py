@@ -134,9 +134,14 @@ def joint_penalty(
     empty) ``P = 0``. Rotations ``alpha_i`` are unbounded: ``P = 1``.
     """
     q = _array("q", q, (None,))
-    n = _n_tubes(q)
-    k_c = _check_k_c(k_c)
-    beta = q[:n]
+    _n_tubes(q)
+    return _penalties(q, _check_k_c(k_c), limits)
+
+
+def _penalties(q: np.ndarray, k_c: float, limits: JointLimits) -> np.ndarray:
+    """:func:`joint_penalty` of each configuration in a stack ``q`` (..., 2n), unchecked."""
+    n = q.shape[-1] // 2
+    beta = q[..., :n]
     lo, hi = limits.bounds(beta)
     width = hi - lo
     ok = width > 0.0
@@ -146,7 +151,7 @@ def joint_penalty(
     # Outside the limits the product is negative (P = 0); at mid-range g = 1 (P = 1).
     g = np.clip(np.nan_to_num(g, nan=0.0), 0.0, 1.0)
     p_beta = -np.expm1(-k_c * g) / -np.expm1(-k_c)
-    return np.concatenate([np.clip(p_beta, 0.0, 1.0), np.ones(n)])
+    return np.concatenate([np.clip(p_beta, 0.0, 1.0), np.ones_like(beta)], axis=-1)
 
 
 def constrained_jacobian(
@@ -317,12 +322,18 @@ def ume_derivative(
             f"q_plus[{k}] - q_minus[{k}] = {diff[k].tolist()} is not 2 dq_{k} e_{k} "
             f"(dq_{k} = {dq[k]:g})"
         )
-    out = np.empty((m, 3, 3))
-    for k in range(m):
-        mu_p = ume(constrained_jacobian(J_plus[k], q_plus[k], limits, k_c), C_plus[k], Lam)
-        mu_m = ume(constrained_jacobian(J_minus[k], q_minus[k], limits, k_c), C_minus[k], Lam)
-        out[k] = (mu_p - mu_m) / (2.0 * dq[k])
-    return out
+    k_c = _check_k_c(k_c)
+    Lm = _lambda_matrix(Lam)
+    mu_p = _ume_stack(J_plus * _penalties(q_plus, k_c, limits)[:, None, :], C_plus, Lm)
+    mu_m = _ume_stack(J_minus * _penalties(q_minus, k_c, limits)[:, None, :], C_minus, Lm)
+    return (mu_p - mu_m) / (2.0 * dq)[:, None, None]
+
+
+def _ume_stack(Jc: np.ndarray, C: np.ndarray, Lm: np.ndarray) -> np.ndarray:
+    """:func:`ume` of each pair in stacks ``Jc`` (m, 3, 2n) and ``C`` (m, 3, 3), unchecked."""
+    M = np.swapaxes(C, -1, -2) @ Lm.T @ Jc
+    mu = M @ np.swapaxes(M, -1, -2)
+    return 0.5 * (mu + np.swapaxes(mu, -1, -2))
 
 
 # ------------------------------------------------------------------------------- desired mu

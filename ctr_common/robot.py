@@ -88,14 +88,15 @@ class JointLimits:
     eps_m: float
 
     def bounds(self, beta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Lower and upper bounds (m) of each ``beta_i`` given the others (eq. 17)."""
+        """Lower and upper bounds (m) of each ``beta_i`` given the others (eq. 17); ``beta``
+        has shape (n,) or a stack of them (..., n)."""
         beta = np.asarray(beta, dtype=float)
         lo = np.empty_like(beta)
         hi = np.empty_like(beta)
-        lo[0] = -self.beta_min_m
-        lo[1:] = beta[:-1] + self.eps_m
-        hi[:-1] = beta[1:] - self.eps_m
-        hi[-1] = 0.0
+        lo[..., 0] = -self.beta_min_m
+        lo[..., 1:] = beta[..., :-1] + self.eps_m
+        hi[..., :-1] = beta[..., 1:] - self.eps_m
+        hi[..., -1] = 0.0
         return lo, hi
 
 
@@ -112,15 +113,14 @@ class TranslationBounds:
     lengths_m: tuple[float, ...]
 
     def bounds(self, beta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Lower and upper bounds (m) of each ``beta_i`` given the others."""
+        """Lower and upper bounds (m) of each ``beta_i`` given the others; ``beta`` has shape
+        (n,) or a stack of them (..., n)."""
         beta = np.asarray(beta, dtype=float)
         lo, hi = self.limits.bounds(beta)
-        L = self.lengths_m
-        for i in range(beta.shape[0]):
-            if i > 0:
-                hi[i] = min(hi[i], beta[i - 1] + L[i - 1] - L[i])
-            if i < beta.shape[0] - 1:
-                lo[i] = max(lo[i], beta[i + 1] + L[i + 1] - L[i])
+        L = np.asarray(self.lengths_m)
+        # tip order: beta_i <= beta_{i-1} + L_{i-1} - L_i and beta_i >= beta_{i+1} + L_{i+1} - L_i
+        hi[..., 1:] = np.minimum(hi[..., 1:], beta[..., :-1] + L[:-1] - L[1:])
+        lo[..., :-1] = np.maximum(lo[..., :-1], beta[..., 1:] + L[1:] - L[:-1])
         return lo, hi
 
 

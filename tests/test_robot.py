@@ -99,3 +99,20 @@ def test_unknown_key_and_missing_limits(tmp_path):
         Robot.from_toml(_write(tmp_path, "name = [unclosed"))
     with pytest.raises(RobotFileError, match="cannot open"):
         Robot.from_toml(tmp_path / "nope.toml")
+
+
+def test_bounds_of_a_stack_are_the_bounds_of_each_row():
+    robot = Robot.default()
+    rng = np.random.default_rng(5)
+    betas = np.array([-0.2858, -0.2025, -0.0945]) + rng.uniform(-0.02, 0.02, size=(7, 3))
+    for limits in (robot.limits, robot.translation_bounds):
+        lo, hi = limits.bounds(betas)
+        assert lo.shape == hi.shape == (7, 3)
+        for b, lo_row, hi_row in zip(betas, lo, hi, strict=True):
+            lo1, hi1 = limits.bounds(b)
+            np.testing.assert_array_equal(lo_row, lo1)
+            np.testing.assert_array_equal(hi_row, hi1)
+    # the tip order binds: beta_2 can go no further out than tube 1's tip allows
+    L = robot.lengths
+    lo, hi = robot.translation_bounds.bounds(betas[0])
+    assert hi[1] == min(betas[0][2] - robot.limits.eps_m, betas[0][0] + L[0] - L[1])
