@@ -177,18 +177,19 @@ def test_realtime_controller_without_a_sensor_faults_naming_it(tmp_path):
 
 
 def test_killed_model_worker_work_moves_to_the_others(tmp_path):
-    deploy, _ = _deploy(tmp_path, duration_s=2.0)
+    # 200 lockstep steps (a few seconds: ~10 ms each); the worker dies early in the run
+    deploy, _ = _deploy(tmp_path, duration_s=10.0)
     run_dir = tmp_path / "kill-worker"
     proc = _launch(deploy, run_dir)
     log = run_dir / "logs" / "controller.log"
     _wait_for(lambda: log.exists() and "running" in log.read_text(), 120, "the run to start")
-    time.sleep(0.5)
+    time.sleep(0.2)
     pids = json.loads((run_dir / "pids.json").read_text())
     os.kill(pids["worker0"], signal.SIGKILL)
     rc, out, err = _finish(proc)
     res = json.loads((run_dir / "results.json").read_text())
     assert rc == 0, out + err
-    assert res["controllers"]["reshaping"]["steps"] == 40
+    assert res["controllers"]["reshaping"]["steps"] == 200
     text = log.read_text()
     assert "worker0" in text and ("re-sending" in text or "is gone" in text)
     _no_process_left(run_dir)
