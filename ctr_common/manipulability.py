@@ -164,7 +164,14 @@ def constrained_jacobian(
     """
     q = _array("q", q, (None,))
     J = _array("J", J, (3, q.size))
-    return J * joint_penalty(q, k_c, limits=limits)[None, :]
+    _n_tubes(q)
+    return _constrained(J, q, _check_k_c(k_c), limits)
+
+
+def _constrained(J: np.ndarray, q: np.ndarray, k_c: float, limits: JointLimits) -> np.ndarray:
+    """:func:`constrained_jacobian` of one pair or of stacks ``J`` (..., 3, 2n), ``q``
+    (..., 2n), unchecked."""
+    return J * _penalties(q, k_c, limits)[..., None, :]
 
 
 def central_configurations(q: np.ndarray, dq: float | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -186,7 +193,18 @@ def _ume_factor(Jc: np.ndarray, C: np.ndarray, Lam: float | np.ndarray) -> np.nd
     """``C^T Lambda^T Jc`` (3 x 2n), whose Gram matrix is the UME."""
     Jc = _array("Jc", Jc, (3, None))
     C = _array("C", C, (3, 3))
-    return C.T @ _lambda_matrix(Lam).T @ Jc
+    return _factor(Jc, C, _lambda_matrix(Lam))
+
+
+def _factor(Jc: np.ndarray, C: np.ndarray, Lm: np.ndarray) -> np.ndarray:
+    """``C^T Lambda^T Jc`` of one pair or of stacks (..., 3, 2n), (..., 3, 3), unchecked."""
+    return np.swapaxes(C, -1, -2) @ Lm.T @ Jc
+
+
+def _gram(M: np.ndarray) -> np.ndarray:
+    """``M M^T``, symmetrised (one matrix or a stack): the UME from its factor."""
+    mu = M @ np.swapaxes(M, -1, -2)
+    return 0.5 * (mu + np.swapaxes(mu, -1, -2))
 
 
 def ume(Jc: np.ndarray, C: np.ndarray, Lam: float | np.ndarray = PAPER_LAMBDA) -> np.ndarray:
@@ -196,9 +214,7 @@ def ume(Jc: np.ndarray, C: np.ndarray, Lam: float | np.ndarray = PAPER_LAMBDA) -
     ``Lam``: desired stiffness (N/m, scalar or 3x3). ``mu`` is in the world frame; it is
     positive definite whenever ``Jc`` has full row rank and C is invertible.
     """
-    M = _ume_factor(Jc, C, Lam)
-    mu = M @ M.T
-    return 0.5 * (mu + mu.T)
+    return _gram(_ume_factor(Jc, C, Lam))
 
 
 def ume_axes(
@@ -324,16 +340,11 @@ def ume_derivative(
         )
     k_c = _check_k_c(k_c)
     Lm = _lambda_matrix(Lam)
-    mu_p = _ume_stack(J_plus * _penalties(q_plus, k_c, limits)[:, None, :], C_plus, Lm)
-    mu_m = _ume_stack(J_minus * _penalties(q_minus, k_c, limits)[:, None, :], C_minus, Lm)
+    # mu at every perturbed configuration at once: the same kernels as constrained_jacobian
+    # and ume, over the stacks
+    mu_p = _gram(_factor(_constrained(J_plus, q_plus, k_c, limits), C_plus, Lm))
+    mu_m = _gram(_factor(_constrained(J_minus, q_minus, k_c, limits), C_minus, Lm))
     return (mu_p - mu_m) / (2.0 * dq)[:, None, None]
-
-
-def _ume_stack(Jc: np.ndarray, C: np.ndarray, Lm: np.ndarray) -> np.ndarray:
-    """:func:`ume` of each pair in stacks ``Jc`` (m, 3, 2n) and ``C`` (m, 3, 3), unchecked."""
-    M = np.swapaxes(C, -1, -2) @ Lm.T @ Jc
-    mu = M @ np.swapaxes(M, -1, -2)
-    return 0.5 * (mu + np.swapaxes(mu, -1, -2))
 
 
 # ------------------------------------------------------------------------------- desired mu
