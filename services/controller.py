@@ -182,8 +182,7 @@ def run(ctx: Context) -> int:
     ctx.log.info("running %s for %d steps (%d model workers)", cfg["law"], K,
                  len(pool.workers()))
     misses = 0
-    overhead_ms: list[float] = []  # measurement published -> command published, less held
-    age_ms: list[float] = []       # how old the measurement was when its step started
+    age_ms: list[float] = []  # how old the measurement was when its step started
     timings: list[dict[str, float]] = []  # the steps' parts (ms)
     lockstep = ctx.mode == "lockstep"
     clock = make_clock(ctx.mode, period, ctx.stop)
@@ -206,12 +205,14 @@ def run(ctx: Context) -> int:
         recv = 0.0
         if lockstep:
             js = joints.wait(lambda m, k=k: m.tick >= k - 1, 20.0)
+            js_recv = joints.received_stamp
             meas = _lockstep_measurement(tips, unavailable, k, 20.0)
             if js is None or meas is None:
                 ctx.log.error("lockstep: no measurement for tick %d", k)
                 return 1
             if isinstance(meas, TipUnavailable):  # no tip from bad data: hold, say why
-                ctx.publish(ctx.keys.servo_jp, JointCommand(q=js.q, tick=k, t_sim=t))
+                last = JointCommand(q=js.setpoint, tick=k, t_sim=t)
+                ctx.publish(ctx.keys.servo_jp, last)
                 _status(ctx, k, t, None, "HOLD", f"no tip: {meas.reason}", False, due)
                 k += 1
                 continue
@@ -227,10 +228,7 @@ def run(ctx: Context) -> int:
         xd, xd_dot = traj.at(t)
         t0 = time.perf_counter()
         start_stamp = time.time()
-        if lockstep or last is None:
-            q_set, dt = js.setpoint, period
-        else:
-            q_set, dt = _set_point(js, js_recv, last, k, period)
+        q_set, dt = _set_point(js, js_recv, last, k, period)
         try:
             rep = steering.step(js.q, meas.tip, xd, xd_dot, q_set=q_set, dt_s=dt)
         except ControlStop as exc:
@@ -251,7 +249,6 @@ def run(ctx: Context) -> int:
         deadline_missed = not lockstep and lateness_ms > 1e3 * period
         misses += int(deadline_missed)
         if recv:
-            overhead_ms.append(1e3 * (cmd.stamp - meas.stamp) - held_ms)
             age_ms.append(1e3 * (start_stamp - meas.stamp))
         if step_ms > 0.5e3 * period:
             ctx.log.warning("slow step %d: %.1f ms (%s)", k, step_ms, ", ".join(
@@ -282,12 +279,10 @@ def run(ctx: Context) -> int:
                      p99[2])
     lat50, lat99 = tips.latency_ms()
     ctx.log.info("measurement transport %.2f ms median, %.2f ms p99", lat50, lat99)
-    for what, v in (("measurement published -> command published, less the wait for the "
-                     "tick and compute", overhead_ms),
-                    ("measurement age when its step started", age_ms)):
-        if v:
-            pm = np.percentile(v, [50, 99])
-            ctx.log.info("%s: %.2f ms median, %.2f ms p99", what, pm[0], pm[1])
+    if age_ms:  # (the loop's messaging latency is measured where commands arrive: the driver)
+        pm = np.percentile(age_ms, [50, 99])
+        ctx.log.info("measurement age when its step started: %.2f ms median, %.2f ms p99",
+                     pm[0], pm[1])
     _status(ctx, K, K * period, None, "DONE",
             f"{K} steps, {misses} deadline misses, {pool.resent} shares re-sent, "
             f"{pool.local} solved locally; measurement transport {lat50:.2f} ms median, "
@@ -298,13 +293,16 @@ def run(ctx: Context) -> int:
     return 0
 
 
-def _set_point(js: JointState, js_recv: float, last: JointCommand, k: int,
+def _set_point(js: JointState, js_recv: float, last: JointCommand | None, k: int,
                period: float) -> tuple[np.ndarray, float]:
-    """realtime: the set-point to integrate the command of tick ``k`` from, and the time it
-    covers. The driver's reported set-point, unless the joint state predates our newest
-    command (a step that overran starts before the driver has answered): then that command.
+    """The set-point to integrate the command of tick ``k`` from, and the time it covers.
+    The driver's reported set-point, unless the joint state predates our newest command (in
+    realtime a step that overran starts before the driver has answered): then that command.
     The time covers the ticks since the newest command (at most 3: after a longer gap the
-    loop starts again rather than catching up)."""
+    loop starts again rather than catching up). In lockstep the driver has always answered
+    and every tick has its command: the set-point and one period."""
+    if last is None:
+        return js.setpoint, period
     answered = js.cmd_tick >= last.tick or js_recv > last.stamp + _DRIVER_ANSWER_S
     q_set = js.setpoint if answered else last.q
     return q_set, period * min(max(k - last.tick, 1), 3)
