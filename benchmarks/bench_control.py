@@ -15,10 +15,10 @@ import json
 
 import numpy as np
 
-from ctr_common.robot import Robot
-from ctr_common.simulation import Scenario, run_closed_loop
-from ctr_common.steering import Steering, SteeringConfig
-from ctr_common.study import study_circle
+from ctr_common.control.steering import Steering, SteeringConfig
+from ctr_common.model.robot import Robot
+from ctr_common.sim.closed_loop import Scenario, run_closed_loop
+from ctr_common.sim.study import study_circle
 
 
 def main() -> None:

@@ -18,8 +18,8 @@ import time
 
 import numpy as np
 
-from ctr_common.mechanics import Model
-from ctr_common.reference_model import ReferenceModel
+from ctr_common.model.mechanics import Model
+from ctr_common.model.reference import ReferenceModel
 
 START = np.array([-0.2858, -0.2025, -0.0945, math.pi / 2, math.pi / 2 + 0.8, math.pi / 2 - 0.6])
 FORCE = np.array([0.05, -0.03, 0.02])
@@ -56,7 +56,7 @@ def time_warm(model: Model, path: list[np.ndarray], force: np.ndarray) -> np.nda
 
 
 def first_solve_seconds() -> float:
-    code = ("import time; t=time.perf_counter(); from ctr_common.mechanics import Model; "
+    code = ("import time; t=time.perf_counter(); from ctr_common.model.mechanics import Model; "
             "Model().solve([-0.2858,-0.2025,-0.0945,1.57,1.57,1.57]); "
             "print(time.perf_counter()-t)")
     runs = [float(subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,

@@ -10,7 +10,7 @@ import time
 
 import numpy as np
 
-from ctr_common import messages as m
+from ctr_common.runtime import messages as m
 
 
 def _json_round_trip(msg: m.Message) -> int:

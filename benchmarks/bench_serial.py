@@ -5,7 +5,7 @@
 A driver thread runs the loop the motor_driver service runs with the ``serial`` backend:
 every period, ``SerialMotorBackend.command`` (DriverSafety filter, SET_TARGETS, wait for the
 STATE reply) against :class:`FirmwareEmulator` on a pseudo-terminal in the same process
-(``--external``: in its own process, ``emulator_main``, as a board would be). It
+(``--external``: in its own process, ``services.firmware_emulator``, as a board would be). It
 prints the round-trip latency (median, p99, max), the overruns of the period, the link
 counters, and the CPU time of the driver thread (``time.thread_time``) and of the whole
 process (driver + emulator threads, ``time.process_time``) as a share of one core.
@@ -25,10 +25,10 @@ from collections.abc import Iterator
 
 import numpy as np
 
-from ctr_common.firmware_emulator import FirmwareEmulator
-from ctr_common.motor_serial import SerialMotorBackend
-from ctr_common.motors import DriverSafety
-from ctr_common.robot import Robot
+from ctr_common.hardware.firmware_emulator import FirmwareEmulator
+from ctr_common.hardware.safety import DriverSafety
+from ctr_common.hardware.serial_axes import SerialMotorBackend
+from ctr_common.model.robot import Robot
 
 
 @contextlib.contextmanager
@@ -38,8 +38,7 @@ def _board(external: bool) -> Iterator[tuple[str, FirmwareEmulator | None]]:
         with FirmwareEmulator() as emu:
             yield emu.device_path, emu
         return
-    code = "import sys; from ctr_common.firmware_emulator import emulator_main; " \
-           "sys.exit(emulator_main([]))"
+    code = "import sys; from services.firmware_emulator import main; sys.exit(main([]))"
     proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE,
                             stderr=subprocess.DEVNULL, text=True)
     try:

@@ -47,7 +47,7 @@ def launch(period: float, duration: float, workers: int, tmp: Path, tag: str,
     probe_dir = tmp / f"{tag}-stalls"
     probes = ps.start(probe_dir)
     try:
-        subprocess.run([sys.executable, "-m", "ctr_common.cli", "launch", str(deploy),
+        subprocess.run([sys.executable, "-m", "services.cli", "launch", str(deploy),
                         "--mode", "realtime", "--duration", str(duration), "--run-dir",
                         str(run_dir), "--quiet"], check=True, capture_output=True, timeout=600)
     finally:

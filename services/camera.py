@@ -20,8 +20,10 @@ import time
 import cv2
 import numpy as np
 
-from ctr_common.bus import Inbox
-from ctr_common.messages import CameraDetection, CameraInfo, PlantTruth, encode
+from ctr_common.runtime.bus import Inbox
+from ctr_common.runtime.config import CamerasConfig
+from ctr_common.runtime.messages import CameraDetection, CameraInfo, PlantTruth, encode
+from ctr_common.runtime.service import Context, main
 from ctr_common.vision.calibrate import CircleGrid, calibrate_extrinsics
 from ctr_common.vision.camera import (
     CameraModel,
@@ -33,34 +35,32 @@ from ctr_common.vision.camera import (
 )
 from ctr_common.vision.detect import DetectorConfig, MarkerDetector
 from ctr_common.vision.render import render_frame
-from services.runtime import Context, main
 
 # how the simulated marker of each detector colour looks (BGR, fully lit)
 MARKER_BGR = {"green": (40, 190, 40), "red": (40, 40, 210), "blue": (210, 90, 30),
               "orange": (20, 120, 240)}
 
 
-def _true_camera(cfg: dict, cam_id: str) -> CameraModel:
+def _true_camera(cfg: CamerasConfig, cam_id: str) -> CameraModel:
     """The camera as it really is: the simulated rig, or a model file (intrinsics from
     ``ctr calibrate intrinsics``) for a device."""
-    if cfg["source"] == "rendered":
+    if cfg.source == "rendered":
         return {c.camera_id: c for c in two_orthogonal_cameras()}[cam_id]
-    if not cfg["camera_dir"]:
+    if not cfg.camera_dir:
         raise ValueError("[cameras] camera_dir must hold camera_<id>.json for device cameras")
-    return load_camera(cfg["camera_dir"], cam_id)
+    return load_camera(cfg.camera_dir, cam_id)
 
 
 def run(ctx: Context) -> int:
     cv2.setNumThreads(1)
-    cfg = ctx.deploy.section("cameras")
+    cfg = ctx.deploy.cameras
     cam_id = ctx.name.removeprefix("camera")
-    ids = [str(i) for i in cfg["ids"]]
+    ids = [str(i) for i in cfg.ids]
     if cam_id not in ids:
         ctx.log.error("camera %r is not one of [cameras] ids %s", cam_id, ids)
         return 2
     idx = ids.index(cam_id)
-    robot = ctx.deploy.robot
-    diameters = [t.outer_diameter_m for t in robot.tubes]
+    diameters = [t.outer_diameter_m for t in ctx.robot.tubes]
     truth_box: list[PlantTruth | None] = [None]
 
     def scene(_t: float) -> dict:
@@ -69,36 +69,36 @@ def run(ctx: Context) -> int:
             return {}
         bbs = [tr.backbone[: int(e)] for e in tr.tube_ends]
         return {"backbones": bbs, "tube_diameters_m": diameters, "tip_m": tr.tip,
-                "marker_bgr": MARKER_BGR[cfg["marker"]]}
+                "marker_bgr": MARKER_BGR[cfg.marker]}
 
     true_cam = _true_camera(cfg, cam_id)
     source = None
-    if cfg["source"] == "rendered":
+    if cfg.source == "rendered":
         grab = None
     else:
-        device = cfg["devices"][idx]
-        source = make_source({"type": "device", "device": device, "width": cfg["width"],
-                              "height": cfg["height"], "fps": cfg["fps"]}, true_cam)
+        device = cfg.devices[idx]
+        source = make_source({"type": "device", "device": device, "width": cfg.width_px,
+                              "height": cfg.height_px, "fps": cfg.fps}, true_cam)
         grab = source
 
     # ------------------------------------------------ start-up extrinsics from the grid
     model = true_cam
     calib = "model file"
-    if cfg["calibrate_at_start"]:
+    if cfg.calibrate_at_start:
         grid_pose = default_grid_pose()
-        rng_seed = cfg["seed"] * 7919 + idx
+        rng_seed = cfg.seed * 7919 + idx
 
         def grid_frames():
-            for j in range(3 * cfg["calibration_poses"]):
+            for j in range(3 * cfg.calibration_poses):
                 if grab is not None:
                     yield grab.wait_next(timeout_s=2.0).image
                 else:
                     yield render_frame(true_cam, grid_pose=grid_pose,
-                                       noise_std=cfg["noise_std"], rng=rng_seed * 1000 + j)
+                                       noise_std=cfg.noise_std_grey, rng=rng_seed * 1000 + j)
 
         start_model = true_cam.with_pose(np.eye(3), np.zeros(3)) if grab is None else true_cam
         res = calibrate_extrinsics(start_model, grid_frames(), grid_pose, CircleGrid(),
-                                   n_poses=cfg["calibration_poses"])
+                                   n_poses=cfg.calibration_poses)
         model = res.camera
         calib = (f"circle grid, {res.n_used} poses ({res.n_skipped} frames skipped), spread "
                  f"{res.rotation_spread_deg:.3f} deg / {1e3 * res.centre_spread_m:.3f} mm")
@@ -113,7 +113,7 @@ def run(ctx: Context) -> int:
             query.reply(ctx.keys.camera_info(cam_id), encode(info))
 
     info_q = ctx.session.declare_queryable(ctx.keys.camera_info(cam_id), on_info_query)
-    detector = MarkerDetector(DetectorConfig.from_dict({"colour": cfg["marker"]}))
+    detector = MarkerDetector(DetectorConfig.from_dict({"colour": cfg.marker}))
     key = ctx.keys.detection(cam_id)
     lockstep = ctx.mode == "lockstep"
     ticks: queue.Queue = queue.Queue()
@@ -150,7 +150,7 @@ def run(ctx: Context) -> int:
     if not ctx.wait_for_start():
         info_q.undeclare()
         return 0
-    seed = cfg["seed"] * 1_000_003 + idx * 7_777
+    seed = cfg.seed * 1_000_003 + idx * 7_777
     if lockstep:
         frame_no = 0
         while not ctx.stop.is_set():
@@ -159,19 +159,19 @@ def run(ctx: Context) -> int:
             except queue.Empty:
                 continue
             sc = scene(tr.t_sim)
-            image = render_frame(true_cam, noise_std=cfg["noise_std"], rng=seed + tr.tick, **sc)
+            image = render_frame(true_cam, noise_std=cfg.noise_std_grey, rng=seed + tr.tick, **sc)
             analyse(image, frame_no, tr.tick, tr.t_sim)
             frame_no += 1
     else:
         # realtime: the capture thread keeps the newest frame, the analysis loop takes it
         newest: queue.Queue = queue.Queue(maxsize=1)
-        phase = float(cfg["phase_s"][idx])
+        phase = float(cfg.phase_s[idx])
 
         def capture() -> None:
             from ctr_common.vision.camera import RenderedSource
 
-            src = grab or RenderedSource(cam_id, true_cam, scene, cfg["fps"], phase,
-                                         cfg["noise_std"], seed, clock=time.time)
+            src = grab or RenderedSource(cam_id, true_cam, scene, cfg.fps, phase,
+                                         cfg.noise_std_grey, seed, clock=time.time)
             while not ctx.stop.is_set():
                 try:
                     fr = src.wait_next(timeout_s=1.0)

@@ -22,24 +22,20 @@ import sys
 import threading
 import time
 import uuid
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import zenoh
 
-from ctr_common.bus import BusConfig, Keys, live_names, open_session, service_bus
-from ctr_common.deploy import SERVICES, DeploySpec
-from ctr_common.messages import (
-    ControllerStatus,
-    DriverStatus,
-    MessageError,
-    PlantTruth,
+from ctr_common.runtime.bus import BusConfig, live_names, open_session, service_bus
+from ctr_common.runtime.config import SERVICES, DeployConfig, check_against_robot
+from ctr_common.runtime.keys import Keys
+from ctr_common.runtime.messages import (
     RunControl,
-    decode,
     encode,
 )
-from ctr_common.simulation import summarize
+from ctr_common.runtime.run_log import RunCollector, save_run_log, summarize
 
 SERVICE_MODULES = {name: f"services.{name}" for name in SERVICES}
 
@@ -59,104 +55,16 @@ class Child:
         return "\n".join(text[-lines:])
 
 
-@dataclass
-class Collector:
-    """What the launcher hears of the run: controller statuses, plant truth, driver state."""
-
-    statuses: dict[int, ControllerStatus] = field(default_factory=dict)
-    truth: dict[int, PlantTruth] = field(default_factory=dict)
-    driver: list[DriverStatus] = field(default_factory=list)
-    done: threading.Event = field(default_factory=threading.Event)
-    final: ControllerStatus | None = None
-    rejected: int = 0
-    lock: threading.Lock = field(default_factory=threading.Lock)
-
-    def on_status(self, sample) -> None:
-        try:
-            st = decode(sample.payload.to_bytes(), ControllerStatus)
-        except MessageError:
-            self.rejected += 1
-            return
-        with self.lock:
-            if st.state in ("DONE", "FAULT"):
-                self.final = st
-                self.done.set()
-            elif st.state == "ENABLED":
-                self.statuses[st.tick] = st
-
-    def on_truth(self, sample) -> None:
-        try:
-            tr = decode(sample.payload.to_bytes(), PlantTruth)
-        except MessageError:
-            self.rejected += 1
-            return
-        with self.lock:
-            self.truth[tr.tick] = tr
-
-    def on_driver(self, sample) -> None:
-        try:
-            st = decode(sample.payload.to_bytes(), DriverStatus)
-        except MessageError:
-            self.rejected += 1
-            return
-        with self.lock:
-            self.driver.append(st)
-
-    def log(self, n_joints: int, realtime: bool) -> dict:
-        """The run log in the form of :func:`ctr_common.simulation.run_closed_loop`."""
-        with self.lock:
-            ticks = sorted(self.statuses)
-            K = len(ticks)
-            log = {"t": np.full(K, np.nan), "x_desired": np.full((K, 3), np.nan),
-                   "x_true": np.full((K, 3), np.nan), "x_measured": np.full((K, 3), np.nan),
-                   "q": np.full((K, n_joints), np.nan), "isotropy": np.full(K, np.nan),
-                   "cost": np.full(K, np.nan), "error_m": np.full(K, np.nan),
-                   "step_ms": np.full(K, np.nan), "clamps": np.zeros(K, dtype=int),
-                   "speed_limited": np.zeros(K, dtype=bool), "deadline_missed": 0,
-                   "wall_stamp": np.full(K, np.nan), "due_stamp": np.full(K, np.nan),
-                   "lateness_ms": np.full(K, np.nan), "tick": np.zeros(K, dtype=np.int64),
-                   "snap_events": [t for t in self.truth.values() if t.snapped],
-                   "stopped": "", "steps_done": K}
-            met = 0
-            for i, k in enumerate(ticks):
-                st = self.statuses[k]
-                tr = self.truth.get(st.meas_tick)
-                log["t"][i] = st.t_sim
-                log["wall_stamp"][i] = st.stamp
-                log["due_stamp"][i] = st.due_stamp
-                log["lateness_ms"][i] = st.lateness_ms
-                log["tick"][i] = k
-                log["x_desired"][i] = st.x_desired
-                log["x_measured"][i] = st.x_measured
-                log["isotropy"][i] = st.isotropy
-                log["cost"][i] = st.cost
-                log["step_ms"][i] = st.step_ms
-                log["clamps"][i] = sum(1 for r in st.limited if not r.startswith("speed:"))
-                log["speed_limited"][i] = any(r.startswith("speed:") for r in st.limited)
-                met += int(not st.deadline_missed)
-                if tr is not None:
-                    log["x_true"][i] = tr.tip
-                    log["q"][i] = tr.q
-                    log["error_m"][i] = float(np.linalg.norm(st.x_desired - tr.tip))
-            if self.final is not None and self.final.state == "FAULT":
-                log["stopped"] = f"controller fault: {self.final.reason}"
-            # every tick up to the last one reached is due a command within T: those without
-            # one (skipped, held, late) are misses
-            reached = (self.final.tick if self.final is not None
-                       else (ticks[-1] + 1 if ticks else 0))
-            log["deadline_missed"] = max(0, reached - met) if realtime else 0
-        return log
-
-
 class Launcher:
     """Starts, watches and stops the services of one run."""
 
-    def __init__(self, deploy: DeploySpec, run_dir: Path, deploy_path: str | None,
+    def __init__(self, deploy: DeployConfig, run_dir: Path, deploy_path: str | None,
                  status_line: bool = True):
         self.deploy = deploy
         self.run_dir = run_dir
         self.deploy_path = deploy_path
-        self.keys = Keys(deploy.tables["run"]["robot_key"])
+        self.robot, self.q0 = check_against_robot(deploy)
+        self.keys = Keys(deploy.run.robot_key)
         self.children: list[Child] = []
         self.status_line = status_line
         self.recording_id = str(uuid.uuid4())
@@ -166,17 +74,16 @@ class Launcher:
 
     # ------------------------------------------------------------------ processes
     def _plan(self) -> list[tuple[str, str]]:
-        start = self.deploy.tables["services"]["start"]
-        n_workers = self.deploy.tables["services"]["model_workers"] or (os.cpu_count() or 1)
+        start = self.deploy.services.start
+        n_workers = self.deploy.services.model_workers or (os.cpu_count() or 1)
         plan: list[tuple[str, str]] = []
-        for service in ("model_worker", "motor_driver", "plant", "camera", "triangulation",
-                        "controller"):
+        for service in SERVICES:
             if service not in start:
                 continue
             if service == "model_worker":
                 plan += [(f"worker{i}", "model_worker") for i in range(n_workers)]
             elif service == "camera":
-                plan += [(f"camera{i}", "camera") for i in self.deploy.tables["cameras"]["ids"]]
+                plan += [(f"camera{i}", "camera") for i in self.deploy.cameras.ids]
             else:
                 plan.append((service, service))
         return plan
@@ -184,15 +91,14 @@ class Launcher:
     def _start_emulator(self) -> str | None:
         """With ``[motor_driver] backend = "serial"`` and ``port = "emulator"``: start the
         firmware emulator on a pseudo-terminal and return its device path."""
-        md = self.deploy.tables["motor_driver"]
-        if md["backend"] != "serial" or md["port"] != "emulator":
+        md = self.deploy.motor_driver
+        if md.backend != "serial" or md.port != "emulator":
             return None
         logs = self.run_dir / "logs"
         logs.mkdir(parents=True, exist_ok=True)
-        cmd = [sys.executable, "-m", "ctr_common.cli", "firmware-emulator", "--baud",
-               str(md["baud"])]
+        cmd = [sys.executable, "-m", "services.firmware_emulator", "--baud", str(md.baud)]
         if self.deploy_path:
-            cmd += ["--scales-from", self.deploy_path]
+            cmd += ["--deploy", self.deploy_path]
         err = (logs / "firmware_emulator.log").open("w")
         proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=err, text=True,
                                 stdin=subprocess.DEVNULL, start_new_session=True)
@@ -210,9 +116,9 @@ class Launcher:
         log_path = logs / f"{name}.log"
         cmd = [sys.executable, "-m", SERVICE_MODULES[service], "--name", name,
                "--mode", self.deploy.mode,
-               "--duration", str(self.deploy.tables["run"]["duration_s"]),
+               "--duration", str(self.deploy.run.duration_s),
                "--run-dir", str(self.run_dir), "--recording-id", self.recording_id,
-               *service_bus(self.deploy.bus).to_args()]
+               *service_bus(self.deploy.bus_config).to_args()]
         if self.deploy_path:
             cmd += ["--deploy", self.deploy_path]
         fh = log_path.open("w")
@@ -227,7 +133,7 @@ class Launcher:
         SCHED_FIFO policy at ``[run] realtime_priority`` so that the plant simulation and
         everything else on the machine cannot delay a control period; skipped (with a
         warning) where the OS does not allow it."""
-        prio = self.deploy.tables["run"]["realtime_priority"]
+        prio = self.deploy.run.realtime_priority
         if self.deploy.mode != "realtime" or prio <= 0 or not hasattr(os, "sched_setscheduler"):
             return
         for c in self.children:
@@ -283,8 +189,8 @@ class Launcher:
     def run(self, duration_s: float) -> tuple[int, dict]:
         """Run; returns (exit status, results)."""
         self.run_dir.mkdir(parents=True, exist_ok=True)
-        bus = self.deploy.bus
-        collector = Collector()
+        bus = self.deploy.bus_config
+        collector = RunCollector()
         rc = 0
         message = ""
         router = BusConfig(mode="router", listen=bus.listen, connect=bus.connect,
@@ -328,7 +234,7 @@ class Launcher:
                 (self.run_dir / "pids.json").write_text(json.dumps(
                     {c.name: c.proc.pid for c in self.children}, indent=2))
                 expected = {self._alive_name(n, s) for n, s in plan}
-                timeout = self.deploy.tables["run"]["start_timeout_s"]
+                timeout = self.deploy.run.start_timeout_s
                 t_wait = time.monotonic()
                 while True:
                     have = set(live_names(session, f"ctr/{self.keys.robot}/alive", 0.5))
@@ -389,7 +295,7 @@ class Launcher:
             return f"model_worker/{name}"
         return name if service == "camera" else service
 
-    def _show(self, col: Collector, duration_s: float) -> None:
+    def _show(self, col: RunCollector, duration_s: float) -> None:
         if not self.status_line:
             return
         with col.lock:
@@ -402,19 +308,18 @@ class Launcher:
                          f"{last.step_ms:6.2f} ms  driver {drv}   ")
         sys.stderr.flush()
 
-    def _results(self, col: Collector, message: str, rc: int) -> dict:
-        n = self.deploy.robot.n
-        log = col.log(2 * n, self.deploy.mode == "realtime")
+    def _results(self, col: RunCollector, message: str, rc: int) -> dict:
+        log = col.log(2 * self.robot.n, self.deploy.mode == "realtime")
         summary = summarize(log) if log["steps_done"] else {"steps": 0}
         ok = np.isfinite(log["x_true"]).all(axis=1)
         dm = log["x_measured"][ok] - log["x_true"][ok]
         summary["measurement_rmse_mm"] = (float(1e3 * np.sqrt(np.mean(np.sum(dm**2, axis=1))))
                                           if ok.any() else float("nan"))
-        summary["deadline_misses"] = int(log["deadline_missed"])
+        summary["deadline_misses"] = int(log["deadline_misses"])
         ws = log["wall_stamp"]
         summary["achieved_rate_hz"] = (float((ws.shape[0] - 1) / (ws[-1] - ws[0]))
                                        if ws.shape[0] > 1 and ws[-1] > ws[0] else float("nan"))
-        law = self.deploy.tables["controller"]["law"]
+        law = self.deploy.controller.law
         res = {"controllers": {law: summary}, "mode": self.deploy.mode, "exit": rc,
                "message": message, "recording_id": self.recording_id,
                "measurement_rmse_mm": summary["measurement_rmse_mm"],
@@ -427,21 +332,20 @@ class Launcher:
                "driver_faults": len({d.hold_since_s for d in col.driver if d.state == "FAULT"}),
                "rejected_by_launcher": col.rejected, "warnings": self.warnings}
         (self.run_dir / "results.json").write_text(json.dumps(res, indent=2, default=str))
-        np.savez_compressed(self.run_dir / "run_log.npz",
-                            **{k: v for k, v in log.items() if isinstance(v, np.ndarray)})
+        save_run_log(log, self.run_dir / "run_log.npz")
         return res
 
 
-def warm_compiled_code(deploy: DeploySpec) -> None:
+def warm_compiled_code(deploy: DeployConfig) -> None:
     """Compile (or load from the disk cache) the model's kernels once, here, before the
     services start: on a fresh install they would otherwise all compile at the same time."""
-    from ctr_common.kinematics import jacobian_and_compliance
-    from ctr_common.mechanics import Model
-    from ctr_common.simulation import PAPER_Q0
+    from ctr_common.model.kinematics import jacobian_and_compliance
+    from ctr_common.model.mechanics import Model
 
-    model = Model(deploy.robot)
-    jacobian_and_compliance(model, PAPER_Q0)
-    model.solve(PAPER_Q0, (0.01, 0.0, 0.0))
+    robot, q0 = check_against_robot(deploy)
+    model = Model(robot)
+    jacobian_and_compliance(model, q0)
+    model.solve(q0, (0.01, 0.0, 0.0))
 
 
 class _ServiceDiedError(Exception):
@@ -455,6 +359,6 @@ def merge_run_recordings(run_dir: Path) -> Path | None:
     parts = sorted(p for p in run_dir.glob("*.rrd") if p.name != "run.rrd")
     if not parts:
         return None
-    from ctr_common.recordings import merge_recordings
+    from ctr_common.runtime.recordings import merge_recordings
 
     return merge_recordings(parts, run_dir / "run.rrd")

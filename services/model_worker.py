@@ -11,9 +11,9 @@ import time
 
 import numpy as np
 
-from ctr_common.mechanics import Guess, Model
-from ctr_common.messages import MessageError, SolveReply, SolveRequest, decode, encode
-from services.runtime import Context, main
+from ctr_common.model.mechanics import Guess, Model
+from ctr_common.runtime.messages import MessageError, SolveReply, SolveRequest, decode, encode
+from ctr_common.runtime.service import Context, main
 
 
 def solve(model: Model, req: SolveRequest, worker: str) -> SolveReply:
@@ -33,8 +33,8 @@ def solve(model: Model, req: SolveRequest, worker: str) -> SolveReply:
 
 
 def run(ctx: Context) -> int:
-    model = Model(ctx.deploy.robot)
-    model.solve([-0.2858, -0.2025, -0.0945, 1.57, 1.57, 1.57])  # load the compiled code now
+    model = Model(ctx.robot)
+    model.solve(ctx.q0)  # load the compiled code now
     key = ctx.keys.solve(ctx.name)
     pending: queue.Queue = queue.Queue()
     # the callback only queues the query; it is answered (and finalised) in this thread

@@ -1,5 +1,6 @@
-"""The simulated robot: follows ``joints/measured_js``, publishes ``plant/truth`` and, until
-cameras exist, an ideal tip sensor on ``tip/measured_cp`` (seeded Gaussian noise).
+"""The simulated robot: follows ``joints/measured_js``, publishes ``plant/truth`` and, when no
+camera measures the tip (none in ``[services] start``), an ideal tip sensor on
+``tip/measured_cp`` (seeded Gaussian noise).
 
 lockstep: tick k+1 is published after the joints of tick k arrive (tick 0 at start);
 realtime: the plant runs at ``[plant] rate_hz`` on the latest joints.
@@ -11,21 +12,19 @@ import sys
 
 import numpy as np
 
-from ctr_common.bus import Inbox
-from ctr_common.clock import make_clock
-from ctr_common.messages import JointState, PlantTruth, TipMeasurement
-from ctr_common.plant import SimulatedPlant, TipSensor
-from ctr_common.simulation import PAPER_Q0
-from services.runtime import Context, main
+from ctr_common.runtime.bus import Inbox
+from ctr_common.runtime.clock import make_clock
+from ctr_common.runtime.messages import JointState, PlantTruth, TipMeasurement
+from ctr_common.runtime.service import Context, main
+from ctr_common.sim.plant import SimulatedPlant, TipSensor
 
 
 def run(ctx: Context) -> int:
-    cfg = ctx.deploy.section("plant")
-    period = ctx.deploy.tables["run"]["period_s"]
-    robot = ctx.deploy.robot
-    plant = SimulatedPlant(robot, np.array(PAPER_Q0), seed=cfg["seed"],
-                           perturbation=cfg["perturbation"])
-    sensor = TipSensor(cfg["noise_std_m"], cfg["sensor_seed"])
+    cfg = ctx.deploy.plant
+    period = ctx.deploy.run.control_period_s
+    ideal_sensor = not ctx.deploy.uses_cameras  # no camera measures the tip: the plant does
+    plant = SimulatedPlant(ctx.robot, ctx.q0, seed=cfg.seed, perturbation=cfg.perturbation)
+    sensor = TipSensor(cfg.noise_std_m, cfg.sensor_seed)
     k_pub = [0]
 
     def publish(tick: int, t_sim: float) -> None:
@@ -36,7 +35,7 @@ def run(ctx: Context) -> int:
                                                tick=tick, t_sim=t_sim, margin=st.margin,
                                                snapped=st.snapped, tip_jump_m=st.tip_jump_m,
                                                fault=st.fault))
-        if cfg["ideal_sensor"]:
+        if ideal_sensor:
             x = sensor.measure(st)
             ctx.publish(ctx.keys.measured_cp, TipMeasurement(tip=x, tick=tick,
                                                              capture_time=t_sim, quality=1.0,
@@ -75,7 +74,7 @@ def run(ctx: Context) -> int:
     inbox = Inbox(ctx.session, ctx.keys.measured_js, JointState, on_reject=ctx.reject)
     if not ctx.wait_for_start():
         return 0
-    clock = make_clock("realtime", 1.0 / cfg["rate_hz"], ctx.stop)
+    clock = make_clock("realtime", 1.0 / cfg.rate_hz, ctx.stop)
     clock.start()
     k = 0
     while not ctx.stop.is_set():

@@ -16,8 +16,8 @@ import time
 
 import numpy as np
 
-from ctr_common.bus import Inbox, request
-from ctr_common.messages import (
+from ctr_common.runtime.bus import Inbox, request
+from ctr_common.runtime.messages import (
     CameraDetection,
     CameraInfo,
     MessageError,
@@ -25,9 +25,9 @@ from ctr_common.messages import (
     TipUnavailable,
     decode,
 )
+from ctr_common.runtime.service import Context, main
 from ctr_common.vision.camera import CameraModel
 from ctr_common.vision.triangulate import UnsynchronisedTriangulator
-from services.runtime import Context, main
 
 
 def _camera_models(ctx: Context, ids: list[str], timeout_s: float = 60.0) -> list[CameraModel]:
@@ -53,8 +53,8 @@ def _camera_models(ctx: Context, ids: list[str], timeout_s: float = 60.0) -> lis
 
 
 def run(ctx: Context) -> int:
-    cfg = ctx.deploy.section("cameras")
-    ids = [str(i) for i in cfg["ids"]]
+    cfg = ctx.deploy.cameras
+    ids = [str(i) for i in cfg.ids]
     lockstep = ctx.mode == "lockstep"
     pending: dict[int, dict[str, CameraDetection]] = {}
     state = {"tri": None, "published": 0, "refused": 0}
@@ -106,8 +106,8 @@ def run(ctx: Context) -> int:
     inboxes = [Inbox(ctx.session, ctx.keys.detection(i), CameraDetection, on_reject=ctx.reject,
                      on_message=on_detection) for i in ids]
     models = _camera_models(ctx, ids)
-    state["tri"] = UnsynchronisedTriangulator(models, max_age_s=cfg["max_age_s"],
-                                              interpolate=cfg["interpolate"])
+    state["tri"] = UnsynchronisedTriangulator(models, max_age_s=cfg.max_age_s,
+                                              interpolate=cfg.interpolate)
     if not ctx.wait_for_start():
         return 0
     ctx.stop.wait()

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 
-from ctr_common.robot import Robot
+from ctr_common.model.robot import Robot
 
 KHADEM = Robot.default()
 
@@ -30,7 +30,7 @@ def robot_from_tubes(tubes: list[dict], name: str = "test") -> Robot:
 
 
 def two_tube_lambda(kb1, kb2, kt1, kt2, kappa1, kappa2, L) -> float:
-    """Bifurcation parameter of two fully overlapping curved tubes (MODEL.md §3)."""
+    """Bifurcation parameter of two fully overlapping curved tubes (docs/model.md §3)."""
     return L**2 * kappa1 * kappa2 * (kb1 * kb2 / (kb1 + kb2)) * (1 / kt1 + 1 / kt2)
 
 

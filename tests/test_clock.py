@@ -6,7 +6,7 @@ import time
 
 import pytest
 
-from ctr_common.clock import LockstepClock, RealtimeClock, make_clock
+from ctr_common.runtime.clock import LockstepClock, RealtimeClock, make_clock
 
 
 def test_realtime_clock_never_early_and_skips_what_is_past():

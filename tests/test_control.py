@@ -9,24 +9,26 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from ctr_common.control import (
+from ctr_common.control.laws import (
     LAWS,
-    TRAJECTORIES,
-    Circle,
     ControlGains,
     ControlStop,
+    dls_law,
+    get_law,
+    jacobian_law,
+    reshaping_law,
+)
+from ctr_common.control.limits import LimitKind, enforce_limits
+from ctr_common.control.trajectories import (
+    TRAJECTORIES,
+    Circle,
     Helix,
     Line,
     Sinusoid,
     Step,
-    dls_law,
-    enforce_limits,
-    get_law,
-    jacobian_law,
-    reshaping_law,
     trajectory_from_dict,
 )
-from ctr_common.robot import Robot
+from ctr_common.model.robot import Robot
 
 ROBOT = Robot.default()
 Q_START = np.array([-0.2858, -0.2025, -0.0945, math.pi / 2, math.pi / 2, math.pi / 2])
@@ -213,11 +215,14 @@ def test_enforce_limits_always_returns_a_safe_configuration(beta, alpha, beta_no
     assert satisfies_limits(out)
     assert np.array_equal(out[3:], q_cmd[3:])                            # rotations untouched
     changed = [i for i in range(3) if out[i] != q_cmd[i]]
-    clamp_reasons = [r for r in reasons if r.startswith("beta_")]
-    assert [int(r[5]) - 1 for r in clamp_reasons] == changed
+    clamp_reasons = [r for r in reasons if r.kind == LimitKind.JOINT_LIMIT]
+    assert [int(r.joint.removeprefix("beta_")) - 1 for r in clamp_reasons] == changed
     for i in changed:
-        assert f"clamped to {out[i]:.6g} m" in clamp_reasons[changed.index(i)]
-    assert any(r.startswith("q_now") for r in reasons) == (not satisfies_limits(q_now))
+        r = clamp_reasons[changed.index(i)]
+        assert r.applied == out[i] and r.requested == q_cmd[i]
+        assert f"clamped to {out[i]:.6g} m" in str(r)
+    assert (any(r.kind == LimitKind.MEASURED_OUTSIDE for r in reasons)
+            == (not satisfies_limits(q_now)))
     again, more = enforce_limits(out, Q_START, ROBOT)                     # idempotent
     assert np.array_equal(again, out) and more == []
 
@@ -240,7 +245,10 @@ def test_enforce_limits_reasons_name_joint_values_and_constraint() -> None:
     q[2] = 0.004                                                          # past the entry point
     out, reasons = enforce_limits(q, q_now, ROBOT)
     np.testing.assert_array_equal(out, q_now * [1, 1, 0, 1, 1, 1])
-    assert reasons == ["beta_3 requested 0.004 m, clamped to 0 m (beta_3 <= 0 (entry point))"]
+    assert [str(r) for r in reasons] == [
+        "beta_3 requested 0.004 m, clamped to 0 m (beta_3 <= 0 (entry point))"]
+    assert (reasons[0].kind, reasons[0].joint, reasons[0].requested, reasons[0].applied) == (
+        LimitKind.JOINT_LIMIT, "beta_3", 0.004, 0.0)
     q[2] = -0.005                                                         # beyond tube 2's tip
     q[1] = -0.17
     out, reasons = enforce_limits(q, q_now, ROBOT)
@@ -249,21 +257,23 @@ def test_enforce_limits_reasons_name_joint_values_and_constraint() -> None:
     assert tip3 == pytest.approx(tip2, abs=1e-11)                         # moved until flush
     assert out[1] > -0.17 and out[2] < -0.005                             # both moved, equally
     assert out[1] - (-0.17) == pytest.approx(-0.005 - out[2], abs=1e-11)
-    assert len(reasons) == 2 and all("tip order beta_2 + L_2 >= beta_3 + L_3" in r
+    assert len(reasons) == 2 and all("tip order beta_2 + L_2 >= beta_3 + L_3" in str(r)
                                      for r in reasons)
+    assert [r.joint for r in reasons] == ["beta_2", "beta_3"]
     q = Q_START.copy()
     q[0] = -0.35                                                          # behind beta_min
     out, reasons = enforce_limits(q, Q_START, ROBOT)
     assert out[0] == -0.3 and len(reasons) == 1
-    assert reasons[0].startswith("beta_1 requested -0.35 m, clamped to -0.3 m")
-    assert "beta_1 >= -beta_min" in reasons[0]
+    assert str(reasons[0]).startswith("beta_1 requested -0.35 m, clamped to -0.3 m")
+    assert "beta_1 >= -beta_min" in str(reasons[0])
 
 
 def test_enforce_limits_with_violating_q_now_still_safe() -> None:
     q_now = np.r_[-0.1, -0.3, 0.2, 0.0, 0.0, 0.0]
     out, reasons = enforce_limits(q_now, q_now, ROBOT)
     assert satisfies_limits(out)
-    assert reasons[0].startswith("q_now") and len(reasons) > 1
+    assert reasons[0].kind == LimitKind.MEASURED_OUTSIDE and str(reasons[0]).startswith("q_now")
+    assert len(reasons) > 1 and {r.kind for r in reasons[1:]} == {LimitKind.JOINT_LIMIT}
 
 
 @pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])

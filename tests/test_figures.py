@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from matplotlib.image import imread
 
-from ctr_common.figures import (
+from ctr_common.sim.figures import (
     DEFAULT_DPI,
     FIG3_SIZE_IN,
     FIG4_SIZE_IN,

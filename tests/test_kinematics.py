@@ -7,14 +7,14 @@ import math
 import numpy as np
 import pytest
 
-from ctr_common.kinematics import (
+from ctr_common.model.kinematics import (
     GradientStencil,
     Steps,
     compliance,
     jacobian,
     jacobian_and_compliance,
 )
-from ctr_common.mechanics import Model
+from ctr_common.model.mechanics import Model
 from tests.builders import KHADEM, robot_from_tubes, tube_dict
 
 Q = np.array([-0.2858, -0.2025, -0.0945, math.pi / 2, math.pi / 2 + 0.8, math.pi / 2 - 0.6])

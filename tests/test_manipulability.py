@@ -1,4 +1,5 @@
-"""UME, log-det cost and gradient, desired ellipsoids and joint-limit penalty (MODEL.md 4-5)."""
+"""UME, log-det cost and gradient, desired ellipsoids and joint-limit penalty (docs/model.md §4-5).
+"""
 
 from __future__ import annotations
 
@@ -7,8 +8,8 @@ import math
 import numpy as np
 import pytest
 
-from ctr_common import manipulability as mp
-from ctr_common.robot import JointLimits
+from ctr_common.control import manipulability as mp
+from ctr_common.model.robot import JointLimits
 
 LIMITS = JointLimits(beta_min_m=0.300, eps_m=0.010)
 Q_START = np.array([-0.2858, -0.2025, -0.0945, math.pi / 2, math.pi / 2, math.pi / 2])

@@ -11,8 +11,8 @@ import math
 import numpy as np
 import pytest
 
-from ctr_common.mechanics import Model
-from ctr_common.robot import Robot
+from ctr_common.model.mechanics import Model
+from ctr_common.model.robot import Robot
 from tests.builders import KHADEM, robot_from_tubes, tube_dict, two_tube_robot
 
 START = np.array([-0.2858, -0.2025, -0.0945, math.pi / 2, math.pi / 2, math.pi / 2])
@@ -292,7 +292,7 @@ def test_unsolvable_configuration_reports_instead_of_raising(model):
 @pytest.mark.parametrize("force", [(0.0, 0.0, 0.0), (0.03, -0.02, 0.01), (0.0, 0.05, -0.02)])
 def test_agrees_with_independent_world_frame_scipy_model(model, force):
     """Same physics, other formulation (world-frame m, adaptive DOP853, MINPACK): 1e-4 mm."""
-    from ctr_common.reference_model import ReferenceModel
+    from ctr_common.model.reference import ReferenceModel
 
     ref = ReferenceModel(KHADEM)
     for q in (TWISTED, np.array([-0.2858, -0.2025, -0.0945, 1.57, 2.5, 0.0])):

@@ -8,7 +8,7 @@ import struct
 import numpy as np
 import pytest
 
-from ctr_common import messages as m
+from ctr_common.runtime import messages as m
 
 SAMPLES = [
     m.JointCommand(q=np.array([-0.2, -0.1, -0.05, 1.0, 2.0, 3.0]), tick=3, t_sim=0.15),
@@ -18,7 +18,8 @@ SAMPLES = [
     m.PlantTruth(tip=np.ones(3), q=np.zeros(6), backbone=np.random.default_rng(0).random((40, 3)),
                  tube_ends=np.array([40, 30, 20]), tick=1, snapped=True, tip_jump_m=0.01),
     m.ControllerStatus(x_desired=np.ones(3), x_measured=np.full(3, np.nan), mu=np.eye(3),
-                       limited=["beta_1 clamped"], reason="x", error_m=float("nan")),
+                       limited=["beta_1 clamped"], limit_kinds=["joint_limit"], reason="x",
+                       error_m=float("nan")),
     m.DriverStatus(state="FAULT", reason="watchdog", limited=["a", "b"], rejected=3),
     m.ClockTick(tick=7, t_sim=0.35),
     m.RunControl(command="stop", mode="realtime"),
@@ -89,7 +90,7 @@ def test_wrong_type_for_the_key_and_invalid_values():
         m.encode(m.JointCommand(q=np.zeros(5)))
     with pytest.raises(m.MessageError, match="setpoint must have the shape of q"):
         m.encode(m.JointState(q=np.zeros(6), setpoint=np.zeros(4)))
-    with pytest.raises(m.MessageError, match="not DISABLED, ENABLED or FAULT"):
+    with pytest.raises(m.MessageError, match="is not one of DISABLED, ENABLED, FAULT"):
         m.encode(m.DriverStatus(state="ON"))
     with pytest.raises(m.MessageError, match="F must be"):
         m.encode(m.SolveRequest(Q=np.zeros((3, 6)), F=np.zeros((2, 3))))

@@ -20,19 +20,9 @@ import serial
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from ctr_common.control import enforce_limits
-from ctr_common.firmware_emulator import FirmwareEmulator
-from ctr_common.motor_serial import (
-    BoardRefusedError,
-    SerialLinkError,
-    SerialMotorBackend,
-    UnsafeTargetError,
-    find_port_main,
-    find_ports,
-    probe_port,
-)
-from ctr_common.motors import DriverSafety
-from ctr_common.serial_protocol import (
+from ctr_common.control.limits import enforce_limits
+from ctr_common.hardware.firmware_emulator import FirmwareEmulator
+from ctr_common.hardware.protocol import (
     Ack,
     Enable,
     ErrorCode,
@@ -47,6 +37,16 @@ from ctr_common.serial_protocol import (
     State,
     decode_message,
     encode_message,
+)
+from ctr_common.hardware.safety import DriverSafety
+from ctr_common.hardware.serial_axes import (
+    BoardRefusedError,
+    SerialLinkError,
+    SerialMotorBackend,
+    UnsafeTargetError,
+    find_ports,
+    list_ports,
+    probe_port,
 )
 from tests.builders import KHADEM
 
@@ -420,9 +420,8 @@ def test_stop_is_idempotent_and_closes_the_pty():
 
 
 def test_emulator_cli_prints_the_device_path_and_stops_on_sigterm():
-    code = ("import sys; from ctr_common.firmware_emulator import emulator_main; "
-            "sys.exit(emulator_main(['--baud', '115200']))")
-    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE,
+    proc = subprocess.Popen([sys.executable, "-m", "services.firmware_emulator", "--baud",
+                             "115200"], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
     try:
         path = proc.stdout.readline().strip()
@@ -441,13 +440,21 @@ def test_emulator_cli_prints_the_device_path_and_stops_on_sigterm():
 
 
 def test_find_ports_and_probe(emu, capsys):
+    """`ctr find-port PORT... --probe`: every given port is listed, the emulated board's marked
+    as a board and a bare pseudo-terminal's not (this machine may have no real port)."""
+    from services.cli import main as ctr
+
     assert all(isinstance(p, str) for p in find_ports())
-    assert probe_port(emu.device_path)
-    assert find_port_main([emu.device_path, "--probe"]) == 0
-    assert "BOARD" in capsys.readouterr().out
     master, slave = os.openpty()
     try:
-        assert not probe_port(os.ttyname(slave), timeout_s=0.02)
+        bare = os.ttyname(slave)
+        rows = {r["device"]: r for r in list_ports([emu.device_path, bare], probe_baud=115200)}
+        assert rows[emu.device_path]["board"] is True
+        assert rows[bare]["board"] is False
+        assert not probe_port(bare, timeout_s=0.02)
+        assert ctr(["find-port", emu.device_path, "--probe"]) == 0
+        assert f"{emu.device_path}\tgiven\t  BOARD" in capsys.readouterr().out
+        assert ctr(["find-port", bare, "--probe"]) == 1  # no board among the given ports
     finally:
         os.close(master)
         os.close(slave)

@@ -6,11 +6,11 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from ctr_common.motors import DriverSafety
-from ctr_common.simulation import PAPER_Q0
+from ctr_common.control.limits import LimitKind
+from ctr_common.hardware.safety import DriverSafety
 from tests.builders import KHADEM
 
-Q0 = np.array(PAPER_Q0)
+Q0 = np.array(KHADEM.start_q)
 
 
 def _safe(q: np.ndarray) -> bool:
@@ -60,5 +60,6 @@ def test_watchdog_holds_and_faults_after_100_ms():
     for _ in range(10):
         t += 0.005
         assert np.array_equal(d.advance(0.005, t), held)  # holds position
-    assert d.command(np.array([np.nan] * 6), t)[0].startswith("refused")
+    (refused,) = d.command(np.array([np.nan] * 6), t)
+    assert refused.kind == LimitKind.REFUSED and str(refused).startswith("refused")
     assert d.state == "FAULT"

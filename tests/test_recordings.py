@@ -17,16 +17,20 @@ import psutil
 import pytest
 from rerun.chunk import RrdReader
 
-import ctr_common.recordings as recordings
-from ctr_common.recordings import (
+import ctr_common.runtime.recordings as recordings
+from ctr_common.runtime.recordings import (
     merge_recordings,
     recording_ids,
     screenshot,
-    view_args,
-    view_command,
     vulkan_available,
 )
-from ctr_common.telemetry import ENTITY, RunRecorder, read_entities, read_timelines, tube_entity
+from ctr_common.runtime.telemetry import (
+    ENTITY,
+    RunRecorder,
+    read_entities,
+    read_timelines,
+    tube_entity,
+)
 
 RID = "test-run-0001"
 SCENE_TICKS = 12
@@ -89,7 +93,7 @@ def write_scalars(path: Path, recording_id: str = RID, ticks: int = 30) -> Path:
 _KILLED_WRITER = textwrap.dedent(
     """
     import sys, time
-    from ctr_common.telemetry import RunRecorder
+    from ctr_common.runtime.telemetry import RunRecorder
     rec = RunRecorder(sys.argv[1], sys.argv[2], send_blueprint=False)
     k = 0
     while True:
@@ -182,7 +186,7 @@ def test_merge_skips_empty_missing_and_garbage_parts_with_a_warning(tmp_path, ca
     garbage.write_bytes(np.random.default_rng(0).bytes(2000))
     missing = tmp_path / "missing.rrd"
 
-    with caplog.at_level(logging.WARNING, logger="ctr_common.recordings"):
+    with caplog.at_level(logging.WARNING, logger="ctr_common.runtime.recordings"):
         out = merge_recordings([empty, a, garbage, missing], tmp_path / "run.rrd")
     assert read_entities(out, static=False).get(ENTITY["tip_true"]) == SCENE_TICKS
     text = caplog.text
@@ -285,9 +289,15 @@ def test_screenshot_rejects_bad_input(tmp_path):
 
 
 def _parse(argv: list[str]) -> argparse.Namespace:
-    p = argparse.ArgumentParser(prog="ctr view")
-    view_args(p)
-    return p.parse_args(argv)
+    from services.cli import build_parser
+
+    return build_parser().parse_args(["view", *argv])
+
+
+def view_command(args: argparse.Namespace) -> int:
+    from services.cli import _COMMANDS
+
+    return _COMMANDS["view"][0](args)
 
 
 def test_view_args():

@@ -8,9 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ctr_common.robot import Robot, RobotFileError
+from ctr_common.model.robot import Robot, RobotFileError
 
-GOOD = Path(__file__).resolve().parents[1] / "ctr_common" / "robots" / "khadem2019.toml"
+GOOD = Path(__file__).resolve().parents[1] / "ctr_common" / "model" / "designs" / "khadem2019.toml"
 
 
 def test_default_is_khadem2019_table_i():

@@ -3,13 +3,15 @@
 from __future__ import annotations
 
 import math
+import subprocess
+import sys
 
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from ctr_common.serial_protocol import (
+from ctr_common.hardware.protocol import (
     MAX_PAYLOAD,
     START,
     Ack,
@@ -192,10 +194,12 @@ def test_scales_from_dict_and_conversion():
         s.to_counts([1e6, 0, 0, 0, 0, 0])  # beyond int32
 
 
-def test_scales_from_deploy(tmp_path):
-    p = tmp_path / "hil.toml"
-    p.write_text('[motor_driver]\nbackend = "serial"\ncounts_per_m = [2e6, 2e6, 2e6]\n')
-    s = Scales.from_deploy(p)
-    assert s.counts_per_m == (2e6,) * 3 and s.counts_per_rad == Scales().counts_per_rad
-    with pytest.raises(ValueError):
-        Scales.from_deploy(tmp_path / "missing.toml")
+def test_emulator_takes_scales_and_start_from_a_deploy(tmp_path):
+    """`ctr firmware-emulator --deploy FILE`: the deploy's encoder scales and start, or a
+    one-line error naming the bad key."""
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[motor_driver]\ncounts_per_m = [2e6, 0.0, 2e6]\n')
+    p = subprocess.run([sys.executable, "-m", "services.firmware_emulator", "--deploy",
+                        str(bad)], capture_output=True, text=True, timeout=60)
+    assert p.returncode == 2
+    assert "[motor_driver] counts_per_m" in p.stderr and "non-zero" in p.stderr

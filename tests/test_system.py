@@ -10,20 +10,22 @@ import socket
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from ctr_common.control import ControlGains
-from ctr_common.simulation import Scenario, run_closed_loop, summarize
-from ctr_common.steering import SteeringConfig
-from ctr_common.study import study_circle
-from ctr_common.telemetry import read_entities, read_timelines
+from ctr_common.control.laws import ControlGains
+from ctr_common.control.steering import SteeringConfig
+from ctr_common.runtime.config import load_deploy
+from ctr_common.runtime.run_log import summarize
+from ctr_common.runtime.telemetry import read_entities, read_timelines
+from ctr_common.sim.closed_loop import Scenario, run_closed_loop
+from ctr_common.sim.study import study_circle
 from tests.builders import KHADEM
 
 ROOT = Path(__file__).resolve().parents[1]
-SIM = (ROOT / "deploy" / "sim.toml").read_text()
 
 
 def _free_port() -> int:
@@ -32,32 +34,34 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-IDEAL = '["plant", "model_worker", "controller", "motor_driver"]'
-CAMERAS = '["plant", "model_worker", "controller", "motor_driver", "camera", "triangulation"]'
+CAMERAS = ("camera", "triangulation")
 
 
-def _deploy(tmp: Path, cameras: bool = False, **run) -> tuple[Path, int]:
-    """The shipped deploy file on a free port; by default with the plant's ideal sensor."""
+def _deploy(tmp: Path, cameras: bool = False, base: str = "sim", start: tuple | None = None,
+            **run) -> tuple[Path, int]:
+    """A shipped deploy (built-in ``base``) on a free port with two model workers; by default
+    without the cameras (the plant's ideal sensor); ``run`` and ``start`` replace [run] keys
+    and the services started; keys of other tables as ``table__key=value``."""
     port = _free_port()
-    text = SIM.replace("tcp/127.0.0.1:7447", f"tcp/127.0.0.1:{port}")
-    text = text.replace("model_workers = 0 ", "model_workers = 2 ")
-    if not cameras:
-        assert CAMERAS in text
-        text = text.replace(CAMERAS, IDEAL).replace("ideal_sensor = false",
-                                                    "ideal_sensor = true")
-    for key, value in run.items():
-        lines = text.splitlines()
-        for i, line in enumerate(lines):
-            if line.split("=")[0].strip() == key:
-                lines[i] = f"{key} = {json.dumps(value)}"
-        text = "\n".join(lines) + "\n"
+    cfg = load_deploy(base)
+    services = cfg.services.start if cameras else tuple(
+        s for s in cfg.services.start if s not in CAMERAS)
+    tables = {}
+    for key in [k for k in run if "__" in k]:
+        table, name = key.split("__")
+        tables.setdefault(table, {})[name] = run.pop(key)
+    cfg = replace(cfg, bus=replace(cfg.bus, listen=(f"tcp/127.0.0.1:{port}",)),
+                  services=replace(cfg.services, start=start or services, model_workers=2),
+                  run=replace(cfg.run, **run),
+                  **{t: replace(getattr(cfg, t), **kv) for t, kv in tables.items()})
     path = tmp / f"deploy-{port}.toml"
-    path.write_text(text)
+    path.write_text(cfg.to_toml())
+    assert load_deploy(path) == replace(cfg, source=str(path))  # the file says what we meant
     return path, port
 
 
 def _launch(deploy: Path, run_dir: Path, *extra: str, timeout: float = 240):
-    return subprocess.Popen([sys.executable, "-m", "ctr_common.cli", "launch", str(deploy),
+    return subprocess.Popen([sys.executable, "-m", "services.cli", "launch", str(deploy),
                              "--run-dir", str(run_dir), "--quiet", *extra],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
@@ -124,7 +128,7 @@ def test_lockstep_equals_single_process_and_repeats_bit_for_bit(lockstep_runs):
     for key in ("rmse_mm", "max_error_mm", "isotropy_min", "isotropy_mean"):
         assert abs(r[key] - s[key]) < 1e-9, key
     assert r["snaps"] == s["snaps"] and r["limit_clamps"] == s["limit_clamps"]
-    assert res["deadline_misses"] == 0 and "measurement_rmse_mm" in res
+    assert r["steps"] == 30 and res["exit"] == 0
 
 
 def test_merged_recording_and_headless_screenshot(lockstep_runs, tmp_path):
@@ -136,7 +140,7 @@ def test_merged_recording_and_headless_screenshot(lockstep_runs, tmp_path):
         assert e in ents, e
     assert {"tick", "sim_time"} <= read_timelines(rrd)["world/tip/true"]
     png = tmp_path / "shot.png"
-    p = subprocess.run([sys.executable, "-m", "ctr_common.cli", "view", str(lockstep_runs[0]),
+    p = subprocess.run([sys.executable, "-m", "services.cli", "view", str(lockstep_runs[0]),
                         "--screenshot", str(png), "--width", "800", "--height", "600"],
                        capture_output=True, text=True, timeout=180)
     assert p.returncode == 0, p.stdout + p.stderr
@@ -154,18 +158,21 @@ def test_realtime_run_counts_deadline_misses(tmp_path):
     assert rc == 0, out + err
     res = json.loads((run_dir / "results.json").read_text())
     r = res["controllers"]["reshaping"]
-    assert r["steps"] > 150  # of 200 periods; a stale-measurement period is skipped, not acted on
-    assert isinstance(res["deadline_misses"], int) and res["deadline_misses"] >= 0
-    assert r["rmse_mm"] < 20.0
+    log = np.load(run_dir / "run_log.npz")
+    assert r["steps"] == log["t"].shape[0] > 150  # of 200 periods (a stale one is not acted on)
+    # every one of the 200 ticks that had no command within T of its due time is a miss
+    on_time = int(np.sum(log["lateness_ms"] <= 1e3 * 0.05))
+    assert res["deadline_misses"] == 200 - on_time
+    # it tracks: a robot standing still on this 20 mm circle would be ~28 mm off (RMS)
+    assert r["rmse_mm"] < 3.0
     _no_process_left(run_dir)
 
 
 def test_realtime_controller_without_a_sensor_faults_naming_it(tmp_path):
     """No plant, so no tip is ever measured: the controller commands nothing and stops the
     run with a FAULT that says what never came."""
-    deploy, _ = _deploy(tmp_path, duration_s=5.0, start_timeout_s=3.0)
-    text = deploy.read_text().replace(IDEAL, '["model_worker", "controller", "motor_driver"]')
-    deploy.write_text(text)
+    deploy, _ = _deploy(tmp_path, start=("model_worker", "controller", "motor_driver"),
+                        duration_s=5.0, controller__first_input_timeout_s=3.0)
     run_dir = tmp_path / "no-sensor"
     rc, out, err = _finish(_launch(deploy, run_dir, "--mode", "realtime"))
     assert rc == 1
@@ -218,8 +225,9 @@ def test_killed_controller_driver_holds_and_launcher_names_it(tmp_path):
 def test_garbage_on_every_key_is_rejected_while_the_run_goes_on(tmp_path, lockstep_runs):
     import zenoh
 
-    from ctr_common.bus import BusConfig, Keys, open_session
-    from ctr_common.messages import JointCommand, TipMeasurement, encode
+    from ctr_common.runtime.bus import BusConfig, open_session
+    from ctr_common.runtime.keys import Keys
+    from ctr_common.runtime.messages import JointCommand, TipMeasurement, encode
 
     deploy, port = _deploy(tmp_path, duration_s=1.5)
     run_dir = tmp_path / "garbage"
@@ -258,13 +266,7 @@ def test_garbage_on_every_key_is_rejected_while_the_run_goes_on(tmp_path, lockst
 
 def test_hil_lockstep_through_the_emulator_matches_the_sim_backend(tmp_path, lockstep_runs):
     """`ctr launch deploy/hil.toml`: the serial driver on the emulated board over a real pty."""
-    port = _free_port()
-    hil = (ROOT / "deploy" / "hil.toml").read_text()
-    hil = hil.replace("tcp/127.0.0.1:7447", f"tcp/127.0.0.1:{port}")
-    hil = hil.replace("duration_s = 18.0", "duration_s = 1.5")
-    hil = hil.replace("[services]", "[services]\nmodel_workers = 2")
-    deploy = tmp_path / "hil.toml"
-    deploy.write_text(hil)
+    deploy, _ = _deploy(tmp_path, base="hil", duration_s=1.5)
     run_dir = tmp_path / "hil"
     rc, out, err = _finish(_launch(deploy, run_dir))
     assert rc == 0, out + err

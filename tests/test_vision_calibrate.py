@@ -14,7 +14,6 @@ from ctr_common.vision.calibrate import (
     average_rotations,
     calibrate_extrinsics,
     calibrate_intrinsics,
-    calibrate_main,
     image_coverage,
 )
 from ctr_common.vision.camera import (
@@ -25,6 +24,7 @@ from ctr_common.vision.camera import (
     two_orthogonal_cameras,
 )
 from ctr_common.vision.render import example_robot, render_frame
+from services.cli import main as ctr
 
 CAMS = two_orthogonal_cameras()
 GRID_POSE = default_grid_pose()
@@ -150,7 +150,7 @@ def test_cli_writes_a_camera_file(tmp_path, capsys):
     blank = tmp_path / "blank.png"
     cv2.imwrite(str(blank), np.zeros((1080, 1920, 3), np.uint8))
     out = tmp_path / "cal" / "camera_3.json"
-    rc = calibrate_main(["intrinsics", *paths, str(blank), "--out", str(out), "--camera-id", "3"])
+    rc = ctr(["calibrate", "intrinsics", *paths, str(blank), "--out", str(out), "--camera-id", "3"])
     text = capsys.readouterr().out
     assert rc == 0, text
     assert "10 used, 1 without the grid" in text
@@ -162,9 +162,9 @@ def test_cli_writes_a_camera_file(tmp_path, capsys):
 def test_cli_reports_bad_input(tmp_path, capsys):
     blank = tmp_path / "blank.png"
     cv2.imwrite(str(blank), np.zeros((1080, 1920, 3), np.uint8))
-    assert calibrate_main(["intrinsics", str(blank), "--out", str(tmp_path / "c.json")]) == 2
+    assert ctr(["calibrate", "intrinsics", str(blank), "--out", str(tmp_path / "c.json")]) == 2
     assert "grid found in 0 frames" in capsys.readouterr().err
-    assert calibrate_main(["intrinsics", str(tmp_path / "missing.png"), "--out",
+    assert ctr(["calibrate", "intrinsics", str(tmp_path / "missing.png"), "--out",
                            str(tmp_path / "c.json")]) == 2
     assert "no such file" in capsys.readouterr().err
     assert not (tmp_path / "c.json").exists()

@@ -5,8 +5,8 @@
   chosen by a ``type`` field (:func:`make_source`: ``device`` or ``rendered``).
 - :mod:`.render`: :func:`render_frame`, rendered frames that replace the cameras in simulation.
 - :mod:`.detect`: :class:`MarkerDetector`, HSV tip-marker detection with explicit statuses.
-- :mod:`.calibrate`: asymmetric circle grid, intrinsics, start-up extrinsics, the
-  ``ctr calibrate`` command (:func:`calibrate_main`).
+- :mod:`.calibrate`: asymmetric circle grid, intrinsics, start-up extrinsics (behind
+  ``ctr calibrate``).
 - :mod:`.triangulate`: two-view triangulation and :class:`UnsynchronisedTriangulator`.
 - :mod:`.backbone`: backbone point clouds from clicked pairs or from frames.
 
@@ -30,7 +30,6 @@ from ctr_common.vision.calibrate import (
     average_rotations,
     calibrate_extrinsics,
     calibrate_intrinsics,
-    calibrate_main,
     detect_grid,
     grid_pose_in_camera,
 )
@@ -102,7 +101,6 @@ __all__ = [
     "base_frame_from_backbone",
     "calibrate_extrinsics",
     "calibrate_intrinsics",
-    "calibrate_main",
     "default_grid_pose",
     "detect_grid",
     "example_robot",

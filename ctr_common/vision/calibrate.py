@@ -5,14 +5,13 @@ y along the 11 rows, z the grid normal (OpenCV's object-point convention), metre
 world pose is a :class:`~ctr_common.vision.camera.Pose` ``x_world = R x_grid + t``. Camera
 poses are world-to-camera. Pixels as in :mod:`ctr_common.vision.camera`.
 
-The CLI ``ctr calibrate intrinsics IMAGES|VIDEO --out FILE`` runs :func:`calibrate_main`.
+``ctr calibrate intrinsics IMAGES|VIDEO --out FILE`` (services/cli.py) runs
+:func:`calibrate_intrinsics` on :func:`read_frames`.
 """
 
 from __future__ import annotations
 
-import argparse
 import math
-import sys
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -288,46 +287,3 @@ def read_frames(sources: Sequence[str], every: int = 1) -> Iterable[np.ndarray]:
             if img is None:
                 raise CalibrationError(f"{path}: not a readable image")
             yield img
-
-
-def add_calibrate_arguments(p: argparse.ArgumentParser) -> None:
-    """Arguments of ``ctr calibrate`` (for the CLI's command registry)."""
-    sub = p.add_subparsers(dest="what", required=True)
-    q = sub.add_parser("intrinsics", help="K and distortion from images or a video of the grid")
-    q.add_argument("sources", nargs="+", metavar="IMAGES|VIDEO",
-                   help="image files and/or video files showing the circle grid")
-    q.add_argument("--out", required=True, help="camera model JSON to write")
-    q.add_argument("--camera-id", default="0", help="camera id stored in the file")
-    q.add_argument("--cols", type=int, default=4, help="circles per row (default 4)")
-    q.add_argument("--rows", type=int, default=11, help="rows of circles (default 11)")
-    q.add_argument("--spacing-m", type=float, default=0.010,
-                   help="grid spacing in m (half the distance of circles in one row)")
-    q.add_argument("--every", type=int, default=15, help="use every N-th video frame")
-    q.add_argument("--min-views", type=int, default=8, help="fewest frames with the grid")
-
-
-def run_calibrate(args: argparse.Namespace) -> int:
-    """Run a parsed ``ctr calibrate`` command; 0 on success, 2 on bad input."""
-    try:
-        grid = CircleGrid(cols=args.cols, rows=args.rows, spacing_m=args.spacing_m,
-                          circle_diameter_m=0.5 * args.spacing_m)
-        res = calibrate_intrinsics(read_frames(args.sources, max(1, args.every)), grid,
-                                   min_views=args.min_views)
-    except (CalibrationError, ValueError) as exc:
-        print(f"ctr calibrate: {exc}", file=sys.stderr)
-        return 2
-    path = res.camera(args.camera_id).save(args.out)
-    print(f"views     {res.n_used} used, {res.n_skipped} without the grid")
-    print(f"rms       {res.rms_px:.3f} px reprojection error")
-    print(f"coverage  {100 * res.coverage:.0f} % of the image (10 x 10 cells)")
-    print(f"focal     fx {res.K[0, 0]:.1f} px, fy {res.K[1, 1]:.1f} px; "
-          f"centre ({res.K[0, 2]:.1f}, {res.K[1, 2]:.1f}) px")
-    print(f"wrote     {path} (pose: identity; extrinsics come from the start-up grid)")
-    return 0
-
-
-def calibrate_main(argv: Sequence[str] | None = None) -> int:
-    """``ctr calibrate intrinsics IMAGES|VIDEO --out FILE`` with ``argv`` after 'calibrate'."""
-    p = argparse.ArgumentParser(prog="ctr calibrate", description=__doc__.splitlines()[0])
-    add_calibrate_arguments(p)
-    return run_calibrate(p.parse_args(argv))

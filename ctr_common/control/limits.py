@@ -1,0 +1,187 @@
+"""Joint limits made safe: every command that leaves the controller or reaches the motors
+passes :func:`enforce_limits` (eq. 17 and the tip order; docs/model.md §2).
+
+The limit *check* itself is :meth:`ctr_common.model.robot.Robot.within_limits`, one
+definition shared by the controller, the driver and the serial backend.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from dataclasses import dataclass
+from enum import StrEnum
+
+import numpy as np
+
+from ctr_common.control.laws import ControlStop, finite_array
+from ctr_common.model.robot import Robot
+
+__all__ = ["LimitEvent", "LimitKind", "enforce_limits"]
+
+class LimitKind(StrEnum):
+    """Why a command was changed on its way to the motors."""
+
+    JOINT_LIMIT = "joint_limit"      # a translation clamped to eq. 17 / the tip order
+    MEASURED_OUTSIDE = "measured_outside"  # the measured joints themselves violate the limits
+    SPEED = "speed"                  # the joint velocity scaled to the speed limits
+    REFUSED = "refused"              # the command was refused whole (not finite, wrong size)
+
+
+@dataclass(frozen=True)
+class LimitEvent:
+    """One limit applied to one command: its kind, the joint (``beta_2``; "" for the whole
+    command), the value asked for and the value applied (m, rad, or the speed scale factor;
+    NaN where it does not apply), and a sentence for a person."""
+
+    kind: LimitKind
+    message: str
+    joint: str = ""
+    requested: float = math.nan
+    applied: float = math.nan
+
+    def __str__(self) -> str:
+        return self.message
+
+
+# ------------------------------------------------------------------------------- joint limits
+# Inward margin (m) of the polytope a violating command is projected onto, so that round-off
+# never leaves the result outside the true limits; 1 pm is far below any motor's resolution.
+_LIMIT_MARGIN_M = 1e-12
+
+
+def _beta_constraints(robot: Robot, margin: float) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """Rows ``A beta <= b`` of eq. 17 plus tip order, shrunk inwards by ``margin`` (m)."""
+    n, lim, L = robot.n, robot.limits, robot.lengths
+    rows: list[np.ndarray] = []
+    b: list[float] = []
+    labels: list[str] = []
+
+    def add(coeffs: dict[int, float], rhs: float, label: str) -> None:
+        row = np.zeros(n)
+        for j, c in coeffs.items():
+            row[j] = c
+        rows.append(row)
+        b.append(rhs - margin)
+        labels.append(label)
+
+    add({0: -1.0}, lim.beta_min_m, "beta_1 >= -beta_min")
+    for i in range(n - 1):
+        add({i: 1.0, i + 1: -1.0}, -lim.eps_m, f"beta_{i + 2} >= beta_{i + 1} + eps")
+        add({i: -1.0, i + 1: 1.0}, float(L[i] - L[i + 1]),
+            f"tip order beta_{i + 1} + L_{i + 1} >= beta_{i + 2} + L_{i + 2}")
+    add({n - 1: 1.0}, 0.0, f"beta_{n} <= 0 (entry point)")
+    return np.array(rows), np.array(b), labels
+
+
+def _project_polytope(c: np.ndarray, A: np.ndarray, b: np.ndarray) -> np.ndarray | None:
+    """Exact Euclidean projection of ``c`` onto ``{A x <= b}`` (small dimension).
+
+    The projection is the projection onto the affine face of some linearly independent set of
+    active constraints (at most ``dim`` of them); enumerate those sets and keep the nearest
+    feasible candidate (every candidate is a feasible point no nearer than the projection, so
+    the nearest is the projection). ``None`` if none is feasible (empty polytope).
+    """
+    dim = c.size
+    tol = 1e-14
+    best, best_d2 = None, math.inf
+    for k in range(dim + 1):
+        for S in itertools.combinations(range(A.shape[0]), k):
+            if k == 0:
+                x = c
+            else:
+                As, bs = A[list(S)], b[list(S)]
+                try:
+                    x = c - As.T @ np.linalg.solve(As @ As.T, As @ c - bs)
+                except np.linalg.LinAlgError:
+                    continue  # dependent rows; an independent subset gives the same face
+            if np.all(A @ x <= b + tol):
+                d2 = float(np.sum((x - c) ** 2))
+                if d2 < best_d2:
+                    best, best_d2 = x, d2
+    return best
+
+
+def _sequential_clamp(c: np.ndarray, robot: Robot, margin: float) -> np.ndarray:
+    """Fallback: clamp tube 1 outwards, each into the interval that keeps the rest feasible."""
+    n, lim, L = robot.n, robot.limits, robot.lengths
+    gap = lim.eps_m + margin
+    beta = np.empty(n)
+    for i in range(n):
+        room = -(n - 1 - i) * gap - margin  # the outer tubes still need their gaps before 0
+        if i == 0:
+            lo, hi = -lim.beta_min_m + margin, room
+        else:
+            lo, hi = beta[i - 1] + gap, min(room, beta[i - 1] + (L[i - 1] - L[i]) - margin)
+        beta[i] = min(max(c[i], lo), hi)
+    return beta
+
+
+def enforce_limits(
+    q_cmd: np.ndarray, q_now: np.ndarray, robot: Robot
+) -> tuple[np.ndarray, list[LimitEvent]]:
+    """A commanded configuration made safe: eq. 17 and tip order hold, rotations untouched.
+
+    ``q_cmd``, ``q_now``: ``[beta (m), alpha (rad)]``, shape (2n,). A command that already
+    satisfies ``robot.limits.bounds`` (eq. 17) and the tip order
+    ``beta_1 + L_1 >= beta_2 + L_2 >= ...`` is returned unchanged with no reasons. Otherwise the
+    betas are (1) clamped to each joint's absolute range implied by eq. 17,
+    ``[-beta_min + (i-1) eps, -(n-i) eps]``, which bounds the numbers whatever the input, and
+    (2) projected exactly (Euclidean, all constraints at once, so the order of the tubes does
+    not matter) onto the feasible polytope shrunk inwards by 1e-12 m so round-off cannot leave it.
+    The result is then verified against the exact limits (a sequential clamp from tube 1
+    outwards is the fallback); it always satisfies them. ``q_now`` (the measured joints) does
+    not enter the result; if it violates the limits, that is reported as a reason as well.
+
+    Returns ``(q_safe, events)``, one :class:`LimitEvent` per changed joint (kind
+    ``JOINT_LIMIT``, with the requested and clamped value and the active constraint in its
+    message), and one ``MEASURED_OUTSIDE`` if ``q_now`` violates the limits. Raises
+    ControlStop if ``q_cmd`` or ``q_now`` is not finite, ValueError if the robot's limits
+    admit no configuration at all.
+    """
+    n = robot.n
+    q_cmd = finite_array("q_cmd", q_cmd, (2 * n,), "commanded joints").copy()
+    q_now = finite_array("q_now", q_now, (2 * n,), "measured joints")
+    reasons: list[LimitEvent] = []
+    if not robot.within_limits(q_now[:n]):
+        reasons.append(LimitEvent(
+            LimitKind.MEASURED_OUTSIDE,
+            f"q_now beta = {np.array2string(q_now[:n], precision=6)} m violates the joint "
+            "limits (eq. 17 / tip order); the command is made safe regardless"))
+    requested = q_cmd[:n].copy()
+    if robot.within_limits(requested):
+        return q_cmd, reasons
+
+    lim = robot.limits
+    idx = np.arange(n)
+    box_lo = -lim.beta_min_m + idx * lim.eps_m
+    box_hi = -(n - 1 - idx) * lim.eps_m
+    beta = np.clip(requested, box_lo, box_hi)
+    if not robot.within_limits(beta):
+        A, b, _ = _beta_constraints(robot, _LIMIT_MARGIN_M)
+        projected = _project_polytope(beta, A, b)
+        if projected is None:
+            raise ValueError(
+                f"robot {robot.name!r}: the joint limits (beta_min {lim.beta_min_m} m, eps "
+                f"{lim.eps_m} m) and tube lengths admit no configuration"
+            )
+        beta = projected
+        if not robot.within_limits(beta):
+            beta = _sequential_clamp(beta, robot, _LIMIT_MARGIN_M)
+    if not robot.within_limits(beta):
+        raise ControlStop(f"internal error: no safe configuration found for beta {requested}")
+
+    A0, b0, labels = _beta_constraints(robot, 0.0)
+    active = np.abs(A0 @ beta - b0) <= 1e-9
+    for i in range(n):
+        if beta[i] != requested[i]:
+            why = [lab for lab, row, act in zip(labels, A0, active, strict=True)
+                   if act and row[i] != 0.0]
+            reasons.append(LimitEvent(
+                LimitKind.JOINT_LIMIT,
+                f"beta_{i + 1} requested {requested[i]:.6g} m, clamped to {beta[i]:.6g} m"
+                + (f" ({'; '.join(why)})" if why else ""),
+                joint=f"beta_{i + 1}", requested=float(requested[i]), applied=float(beta[i]))
+            )
+    q_cmd[:n] = beta
+    return q_cmd, reasons

@@ -1,0 +1,390 @@
+"""Unified force/velocity manipulability ellipsoid (UME) of a CTR and the reshaping cost.
+
+Paper sections IV (eqs. 10-15) and docs/model.md sections 4-5. Everything here takes the
+Jacobian and the compliance as arrays, so it does not depend on the mechanics model:
+
+- ``J`` (3 x 2n, world frame): ``dx/dq`` for ``q = [beta_1..beta_n, alpha_1..alpha_n]``; the beta
+  columns are in m/m, the alpha columns in m/rad.
+- ``C`` (3 x 3, world frame): tip compliance ``dx/dF`` in m/N, symmetric positive definite.
+- ``Lam`` (Lambda): the desired tip stiffness (N/m), a scalar (meaning ``Lam * I``) or a 3x3
+  matrix; the paper uses ``Lambda = 0.0015 I``.
+
+The UME is ``mu = C^T Lambda^T Jc Jc^T Lambda C`` (eq. 10) with the constrained Jacobian ``Jc``
+(eqs. 14-15), whose translation columns are scaled by a penalty that vanishes at the joint limits
+of eq. 17. The reshaping cost is the Stein (Jensen-Bregman log-det) divergence between ``mu`` and
+a desired ellipsoid ``mu_d`` (eq. 12); all log-determinants go through Cholesky factorisations.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import scipy.linalg
+
+from ctr_common.model.robot import JointLimits
+
+__all__ = [
+    "DEFAULT_K_C",
+    "PAPER_LAMBDA",
+    "PAPER_NU",
+    "central_configurations",
+    "constrained_jacobian",
+    "cost",
+    "cost_gradient",
+    "default_scale",
+    "desired_force",
+    "desired_isotropic",
+    "isotropy",
+    "joint_penalty",
+    "logdet_spd",
+    "ume",
+    "ume_axes",
+    "ume_derivative",
+]
+
+#: Penalty steepness ``k_c`` of eq. 15 (dimensionless). The paper does not give its value. With
+#: k_c = 5 a translation column keeps >= 90 % of its length until the joint is within ~13 % of its
+#: range from a limit, is halved at ~3.5 % and vanishes at the limit: the reshaping cost starts to
+#: push a tube base away from a limit a few mm before it (beta_1's range is ~90 mm at the paper's
+#: start) while the middle of the range is left essentially unpenalised. Larger k_c gives a
+#: thinner, steeper boundary layer; k_c -> 0 gives the parabola 4 (q - q_min)(q_max - q) / range^2.
+DEFAULT_K_C: float = 5.0
+
+#: Desired tip stiffness Lambda of eq. 10 used in the paper (N/m, times the 3x3 identity).
+PAPER_LAMBDA: float = 0.0015
+
+#: Minor-axis ratio nu of the force-task ellipsoid of eq. 13 used in the paper (dimensionless).
+PAPER_NU: float = 0.15
+
+# Relative asymmetry tolerated in a matrix handed to a Cholesky-based routine.
+_SYM_RTOL = 1e-8
+
+
+# ------------------------------------------------------------------------------- validation
+def _array(name: str, a: object, shape: tuple[int | None, ...]) -> np.ndarray:
+    """``a`` as a finite float array of the given shape (None = any length); ValueError if not."""
+    arr = np.asarray(a, dtype=float)
+    if arr.ndim != len(shape) or any(
+        want is not None and got != want for got, want in zip(arr.shape, shape, strict=True)
+    ):
+        want_txt = "x".join("m" if s is None else str(s) for s in shape) or "scalar"
+        raise ValueError(f"{name} must have shape {want_txt}, got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        bad = np.argwhere(~np.isfinite(arr))
+        raise ValueError(f"{name} is not finite at index {tuple(int(i) for i in bad[0])}")
+    return arr
+
+
+def _lambda_matrix(Lam: float | np.ndarray) -> np.ndarray:
+    """Lambda (N/m) as a 3x3 matrix: a scalar means ``Lam * I``."""
+    arr = np.asarray(Lam, dtype=float)
+    if arr.ndim == 0:
+        arr = _array("Lam", arr, ())
+        return float(arr) * np.eye(3)
+    return _array("Lam", arr, (3, 3))
+
+
+def _check_k_c(k_c: float) -> float:
+    k_c = float(k_c)
+    if not (math.isfinite(k_c) and k_c > 0.0):
+        raise ValueError(f"k_c must be a finite number > 0, got {k_c}")
+    return k_c
+
+
+def _n_tubes(q: np.ndarray) -> int:
+    if q.size % 2 or q.size == 0:
+        raise ValueError(
+            f"q must be [beta_1..beta_n, alpha_1..alpha_n] (even length), got length {q.size}"
+        )
+    return q.size // 2
+
+
+def _cho(A: np.ndarray, name: str) -> tuple[np.ndarray, bool]:
+    """Cholesky factor of a symmetric positive definite 3x3 (or any square) matrix, checked."""
+    A = np.asarray(A, dtype=float)
+    if A.ndim != 2 or A.shape[0] != A.shape[1]:
+        raise ValueError(f"{name} must be a square matrix, got shape {A.shape}")
+    if not np.all(np.isfinite(A)):
+        raise ValueError(f"{name} is not finite (contains NaN or inf): {A.tolist()}")
+    scale = float(np.max(np.abs(A)))
+    if float(np.max(np.abs(A - A.T))) > _SYM_RTOL * scale:
+        raise ValueError(f"{name} is not symmetric (|A - A^T| = {np.max(np.abs(A - A.T)):.3g})")
+    try:
+        return scipy.linalg.cho_factor(0.5 * (A + A.T), lower=True, check_finite=False)
+    except np.linalg.LinAlgError as exc:
+        eig = np.linalg.eigvalsh(0.5 * (A + A.T))
+        raise ValueError(
+            f"{name} is not positive definite (eigenvalues {eig.tolist()})"
+        ) from exc
+
+
+# ------------------------------------------------------------------------------- penalty, Jc
+def joint_penalty(
+    q: np.ndarray, k_c: float = DEFAULT_K_C, *, limits: JointLimits
+) -> np.ndarray:
+    """Joint-wise penalty P of eq. 15, shape (2n,), dimensionless in [0, 1].
+
+    For each translation ``beta_i`` (m) with bounds ``[q_min, q_max]`` from eq. 17 at this ``q``
+    (``limits.bounds(beta)``; they depend on the neighbouring bases)::
+
+        P_i = (1 - exp(-4 k_c (q_i - q_min)(q_max - q_i) / (q_max - q_min)^2)) / (1 - exp(-k_c))
+
+    so ``P = 1`` at mid-range and 0 at either limit; outside the limits (or if the range is
+    empty) ``P = 0``. Rotations ``alpha_i`` are unbounded: ``P = 1``.
+    """
+    q = _array("q", q, (None,))
+    _n_tubes(q)
+    return _penalties(q, _check_k_c(k_c), limits)
+
+
+def _penalties(q: np.ndarray, k_c: float, limits: JointLimits) -> np.ndarray:
+    """:func:`joint_penalty` of each configuration in a stack ``q`` (..., 2n), unchecked."""
+    n = q.shape[-1] // 2
+    beta = q[..., :n]
+    lo, hi = limits.bounds(beta)
+    width = hi - lo
+    ok = width > 0.0
+    safe_width = np.where(ok, width, 1.0)
+    with np.errstate(over="ignore", invalid="ignore"):
+        g = np.where(ok, 4.0 * (beta - lo) * (hi - beta) / safe_width**2, 0.0)
+    # Outside the limits the product is negative (P = 0); at mid-range g = 1 (P = 1).
+    g = np.clip(np.nan_to_num(g, nan=0.0), 0.0, 1.0)
+    p_beta = -np.expm1(-k_c * g) / -np.expm1(-k_c)
+    return np.concatenate([np.clip(p_beta, 0.0, 1.0), np.ones_like(beta)], axis=-1)
+
+
+def constrained_jacobian(
+    J: np.ndarray, q: np.ndarray, limits: JointLimits, k_c: float = DEFAULT_K_C
+) -> np.ndarray:
+    """Constrained Jacobian ``Jc`` of eq. 14: column i of J times ``P_i`` (eq. 15).
+
+    ``J`` is 3 x 2n (world frame; m/m for beta columns, m/rad for alpha columns); the result has
+    the same shape and units.
+    """
+    q = _array("q", q, (None,))
+    J = _array("J", J, (3, q.size))
+    _n_tubes(q)
+    return _constrained(J, q, _check_k_c(k_c), limits)
+
+
+def _constrained(J: np.ndarray, q: np.ndarray, k_c: float, limits: JointLimits) -> np.ndarray:
+    """:func:`constrained_jacobian` of one pair or of stacks ``J`` (..., 3, 2n), ``q``
+    (..., 2n), unchecked."""
+    return J * _penalties(q, k_c, limits)[..., None, :]
+
+
+def central_configurations(q: np.ndarray, dq: float | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The configurations ``q +- dq_k e_k`` (rows k), each of shape (2n, 2n).
+
+    ``dq`` (m for beta, rad for alpha) is a scalar or one step per joint. These are the points at
+    which J and C are evaluated for :func:`ume_derivative`.
+    """
+    q = _array("q", q, (None,))
+    dq = np.broadcast_to(_array("dq", np.atleast_1d(dq), (None,)), q.shape).astype(float)
+    if np.any(dq <= 0):
+        raise ValueError(f"dq must be > 0, got {dq.tolist()}")
+    step = np.diag(dq)
+    return q[None, :] + step, q[None, :] - step
+
+
+# ------------------------------------------------------------------------------- UME
+def _ume_factor(Jc: np.ndarray, C: np.ndarray, Lam: float | np.ndarray) -> np.ndarray:
+    """``C^T Lambda^T Jc`` (3 x 2n), whose Gram matrix is the UME."""
+    Jc = _array("Jc", Jc, (3, None))
+    C = _array("C", C, (3, 3))
+    return _factor(Jc, C, _lambda_matrix(Lam))
+
+
+def _factor(Jc: np.ndarray, C: np.ndarray, Lm: np.ndarray) -> np.ndarray:
+    """``C^T Lambda^T Jc`` of one pair or of stacks (..., 3, 2n), (..., 3, 3), unchecked."""
+    return np.swapaxes(C, -1, -2) @ Lm.T @ Jc
+
+
+def _gram(M: np.ndarray) -> np.ndarray:
+    """``M M^T``, symmetrised (one matrix or a stack): the UME from its factor."""
+    mu = M @ np.swapaxes(M, -1, -2)
+    return 0.5 * (mu + np.swapaxes(mu, -1, -2))
+
+
+def ume(Jc: np.ndarray, C: np.ndarray, Lam: float | np.ndarray = PAPER_LAMBDA) -> np.ndarray:
+    """The UME ``mu = C^T Lambda^T Jc Jc^T Lambda C`` (eq. 10), a symmetrised 3x3 matrix.
+
+    ``Jc``: constrained Jacobian (3 x 2n, world frame), ``C``: compliance (m/N, world frame),
+    ``Lam``: desired stiffness (N/m, scalar or 3x3). ``mu`` is in the world frame; it is
+    positive definite whenever ``Jc`` has full row rank and C is invertible.
+    """
+    return _gram(_ume_factor(Jc, C, Lam))
+
+
+def ume_axes(
+    Jc: np.ndarray, C: np.ndarray, Lam: float | np.ndarray = PAPER_LAMBDA
+) -> tuple[np.ndarray, np.ndarray]:
+    """Principal axes of the UME from the SVD of ``C^T Lambda^T Jc``.
+
+    Returns ``(lengths, directions)``: the singular values (3,), largest first, and the left
+    singular vectors as the columns of a 3x3 orthonormal matrix (world frame), each signed so
+    that its largest-magnitude component is positive. ``mu = Z diag(lengths^2) Z^T``.
+    """
+    M = _ume_factor(Jc, C, Lam)
+    Z, lengths, _ = np.linalg.svd(M, full_matrices=False)
+    pivot = np.argmax(np.abs(Z), axis=0)
+    signs = np.sign(Z[pivot, np.arange(3)])
+    signs[signs == 0] = 1.0
+    return lengths, Z * signs[None, :]
+
+
+def isotropy(J: np.ndarray) -> float:
+    """Isotropy index ``sigma_min(J) / sigma_max(J)`` in [0, 1] (0 for a zero matrix).
+
+    Note that J mixes m/m and m/rad columns, so the index depends on that choice of units.
+    """
+    J = _array("J", J, (3, None))
+    s = np.linalg.svd(J, compute_uv=False)
+    return float(s[-1] / s[0]) if s[0] > 0 else 0.0
+
+
+# ------------------------------------------------------------------------------- cost
+def logdet_spd(A: np.ndarray) -> float:
+    """``log det A`` of a symmetric positive definite matrix via Cholesky.
+
+    Raises ValueError naming the problem if A is not square, not finite, not symmetric (relative
+    tolerance 1e-8) or not positive definite.
+    """
+    c, _ = _cho(A, "matrix")
+    return float(2.0 * np.sum(np.log(np.diag(c))))
+
+
+def cost(mu: np.ndarray, mu_d: np.ndarray) -> float:
+    """Reshaping cost of eq. 12: ``log det((mu + mu_d)/2) - 1/2 log det(mu mu_d)``.
+
+    Evaluated as ``logdet((mu + mu_d)/2) - (logdet(mu) + logdet(mu_d))/2`` with three Cholesky
+    factorisations. Dimensionless, >= 0, zero iff ``mu == mu_d``, symmetric in its arguments and
+    invariant under ``mu -> A mu A^T`` applied to both (A invertible).
+    """
+    mu = _array("mu", mu, (3, 3))
+    mu_d = _array("mu_d", mu_d, (3, 3))
+    ld_mean = _logdet(0.5 * (mu + mu_d), "(mu + mu_d)/2")
+    return ld_mean - 0.5 * (_logdet(mu, "mu") + _logdet(mu_d, "mu_d"))
+
+
+def _logdet(A: np.ndarray, name: str) -> float:
+    c, _ = _cho(A, name)
+    return float(2.0 * np.sum(np.log(np.diag(c))))
+
+
+def _spd_inverse(A: np.ndarray, name: str) -> np.ndarray:
+    factor = _cho(A, name)
+    inv = scipy.linalg.cho_solve(factor, np.eye(A.shape[0]), check_finite=False)
+    return 0.5 * (inv + inv.T)
+
+
+def cost_gradient(mu: np.ndarray, mu_d: np.ndarray, dmu_dq: np.ndarray) -> np.ndarray:
+    """Gradient of :func:`cost` with respect to q, shape (m,).
+
+    ``d cost / d q_k = tr(((mu + mu_d)^-1 - 1/2 mu^-1) dmu/dq_k)`` (eq. 12-13); ``dmu_dq`` has
+    shape (m, 3, 3), entry k being ``d mu / d q_k``. Units: 1/m for beta, 1/rad for alpha.
+    """
+    mu = _array("mu", mu, (3, 3))
+    mu_d = _array("mu_d", mu_d, (3, 3))
+    dmu_dq = _array("dmu_dq", dmu_dq, (None, 3, 3))
+    G = _spd_inverse(mu + mu_d, "mu + mu_d") - 0.5 * _spd_inverse(mu, "mu")
+    return np.einsum("ij,kji->k", G, dmu_dq)
+
+
+def ume_derivative(
+    J_plus: np.ndarray,
+    C_plus: np.ndarray,
+    J_minus: np.ndarray,
+    C_minus: np.ndarray,
+    q_plus: np.ndarray,
+    q_minus: np.ndarray,
+    dq: float | np.ndarray,
+    limits: JointLimits,
+    Lam: float | np.ndarray = PAPER_LAMBDA,
+    k_c: float = DEFAULT_K_C,
+) -> np.ndarray:
+    """Central-difference derivative ``d mu / d q_k``, shape (m, 3, 3).
+
+    Row k of ``q_plus`` / ``q_minus`` (shape (m, 2n)) is ``q +- dq_k e_k`` (see
+    :func:`central_configurations`); ``J_plus[k]``, ``C_plus[k]`` (shapes (m, 3, 2n), (m, 3, 3))
+    are the Jacobian and compliance evaluated there, likewise for minus. At each perturbed
+    configuration the constrained Jacobian is recomputed, so the derivative includes the
+    penalty's dependence on q (including through the neighbour-dependent bounds of eq. 17)::
+
+        dmu/dq_k = (mu(q + dq_k e_k) - mu(q - dq_k e_k)) / (2 dq_k)
+
+    ``dq`` is a scalar or shape (m,), in m for beta and rad for alpha; a row pair that is not
+    ``2 dq_k e_k`` apart raises ValueError.
+    """
+    q_plus = _array("q_plus", q_plus, (None, None))
+    m, nq = q_plus.shape
+    q_minus = _array("q_minus", q_minus, (m, nq))
+    J_plus = _array("J_plus", J_plus, (m, 3, nq))
+    J_minus = _array("J_minus", J_minus, (m, 3, nq))
+    C_plus = _array("C_plus", C_plus, (m, 3, 3))
+    C_minus = _array("C_minus", C_minus, (m, 3, 3))
+    dq = np.broadcast_to(_array("dq", np.atleast_1d(dq), (None,)), (m,)).astype(float)
+    if np.any(dq <= 0):
+        raise ValueError(f"dq must be > 0, got {dq.tolist()}")
+    if m > nq:
+        raise ValueError(f"{m} perturbed configurations for {nq} joints")
+    expected = 2.0 * np.eye(m, nq) * dq[:, None]
+    diff = q_plus - q_minus
+    tol = 1e-9 * np.maximum(1.0, np.abs(q_plus) + np.abs(q_minus)) + 1e-6 * np.abs(expected)
+    if np.any(np.abs(diff - expected) > tol):
+        k = int(np.argwhere(np.abs(diff - expected) > tol)[0, 0])
+        raise ValueError(
+            f"q_plus[{k}] - q_minus[{k}] = {diff[k].tolist()} is not 2 dq_{k} e_{k} "
+            f"(dq_{k} = {dq[k]:g})"
+        )
+    k_c = _check_k_c(k_c)
+    Lm = _lambda_matrix(Lam)
+    # mu at every perturbed configuration at once: the same kernels as constrained_jacobian
+    # and ume, over the stacks
+    mu_p = _gram(_factor(_constrained(J_plus, q_plus, k_c, limits), C_plus, Lm))
+    mu_m = _gram(_factor(_constrained(J_minus, q_minus, k_c, limits), C_minus, Lm))
+    return (mu_p - mu_m) / (2.0 * dq)[:, None, None]
+
+
+# ------------------------------------------------------------------------------- desired mu
+def desired_isotropic(scale: float) -> np.ndarray:
+    """Spherical desired UME ``mu_d = scale * I`` (no force task); ``scale`` > 0, units of mu."""
+    scale = float(scale)
+    if not (math.isfinite(scale) and scale > 0.0):
+        raise ValueError(f"desired ellipsoid scale must be a finite number > 0, got {scale}")
+    return scale * np.eye(3)
+
+
+def desired_force(a: np.ndarray, nu: float = PAPER_NU, scale: float = 1.0) -> np.ndarray:
+    """Desired UME for a force task along ``a`` (eq. 13): ``s U diag(nu, 1, 1) U^T``.
+
+    ``U = [a, a_perp1, a_perp2]`` is orthonormal with ``a`` normalised (world frame), so the
+    result equals ``s (I - (1 - nu) a a^T)`` and does not depend on the choice of the two
+    perpendicular axes: eigenvalue ``nu * s`` along a (velocity shrunk, force capability
+    enlarged) and ``s`` perpendicular. Requires ``0 < nu < 1`` (nu = 0 would be singular),
+    finite ``|a| > 0`` and ``scale > 0``.
+    """
+    a = np.asarray(a, dtype=float)
+    if a.shape != (3,) or not np.all(np.isfinite(a)):
+        raise ValueError(f"force direction a must be a finite 3-vector, got {a.tolist()}")
+    amax = float(np.max(np.abs(a)))
+    if amax == 0.0:
+        raise ValueError("force direction a must be non-zero, got [0, 0, 0]")
+    a = a / amax
+    a = a / np.linalg.norm(a)
+    nu = float(nu)
+    if not (math.isfinite(nu) and 0.0 < nu < 1.0):
+        raise ValueError(f"nu must satisfy 0 < nu < 1 (nu = 0 is singular), got {nu}")
+    mu_d = desired_isotropic(scale) @ (np.eye(3) - (1.0 - nu) * np.outer(a, a))
+    return 0.5 * (mu_d + mu_d.T)
+
+
+def default_scale(mu: np.ndarray) -> float:
+    """Geometric mean of the eigenvalues of an SPD ``mu``: ``det(mu)^(1/3)`` (units of mu).
+
+    The default size of the desired ellipsoid: frozen at the start of a run, it asks the
+    controller to change the shape of the UME, not its volume.
+    """
+    mu = _array("mu", mu, (3, 3))
+    return float(math.exp(_logdet(mu, "mu") / 3.0))

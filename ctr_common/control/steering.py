@@ -1,0 +1,254 @@
+"""One control step of the paper's controllers, from a measured tip to a joint command.
+
+``Steering.step`` does what the controller of Fig. 2 does every period T: solve the nominal
+model at the current joints, get J and C by central differences (and, for manipulability
+reshaping, J and C at q +- H_k/2 e_k for the exact derivative of mu), evaluate the unified
+manipulability ellipsoid and the log-det cost, apply the chosen law (eq. 6, 7-8 or 16),
+integrate over one period and make the command safe (eq. 17, tip order). The batch of perturbed
+solves goes through a ``RowSolver`` so that a service can spread it over worker processes;
+the default solves it in this process.
+
+Frames and units: world frame, m, rad, N, s. ``q = [beta_1..n, alpha_1..n]``.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ctr_common.control import manipulability as um
+from ctr_common.control.laws import LAWS, ControlGains, ControlStop
+from ctr_common.control.limits import LimitEvent, LimitKind, enforce_limits
+from ctr_common.model.kinematics import (
+    DEFAULT_OUTER,
+    DEFAULT_STEPS,
+    KinematicsError,
+    RowSolver,
+    Steps,
+    jacobian_and_compliance,
+    jacobians_around,
+)
+from ctr_common.model.mechanics import Model, Solution
+
+__all__ = ["RowSolver", "Steering", "SteeringConfig", "StepReport"]
+
+@dataclass(frozen=True)
+class SteeringConfig:
+    """Controller settings (paper values by default).
+
+    ``law``: "reshaping" (eq. 7-8), "jacobian" (eq. 6) or "dls" (eq. 16). ``stiffness_n_per_m``:
+    Lambda = s I of eq. 10. ``force_direction``: unit vector of a force task (world frame);
+    None gives the isotropic desired ellipsoid. ``nu``: minor axis of the force-task ellipsoid
+    (eq. 13). ``mu_scale``: size s of the desired ellipsoid; None freezes the geometric mean of
+    mu's eigenvalues at the first step (the paper gives no value). ``penalise_tip_order``: the
+    penalty of eq. 15 also sees the tip-order limit (beyond the paper, which penalises eq. 17
+    only; the tip order is enforced on every command either way). ``max_speed_*``: joint speed
+    limits; a faster command is scaled down as a whole (its direction, and so its null-space
+    part, is kept) and the scaling reported.
+    """
+
+    law: str = "reshaping"
+    gains: ControlGains = field(default_factory=ControlGains)
+    period_s: float = 0.05
+    stiffness_n_per_m: float = um.PAPER_LAMBDA
+    k_c: float = um.DEFAULT_K_C
+    force_direction: tuple[float, float, float] | None = None
+    nu: float = um.PAPER_NU
+    mu_scale: float | None = None
+    steps: Steps = DEFAULT_STEPS
+    outer: Steps = DEFAULT_OUTER
+    penalise_tip_order: bool = True
+    max_speed_beta_m_s: float = 0.025
+    max_speed_alpha_rad_s: float = 1.5
+
+    def __post_init__(self) -> None:
+        if self.law not in LAWS:
+            raise ValueError(f"unknown control law {self.law!r}; choose one of {sorted(LAWS)}")
+        if not (self.period_s > 0):
+            raise ValueError(f"period_s must be > 0, got {self.period_s}")
+        if not (self.stiffness_n_per_m > 0):
+            raise ValueError(f"stiffness_n_per_m must be > 0, got {self.stiffness_n_per_m}")
+
+
+@dataclass
+class StepReport:
+    """What one control step computed and commanded (world frame, SI units)."""
+
+    q_cmd: np.ndarray          # safe commanded joints for the end of the period
+    q_dot: np.ndarray          # law's joint velocity before limiting
+    x_model: np.ndarray        # nominal model's tip at q_now
+    error_m: float             # |xd - x_measured|
+    J: np.ndarray
+    C: np.ndarray
+    mu: np.ndarray
+    mu_desired: np.ndarray
+    cost: float
+    isotropy: float
+    margin: float              # nominal model's stability margin at q_now
+    cost_grad: np.ndarray | None
+    clamped: list[LimitEvent]  # joint-limit / tip-order clamps of the command (eq. 17)
+    speed_limited: list[LimitEvent]  # how the velocity was scaled to the speed limits
+    timings_ms: dict[str, float]
+
+
+class Steering:
+    """The controller's computations for one period; keeps the model's warm start and mu_d."""
+
+    def __init__(self, model: Model, config: SteeringConfig | None = None,
+                 row_solver: RowSolver | None = None):
+        self.model = model
+        self.robot = model.robot
+        self.config = config or SteeringConfig()
+        self.law = LAWS[self.config.law]
+        self.rows: RowSolver | None = row_solver  # None: solved in this process
+        self._sol: Solution | None = None
+        self.mu_desired: np.ndarray | None = None
+        self._timings: deque[dict[str, float]] = deque(maxlen=10000)  # latest steps' parts
+
+    # ------------------------------------------------------------------ pieces
+    def nominal(self, q_now: np.ndarray) -> Solution:
+        """Nominal model at q_now, warm-started from the previous step."""
+        guess = self._sol.guess if self._sol is not None else None
+        sol = self.model.solve(q_now, guess=guess)
+        if not sol.converged:
+            raise ControlStop(f"nominal model does not solve at q = {q_now.tolist()}: "
+                              f"{sol.reason}")
+        self._sol = sol
+        return sol
+
+    def kinematics(self, sol: Solution, with_gradient: bool):
+        """J, C at q (and J, C at q +- H/2 e_k when ``with_gradient``), via the row solver."""
+        cfg = self.config
+        try:
+            if not with_gradient:
+                J, C, _ = jacobian_and_compliance(self.model, sol.q, sol.force, sol=sol,
+                                                  steps=cfg.steps, rows=self.rows)
+                return J, C, None
+            J, C, *around = jacobians_around(self.model, sol, steps=cfg.steps,
+                                             outer=cfg.outer, rows=self.rows)
+            return J, C, tuple(around)
+        except KinematicsError as exc:
+            raise ControlStop(str(exc)) from exc
+
+    def _speed_limited(self, q_task: np.ndarray, q_null: np.ndarray
+                       ) -> tuple[np.ndarray, list[LimitEvent]]:
+        """q_task + s q_null with the largest s in [0, 1] within the joint speed limits; if the
+        task part alone is too fast, it is scaled down as a whole (direction kept)."""
+        n = q_task.shape[0] // 2
+        cap = np.array([self.config.max_speed_beta_m_s] * n
+                       + [self.config.max_speed_alpha_rad_s] * n)
+        names = [f"beta_{i + 1}" for i in range(n)] + [f"alpha_{i + 1}" for i in range(n)]
+        ratio = np.abs(q_task) / cap
+        k = int(np.argmax(ratio))
+        if ratio[k] > 1.0:
+            unit = "m/s" if k < n else "rad/s"
+            return q_task / ratio[k], [LimitEvent(
+                LimitKind.SPEED,
+                f"task command scaled by {1 / ratio[k]:.3g} and null-space motion dropped "
+                f"({names[k]} asked {q_task[k]:.4g} {unit}, limit {cap[k]:g} {unit})",
+                joint=names[k], requested=float(q_task[k]), applied=float(cap[k]))]
+        full = q_task + q_null
+        if np.all(np.abs(full) <= cap):
+            return full, []
+        s = 1.0
+        for j in range(2 * n):
+            if abs(full[j]) > cap[j] and q_null[j] != 0.0:
+                bound = (np.sign(q_null[j]) * cap[j] - q_task[j]) / q_null[j]
+                s = min(s, max(0.0, float(bound)))
+        return q_task + s * q_null, [LimitEvent(
+            LimitKind.SPEED, f"null-space motion scaled by {s:.3g}", requested=1.0, applied=s)]
+
+    def _desired(self, mu: np.ndarray) -> np.ndarray:
+        if self.mu_desired is None:
+            cfg = self.config
+            s = cfg.mu_scale if cfg.mu_scale is not None else um.default_scale(mu)
+            if cfg.force_direction is None:
+                self.mu_desired = um.desired_isotropic(s)
+            else:
+                self.mu_desired = um.desired_force(np.asarray(cfg.force_direction), cfg.nu, s)
+        return self.mu_desired
+
+    # ------------------------------------------------------------------ the step
+    def step(self, q_now, x_measured, xd, xd_dot, q_set=None,
+             dt_s: float | None = None) -> StepReport:
+        """Joint command for the end of this period. Raises ControlStop (never commands
+        motion) if a measurement is not finite or the model cannot be evaluated.
+
+        ``q_now``: where the joints are (the model, J and C are evaluated there); ``q_set``:
+        the set-point the axes are heading to, from which the command is integrated (default
+        ``q_now``: axes that reach every command within the period); ``dt_s``: the time the
+        command covers (default the period; more when the loop skipped ticks)."""
+        t0 = time.perf_counter()
+        q_now = np.asarray(q_now, dtype=float)
+        q_set = q_now if q_set is None else np.asarray(q_set, dtype=float)
+        dt = self.config.period_s if dt_s is None else float(dt_s)
+        if not dt > 0:
+            raise ControlStop(f"dt_s must be > 0, got {dt_s}")
+        if q_set.shape != q_now.shape:
+            raise ControlStop(f"q_set has shape {q_set.shape}, q_now {q_now.shape}")
+        for name, v in (("q_now", q_now), ("q_set", q_set), ("x_measured", x_measured),
+                        ("xd", xd), ("xd_dot", xd_dot)):
+            a = np.asarray(v, dtype=float)
+            if not np.all(np.isfinite(a)):
+                raise ControlStop(f"non-finite {name}: {a.tolist()}")
+        x = np.asarray(x_measured, dtype=float)
+        cfg = self.config
+        try:
+            sol = self.nominal(q_now)
+        except ValueError as exc:  # q_now itself invalid (model's own check)
+            raise ControlStop(f"invalid joint state: {exc}") from exc
+        t1 = time.perf_counter()
+        reshaping = cfg.law == "reshaping"
+        J, C, grad_in = self.kinematics(sol, with_gradient=reshaping)
+        t2 = time.perf_counter()
+        limits = (self.robot.translation_bounds if cfg.penalise_tip_order
+                  else self.robot.limits)
+        Jc = um.constrained_jacobian(J, q_now, limits, cfg.k_c)
+        mu = um.ume(Jc, C, cfg.stiffness_n_per_m)
+        if self.mu_desired is None and not np.all(np.linalg.eigvalsh(mu) > 0):
+            raise ControlStop("the manipulability ellipsoid is singular at the start; "
+                              "cannot size the desired ellipsoid")
+        mu_d = self._desired(mu)
+        # the penalty of eq. 15 zeroes columns at the joint limits and can make mu singular;
+        # a floor of 1e-6 of the desired size keeps the log-det cost and its gradient finite
+        floor = 1e-6 * float(np.trace(mu_d)) / 3.0 * np.eye(3)
+        mu_r = mu + floor
+        try:
+            cost = um.cost(mu_r, mu_d)
+            grad = None
+            if grad_in is not None:
+                Jp, Cp, Jm, Cm, qp, qm, dq = grad_in
+                dmu = um.ume_derivative(Jp, Cp, Jm, Cm, qp, qm, dq, limits,
+                                        cfg.stiffness_n_per_m, cfg.k_c)
+                grad = um.cost_gradient(mu_r, mu_d, dmu)
+        except ValueError as exc:
+            raise ControlStop(f"manipulability cost undefined: {exc}") from exc
+        t3 = time.perf_counter()
+        xd_a, xd_dot_a = np.asarray(xd, float), np.asarray(xd_dot, float)
+        q_dot = self.law(J, x, xd_a, xd_dot_a, cfg.gains, grad)
+        # task priority under the speed limits: the null-space part of eq. 7 is scaled first
+        q_task = LAWS["jacobian"](J, x, xd_a, xd_dot_a, cfg.gains) if reshaping else q_dot
+        q_dot_safe, speed = self._speed_limited(q_task, q_dot - q_task)
+        q_cmd, clamped = enforce_limits(q_set + dt * q_dot_safe, q_set, self.robot)
+        t4 = time.perf_counter()
+        timings = {"model": 1e3 * (t1 - t0), "kinematics": 1e3 * (t2 - t1),
+                   "manipulability": 1e3 * (t3 - t2), "law": 1e3 * (t4 - t3),
+                   "total": 1e3 * (t4 - t0)}
+        self._timings.append(timings)
+        return StepReport(
+            q_cmd=q_cmd, q_dot=q_dot, x_model=sol.tip.copy(),
+            error_m=float(np.linalg.norm(np.asarray(xd, float) - x)), J=J, C=C, mu=mu,
+            mu_desired=mu_d, cost=cost, isotropy=um.isotropy(J), margin=sol.margin,
+            cost_grad=grad, clamped=clamped, speed_limited=speed,
+            timings_ms=timings,
+        )
+
+    def timing_summary(self) -> str:
+        """Median time (ms) of each part of the latest steps, for the log."""
+        if not self._timings:
+            return "no steps"
+        return ", ".join(f"{name} {np.median([t[name] for t in self._timings]):.2f}"
+                         for name in self._timings[0])

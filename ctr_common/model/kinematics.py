@@ -1,0 +1,223 @@
+"""Jacobian (eq. 4) and compliance (eq. 11) of the tip by central differences of the model.
+
+Every perturbed configuration is fully re-solved (docs/model.md §4: holding the shooting unknowns
+fixed gives wrong columns), warm-started from the nominal equilibrium on the same integration
+grid, and all of them go to the solver as one batch (:meth:`Model.solve_tips`), so the same rows
+can be spread over worker processes. Units: J is m/m for the beta columns and m/rad for the
+alpha columns, C is m/N; both in the world frame.
+
+The step sizes come from a convergence study (kept as
+``tests/test_kinematics.py::test_step_size_convergence_study``): J and C change by less than
+1e-8 relative between steps 0.01x and 1x the defaults and by 2e-7 at 5x (truncation), so the
+defaults sit in the flat middle: 2e-5 m (beta), 2e-4 rad (alpha), 2e-4 N (force).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from ctr_common.model.mechanics import Guess, Model, Solution
+
+__all__ = [
+    "GradientStencil",
+    "KinematicsError",
+    "RowSolver",
+    "Stencil",
+    "Steps",
+    "compliance",
+    "jacobian",
+    "jacobian_and_compliance",
+    "jacobians_around",
+]
+
+
+class KinematicsError(RuntimeError):
+    """A perturbed configuration of a central difference could not be solved."""
+
+
+@dataclass(frozen=True, slots=True)
+class Steps:
+    """Full central-difference steps: x(q + h/2) - x(q - h/2) over h (the paper's eq. 4)."""
+
+    beta_m: float = 2e-5
+    alpha_rad: float = 2e-4
+    force_n: float = 2e-4
+
+    def joint(self, n: int) -> np.ndarray:
+        return np.array([self.beta_m] * n + [self.alpha_rad] * n)
+
+
+DEFAULT_STEPS = Steps()
+
+
+@dataclass(frozen=True)
+class Stencil:
+    """The 4n + 6 perturbed rows of J and C around one configuration (q, force).
+
+    Row order: for each joint k, q + h_k/2 e_k then q - h_k/2 e_k; then for each force axis j,
+    F + h_f/2 e_j then F - h_f/2 e_j.
+    """
+
+    q: np.ndarray
+    force: np.ndarray
+    steps: Steps = DEFAULT_STEPS
+
+    @property
+    def n_rows(self) -> int:
+        return 2 * self.q.shape[0] + 6
+
+    def rows(self) -> tuple[np.ndarray, np.ndarray]:
+        m = self.q.shape[0]
+        h = self.steps.joint(m // 2)
+        Q = np.tile(self.q, (2 * m + 6, 1))
+        F = np.tile(self.force, (2 * m + 6, 1))
+        for k in range(m):
+            Q[2 * k, k] += 0.5 * h[k]
+            Q[2 * k + 1, k] -= 0.5 * h[k]
+        for j in range(3):
+            F[2 * m + 2 * j, j] += 0.5 * self.steps.force_n
+            F[2 * m + 2 * j + 1, j] -= 0.5 * self.steps.force_n
+        return Q, F
+
+    def assemble(self, tips: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """J (3, 2n) and C (3, 3) from the tips of :meth:`rows` (m)."""
+        m = self.q.shape[0]
+        h = self.steps.joint(m // 2)
+        d = tips[0:2 * m:2] - tips[1:2 * m:2]
+        J = (d / h[:, None]).T
+        dc = tips[2 * m::2] - tips[2 * m + 1::2]
+        C = (dc / self.steps.force_n).T
+        return J, C
+
+
+DEFAULT_OUTER = Steps(beta_m=1e-4, alpha_rad=1e-3, force_n=0.0)
+
+
+@dataclass(frozen=True)
+class GradientStencil:
+    """All rows of one reshaping control step: J and C at q, and at q +- H_k/2 e_k.
+
+    The exact derivative of mu (docs/model.md §5) needs J and C at the 4n configurations
+    ``q +- H_k / 2 e_k`` (H = ``outer``): 1 + 4n stencils of 4n + 6 rows each, 234 rows for three
+    tubes, solved as one batch (or split across workers) and assembled here.
+    """
+
+    q: np.ndarray
+    force: np.ndarray
+    steps: Steps = DEFAULT_STEPS
+    outer: Steps = DEFAULT_OUTER
+
+    def centers(self) -> tuple[np.ndarray, np.ndarray]:
+        """q_plus, q_minus (2n, 2n): row k is q +- H_k/2 e_k."""
+        h = 0.5 * self.outer.joint(self.q.shape[0] // 2)
+        step = np.diag(h)
+        return self.q[None, :] + step, self.q[None, :] - step
+
+    def stencils(self) -> list[Stencil]:
+        qp, qm = self.centers()
+        return [Stencil(self.q, self.force, self.steps)] + [
+            Stencil(c, self.force, self.steps) for c in (*qp, *qm)]
+
+    def rows(self) -> tuple[np.ndarray, np.ndarray]:
+        parts = [st.rows() for st in self.stencils()]
+        return np.vstack([p[0] for p in parts]), np.vstack([p[1] for p in parts])
+
+    def assemble(self, tips: np.ndarray):
+        """(J, C, J_plus, C_plus, J_minus, C_minus): J (3, 2n), J_plus (2n, 3, 2n), ..."""
+        sts = self.stencils()
+        r = sts[0].n_rows
+        pieces = [st.assemble(tips[i * r:(i + 1) * r]) for i, st in enumerate(sts)]
+        m = self.q.shape[0]
+        J, C = pieces[0]
+        Jp = np.array([p[0] for p in pieces[1:1 + m]])
+        Cp = np.array([p[1] for p in pieces[1:1 + m]])
+        Jm = np.array([p[0] for p in pieces[1 + m:]])
+        Cm = np.array([p[1] for p in pieces[1 + m:]])
+        return J, C, Jp, Cp, Jm, Cm
+
+
+# (Q, F, guess, grid, starts) -> (tips (B, 3), ok (B,), unknowns (B, n+2)); the default is
+# Model.solve_tips in this process, a service spreads the rows over worker processes
+RowSolver = Callable[[np.ndarray, np.ndarray, Guess, np.ndarray, "np.ndarray | None"],
+                     tuple[np.ndarray, np.ndarray, np.ndarray]]
+
+
+def _center(model: Model, q, force, sol: Solution | None) -> Solution:
+    if sol is not None and sol.converged:
+        return sol
+    center = model.solve(q, force)
+    if not center.converged:
+        raise KinematicsError(f"the nominal configuration does not solve: {center.reason}")
+    return center
+
+
+def _solved(ok: np.ndarray, what: str) -> None:
+    if not ok.all():
+        bad = np.flatnonzero(~ok).tolist()
+        raise KinematicsError(f"perturbed solves {bad[:8]} of {what} did not converge on the "
+                              "nominal branch (too close to a fold?)")
+
+
+def _local(model: Model) -> RowSolver:
+    return lambda Q, F, guess, grid, starts: model.solve_tips(Q, F, guess, grid=grid,
+                                                               starts=starts)
+
+
+def jacobian_and_compliance(model: Model, q, force=None, *, sol: Solution | None = None,
+                            steps: Steps = DEFAULT_STEPS, rows: RowSolver | None = None
+                            ) -> tuple[np.ndarray, np.ndarray, Solution]:
+    """J (3, 2n) and C (3, 3) at (q, force) from one batch of 4n + 6 solves.
+
+    ``sol`` is the equilibrium at (q, force) if the caller has it (it defines the branch);
+    otherwise it is solved. ``rows`` solves the batch (default: here). Raises
+    :class:`KinematicsError` if a perturbed row fails.
+    """
+    f = np.zeros(3) if force is None else model.check_force(force)
+    qa = model.check_q(q)
+    center = _center(model, qa, f, sol)
+    rows = rows or _local(model)
+    st = Stencil(qa, f, steps)
+    Q, F = st.rows()
+    tips, ok, _ = rows(Q, F, model.chord_guess(center.guess, center.grid), center.grid, None)
+    _solved(ok, "J and C")
+    J, C = st.assemble(tips)
+    return J, C, center
+
+
+def jacobians_around(model: Model, sol: Solution, *, steps: Steps = DEFAULT_STEPS,
+                     outer: Steps = DEFAULT_OUTER, rows: RowSolver | None = None):
+    """J and C at sol.q and at q +- H_k/2 e_k (the exact derivative of mu needs them).
+
+    Two batches: the 4n centres, then their 4n stencils plus the nominal one (234 rows for
+    three tubes), each row started from its centre's unknowns. The guess is upgraded once
+    (:meth:`Model.chord_guess`) so that no solver recomputes its Jacobian. Returns
+    (J, C, J_plus, C_plus, J_minus, C_minus, q_plus, q_minus, dq) with dq = H/2.
+    """
+    rows = rows or _local(model)
+    q, f = sol.q, sol.force
+    guess = model.chord_guess(sol.guess, sol.grid)
+    gs = GradientStencil(q, f, steps, outer)
+    qp, qm = gs.centers()
+    centers = np.vstack([qp, qm])
+    _, okc, Zc = rows(centers, np.tile(f, (centers.shape[0], 1)), guess, sol.grid, None)
+    _solved(okc, "the gradient's centres")
+    Q, F = gs.rows()
+    per = 2 * q.shape[0] + 6
+    starts = np.vstack([np.tile(guess.z, (per, 1))] + [np.tile(z, (per, 1)) for z in Zc])
+    tips, ok, _ = rows(Q, F, guess, sol.grid, starts)
+    _solved(ok, "the gradient's stencils")
+    J, C, Jp, Cp, Jm, Cm = gs.assemble(tips)
+    return J, C, Jp, Cp, Jm, Cm, qp, qm, 0.5 * outer.joint(q.shape[0] // 2)
+
+
+def jacobian(model: Model, q, force=None, **kw) -> np.ndarray:
+    """Tip Jacobian dx/dq (3, 2n): m/m (beta), m/rad (alpha), world frame."""
+    return jacobian_and_compliance(model, q, force, **kw)[0]
+
+
+def compliance(model: Model, q, force=None, **kw) -> np.ndarray:
+    """Tip compliance dx/dF (3, 3), m/N, world frame."""
+    return jacobian_and_compliance(model, q, force, **kw)[1]

@@ -1,0 +1,604 @@
+"""Tip-loaded Cosserat model of a concentric tube robot (docs/model.md §3), with snapping.
+
+``Model(robot).solve(q, force)`` returns the equilibrium shape of the robot for joint values
+``q = [beta_1..n, alpha_1..n]`` (m, rad) under a tip force (N, world frame). The world frame has
+its origin at the entry point ``s = 0`` and its z axis along the insertion direction; the part
+``s < 0`` is held straight by the entry guide.
+
+Branches and snapping
+---------------------
+The robot is multistable, so a solve is always *continued* from a known equilibrium:
+
+* warm (``guess=`` a previous solution's ``guess``): Newton from the previous unknowns; if that
+  fails, or converges with a non-positive margin, or jumps too far, the previous solution is
+  continued to the new configuration in adaptive steps;
+* cold (no guess): continued from the aligned, unloaded configuration of the same betas (all
+  alpha equal, no twist: its equilibrium is known exactly) along the shortest rotation.
+
+The stability margin is ``det(B) / det(B_aligned)``, B the exact residual Jacobian of the
+shooting problem: 1 at the aligned configuration, positive on the branch connected to it, zero
+at a fold. When a continuation meets a fold, the branch is lost: the robot snaps. With
+``recover=True`` the model then finds the stable equilibria reachable by continuation from the
+aligned configuration along the other windings of the relative base rotations (each path keeping
+margin > 0) and lands on the one with the least potential energy, reporting ``snapped=True``
+and the tip jump. With ``recover=False`` the solve reports ``converged=False`` and why.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, field, replace
+from typing import NamedTuple
+
+import numpy as np
+
+from ctr_common.model import shooting as _k
+from ctr_common.model.robot import Robot
+
+__all__ = ["BatchSolution", "Guess", "Model", "Solution"]
+
+_NO_GRID = np.empty(0, dtype=np.int64)
+_NO_B = np.empty((0, 0))
+
+
+class _Out(NamedTuple):
+    """Buffers of one compiled batch call (row b is configuration b)."""
+
+    Z: np.ndarray      # (B, n+2) unknowns
+    s: np.ndarray      # (B, N) arc length of the recorded nodes
+    r: np.ndarray      # (B, N, 3) backbone
+    x: np.ndarray      # (B, N, 2n+3) psi, uz, mb at the nodes
+    steps: np.ndarray  # (B, 2n+1) RK4 steps per segment
+    R: np.ndarray      # (B, 3, 3) tip frame
+    B: np.ndarray      # (B, n+2, n+2) residual Jacobian at the solution (NaN if not computed)
+    info: np.ndarray   # (B, N_INFO)
+
+
+@dataclass(frozen=True, slots=True)
+class Guess:
+    """Warm-start state: shooting unknowns and the configuration they solve.
+
+    ``z`` holds ``uz_1..n(0)`` (1/m) and ``(R^T m)_xy(0) / sum kb`` (1/m; zero when unloaded).
+    """
+
+    z: np.ndarray
+    q: np.ndarray
+    force: np.ndarray
+    tip: np.ndarray
+    margin: float = 1.0
+    B: np.ndarray | None = None   # residual Jacobian at the solution (chord steps reuse it)
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class Solution:
+    """An equilibrium of the robot (or the reason none was found).
+
+    Frames and units: world frame (origin at the entry point, z along insertion), metres,
+    radians, newtons, joules. ``backbone[k]`` is the centreline at arc length ``s[k]``; tube i's
+    exposed part is ``backbone[: tube_end_index[i] + 1]``.
+    """
+
+    converged: bool
+    reason: str
+    q: np.ndarray
+    force: np.ndarray
+    tip: np.ndarray
+    tip_rotation: np.ndarray
+    s: np.ndarray
+    backbone: np.ndarray
+    twist: np.ndarray          # psi_i(s), rad, (N, n)
+    torsion: np.ndarray        # uz_i(s), 1/m, (N, n)
+    moment_body: np.ndarray    # R^T m (s), N m, (N, 3)
+    tube_end_index: tuple[int, ...]
+    margin: float
+    energy: float              # elastic energy, J (includes the straightened parts behind s = 0)
+    potential: float           # energy - F . tip, J
+    iterations: int
+    residual: float
+    grid: np.ndarray           # RK4 steps per segment (pass back as grid= to reuse)
+    guess: Guess | None
+    snapped: bool = False
+    tip_jump: float = 0.0      # m, tip displacement of the snap
+    details: dict = field(default_factory=dict)
+
+    def tube_backbone(self, i: int) -> np.ndarray:
+        """Exposed centreline of tube ``i`` (0-based, 0 innermost), (M, 3) m."""
+        return self.backbone[: self.tube_end_index[i] + 1]
+
+    def summary(self) -> dict:
+        """JSON-ready summary (tip in mm)."""
+        return {
+            "converged": self.converged,
+            "reason": self.reason,
+            "q": [float(v) for v in self.q],
+            "force_n": [float(v) for v in self.force],
+            "tip_mm": [float(v) * 1e3 for v in self.tip],
+            "margin": float(self.margin),
+            "energy_j": float(self.energy),
+            "potential_j": float(self.potential),
+            "iterations": int(self.iterations),
+            "residual_per_m": float(self.residual),
+            "snapped": bool(self.snapped),
+            "tip_jump_mm": float(self.tip_jump) * 1e3,
+        }
+
+
+class BatchSolution(Sequence):
+    """Solutions of a batch: a sequence of :class:`Solution` with stacked array views."""
+
+    def __init__(self, solutions: list[Solution]):
+        self._sols = solutions
+        self.tips = np.array([s.tip for s in solutions]).reshape(len(solutions), 3)
+        self.converged = np.array([s.converged for s in solutions], dtype=bool)
+        self.margins = np.array([s.margin for s in solutions], dtype=float)
+
+    def __len__(self) -> int:
+        return len(self._sols)
+
+    def __getitem__(self, i):  # type: ignore[override]
+        return self._sols[i]
+
+    def __iter__(self) -> Iterator[Solution]:
+        return iter(self._sols)
+
+
+class Model:
+    """Shooting solver of the tip-loaded CTR model for one robot design.
+
+    Parameters: ``step_m`` the longest RK4 step (m; the tip moves < 1e-5 mm when it is halved at
+    the default), ``tol`` the Newton tolerance on the residuals (1/m), ``max_iter`` the Newton
+    iteration cap, ``recover`` whether a lost branch is followed to the equilibrium the robot
+    snaps to (else the solve reports the loss).
+    """
+
+    def __init__(self, robot: Robot | None = None, *, step_m: float = 4e-3, tol: float = 1e-9,
+                 max_iter: int = 30, recover: bool = True, max_step_per_m: float = 30.0,
+                 max_jump_per_m: float = 2.0, min_continuation_step: float = 1.0 / 4096,
+                 continuation_iter: int = 8, budget: int = 800):
+        self.robot = robot or Robot.default()
+        if not (step_m > 0 and tol > 0 and max_iter >= 1):
+            raise ValueError("step_m and tol must be > 0 and max_iter >= 1")
+        self.n = self.robot.n
+        self.step_m = float(step_m)
+        self.tol = float(tol)
+        self.max_iter = int(max_iter)
+        self.recover = bool(recover)
+        self.max_step = float(max_step_per_m)
+        self.max_jump = float(max_jump_per_m)
+        self.min_dt = float(min_continuation_step)
+        self.cont_iter = int(continuation_iter)
+        self.budget = int(budget)
+        self._calls = 0
+        r = self.robot
+        self._tubes = _k.tube_table(r.kb, r.kt, r.kappa, r.lengths, r.curved_lengths)
+        self._lengths = r.lengths
+        self._lengths_list = r.lengths.tolist()
+        self._kb = r.kb
+        self._kt = r.kt
+        self._kappa = r.kappa
+        self._lc = r.curved_lengths
+
+    # ------------------------------------------------------------------ validation
+    def check_q(self, q) -> np.ndarray:
+        """Validate joint values; returns them as a float array or raises ValueError."""
+        n = self.n
+        try:
+            qa = np.array(q, dtype=float).reshape(-1)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"q must be {2 * n} numbers [beta_1..{n}, alpha_1..{n}]") from exc
+        if qa.shape[0] != 2 * n:
+            raise ValueError(
+                f"q has {qa.shape[0]} values; this {n}-tube robot needs {2 * n} "
+                f"[beta_1..{n} (m), alpha_1..{n} (rad)]"
+            )
+        vals = qa.tolist()
+        if not all(math.isfinite(v) for v in vals):
+            bad = [f"q[{i}]" for i in range(2 * n) if not math.isfinite(vals[i])]
+            raise ValueError(f"q has non-finite values: {', '.join(bad)}")
+        lengths = self._lengths_list
+        tips = [vals[i] + lengths[i] for i in range(n)]
+        for i in range(n):
+            if vals[i] > 0.0:
+                raise ValueError(
+                    f"beta_{i + 1} = {vals[i]:.6g} m > 0: tube {i + 1}'s base would be past the "
+                    "entry point"
+                )
+        if tips[0] <= 0.0:
+            raise ValueError(
+                f"tube 1's tip is at s = {tips[0]:.6g} m, behind the entry point: "
+                "nothing is exposed"
+            )
+        for i in range(n - 1):
+            if tips[i + 1] > tips[i] + 1e-12:
+                raise ValueError(
+                    f"tips out of order: tube {i + 2}'s tip at s = {tips[i + 1]:.6g} m is beyond "
+                    f"tube {i + 1}'s tip at s = {tips[i]:.6g} m (need beta_i + L_i non-increasing)"
+                )
+        return qa
+
+    @staticmethod
+    def check_force(force) -> np.ndarray:
+        """Validate a tip force (N, world frame); returns a float array or raises ValueError."""
+        try:
+            f = np.array(force, dtype=float).reshape(-1)
+        except (TypeError, ValueError) as exc:
+            raise ValueError("force must be 3 numbers (N, world frame)") from exc
+        if f.shape[0] != 3:
+            raise ValueError(f"force has {f.shape[0]} values; it must be (Fx, Fy, Fz) in N")
+        if not all(math.isfinite(v) for v in f.tolist()):
+            raise ValueError(f"force has non-finite values: {f.tolist()}")
+        return f
+
+    # ------------------------------------------------------------------ public API
+    def solve(self, q, force=(0.0, 0.0, 0.0), guess: Guess | None = None, *,
+              recover: bool | None = None, grid: np.ndarray | None = None,
+              newton_only: bool = False) -> Solution:
+        """Equilibrium at joint values q (m, rad) under a world-frame tip force (N).
+
+        ``guess`` (a previous ``Solution.guess``) warm-starts and defines the branch followed;
+        ``grid`` (a previous ``Solution.grid``) reuses its integration grid. Never raises for a
+        configuration the model cannot solve: the result has ``converged=False`` and a reason.
+        ``newton_only`` (with a guess) runs Newton from the guess and nothing else: no
+        continuation and no stability checks, so that unstable equilibria can be studied.
+        """
+        qa = self.check_q(q)
+        f = self.check_force(force)
+        rec = self.recover if recover is None else bool(recover)
+        g = _NO_GRID if grid is None else np.ascontiguousarray(grid, dtype=np.int64)
+        self._calls = 0
+        if newton_only:
+            if guess is None:
+                raise ValueError("newton_only needs a guess")
+            out = self._run_one(qa, f, self._z_from(guess), g)
+            info = out.info[0]
+            if int(info[_k.I_STATUS]) != _k.CONVERGED:
+                return self._failed(qa, f, _k.STATUS_TEXT[int(info[_k.I_STATUS])], guess,
+                                    int(info[_k.I_ITERS]), float(info[_k.I_RESID]))
+            return self._make(out, 0, qa, f)
+        if guess is not None:
+            return self._solve_warm(qa, f, guess, rec, g)
+        return self._solve_cold(qa, f, g)
+
+    def solve_batch(self, Q, forces=None, guess: Guess | Sequence[Guess] | None = None, *,
+                    recover: bool | None = None, grid: np.ndarray | None = None) -> BatchSolution:
+        """Solve many configurations: Q (B, 2n) m/rad, forces None or (B, 3) N.
+
+        All are warm-started from ``guess`` (one shared, or one per row) in one compiled call;
+        any row whose direct Newton solve does not stay on its branch is finished like
+        :meth:`solve` (continuation, snap handling). Equal to solving the rows one by one.
+        """
+        Q = np.asarray(Q, dtype=float)
+        if Q.ndim != 2 or Q.shape[1] != 2 * self.n:
+            raise ValueError(f"Q must have shape (B, {2 * self.n}), got {Q.shape}")
+        nb = Q.shape[0]
+        Qv = np.array([self.check_q(row) for row in Q]).reshape(nb, 2 * self.n)
+        if forces is None:
+            Fs = np.zeros((nb, 3))
+        else:
+            Fs = np.asarray(forces, dtype=float)
+            if Fs.shape != (nb, 3):
+                raise ValueError(f"forces must have shape ({nb}, 3), got {Fs.shape}")
+            Fs = np.array([self.check_force(f) for f in Fs]).reshape(nb, 3)
+        rec = self.recover if recover is None else bool(recover)
+        g = _NO_GRID if grid is None else np.ascontiguousarray(grid, dtype=np.int64)
+        if guess is None or nb == 0:
+            return BatchSolution([self.solve(Qv[b], Fs[b], None, grid=grid) for b in range(nb)])
+        guesses = [guess] * nb if isinstance(guess, Guess) else list(guess)
+        if len(guesses) != nb:
+            raise ValueError(f"{len(guesses)} guesses for {nb} configurations")
+        Z = np.array([self._z_from(gs) for gs in guesses])
+        out = self._run(Qv, Fs, Z.copy(), g)
+        sols = []
+        for b in range(nb):
+            if self._ok(out, b, Z[b], guesses[b].margin):
+                sol = self._make(out, b, Qv[b], Fs[b])
+            else:
+                self._calls = 0
+                sol = self._solve_warm(Qv[b], Fs[b], guesses[b], rec, g, skip_direct=True)
+            sols.append(sol)
+        return BatchSolution(sols)
+
+    def solve_tips(self, Q, forces, guess: Guess, *, grid: np.ndarray | None = None,
+                   starts: np.ndarray | None = None
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Tips of many configurations near one equilibrium, for finite differences.
+
+        Q (B, 2n) m/rad, forces (B, 3) N; every row is warm-started from ``guess`` and solved
+        in the n+2-unknown (loaded) formulation with chord steps that reuse the guess's exact
+        residual Jacobian, so that a row costs about three integrations without tangents; a row
+        whose chord steps do not converge falls back to full Newton. No continuation and no
+        margin: the rows must lie within a small step of the guess. ``starts`` (B, n+2)
+        optionally gives each row a closer starting point for its unknowns than the guess's.
+        Returns tips (B, 3) m, ok (B,) (converged, on the same branch) and the unknowns
+        (B, n+2), which can start the rows of a next, nearby batch.
+        """
+        Q = np.ascontiguousarray(Q, dtype=float)
+        Fs = np.ascontiguousarray(forces, dtype=float)
+        nb = Q.shape[0]
+        if Q.ndim != 2 or Q.shape[1] != 2 * self.n or Fs.shape != (nb, 3):
+            raise ValueError(f"Q must be (B, {2 * self.n}) and forces (B, 3); got {Q.shape}, "
+                             f"{Fs.shape}")
+        if not (np.isfinite(Q).all() and np.isfinite(Fs).all()):
+            raise ValueError("Q and forces must be finite")
+        g = _NO_GRID if grid is None else np.ascontiguousarray(grid, dtype=np.int64)
+        guess = self.chord_guess(guess, grid)
+        z0 = self._z_from(guess)
+        Bc = guess.B if guess.B is not None else _NO_B
+        if starts is None:
+            Z0 = np.tile(z0, (nb, 1))
+        else:
+            Z0 = np.array(starts, dtype=float)
+            if Z0.shape != (nb, self.n + 2) or not np.isfinite(Z0).all():
+                raise ValueError(f"starts must be finite, shape ({nb}, {self.n + 2})")
+        out = self._run(Q, Fs, Z0.copy(), g, loaded_form=True,
+                        chord=np.ascontiguousarray(Bc), margin=False)
+        last = out.info[:, _k.I_NPTS].astype(np.int64) - 1
+        tips = out.r[np.arange(nb), last]
+        ok = (out.info[:, _k.I_STATUS] == _k.CONVERGED) & (
+            np.abs(out.Z - Z0).max(axis=1) <= self.max_jump)
+        return tips, ok, out.Z
+
+    def chord_guess(self, guess: Guess, grid: np.ndarray | None = None) -> Guess:
+        """The guess with the exact residual Jacobian of the loaded (n+2-unknown)
+        formulation, which :meth:`solve_tips` reuses for its chord steps. A guess that has it
+        is returned as it is; otherwise one integration at the guess computes it (Newton
+        converges at iteration 0). Upgrade a guess once before sending several batches."""
+        if guess.B is not None and guess.B.shape == (self.n + 2, self.n + 2):
+            return guess
+        g = _NO_GRID if grid is None else np.ascontiguousarray(grid, dtype=np.int64)
+        z0 = self._z_from(guess)
+        gq = np.asarray(guess.q, dtype=float)[None, :]
+        gf = np.asarray(guess.force, dtype=float)[None, :]
+        c = self._run(gq, gf, z0[None, :].copy(), g, loaded_form=True, margin=False)
+        B = c.B[0]
+        if int(c.info[0, _k.I_STATUS]) != _k.CONVERGED or not np.isfinite(B).all():
+            return replace(guess, B=None)  # no chord steps: full Newton per row
+        return replace(guess, B=B.copy())
+
+    # ------------------------------------------------------------------ kernels
+    def _buffers(self, nb: int, Q: np.ndarray, grid: np.ndarray):
+        n = self.n
+        # an upper bound whatever the grid: a row whose segments differ from ``grid`` makes
+        # its own (the kernel also refuses to write past the buffer)
+        tip = float(Q[:, 0].max()) + self._lengths_list[0]
+        mp = max(_k.max_points(tip, self.step_m, n), int(grid.sum()) + 1)
+        return (np.empty((nb, mp)), np.empty((nb, mp, 3)), np.empty((nb, mp, 2 * n + 3)),
+                np.zeros((nb, 2 * n + 1), dtype=np.int64), np.empty((nb, 3, 3)),
+                np.full((nb, n + 2, n + 2), math.nan), np.empty((nb, _k.N_INFO)))
+
+    def _run(self, Q: np.ndarray, Fs: np.ndarray, Z: np.ndarray, grid: np.ndarray,
+             max_iter: int | None = None, *, loaded_form: bool = False,
+             chord: np.ndarray = _NO_B, margin: bool = True) -> _Out:
+        """One compiled call over the batch; Z (B, n+2) warm starts, updated in place."""
+        bufs = self._buffers(Q.shape[0], Q, grid)
+        _k.solve_many(self._tubes, Q, Fs, Z, self.step_m, grid, self.tol,
+                      self.max_iter if max_iter is None else max_iter, self.max_step,
+                      loaded_form, chord, margin, *bufs)
+        self._calls += Q.shape[0]
+        return _Out(Z, *bufs)
+
+    def _run_one(self, q: np.ndarray, f: np.ndarray, z: np.ndarray, grid: np.ndarray,
+                 max_iter: int | None = None) -> _Out:
+        return self._run(q[None, :], f[None, :], z[None, :].copy(), grid, max_iter)
+
+    def _z_from(self, guess: Guess) -> np.ndarray:
+        gz = np.asarray(guess.z, dtype=float).reshape(-1)
+        if gz.shape[0] == self.n + 2:
+            z = gz.copy()
+        elif gz.shape[0] == self.n:
+            z = np.zeros(self.n + 2)
+            z[: self.n] = gz
+        else:
+            raise ValueError(f"guess.z must hold {self.n + 2} unknowns, got {gz.shape[0]}")
+        if not math.isfinite(float(z.sum())):
+            raise ValueError("guess.z has non-finite values")
+        return z
+
+    def _margin(self, info: np.ndarray) -> float:
+        det, ref = info[_k.I_DET], info[_k.I_DETREF]
+        if not (math.isfinite(det) and math.isfinite(ref)) or ref == 0.0:
+            return math.nan
+        return det / ref
+
+    def _ok(self, out, b: int, z_start: np.ndarray, margin_start: float) -> bool:
+        """Converged, on a stable branch (margin > 0), and continuous with the start.
+
+        Continuity: the unknowns move by at most ``max_jump`` (1/m) and the margin by at most a
+        factor 4, so that a step cannot hop to another branch or across two folds at once.
+        """
+        Z, info = out.Z, out.info
+        if int(info[b, _k.I_STATUS]) != _k.CONVERGED:
+            return False
+        m = self._margin(info[b])
+        if not (m > 0.0):
+            return False
+        if math.isfinite(margin_start) and margin_start > 0.0 and not (
+            0.25 * margin_start <= m <= 4.0 * margin_start
+        ):
+            return False
+        return float(np.abs(Z[b] - z_start).max()) <= self.max_jump
+
+    def _make(self, out, b: int, q: np.ndarray, f: np.ndarray, *, snapped: bool = False,
+              tip_jump: float = 0.0, details: dict | None = None) -> Solution:
+        # views into buffers allocated for this call only: nothing else writes to them
+        Z, rs, rr, rx, steps, R, Bs, info = out
+        n = self.n
+        row = info[b].tolist()
+        npts = int(row[_k.I_NPTS])
+        backbone = rr[b, :npts]
+        x = rx[b, :npts]
+        tip = backbone[-1]
+        energy = row[_k.I_ENERGY]
+        det, ref = row[_k.I_DET], row[_k.I_DETREF]
+        margin = det / ref if ref != 0.0 else math.nan
+        z = Z[b]
+        if f[0] == 0.0 and f[1] == 0.0 and f[2] == 0.0:
+            z[n:] = 0.0
+        return Solution(
+            converged=True, reason="converged", q=q, force=f, tip=tip,
+            tip_rotation=R[b], s=rs[b, :npts], backbone=backbone,
+            twist=x[:, :n], torsion=x[:, n:2 * n], moment_body=x[:, 2 * n:2 * n + 3],
+            tube_end_index=tuple(int(v) for v in row[_k.I_END0:_k.I_END0 + n]),
+            margin=margin, energy=energy,
+            potential=energy - (f[0] * tip[0] + f[1] * tip[1] + f[2] * tip[2]),
+            iterations=int(row[_k.I_ITERS]), residual=row[_k.I_RESID],
+            grid=steps[b, :int(row[_k.I_NSEG])],
+            guess=Guess(z=z, q=q, force=f, tip=tip, margin=margin, B=_filled_b(Bs[b], n)),
+            snapped=snapped, tip_jump=tip_jump, details=details or {},
+        )
+
+    def _failed(self, q: np.ndarray, f: np.ndarray, reason: str, guess: Guess | None,
+                iterations: int = 0, residual: float = math.nan) -> Solution:
+        nan3 = np.full(3, math.nan)
+        n = self.n
+        return Solution(
+            converged=False, reason=reason, q=q.copy(), force=f.copy(), tip=nan3,
+            tip_rotation=np.full((3, 3), math.nan), s=np.empty(0), backbone=np.empty((0, 3)),
+            twist=np.empty((0, n)), torsion=np.empty((0, n)), moment_body=np.empty((0, 3)),
+            tube_end_index=(0,) * n, margin=math.nan, energy=math.nan, potential=math.nan,
+            iterations=iterations, residual=residual, grid=_NO_GRID, guess=guess,
+        )
+
+    # ------------------------------------------------------------------ continuation
+    def _continue(self, z: np.ndarray, q0: np.ndarray, f0: np.ndarray, q1: np.ndarray,
+                  f1: np.ndarray, grid: np.ndarray, dt0: float = 1.0, margin0: float = 1.0):
+        """Follow the branch through z at (q0, f0) to (q1, f1) in adaptive steps.
+
+        Returns (out, None) on success, or (None, info) with the fraction reached, the last
+        stable state's tip and why it stopped (a fold: margin -> 0, Newton failure, or the
+        solve's budget of integrations spent).
+        """
+        t, dt = 0.0, min(1.0, dt0)
+        z = z.copy()
+        last_out = None
+        last_margin = margin0
+        why = ""
+        while t < 1.0:
+            if self._calls >= self.budget:
+                why = f"budget of {self.budget} Newton solves spent"
+                break
+            dt = min(dt, 1.0 - t)
+            tn = 1.0 if dt >= 1.0 - t else t + dt
+            qt = q0 + tn * (q1 - q0)
+            ft = f0 + tn * (f1 - f0)
+            out = self._run_one(qt, ft, z, grid, self.cont_iter)
+            if self._ok(out, 0, z, last_margin):
+                t = tn
+                z = out.Z[0].copy()
+                last_out = out
+                last_margin = self._margin(out.info[0])
+                dt = min(2.0 * dt, 0.5)
+                continue
+            info = out.info[0]
+            st = int(info[_k.I_STATUS])
+            m = self._margin(info)
+            if st != _k.CONVERGED:
+                why = _k.STATUS_TEXT[st]
+            elif not (m > 0.0):
+                why = f"converged onto an unstable branch (margin {m:.3g})"
+            elif not (0.25 * last_margin <= m <= 4.0 * last_margin):
+                why = f"the margin jumped from {last_margin:.3g} to {m:.3g}"
+            else:
+                why = "the unknowns jumped (another branch)"
+            dt *= 0.5
+            if dt < self.min_dt:
+                break
+        else:
+            return last_out, None
+        tip = (None if last_out is None
+               else last_out.r[0, int(last_out.info[0, _k.I_NPTS]) - 1])
+        return None, {"reached": t, "why": why, "last_tip": tip, "last_margin": last_margin}
+
+    def _aligned_start(self, q: np.ndarray, f: np.ndarray, winding: Sequence[int]):
+        """Start and end of a cold continuation: aligned and unloaded -> q, f."""
+        n = self.n
+        alpha = q[n:]
+        rel = np.array([_wrap(alpha[i] - alpha[0]) + 2.0 * math.pi * winding[i - 1]
+                        for i in range(1, n)])
+        q_end = q.copy()
+        q_end[n + 1:] = alpha[0] + rel
+        q_start = q_end.copy()
+        q_start[n:] = alpha[0]
+        return q_start, q_end
+
+    def _from_aligned(self, q: np.ndarray, f: np.ndarray, winding: Sequence[int],
+                      grid: np.ndarray):
+        q_start, q_end = self._aligned_start(q, f, winding)
+        z0 = np.zeros(self.n + 2)
+        out, fail = self._continue(z0, q_start, np.zeros(3), q_end, f, grid, dt0=0.25)
+        return out, fail
+
+    def _windings(self) -> list[tuple[int, ...]]:
+        ws = list(itertools.product((0, -1, 1), repeat=self.n - 1))
+        ws.sort(key=lambda w: sum(abs(v) for v in w))
+        return ws
+
+    def _least_energy_stable(self, q, f, grid, skip=()) -> Solution | None:
+        """The least potential energy equilibrium among those reached by continuation from
+        the aligned configuration along the windings not in ``skip`` (None if none is)."""
+        best = None
+        for w in self._windings():
+            if w in skip:
+                continue
+            out, _fail = self._from_aligned(q, f, w, grid)
+            if out is not None:
+                sol = self._make(out, 0, q, f, details={"winding": list(w)})
+                if best is None or sol.potential < best.potential:
+                    best = sol
+        return best
+
+    def _solve_cold(self, q: np.ndarray, f: np.ndarray, grid: np.ndarray) -> Solution:
+        w0 = (0,) * (self.n - 1)
+        out, fail = self._from_aligned(q, f, w0, grid)
+        if out is not None:
+            return self._make(out, 0, q, f, details={"winding": list(w0)})
+        best = self._least_energy_stable(q, f, grid, skip=(w0,))
+        if best is not None:
+            return best
+        return self._failed(q, f, "no stable equilibrium reached from the aligned configuration: "
+                            f"{fail['why']} at {100 * fail['reached']:.1f} % of the way", None)
+
+    def _solve_warm(self, q: np.ndarray, f: np.ndarray, guess: Guess, recover: bool,
+                    grid: np.ndarray, skip_direct: bool = False) -> Solution:
+        z0 = self._z_from(guess)
+        if not skip_direct:
+            out = self._run_one(q, f, z0, grid)
+            if self._ok(out, 0, z0, guess.margin):
+                return self._make(out, 0, q, f)
+        gq = np.asarray(guess.q, dtype=float)
+        gf = np.asarray(guess.force, dtype=float)
+        if gq.shape != q.shape or gf.shape != (3,):
+            return self._solve_cold(q, f, grid)
+        out, fail = self._continue(z0, gq, gf, q, f, grid, dt0=0.5, margin0=guess.margin)
+        if out is not None:
+            return self._make(out, 0, q, f)
+        reason = (f"lost the stable branch at {100 * fail['reached']:.1f} % of the step from the "
+                  f"previous configuration: {fail['why']} (last margin {fail['last_margin']:.3g})")
+        if not recover:
+            return self._failed(q, f, reason, guess)
+        landed = self._least_energy_stable(q, f, grid)
+        if landed is None:
+            return self._failed(q, f, reason + "; no stable equilibrium found after the snap",
+                                guess)
+        before = fail["last_tip"] if fail["last_tip"] is not None else np.asarray(guess.tip)
+        return replace(landed, snapped=True, tip_jump=float(np.linalg.norm(landed.tip - before)),
+                       details={**landed.details, "snap": reason,
+                                "tip_before": np.asarray(before).tolist()})
+
+
+def _filled_b(Bb: np.ndarray, n: int) -> np.ndarray | None:
+    """The filled block of a (n+2, n+2) B buffer: n+2 (loaded form), n, or None."""
+    if math.isnan(Bb[0, 0]):
+        return None
+    return Bb if not math.isnan(Bb[n + 1, n + 1]) else Bb[:n, :n]
+
+
+def _wrap(a: float) -> float:
+    """Angle wrapped to (-pi, pi]."""
+    w = math.fmod(a + math.pi, 2.0 * math.pi)
+    if w <= 0.0:
+        w += 2.0 * math.pi
+    return w - math.pi
+

@@ -1,0 +1,633 @@
+"""Compiled core of the mechanics model: RK4 shooting with exact residual Jacobian, and Newton.
+
+This module is the hot loop of :mod:`ctr_common.model.mechanics` and holds no policy: it
+integrates the tip-loaded Cosserat equations of docs/model.md §3 over one configuration, and
+runs Newton on the shooting unknowns.
+Snap detection, continuation and recovery live in ``mechanics``.
+
+Formulation (one mechanism for loaded and unloaded robots)
+----------------------------------------------------------
+The shooting problem is integrated in *body* coordinates of tube 1's material frame R, so that
+the residuals need neither r nor R: with ``mb = R^T m`` (internal moment) and ``fb = R^T F``
+(tip force),
+
+    u_xy   = (mb_xy + sum_P kb_i kappa_i (cos th_i, sin th_i)) / sum_P kb_i,  th_i = psi_i - psi_1
+    uz_i'  = -(kb_i kappa_i / kt_i) (-sin th_i u_x + cos th_i u_y)        (tubes i in P)
+    psi_i' = uz_i
+    mb'    = -u x mb - e3 x fb,      fb' = -u x fb,      u = (u_x, u_y, uz_1)
+
+which is docs/model.md's ``m' = -(R e3) x F`` written in the moving frame. r and R are integrated
+alongside (``r' = R e3``, ``R' = R [u]x``) for the shape only. With F = 0 the moment is zero
+everywhere (docs/model.md), mb and fb are not integrated and the unknowns are the n base torsions;
+with F != 0 the unknowns are ``uz_1..n(0)`` and ``mb_xy(0) / K`` (K = sum kb, so every unknown and
+residual is a curvature in 1/m) and ``mb_z(0) = sum kt_i uz_i(0)``.
+
+The residual Jacobian ``B = d residual / d unknowns`` is exact for the discrete scheme: the tangent
+(variational) equations are integrated by the same RK4 steps as the state.
+
+State layout (base state ``y``): psi (n), uz (n), mb (3), fb (3), r (3), R (9, row-major),
+elastic energy (1), (cos psi_i, sin psi_i) (2n, integrated so that the loop needs no
+trigonometry). Tangent rows hold the first 2n + 6 entries.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+# tube parameter columns
+KB, KT, KAPPA, LEN, LCURVED = 0, 1, 2, 3, 4
+# status codes of newton()
+CONVERGED, MAX_ITER, SINGULAR, LINESEARCH, NONFINITE = 0, 1, 2, 3, 4
+STATUS_TEXT = {
+    CONVERGED: "converged",
+    MAX_ITER: "Newton reached its iteration cap",
+    SINGULAR: "residual Jacobian is singular",
+    LINESEARCH: "backtracking line search found no decrease",
+    NONFINITE: "non-finite residual",
+}
+# info vector of solve_one()
+I_STATUS, I_ITERS, I_RESID, I_DET, I_DETREF, I_ENERGY, I_NPTS, I_NSEG = range(8)
+I_END0 = 8  # I_END0 + i: index of tube i's tip in the recorded grid
+N_INFO = 11
+MIN_SEGMENT_M = 1e-9
+
+_CACHE = True
+
+
+def max_points(tip_m: float, step_m: float, n: int) -> int:
+    """Upper bound on the number of grid nodes of one integration (see ``segments``)."""
+    return int(tip_m / step_m) + 4 * n + 4
+
+
+@njit(cache=_CACHE, nogil=True)
+def segments(tubes, beta, step_m, steps_override, bounds, steps, present, keff):
+    """Cut [0, tip] at every transition point; returns the number of segments.
+
+    bounds (nseg+1,) arc lengths (m); steps (nseg,) RK4 steps per segment; present (nseg, n) and
+    keff (nseg, n) the tubes present and their active precurvature (1/m). If
+    ``steps_override`` has exactly nseg entries (a previous solution's grid) it is reused, so
+    that perturbed configurations are integrated on the same grid.
+    """
+    n = tubes.shape[0]
+    pts = np.empty(2 * n + 1)
+    m = 0
+    pts[m] = 0.0
+    m += 1
+    for i in range(n):
+        tip = beta[i] + tubes[i, LEN]
+        cs = tip - tubes[i, LCURVED]
+        if cs > 0.0:
+            pts[m] = cs
+            m += 1
+        pts[m] = tip
+        m += 1
+    srt = np.sort(pts[:m])
+    tip1 = beta[0] + tubes[0, LEN]
+    nb = 0
+    for j in range(m):
+        v = srt[j]
+        if v > tip1:
+            v = tip1
+        if v < 0.0:
+            v = 0.0  # a tube retracted behind the entry point is never present
+        if nb == 0 or v - bounds[nb - 1] > MIN_SEGMENT_M:
+            bounds[nb] = v
+            nb += 1
+    nseg = nb - 1
+    use_override = steps_override.shape[0] == nseg
+    for k in range(nseg):
+        a = bounds[k]
+        b = bounds[k + 1]
+        if use_override:
+            steps[k] = steps_override[k]
+        else:
+            steps[k] = max(2, int(math.ceil((b - a) / step_m - 1e-9)))  # noqa: RUF046
+        mid = 0.5 * (a + b)
+        for i in range(n):
+            tip = beta[i] + tubes[i, LEN]
+            present[k, i] = mid < tip
+            curved = present[k, i] and mid > tip - tubes[i, LCURVED]
+            keff[k, i] = tubes[i, KAPPA] if curved else 0.0
+    return nseg
+
+
+@njit(cache=_CACHE, nogil=True, error_model="numpy")
+def integrate(tubes, alpha, beta, F, loaded, z, nres, nz, nseg, bounds, steps, present, keff,
+              record, rec_s, rec_r, rec_x, ends, res, B, y, Y, KS, T, TY, TK):
+    """Integrate one configuration from s = 0 to the tip; fills res (nres,) and B.
+
+    ``nres`` is the number of unknowns (n, or n + 2 when loaded); ``nz`` the number of tangent
+    rows integrated: nres for Newton (B filled), 0 for a chord step (residuals only).
+
+    With ``record`` the grid nodes are written to rec_s (m), rec_r (world position, m) and rec_x
+    (psi, uz, mb per node) and ends[i] is the node of tube i's tip (0 for a tube that does not
+    reach past the entry point); returns the number of nodes written (or 0). The final state is left
+    in ``y``. Scratch: Y (D,), KS (4, D), T and TY (nz, TD), TK (4, nz, TD).
+
+    The right-hand side is written out inside the RK4 stage loop (no inner function call): a
+    numba call with array arguments costs a reference-count round trip per array, which was
+    three quarters of the run time when the right-hand side was a function.
+    """
+    n = tubes.shape[0]
+    Ksc = 0.0
+    for i in range(n):
+        Ksc += tubes[i, KB]
+    D = 4 * n + 19
+    TD = 2 * n + 6
+    MB = 2 * n
+    FB = MB + 3
+    RP = FB + 3
+    RO = RP + 3
+    EN = RO + 9
+    CS = EN + 1
+    for j in range(D):
+        y[j] = 0.0
+    for k in range(nz):
+        for j in range(TD):
+            T[k, j] = 0.0
+    for i in range(n):
+        y[i] = alpha[i] - beta[i] * z[i]
+        y[n + i] = z[i]
+        if i < nz:
+            T[i, i] = -beta[i]
+            T[i, n + i] = 1.0
+        y[CS + 2 * i] = math.cos(y[i])
+        y[CS + 2 * i + 1] = math.sin(y[i])
+    c = y[CS]
+    s = y[CS + 1]
+    if loaded:
+        y[MB] = Ksc * z[n]
+        y[MB + 1] = Ksc * z[n + 1]
+        mz = 0.0
+        for i in range(n):
+            mz += tubes[i, KT] * z[i]
+            if i < nz:
+                T[i, MB + 2] = tubes[i, KT]
+        y[MB + 2] = mz
+        if nz == n + 2:
+            T[n, MB] = Ksc
+            T[n + 1, MB + 1] = Ksc
+        y[FB] = c * F[0] + s * F[1]
+        y[FB + 1] = -s * F[0] + c * F[1]
+        y[FB + 2] = F[2]
+        # d fb(0) / d psi_1(0) = (fb_y, -fb_x, 0), and d psi_1(0) / d z_0 = -beta_1
+        if nz > 0:
+            T[0, FB] = y[FB + 1] * (-beta[0])
+            T[0, FB + 1] = -y[FB] * (-beta[0])
+    # energy stored behind the entry point: torsion of the straight transmission and the
+    # curved parts held straight by the guide
+    e0 = 0.0
+    for i in range(n):
+        tip_i = beta[i] + tubes[i, LEN]
+        behind = min(max(-(tip_i - tubes[i, LCURVED]), 0.0), tubes[i, LCURVED], -beta[i])
+        e0 += 0.5 * tubes[i, KT] * z[i] * z[i] * (-beta[i])
+        e0 += 0.5 * tubes[i, KB] * tubes[i, KAPPA] * tubes[i, KAPPA] * behind
+    y[EN] = e0
+    # R(0) = Rz(psi_1(0))
+    y[RO] = c
+    y[RO + 1] = -s
+    y[RO + 3] = s
+    y[RO + 4] = c
+    y[RO + 8] = 1.0
+    npts = 0
+    if record:
+        for i in range(n):
+            ends[i] = 0
+        rec_s[0] = 0.0
+        for j in range(3):
+            rec_r[0, j] = 0.0
+        for j in range(2 * n + 3):
+            rec_x[0, j] = y[j]
+        npts = 1
+    # per-segment constants (at most 3 tubes): w_i = kb_i kappa_i, g_i = kb_i kappa_i / kt_i
+    w = np.zeros(3)
+    gk = np.zeros(3)
+    kbp = np.zeros(3)
+    ktp = np.zeros(3)
+    ke = np.zeros(3)
+    cth = np.zeros(3)
+    sth = np.zeros(3)
+    for g in range(nseg):
+        K = 0.0
+        for i in range(n):
+            if present[g, i]:
+                K += tubes[i, KB]
+                kbp[i] = tubes[i, KB]
+                ktp[i] = tubes[i, KT]
+                ke[i] = keff[g, i]
+            else:
+                kbp[i] = 0.0
+                ktp[i] = 0.0
+                ke[i] = 0.0
+            w[i] = kbp[i] * ke[i]
+            gk[i] = w[i] / tubes[i, KT]
+        invK = 1.0 / K
+        L = bounds[g + 1] - bounds[g]
+        ns = steps[g]
+        h = L / ns
+        for st in range(ns):
+            for stage in range(4):
+                # stage input
+                if stage == 0:
+                    for j in range(D):
+                        Y[j] = y[j]
+                    for k in range(nz):
+                        for j in range(TD):
+                            TY[k, j] = T[k, j]
+                else:
+                    a = h if stage == 3 else 0.5 * h
+                    for j in range(D):
+                        Y[j] = y[j] + a * KS[stage - 1, j]
+                    for k in range(nz):
+                        for j in range(TD):
+                            TY[k, j] = T[k, j] + a * TK[stage - 1, k, j]
+                # ---- right-hand side at Y (see module docstring) ----
+                c1 = Y[CS]
+                s1 = Y[CS + 1]
+                ux = 0.0
+                uy = 0.0
+                for i in range(n):
+                    ci = Y[CS + 2 * i]
+                    si = Y[CS + 2 * i + 1]
+                    cth[i] = ci * c1 + si * s1
+                    sth[i] = si * c1 - ci * s1
+                    ux += w[i] * cth[i]
+                    uy += w[i] * sth[i]
+                if loaded:
+                    ux += Y[MB]
+                    uy += Y[MB + 1]
+                ux *= invK
+                uy *= invK
+                uz = Y[n]
+                e = 0.0
+                for i in range(n):
+                    uzi = Y[n + i]
+                    if kbp[i] != 0.0:
+                        uix = cth[i] * ux + sth[i] * uy
+                        uiy = -sth[i] * ux + cth[i] * uy
+                        KS[stage, n + i] = -gk[i] * uiy
+                        KS[stage, i] = uzi
+                        # (cos psi_i, sin psi_i)' = uz_i (-sin, cos): no trigonometry in the loop
+                        KS[stage, CS + 2 * i] = -Y[CS + 2 * i + 1] * uzi
+                        KS[stage, CS + 2 * i + 1] = Y[CS + 2 * i] * uzi
+                        dx = uix - ke[i]
+                        e += 0.5 * (kbp[i] * (dx * dx + uiy * uiy) + ktp[i] * uzi * uzi)
+                    else:
+                        KS[stage, n + i] = 0.0
+                        KS[stage, i] = 0.0
+                        KS[stage, CS + 2 * i] = 0.0
+                        KS[stage, CS + 2 * i + 1] = 0.0
+                mx = Y[MB]
+                my = Y[MB + 1]
+                mz = Y[MB + 2]
+                fx = Y[FB]
+                fy = Y[FB + 1]
+                fz = Y[FB + 2]
+                if loaded:
+                    # mb' = -u x mb - e3 x fb ;  fb' = -u x fb
+                    KS[stage, MB] = -(uy * mz - uz * my) + fy
+                    KS[stage, MB + 1] = -(uz * mx - ux * mz) - fx
+                    KS[stage, MB + 2] = -(ux * my - uy * mx)
+                    KS[stage, FB] = -(uy * fz - uz * fy)
+                    KS[stage, FB + 1] = -(uz * fx - ux * fz)
+                    KS[stage, FB + 2] = -(ux * fy - uy * fx)
+                else:
+                    for j in range(6):
+                        KS[stage, MB + j] = 0.0
+                # r' = R e3 ;  R' = R [u]x
+                KS[stage, RP] = Y[RO + 2]
+                KS[stage, RP + 1] = Y[RO + 5]
+                KS[stage, RP + 2] = Y[RO + 8]
+                for r_ in range(3):
+                    r0 = Y[RO + 3 * r_]
+                    r1 = Y[RO + 3 * r_ + 1]
+                    r2 = Y[RO + 3 * r_ + 2]
+                    KS[stage, RO + 3 * r_] = r1 * uz - r2 * uy
+                    KS[stage, RO + 3 * r_ + 1] = r2 * ux - r0 * uz
+                    KS[stage, RO + 3 * r_ + 2] = r0 * uy - r1 * ux
+                KS[stage, EN] = e
+                # ---- tangent (variational) equations ----
+                for k in range(nz):
+                    dux = 0.0
+                    duy = 0.0
+                    d0 = TY[k, 0]
+                    for i in range(n):
+                        dth = TY[k, i] - d0
+                        dux -= w[i] * sth[i] * dth
+                        duy += w[i] * cth[i] * dth
+                    if loaded:
+                        dux += TY[k, MB]
+                        duy += TY[k, MB + 1]
+                    dux *= invK
+                    duy *= invK
+                    duz = TY[k, n]
+                    for i in range(n):
+                        if kbp[i] != 0.0:
+                            dth = TY[k, i] - d0
+                            uix = cth[i] * ux + sth[i] * uy
+                            duiy = -dth * uix - sth[i] * dux + cth[i] * duy
+                            TK[stage, k, n + i] = -gk[i] * duiy
+                            TK[stage, k, i] = TY[k, n + i]
+                        else:
+                            TK[stage, k, n + i] = 0.0
+                            TK[stage, k, i] = 0.0
+                    if loaded:
+                        tmx = TY[k, MB]
+                        tmy = TY[k, MB + 1]
+                        tmz = TY[k, MB + 2]
+                        tfx = TY[k, FB]
+                        tfy = TY[k, FB + 1]
+                        tfz = TY[k, FB + 2]
+                        TK[stage, k, MB] = -(duy * mz - duz * my) - (uy * tmz - uz * tmy) + tfy
+                        TK[stage, k, MB + 1] = -(duz * mx - dux * mz) - (uz * tmx - ux * tmz) - tfx
+                        TK[stage, k, MB + 2] = -(dux * my - duy * mx) - (ux * tmy - uy * tmx)
+                        TK[stage, k, FB] = -(duy * fz - duz * fy) - (uy * tfz - uz * tfy)
+                        TK[stage, k, FB + 1] = -(duz * fx - dux * fz) - (uz * tfx - ux * tfz)
+                        TK[stage, k, FB + 2] = -(dux * fy - duy * fx) - (ux * tfy - uy * tfx)
+                    else:
+                        for j in range(6):
+                            TK[stage, k, MB + j] = 0.0
+            h6 = h / 6.0
+            for j in range(D):
+                y[j] += h6 * (KS[0, j] + 2.0 * KS[1, j] + 2.0 * KS[2, j] + KS[3, j])
+            for k in range(nz):
+                for j in range(TD):
+                    T[k, j] += h6 * (TK[0, k, j] + 2.0 * TK[1, k, j] + 2.0 * TK[2, k, j]
+                                     + TK[3, k, j])
+            if record and npts < rec_s.shape[0]:
+                rec_s[npts] = bounds[g] + (st + 1) * h
+                for j in range(3):
+                    rec_r[npts, j] = y[RP + j]
+                for j in range(2 * n + 3):
+                    rec_x[npts, j] = y[j]
+                npts += 1
+        if record:
+            for i in range(n):
+                if abs(beta[i] + tubes[i, LEN] - bounds[g + 1]) <= 2.0 * MIN_SEGMENT_M:
+                    ends[i] = npts - 1
+    # residuals: distal torsions (frozen since each tube's end) and the tip moment; B only
+    # when the tangent rows were integrated (nz == nres)
+    for i in range(n):
+        res[i] = y[n + i]
+    if loaded:
+        res[n] = y[MB] / Ksc
+        res[n + 1] = y[MB + 1] / Ksc
+    if nz != nres:
+        return npts
+    for i in range(n):
+        for k in range(nz):
+            B[i, k] = T[k, n + i]
+    if loaded:
+        for k in range(nz):
+            B[n, k] = T[k, MB] / Ksc
+            B[n + 1, k] = T[k, MB + 1] / Ksc
+    return npts
+
+
+@njit(cache=_CACHE, nogil=True)
+def lu_solve(A, b, x, M):
+    """Solve the m x m system A x = b by Gaussian elimination with partial pivoting.
+
+    A and b are left unchanged (copied into the scratch M (m, m+1)); returns det(A).
+    """
+    m = b.shape[0]
+    for i in range(m):
+        for j in range(m):
+            M[i, j] = A[i, j]
+        M[i, m] = b[i]
+    det = 1.0
+    for c in range(m):
+        p = c
+        best = abs(M[c, c])
+        for r in range(c + 1, m):
+            if abs(M[r, c]) > best:
+                best = abs(M[r, c])
+                p = r
+        if best == 0.0:
+            return 0.0
+        if p != c:
+            for j in range(m + 1):
+                tmp = M[c, j]
+                M[c, j] = M[p, j]
+                M[p, j] = tmp
+            det = -det
+        piv = M[c, c]
+        det *= piv
+        for r in range(c + 1, m):
+            f = M[r, c] / piv
+            if f != 0.0:
+                for j in range(c, m + 1):
+                    M[r, j] -= f * M[c, j]
+    for i in range(m - 1, -1, -1):
+        acc = M[i, m]
+        for j in range(i + 1, m):
+            acc -= M[i, j] * x[j]
+        x[i] = acc / M[i, i]
+    return det
+
+
+@njit(cache=_CACHE, nogil=True)
+def _det(A, M):
+    m = A.shape[0]
+    b = np.zeros(m)
+    x = np.zeros(m)
+    return lu_solve(A, b, x, M)
+
+
+@njit(cache=_CACHE, nogil=True)
+def _newton(tubes, alpha, beta, F, loaded, z, nz, ntan, Bfix, nseg, bounds, steps, present, keff,
+            tol, max_iter, max_step, rec_s, rec_r, rec_x, ends, res, B, y, Y, KS, T, TY, TK,
+            out3):
+    """Damped Newton (ntan == nz: exact B each step) or chord (ntan == 0: fixed Bfix).
+
+    z is updated in place to the last accepted iterate; out3 = (status, iterations, |res|);
+    returns the number of recorded nodes.
+    """
+    dz = np.empty(nz)
+    zt = np.empty(nz)
+    M = np.empty((nz, nz + 1))
+    negres = np.empty(nz)
+    J = B if ntan == nz else Bfix
+    npts = integrate(tubes, alpha, beta, F, loaded, z, nz, ntan, nseg, bounds, steps, present,
+                     keff, True, rec_s, rec_r, rec_x, ends, res, B, y, Y, KS, T, TY, TK)
+    nrm = 0.0
+    for j in range(nz):
+        nrm += res[j] * res[j]
+    nrm = math.sqrt(nrm)
+    status = MAX_ITER
+    it = 0
+    while True:
+        if not math.isfinite(nrm):
+            status = NONFINITE
+            break
+        mx = 0.0
+        for j in range(nz):
+            mx = max(mx, abs(res[j]))
+        if mx < tol:
+            status = CONVERGED
+            break
+        if it >= max_iter:
+            status = MAX_ITER
+            break
+        it += 1
+        for j in range(nz):
+            negres[j] = -res[j]
+        d = lu_solve(J, negres, dz, M)
+        if d == 0.0 or not math.isfinite(d):
+            status = SINGULAR
+            break
+        big = 0.0
+        for j in range(nz):
+            big = max(big, abs(dz[j]))
+        if not math.isfinite(big):
+            status = SINGULAR
+            break
+        if big > max_step:
+            for j in range(nz):
+                dz[j] *= max_step / big
+        t = 1.0
+        accepted = False
+        for _ls in range(12 if ntan == nz else 1):
+            for j in range(nz):
+                zt[j] = z[j] + t * dz[j]
+            npts = integrate(tubes, alpha, beta, F, loaded, zt, nz, ntan, nseg, bounds, steps,
+                             present, keff, True, rec_s, rec_r, rec_x, ends, res, B,
+                             y, Y, KS, T, TY, TK)
+            nt = 0.0
+            for j in range(nz):
+                nt += res[j] * res[j]
+            nt = math.sqrt(nt)
+            if math.isfinite(nt) and nt < (1.0 - 1e-4 * t) * nrm:
+                accepted = True
+                nrm = nt
+                for j in range(nz):
+                    z[j] = zt[j]
+                break
+            t *= 0.5
+        if not accepted:
+            status = LINESEARCH
+            break
+    out3[0] = status
+    out3[1] = it
+    out3[2] = nrm
+    return npts
+
+
+@njit(cache=_CACHE, nogil=True)
+def solve_one(tubes, q, F, z, step_m, steps_override, tol, max_iter, max_step, form_loaded,
+              Bchord, want_margin, rec_s, rec_r, rec_x, steps_out, tip_R, B_out, info):
+    """Newton shooting for one configuration, warm-started from z (updated in place).
+
+    q = [beta (n), alpha (n)] (m, rad); F (3,) world-frame tip force (N). ``form_loaded``
+    forces the loaded formulation (n + 2 unknowns) even at F = 0. With ``Bchord`` of the right
+    size (a nearby solution's residual Jacobian) chord steps are tried first, integrating no
+    tangents, and full Newton only if they fail. Fills info (see I_*), the recorded grid
+    (rec_*), the per-segment step counts, the tip frame, B_out (the exact residual Jacobian at
+    the solution, when computed) and, with ``want_margin``, the margin ingredients det(B) and
+    det(B) at the aligned, unloaded configuration of the same betas (same formulation, grid).
+    """
+    n = tubes.shape[0]
+    beta = q[:n]
+    alpha = q[n:]
+    loaded = form_loaded or F[0] != 0.0 or F[1] != 0.0 or F[2] != 0.0
+    nz = n + 2 if loaded else n
+    D = 4 * n + 19
+    TD = 2 * n + 6
+    y = np.empty(D)
+    Y = np.empty(D)
+    KS = np.empty((4, D))
+    T = np.empty((nz, TD))
+    TY = np.empty((nz, TD))
+    TK = np.empty((4, nz, TD))
+    bounds = np.empty(2 * n + 2)
+    steps = np.empty(2 * n + 1, dtype=np.int64)
+    present = np.zeros((2 * n + 1, n), dtype=np.bool_)
+    keff = np.zeros((2 * n + 1, n))
+    nseg = segments(tubes, beta, step_m, steps_override, bounds, steps, present, keff)
+    info[I_NSEG] = nseg
+    for g in range(nseg):
+        steps_out[g] = steps[g]
+    res = np.empty(nz)
+    B = np.empty((nz, nz))
+    ends = np.zeros(n, dtype=np.int64)
+    out3 = np.empty(3)
+    have_B = False
+    status = MAX_ITER
+    npts = 0
+    if Bchord.shape[0] == nz and Bchord.shape[1] == nz:
+        z_keep = z[:nz].copy()
+        npts = _newton(tubes, alpha, beta, F, loaded, z, nz, 0, Bchord, nseg, bounds, steps,
+                       present, keff, tol, 8, max_step, rec_s, rec_r, rec_x, ends, res, B,
+                       y, Y, KS, T, TY, TK, out3)
+        status = int(out3[0])
+        if status != CONVERGED:
+            for j in range(nz):
+                z[j] = z_keep[j]
+    iters = 0
+    if status != CONVERGED:
+        npts = _newton(tubes, alpha, beta, F, loaded, z, nz, nz, B, nseg, bounds, steps,
+                       present, keff, tol, max_iter, max_step, rec_s, rec_r, rec_x, ends, res,
+                       B, y, Y, KS, T, TY, TK, out3)
+        status = int(out3[0])
+        have_B = True
+    iters += int(out3[1])
+    info[I_STATUS] = status
+    info[I_ITERS] = iters
+    info[I_RESID] = out3[2]
+    info[I_NPTS] = npts
+    for i in range(n):
+        info[I_END0 + i] = ends[i]
+    info[I_ENERGY] = y[2 * n + 18]
+    RO = 2 * n + 9
+    for a in range(3):
+        for b in range(3):
+            tip_R[a, b] = y[RO + 3 * a + b]
+    info[I_DET] = math.nan
+    info[I_DETREF] = math.nan
+    if have_B:
+        for a in range(nz):
+            for b in range(nz):
+                B_out[a, b] = B[a, b]
+    if status == CONVERGED and want_margin:
+        M = np.empty((nz, nz + 1))
+        if not have_B:
+            # chord converged: one more integration for the exact B at the solution
+            integrate(tubes, alpha, beta, F, loaded, z, nz, nz, nseg, bounds, steps, present,
+                      keff, False, rec_s, rec_r, rec_x, ends, res, B, Y.copy(), Y, KS, T, TY,
+                      TK)
+            for a in range(nz):
+                for b in range(nz):
+                    B_out[a, b] = B[a, b]
+        info[I_DET] = _det(B, M)
+        # reference: aligned (all alpha = alpha_1), zero twist, zero load, same grid and form
+        alpha_ref = np.empty(n)
+        for i in range(n):
+            alpha_ref[i] = alpha[0]
+        z0 = np.zeros(nz)
+        F0 = np.zeros(3)
+        Bref = np.empty((nz, nz))
+        resref = np.empty(nz)
+        y2 = np.empty(D)
+        integrate(tubes, alpha_ref, beta, F0, loaded, z0, nz, nz, nseg, bounds, steps, present,
+                  keff, False, rec_s, rec_r, rec_x, ends, resref, Bref, y2, Y, KS, T, TY, TK)
+        info[I_DETREF] = _det(Bref, M)
+    return npts
+
+
+@njit(cache=_CACHE, nogil=True)
+def solve_many(tubes, Q, Fs, Z, step_m, steps_override, tol, max_iter, max_step, form_loaded,
+               Bchord, want_margin, rec_s, rec_r, rec_x, steps_out, tip_R, B_out, info):
+    """solve_one over a batch: Q (B, 2n), Fs (B, 3), Z (B, n + 2) warm starts (in place)."""
+    for b in range(Q.shape[0]):
+        solve_one(tubes, Q[b], Fs[b], Z[b], step_m, steps_override, tol, max_iter, max_step,
+                  form_loaded, Bchord, want_margin, rec_s[b], rec_r[b], rec_x[b],
+                  steps_out[b], tip_R[b], B_out[b], info[b])
+
+
+def tube_table(kb: np.ndarray, kt: np.ndarray, kappa: np.ndarray, length: np.ndarray,
+               curved: np.ndarray) -> np.ndarray:
+    """Pack tube parameters into the (n, 5) float table the kernels take."""
+    return np.ascontiguousarray(np.stack([kb, kt, kappa, length, curved], axis=1), dtype=float)

@@ -1,0 +1,172 @@
+"""What every service process shares: arguments, its bus session, liveliness, logging, stop.
+
+A service module defines ``run(ctx)`` and calls ``main(name, run)``; ``ctx`` carries the
+deploy spec, the open Zenoh session, the keys, a stop event (SIGTERM/SIGINT), a logger and,
+when the run is recorded, the service's own Rerun recorder (``<run_dir>/<service>.rrd``, the
+run's recording id).
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import json
+import logging
+import signal
+import sys
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import zenoh
+
+from ctr_common.model.robot import Robot
+from ctr_common.runtime.bus import BusConfig, open_session, service_bus
+from ctr_common.runtime.config import DeployConfig, check_against_robot, load_deploy
+from ctr_common.runtime.keys import Keys
+from ctr_common.runtime.messages import Message, RunControl, encode
+
+
+@dataclass
+class Context:
+    name: str
+    service: str
+    deploy: DeployConfig
+    robot: Robot
+    q0: np.ndarray  # where the run starts [beta (m), alpha (rad)]
+    session: zenoh.Session
+    keys: Keys
+    stop: threading.Event
+    log: logging.Logger
+    mode: str
+    run_dir: Path | None
+    recording_id: str
+    recorder: object | None = None
+    started: threading.Event = field(default_factory=threading.Event)
+    alive_key: str = ""
+    _seq: int = 0
+    _pubs: dict = field(default_factory=dict)
+    _token: object | None = None
+
+    def publish(self, key: str, msg: Message, express: bool = True) -> None:
+        """Publish a message with this service's sequence number and wall-clock stamp."""
+        self._seq += 1
+        msg.seq = self._seq
+        msg.stamp = time.time()
+        pub = self._pubs.get(key)
+        if pub is None:
+            pub = self.session.declare_publisher(key, express=express)
+            self._pubs[key] = pub
+        pub.put(encode(msg))
+
+    def reject(self, reason: str) -> None:
+        self.log.warning(reason)
+
+    def wait_for_start(self) -> bool:
+        """Announce the service, then wait for the launcher's start; False if stopped first."""
+        self.ready()
+        while not self.started.wait(0.05):
+            if self.stop.is_set():
+                return False
+        return True
+
+    def ready(self) -> None:
+        """Announce this service (liveliness token): call once its subscriptions exist, so
+        that nothing published after the launcher's start is missed."""
+        if self._token is None:
+            # everything allocated so far lives for the whole run: freezing it keeps the
+            # collector's full passes (tens of ms in a process with numba and numpy loaded)
+            # out of the control loop
+            gc.collect()
+            gc.freeze()
+            self._token = self.session.liveliness().declare_token(self.alive_key)
+            self.log.info("alive as %s (%s mode)", self.alive_key, self.mode)
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser()
+    p.add_argument("--deploy", default=None, help="deploy TOML (default: embedded sim)")
+    p.add_argument("--bus", default=None, help="bus config as JSON (overrides the deploy's)")
+    p.add_argument("--mode", choices=("lockstep", "realtime"), default=None)
+    p.add_argument("--name", default=None, help="instance name (model workers)")
+    p.add_argument("--run-dir", default=None)
+    p.add_argument("--recording-id", default="")
+    p.add_argument("--duration", type=float, default=None)
+    return p.parse_args(argv)
+
+
+def main(service: str, run: Callable[[Context], int], argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    name = args.name or service
+    logging.basicConfig(level=logging.INFO, stream=sys.stderr,
+                        format=f"%(asctime)s {name} %(levelname)s %(message)s")
+    log = logging.getLogger(name)
+    try:
+        deploy = load_deploy(args.deploy).with_run(mode=args.mode, duration_s=args.duration)
+        robot, q0 = check_against_robot(deploy)
+        bus = (BusConfig.from_dict(json.loads(args.bus)) if args.bus
+               else service_bus(deploy.bus_config))
+    except (ValueError, json.JSONDecodeError) as exc:
+        log.error("bad configuration: %s", exc)
+        return 2
+    stop = threading.Event()
+
+    def on_signal(_sig, _frm):
+        stop.set()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    keys = Keys(deploy.run.robot_key)
+    run_dir = Path(args.run_dir) if args.run_dir else None
+    with open_session(bus) as session:
+        ctx = Context(name=name, service=service, deploy=deploy, robot=robot, q0=q0,
+                      session=session, keys=keys, stop=stop, log=log, mode=deploy.mode,
+                      run_dir=run_dir,
+                      recording_id=args.recording_id)
+        alive_key = (keys.worker_alive(name) if service == "model_worker"
+                     else keys.alive(name if service == "camera" else service))
+
+        def on_control(sample: zenoh.Sample) -> None:
+            from ctr_common.runtime.messages import MessageError, decode
+
+            try:
+                msg = decode(sample.payload.to_bytes(), RunControl)
+            except MessageError as exc:
+                log.warning("%s: rejected: %s", keys.run_control, exc)
+                return
+            if msg.command == "start":
+                ctx.started.set()
+            else:
+                stop.set()
+
+        ctl = session.declare_subscriber(keys.run_control, on_control)
+        recorder = None
+        try:
+            if run_dir is not None and deploy.run.recording:
+                from ctr_common.runtime.telemetry import RunRecorder
+
+                run_dir.mkdir(parents=True, exist_ok=True)
+                recorder = RunRecorder(run_dir / f"{name}.rrd",
+                                       recording_id=args.recording_id or name,
+                                       application_id="ctr",
+                                       tube_radii_m=[t.outer_diameter_m / 2 for t in robot.tubes],
+                                       send_blueprint=(service == "controller"))
+                ctx.recorder = recorder
+            ctx.alive_key = alive_key
+            try:
+                rc = run(ctx)
+            finally:
+                if ctx._token is not None:
+                    ctx._token.undeclare()
+        except Exception:
+            log.exception("%s failed", name)
+            rc = 1
+        finally:
+            ctl.undeclare()
+            if recorder is not None:
+                recorder.close()
+    log.info("stopped (exit %d)", rc)
+    return rc

@@ -1,0 +1,616 @@
+"""Rerun telemetry for one run: entity paths, timelines, default blueprint, recording per process.
+
+Frames and units
+----------------
+* The 3D scene (everything under ``world/``) is in **metres**, in the robot base frame (the
+  frame the model's backbones and the triangulated tip are expressed in).
+* Scalars under ``plots/`` carry their unit in their name where it is not dimensionless:
+  ``tip_error_mm`` (mm), ``step_ms`` (ms); ``isotropy`` (sigma_min/sigma_max of J), ``cost``
+  (log-det UME cost) and ``margin`` (stability margin) are dimensionless.
+* Joints ``q = [beta_1..beta_n, alpha_1..alpha_n]``: ``plots/joints/beta_i`` in m,
+  ``plots/joints/alpha_i`` in rad. Tube 1 is the innermost tube.
+
+Timelines
+---------
+Every step sets ``tick`` (sequence, the control step k) and ``sim_time`` (duration, seconds of
+simulated or controller time). Rerun adds its own wall-clock ``log_time`` timeline.
+
+One recording per run
+---------------------
+Every process of a run creates its own :class:`RunRecorder` with the run's ``recording_id`` and
+its own ``.rrd`` file; ``rerun rrd merge a.rrd b.rrd -o run.rrd`` joins them into one recording.
+No global recording is used: each recorder owns an explicit :class:`rerun.RecordingStream`.
+
+Reading back
+------------
+:func:`read_entities`, :func:`read_timelines` and :func:`read_text_log` read a saved file with
+``rerun.chunk.RrdReader(path).stream()`` (first recording store; the blueprint is a separate
+store, ``RrdReader(path).blueprints()``). Entity paths are returned without the leading ``/``.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Iterable, Mapping, Sequence
+from pathlib import Path
+from types import MappingProxyType, TracebackType
+from typing import Any
+
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+from rerun.chunk import RrdReader
+
+__all__ = [
+    "DEFAULT_MU_SCALE_M",
+    "ENTITY",
+    "TIMELINE_SIM_TIME",
+    "TIMELINE_TICK",
+    "RunRecorder",
+    "ellipsoid_from_mu",
+    "joint_entity",
+    "joint_names",
+    "read_entities",
+    "read_text_log",
+    "read_timelines",
+    "scalar_entity",
+    "tube_entity",
+]
+
+_log = logging.getLogger(__name__)
+
+TIMELINE_TICK = "tick"
+"""Sequence timeline: control step index k."""
+TIMELINE_SIM_TIME = "sim_time"
+"""Duration timeline: step time in s (simulated clock in lockstep, wall clock in realtime)."""
+
+DEFAULT_MU_SCALE_M = 0.01
+"""Default length (m) of the largest half-axis of the drawn manipulability ellipsoid."""
+
+_N_TUBES_DEFAULT = 3
+_DEFAULT_GRPC_URL = "rerun+http://127.0.0.1:9876/proxy"  # where spawn() puts the viewer
+
+ENTITY: Mapping[str, str] = MappingProxyType(
+    {
+        # 3D scene, metres, robot base frame
+        "world": "world",
+        "tip_true": "world/tip/true",  # Points3D: plant truth tip position (m)
+        "tip_measured": "world/tip/measured",  # Points3D: triangulated tip (m)
+        "tip_desired": "world/tip/desired",  # Points3D: setpoint x_d(t) (m)
+        "desired_path": "world/desired_path",  # LineStrips3D, static: whole trajectory (m)
+        "tubes": "world/tubes",  # LineStrips3D per tube: world/tubes/1 .. /n (m)
+        "ume": "world/ume",  # Ellipsoids3D: unified manipulability ellipsoid at the tip
+        # time series
+        "plots": "plots",
+        "tip_error_mm": "plots/tip_error_mm",  # |x - x_d| (mm)
+        "isotropy": "plots/isotropy",  # sigma_min / sigma_max of J (-)
+        "cost": "plots/cost",  # manipulability reshaping cost (-)
+        "margin": "plots/margin",  # stability (snap) margin (-)
+        "joints": "plots/joints",  # plots/joints/beta_i (m), plots/joints/alpha_i (rad)
+        "step_ms": "plots/step_ms",  # control loop step duration (ms)
+        # text log: snaps, faults, limits, and skipped bad input
+        "events": "log/events",
+    }
+)
+"""Entity paths of a run (keys are short names, values are Rerun entity paths, no leading ``/``).
+
+Per-tube and per-joint paths are built with :func:`tube_entity` and :func:`joint_entity`:
+``world/tubes/1`` .. ``world/tubes/n`` and ``plots/joints/beta_1`` .. ``plots/joints/alpha_n``.
+"""
+
+_COLOR_TRUE = (40, 180, 60)
+_COLOR_MEASURED = (255, 140, 0)
+_COLOR_DESIRED = (40, 110, 255)
+_COLOR_PATH = (120, 120, 120)
+_COLOR_UME = (200, 60, 200, 110)
+_TUBE_COLORS = ((220, 70, 60), (60, 160, 220), (240, 200, 50), (150, 90, 200), (90, 200, 140))
+_TIP_RADIUS_M = 0.0012
+_PATH_RADIUS_M = 0.0003
+
+_SCALAR_STYLE: Mapping[str, tuple[str, tuple[int, int, int]]] = MappingProxyType(
+    {
+        "tip_error_mm": ("tip error [mm]", (220, 60, 60)),
+        "isotropy": ("isotropy index [-]", (40, 110, 255)),
+        "cost": ("cost [-]", (150, 90, 200)),
+        "margin": ("stability margin [-]", (40, 180, 60)),
+        "step_ms": ("step [ms]", (120, 120, 120)),
+    }
+)
+
+
+def tube_entity(i: int) -> str:
+    """Entity path of tube ``i`` (1-based, 1 = innermost) backbone: ``world/tubes/<i>``."""
+    return f"{ENTITY['tubes']}/{i}"
+
+
+def scalar_entity(name: str) -> str:
+    """Entity path of scalar ``name`` (e.g. ``"tip_error_mm"``): ``plots/<name>``."""
+    return f"{ENTITY['plots']}/{name}"
+
+
+def joint_names(n_tubes: int) -> list[str]:
+    """Names of q's components in order: ``beta_1..beta_n`` (m) then ``alpha_1..alpha_n`` (rad)."""
+    return [f"beta_{i}" for i in range(1, n_tubes + 1)] + [
+        f"alpha_{i}" for i in range(1, n_tubes + 1)
+    ]
+
+
+def joint_entity(name: str) -> str:
+    """Entity path of joint ``name`` (``"beta_2"``, ``"alpha_3"``): ``plots/joints/<name>``."""
+    return f"{ENTITY['joints']}/{name}"
+
+
+def _default_blueprint(n_tubes: int) -> rrb.Blueprint:
+    """3D scene on the left; time series and the event log on the right."""
+    ids = range(1, n_tubes + 1)
+    betas = [f"/{joint_entity(f'beta_{i}')}" for i in ids]
+    alphas = [f"/{joint_entity(f'alpha_{i}')}" for i in ids]
+    scene = rrb.Spatial3DView(origin=f"/{ENTITY['world']}", name="Robot (m, base frame)")
+    series = rrb.Vertical(
+        rrb.TimeSeriesView(origin=f"/{ENTITY['tip_error_mm']}", name="Tip error (mm)"),
+        rrb.Horizontal(
+            rrb.TimeSeriesView(origin=f"/{ENTITY['isotropy']}", name="Isotropy index"),
+            rrb.TimeSeriesView(origin=f"/{ENTITY['cost']}", name="Cost"),
+            rrb.TimeSeriesView(origin=f"/{ENTITY['margin']}", name="Stability margin"),
+        ),
+        rrb.Horizontal(
+            rrb.TimeSeriesView(
+                origin=f"/{ENTITY['joints']}", contents=betas, name="Tube base beta (m)"
+            ),
+            rrb.TimeSeriesView(
+                origin=f"/{ENTITY['joints']}", contents=alphas, name="Tube rotation alpha (rad)"
+            ),
+        ),
+        rrb.Horizontal(
+            rrb.TimeSeriesView(origin=f"/{ENTITY['step_ms']}", name="Loop step (ms)"),
+            rrb.TextLogView(origin=f"/{ENTITY['events']}", name="Events"),
+        ),
+    )
+    return rrb.Blueprint(
+        rrb.Horizontal(scene, series, column_shares=[3, 2]),
+        collapse_panels=False,
+    )
+
+
+def _as_point(value: Any) -> np.ndarray | None:
+    """A finite (3,) float array, or None when ``value`` is not one."""
+    try:
+        p = np.asarray(value, dtype=float).reshape(-1)
+    except (TypeError, ValueError):
+        return None
+    if p.shape != (3,) or not np.all(np.isfinite(p)):
+        return None
+    return p
+
+
+def _as_polyline(value: Any, min_points: int = 2) -> np.ndarray | None:
+    """A finite (N, 3) float array with N >= ``min_points``, or None."""
+    try:
+        a = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        return None
+    if a.ndim != 2 or a.shape[1] != 3 or a.shape[0] < min_points or not np.all(np.isfinite(a)):
+        return None
+    return a
+
+
+def _describe(value: Any) -> str:
+    """Short description of bad input for a WARN text: shape and whether it has non-finite."""
+    try:
+        a = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        return f"type {type(value).__name__}"
+    bad = "" if np.all(np.isfinite(a)) else ", non-finite values"
+    return f"shape {a.shape}{bad}"
+
+
+def ellipsoid_from_mu(
+    mu: np.ndarray, scale_m: float = DEFAULT_MU_SCALE_M
+) -> tuple[np.ndarray, np.ndarray]:
+    """Half-sizes (m) and orientation quaternion (x, y, z, w) of the ellipsoid of SPD ``mu``.
+
+    ``mu`` (3, 3) is the unified manipulability ellipsoid matrix in the base frame; its
+    half-axes are sqrt(eigenvalues) along the eigenvectors. They are scaled so the largest is
+    ``scale_m``. The eigenvector matrix is made a proper rotation (det = +1) before conversion.
+
+    Raises ValueError when ``mu`` is not a finite, symmetric positive semi-definite 3x3 matrix
+    with a positive largest eigenvalue.
+    """
+    m = np.asarray(mu, dtype=float)
+    if m.shape != (3, 3):
+        raise ValueError(f"mu must be 3x3, got shape {m.shape}")
+    if not np.all(np.isfinite(m)):
+        raise ValueError("mu has non-finite values")
+    if np.linalg.norm(m - m.T) > 1e-6 * np.linalg.norm(m):
+        raise ValueError("mu is not symmetric")
+    if not (math.isfinite(scale_m) and scale_m > 0.0):
+        raise ValueError(f"scale_m must be positive, got {scale_m}")
+    w, V = np.linalg.eigh(0.5 * (m + m.T))
+    w_max = float(w[-1])
+    if w_max <= 0.0 or float(w[0]) < -1e-9 * w_max:
+        raise ValueError(f"mu is not positive definite (eigenvalues {w})")
+    half = np.sqrt(np.clip(w, 0.0, None) / w_max) * scale_m
+    if np.linalg.det(V) < 0.0:
+        V[:, 2] = -V[:, 2]
+    return half, _quat_xyzw(V)
+
+
+def _quat_xyzw(R: np.ndarray) -> np.ndarray:
+    """Unit quaternion (x, y, z, w) of rotation matrix R (Shepperd's method)."""
+    tr = float(np.trace(R))
+    if tr > 0.0:
+        s = 2.0 * math.sqrt(tr + 1.0)
+        q = [(R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s, 0.25 * s]
+    elif R[0, 0] > R[1, 1] and R[0, 0] > R[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + R[0, 0] - R[1, 1] - R[2, 2])
+        q = [0.25 * s, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s, (R[2, 1] - R[1, 2]) / s]
+    elif R[1, 1] > R[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + R[1, 1] - R[0, 0] - R[2, 2])
+        q = [(R[0, 1] + R[1, 0]) / s, 0.25 * s, (R[1, 2] + R[2, 1]) / s, (R[0, 2] - R[2, 0]) / s]
+    else:
+        s = 2.0 * math.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1])
+        q = [(R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, 0.25 * s, (R[1, 0] - R[0, 1]) / s]
+    qa = np.asarray(q, dtype=float)
+    return qa / np.linalg.norm(qa)
+
+
+class RunRecorder:
+    """Rerun recording of one run in one process, saved to an ``.rrd`` file.
+
+    Parameters
+    ----------
+    path:
+        Output ``.rrd`` file (overwritten; parent folder created).
+    recording_id:
+        The run's id, shared by every process of the run so their files merge into one recording.
+    application_id:
+        Rerun application id (blueprints are per application).
+    tube_radii_m:
+        Outer radius (OD/2, m) of tube 1..n, used as the line radius of each backbone strip;
+        its length also sets the number of joint series in the blueprint (3 when empty).
+    spawn_viewer:
+        Also spawn a local Rerun viewer (port 9876) and stream to it.
+    viewer_url:
+        Also stream to a running viewer, e.g. ``"rerun+http://127.0.0.1:9876/proxy"``. An
+        unreachable viewer costs ~5 s here and ~10 s in :meth:`close` (logged, not raised);
+        the file is complete either way.
+    send_blueprint:
+        Send the default blueprint (give False in all but one process of a multi-process run).
+
+    Use as a context manager or call :meth:`close`. ``log_step`` may be called from any one
+    thread at a time (Rerun's time cursor is per thread). Bad items (non-finite or misshaped
+    arrays) are skipped and reported as a WARN entry on ``log/events``; the rest of the step is
+    still logged.
+    """
+
+    def __init__(
+        self,
+        path: str | Path,
+        recording_id: str,
+        application_id: str = "ctr",
+        *,
+        tube_radii_m: Sequence[float] = (),
+        spawn_viewer: bool = False,
+        viewer_url: str | None = None,
+        send_blueprint: bool = True,
+    ) -> None:
+        self.path = Path(path)
+        self.recording_id = str(recording_id)
+        self.application_id = str(application_id)
+        self.tube_radii_m: tuple[float, ...] = tuple(float(r) for r in tube_radii_m)
+        self._n_tubes_bp = len(self.tube_radii_m) or _N_TUBES_DEFAULT
+        self._closed = False
+
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.rec = rr.RecordingStream(self.application_id, recording_id=self.recording_id)
+        sinks: list[Any] = [rr.FileSink(str(self.path))]
+        if spawn_viewer:
+            # the viewer binary ships in the venv; it is not on PATH unless the venv is active
+            from ctr_common.runtime.recordings import rerun_executable
+
+            rr.spawn(connect=False, executable_path=rerun_executable(), recording=self.rec)
+            sinks.append(rr.GrpcSink(_DEFAULT_GRPC_URL))
+        if viewer_url is not None and not (spawn_viewer and viewer_url == _DEFAULT_GRPC_URL):
+            sinks.append(rr.GrpcSink(viewer_url))
+        blueprint = _default_blueprint(self._n_tubes_bp) if send_blueprint else None
+        self.rec.set_sinks(*sinks, default_blueprint=blueprint)
+        self._log_styles()
+
+    # -- context manager -------------------------------------------------------------------
+
+    def __enter__(self) -> RunRecorder:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+    @property
+    def closed(self) -> bool:
+        """True after :meth:`close`."""
+        return self._closed
+
+    def close(self) -> None:
+        """Flush everything to the file (and viewer), write the footer, end. Idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self.rec.flush(timeout_sec=10.0)
+        except Exception as e:  # e.g. an unreachable viewer; the file sink is still flushed
+            _log.warning("telemetry: flush of %s incomplete: %s", self.path, e)
+        finally:
+            self.rec.disconnect()
+
+    # -- logging ---------------------------------------------------------------------------
+
+    def log_static_path(self, points_m: np.ndarray) -> None:
+        """Log the desired trajectory, (M, 3) points in m in the base frame, as a static strip."""
+        self._check_open()
+        pts = _as_polyline(points_m)
+        if pts is None:
+            self._warn(f"desired_path skipped: {_describe(points_m)}, expected finite (M>=2, 3)")
+            return
+        self._safe(
+            "desired_path",
+            lambda: self.rec.log(
+                ENTITY["desired_path"],
+                rr.LineStrips3D([pts], radii=_PATH_RADIUS_M, colors=_COLOR_PATH),
+                static=True,
+            ),
+        )
+
+    def log_step(
+        self,
+        k: int,
+        t_s: float,
+        *,
+        tip_true: np.ndarray | None = None,
+        tip_measured: np.ndarray | None = None,
+        tip_desired: np.ndarray | None = None,
+        backbones: Sequence[np.ndarray] = (),
+        mu: np.ndarray | None = None,
+        mu_scale_m: float | None = None,
+        scalars: Mapping[str, float] = MappingProxyType({}),
+        joints: np.ndarray | None = None,
+        events: Sequence[tuple[str, str]] = (),
+    ) -> None:
+        """Log control step ``k`` at time ``t_s`` (s).
+
+        Parameters
+        ----------
+        tip_true, tip_measured, tip_desired:
+            Tip positions (3,) in m, base frame.
+        backbones:
+            Backbone of tube 1..n, each (N_i, 3) in m, base frame (tube 1 innermost).
+        mu:
+            (3, 3) SPD unified manipulability ellipsoid matrix; drawn at ``tip_true`` (else at
+            ``tip_measured``) with half-axes sqrt(eigenvalues), scaled so the largest is
+            ``mu_scale_m`` (m, default 0.01).
+        scalars:
+            ``name -> value`` logged under ``plots/<name>`` (e.g. ``tip_error_mm``,
+            ``isotropy``, ``cost``, ``margin``, ``step_ms``).
+        joints:
+            q (2n,) = [beta_1..beta_n (m), alpha_1..alpha_n (rad)], under ``plots/joints/``.
+        events:
+            ``(level, text)`` pairs, level one of CRITICAL, ERROR, WARN, INFO, DEBUG, TRACE.
+        """
+        self._check_open()
+        self.rec.set_time(TIMELINE_TICK, sequence=int(k))
+        try:
+            t = float(t_s)
+        except (TypeError, ValueError):
+            t = math.nan
+        if math.isfinite(t):
+            self.rec.set_time(TIMELINE_SIM_TIME, duration=t)
+        else:
+            self.rec.disable_timeline(TIMELINE_SIM_TIME)
+            self._warn(f"sim_time not set at tick {k}: t_s={t_s!r}")
+
+        tips = {"tip_true": tip_true, "tip_measured": tip_measured, "tip_desired": tip_desired}
+        colors = {
+            "tip_true": _COLOR_TRUE,
+            "tip_measured": _COLOR_MEASURED,
+            "tip_desired": _COLOR_DESIRED,
+        }
+        good_tips: dict[str, np.ndarray] = {}
+        for name, value in tips.items():
+            if value is None:
+                continue
+            p = _as_point(value)
+            if p is None:
+                self._warn(f"{name} skipped: {_describe(value)}, expected finite (3,)")
+                continue
+            good_tips[name] = p
+            self._safe(
+                name,
+                lambda name=name, p=p: self.rec.log(
+                    ENTITY[name], rr.Points3D([p], radii=_TIP_RADIUS_M, colors=colors[name])
+                ),
+            )
+
+        for i, bb in enumerate(backbones, start=1):
+            self._log_backbone(i, bb)
+
+        if mu is not None:
+            centre = good_tips.get("tip_true", good_tips.get("tip_measured"))
+            self._log_ume(mu, centre, mu_scale_m)
+
+        for name, value in scalars.items():
+            self._log_scalar(scalar_entity(str(name)), str(name), value)
+
+        if joints is not None:
+            self._log_joints(joints)
+
+        for ev in events:
+            self._log_event(ev)
+
+    # -- items -----------------------------------------------------------------------------
+
+    def _log_backbone(self, i: int, bb: Any) -> None:
+        strip = _as_polyline(bb)
+        name = f"tubes/{i}"
+        if strip is None:
+            self._warn(f"{name} skipped: {_describe(bb)}, expected finite (N>=2, 3)")
+            return
+        radius = self.tube_radii_m[i - 1] if i <= len(self.tube_radii_m) else None
+        color = _TUBE_COLORS[(i - 1) % len(_TUBE_COLORS)]
+        self._safe(
+            name,
+            lambda: self.rec.log(
+                tube_entity(i), rr.LineStrips3D([strip], radii=radius, colors=color)
+            ),
+        )
+
+    def _log_ume(self, mu: Any, centre: np.ndarray | None, mu_scale_m: float | None) -> None:
+        if centre is None:
+            self._warn("ume skipped: no finite tip_true or tip_measured to centre it on")
+            return
+        scale = DEFAULT_MU_SCALE_M if mu_scale_m is None else float(mu_scale_m)
+        try:
+            half, quat = ellipsoid_from_mu(mu, scale)
+        except (ValueError, TypeError, np.linalg.LinAlgError) as e:
+            self._warn(f"ume skipped: {e}")
+            return
+        self._safe(
+            "ume",
+            lambda: self.rec.log(
+                ENTITY["ume"],
+                rr.Ellipsoids3D(
+                    centers=[centre],
+                    half_sizes=[half],
+                    quaternions=[rr.Quaternion(xyzw=quat)],
+                    colors=_COLOR_UME,
+                    fill_mode=rr.components.FillMode.TransparentFillMajorWireframe,
+                ),
+            ),
+        )
+
+    def _log_scalar(self, entity: str, name: str, value: Any) -> None:
+        try:
+            v = float(value)
+        except (TypeError, ValueError):
+            v = math.nan
+        if not math.isfinite(v):
+            self._warn(f"{name} skipped: value {value!r} is not a finite number")
+            return
+        self._safe(name, lambda: self.rec.log(entity, rr.Scalars(v)))
+
+    def _log_joints(self, joints: Any) -> None:
+        try:
+            q = np.asarray(joints, dtype=float).reshape(-1)
+        except (TypeError, ValueError):
+            self._warn(f"joints skipped: {_describe(joints)}")
+            return
+        if q.size == 0 or q.size % 2:
+            self._warn(f"joints skipped: {_describe(joints)}, expected (2n,) [beta, alpha]")
+            return
+        for name, v in zip(joint_names(q.size // 2), q, strict=True):
+            self._log_scalar(joint_entity(name), f"joints/{name}", v)
+
+    def _log_event(self, ev: Any) -> None:
+        try:
+            level, text = ev
+            level, text = str(level).upper(), str(text)
+        except (TypeError, ValueError):
+            self._warn(f"event skipped: {ev!r} is not a (level, text) pair")
+            return
+        self._safe("event", lambda: self.rec.log(ENTITY["events"], rr.TextLog(text, level=level)))
+
+    # -- helpers ---------------------------------------------------------------------------
+
+    def _log_styles(self) -> None:
+        """Static series names and colours for the known scalars and joints."""
+        for name, (label, color) in _SCALAR_STYLE.items():
+            self.rec.log(
+                scalar_entity(name), rr.SeriesLines(names=label, colors=color), static=True
+            )
+        for j, name in enumerate(joint_names(self._n_tubes_bp)):
+            color = _TUBE_COLORS[(j % self._n_tubes_bp) % len(_TUBE_COLORS)]
+            unit = "m" if name.startswith("beta") else "rad"
+            self.rec.log(
+                joint_entity(name),
+                rr.SeriesLines(names=f"{name} [{unit}]", colors=color),
+                static=True,
+            )
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise RuntimeError(f"RunRecorder for {self.path} is closed")
+
+    def _warn(self, text: str) -> None:
+        _log.debug("telemetry: %s", text)
+        try:
+            self.rec.log(ENTITY["events"], rr.TextLog(text, level="WARN"))
+        except Exception:  # telemetry never breaks the caller
+            _log.exception("telemetry: could not log warning %r", text)
+
+    def _safe(self, name: str, fn: Any) -> None:
+        """Run one Rerun log call; a failure becomes a WARN entry naming the item."""
+        try:
+            fn()
+        except Exception as e:  # telemetry never breaks the caller
+            self._warn(f"{name} skipped: {type(e).__name__}: {e}")
+
+
+# -- reading back (tests, tools) -----------------------------------------------------------
+
+
+def _chunks(path: str | Path) -> Iterable[Any]:
+    return RrdReader(Path(path)).stream()
+
+
+def read_entities(path: str | Path, *, static: bool | None = None) -> dict[str, int]:
+    """Entity path (no leading ``/``) -> number of rows in the first recording of ``path``.
+
+    ``static=None`` counts all rows, ``False`` only temporal rows (one per logged step),
+    ``True`` only static rows. Read with ``rerun.chunk.RrdReader(path).stream()``; Rerun's own
+    ``__properties`` entity is included.
+    """
+    out: dict[str, int] = {}
+    for chunk in _chunks(path):
+        if static is not None and bool(chunk.is_static) != static:
+            continue
+        key = str(chunk.entity_path).lstrip("/")
+        out[key] = out.get(key, 0) + int(chunk.num_rows)
+    return out
+
+
+def read_timelines(path: str | Path) -> dict[str, set[str]]:
+    """Entity path (no leading ``/``) -> names of the timelines its temporal rows carry."""
+    out: dict[str, set[str]] = {}
+    for chunk in _chunks(path):
+        if chunk.is_static:
+            continue
+        key = str(chunk.entity_path).lstrip("/")
+        out.setdefault(key, set()).update(str(t) for t in chunk.timeline_names)
+    return out
+
+
+def read_text_log(
+    path: str | Path, entity: str = ENTITY["events"]
+) -> list[tuple[int | None, str, str]]:
+    """Text entries of ``entity`` as ``(tick or None, level, text)``, sorted by tick."""
+    want = entity.lstrip("/")
+    rows: list[tuple[int | None, str, str]] = []
+    for chunk in _chunks(path):
+        if str(chunk.entity_path).lstrip("/") != want:
+            continue
+        batch = chunk.to_record_batch()
+        names = batch.schema.names
+
+        def col(name: str, batch: Any = batch, names: list[str] = names) -> list[Any]:
+            if name not in names:
+                return [None] * batch.num_rows
+            return batch.column(names.index(name)).to_pylist()
+
+        ticks, levels, texts = col(TIMELINE_TICK), col("TextLog:level"), col("TextLog:text")
+        for tick, lv, tx in zip(ticks, levels, texts, strict=False):
+            rows.append((tick, (lv or [""])[0] or "", (tx or [""])[0] or ""))
+    rows.sort(key=lambda r: -1 if r[0] is None else r[0])
+    return rows

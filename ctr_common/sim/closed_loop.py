@@ -1,0 +1,151 @@
+"""Deterministic single-process closed loop: controller, perturbed plant, tip sensor.
+
+Each period T the sensor reads the plant's tip, the controller (:class:`Steering`, nominal
+model) computes a joint command for the end of the period, and the plant follows it. Nothing
+here reads the wall clock except the per-step compute time that is reported; the same scenario
+and seed give the same numbers to the last bit.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from ctr_common.control.laws import ControlStop
+from ctr_common.control.steering import Steering, SteeringConfig
+from ctr_common.control.trajectories import Trajectory
+from ctr_common.model.mechanics import Model
+from ctr_common.model.robot import Robot
+from ctr_common.runtime.run_log import new_run_log
+from ctr_common.sim.plant import SimulatedPlant, TipSensor
+
+__all__ = ["Scenario", "run_closed_loop", "text_progress"]
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """One closed-loop run. Times in s, lengths in m."""
+
+    trajectory: Trajectory
+    controller: SteeringConfig = field(default_factory=SteeringConfig)
+    duration_s: float = 18.0
+    q0: tuple[float, ...] | None = None   # None: the robot design's [start]
+    plant_seed: int = 1
+    perturbation: float = 0.10
+    noise_std_m: float = 0.0
+    sensor_seed: int = 2
+
+    def with_law(self, law: str) -> Scenario:
+        return replace(self, controller=replace(self.controller, law=law))
+
+    @property
+    def steps(self) -> int:
+        return round(self.duration_s / self.controller.period_s)
+
+
+def run_closed_loop(scenario: Scenario, robot: Robot | None = None, *, recorder=None,
+                    progress: Callable[[int, int, dict], None] | None = None) -> dict:
+    """Run the scenario; returns the run log (arrays over the K control steps, SI units).
+
+    The log has the schema of :func:`ctr_common.runtime.run_log.new_run_log` (``q``: the
+    joints at the start of each period), plus ``true_robot`` (the plant's perturbed design).
+    ValueError if neither the scenario nor the robot design gives a start configuration.
+    """
+    robot = robot or Robot.default()
+    cfg = scenario.controller
+    model = Model(robot)
+    steering = Steering(model, cfg)
+    if scenario.q0 is None and robot.start_q is None:
+        raise ValueError(f"robot {robot.name!r} has no [start]; give the scenario a q0")
+    q0 = np.array(robot.start_q if scenario.q0 is None else scenario.q0, dtype=float)
+    plant = SimulatedPlant(robot, q0, seed=scenario.plant_seed,
+                           perturbation=scenario.perturbation)
+    sensor = TipSensor(scenario.noise_std_m, scenario.sensor_seed)
+    K = scenario.steps
+    T = cfg.period_s
+    log = new_run_log(K, 2 * robot.n)
+    if recorder is not None:
+        ts = np.arange(K) * T
+        recorder.log_static_path(np.array([scenario.trajectory.at(t)[0] for t in ts]))
+    q = q0.copy()
+    k_done = 0
+    for k in range(K):
+        t = k * T
+        state = plant.state
+        x_meas = sensor.measure(state)
+        xd, xd_dot = scenario.trajectory.at(t)
+        events: list[tuple[str, str]] = []
+        if state.snapped:
+            msg = f"snap at t = {t:.2f} s: tip jumped {1e3 * state.tip_jump_m:.2f} mm"
+            events.append(("WARN", msg))
+        if state.fault:
+            events.append(("ERROR", f"plant: {state.fault}"))
+        try:
+            rep = steering.step(q, x_meas, xd, xd_dot)
+        except ControlStop as exc:
+            log["stopped"] = f"controller stopped at t = {t:.2f} s: {exc.reason}"
+            log["events"].append((t, "ERROR", log["stopped"]))
+            if recorder is not None:
+                recorder.log_step(k, t, events=[("ERROR", log["stopped"])])
+            break
+        log["t"][k] = t
+        log["x_desired"][k] = xd
+        log["x_true"][k] = state.tip
+        log["x_measured"][k] = x_meas
+        log["q"][k] = q
+        log["isotropy"][k] = rep.isotropy
+        log["cost"][k] = rep.cost
+        log["margin"][k] = state.margin
+        log["model_margin"][k] = rep.margin
+        log["error_m"][k] = float(np.linalg.norm(xd - state.tip))
+        log["step_ms"][k] = rep.timings_ms["total"]
+        log["clamps"][k] = len(rep.clamped)
+        log["speed_limited"][k] = bool(rep.speed_limited)
+        log["snapped"][k] = state.snapped
+        for r in rep.clamped:
+            events.append(("INFO", f"limit: {r}"))
+        for r in rep.speed_limited:
+            events.append(("INFO", f"speed: {r}"))
+        log["events"].extend((t, lvl, msg) for lvl, msg in events)
+        if recorder is not None:
+            recorder.log_step(
+                k, t, tip_true=state.tip, tip_measured=x_meas, tip_desired=xd,
+                backbones=state.backbones, mu=rep.mu,
+                scalars={"tip_error_mm": 1e3 * log["error_m"][k], "isotropy": rep.isotropy,
+                         "cost": rep.cost, "margin": state.margin,
+                         "step_ms": rep.timings_ms["total"]},
+                joints=q, events=events)
+        q = rep.q_cmd
+        plant.move_to(q, t + T)
+        k_done = k + 1
+        if progress is not None:
+            progress(k_done, K, {"t": t, "error_mm": 1e3 * log["error_m"][k]})
+    log["steps_done"] = k_done
+    log["snap_events"] = list(plant.events)
+    log["true_robot"] = plant.true_robot
+    return log
+
+
+def text_progress(label: str, stream=sys.stderr) -> Callable[[int, int, dict], None]:
+    """A progress bar on stderr, redrawn at most 10 times a second."""
+    last = [0.0]
+
+    def show(k: int, total: int, info: dict) -> None:
+        now = time.monotonic()
+        if k < total and now - last[0] < 0.1:
+            return
+        last[0] = now
+        width = 30
+        fill = int(width * k / max(total, 1))
+        bar = "#" * fill + "-" * (width - fill)
+        stream.write(f"\r{label:<10} [{bar}] {100 * k / max(total, 1):5.1f} %  "
+                     f"t = {info.get('t', 0.0):5.2f} s  error {info.get('error_mm', 0.0):7.3f} mm")
+        if k >= total:
+            stream.write("\n")
+        stream.flush()
+
+    return show

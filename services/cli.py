@@ -1,0 +1,464 @@
+"""The ``ctr`` command line: one sub-command per job, each a small function registered below.
+
+This is the application side: it parses what the user typed, calls the library
+(``ctr_common``) and the launcher (``services.launcher``), and prints. Nothing here is logic a
+test needs to reach through the command line.
+
+Errors in what the user gave (a bad robot file, a malformed joint vector, ...) end the command
+with exit status 2 and one line naming the problem; nothing is commanded.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Callable
+
+from ctr_common.model.robot import Robot, RobotFileError
+from ctr_common.runtime.config import DeployError
+
+Command = Callable[[argparse.Namespace], int]
+_COMMANDS: dict[str, tuple[Command, Callable[[argparse.ArgumentParser], None], str]] = {}
+
+
+def command(name: str, help_text: str, configure: Callable[[argparse.ArgumentParser], None]):
+    """Register a sub-command: ``configure`` adds its arguments, the function runs it."""
+
+    def deco(fn: Command) -> Command:
+        _COMMANDS[name] = (fn, configure, help_text)
+        return fn
+
+    return deco
+
+
+def load_robot(path: str | None) -> Robot:
+    return Robot.default() if path is None else Robot.from_toml(path)
+
+
+# ---------------------------------------------------------------------------- fk
+def _fk_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--q", nargs="+", type=float, required=True, metavar="Q",
+                   help="joint values beta_1..n (m) then alpha_1..n (rad)")
+    p.add_argument("--force", nargs=3, type=float, default=(0.0, 0.0, 0.0),
+                   metavar=("FX", "FY", "FZ"), help="tip force in N, world frame")
+    p.add_argument("--robot", default=None, help="robot design TOML (default: khadem2019)")
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
+
+
+@command("fk", "forward kinematics: equilibrium shape and tip of one configuration", _fk_args)
+def _fk(args: argparse.Namespace) -> int:
+    from ctr_common.model.mechanics import Model
+
+    robot = load_robot(args.robot)
+    sol = Model(robot).solve(args.q, args.force)
+    if args.json:
+        print(json.dumps(sol.summary(), indent=2))
+    else:
+        if sol.converged:
+            x, y, z = (1e3 * sol.tip).tolist()
+            print(f"tip       [{x:9.4f} {y:9.4f} {z:9.4f}] mm")
+            print(f"converged yes ({sol.iterations} Newton iterations, residual "
+                  f"{sol.residual:.1e} 1/m)")
+            print(f"margin    {sol.margin:.4f}  (1 = aligned; -> 0 at a snap)")
+            print(f"energy    {sol.energy:.6f} J elastic, {sol.potential:.6f} J with the load")
+        else:
+            print(f"converged no: {sol.reason}")
+    return 0 if sol.converged else 1
+
+
+# ---------------------------------------------------------------------------- simulate
+def _simulate_args(p: argparse.ArgumentParser) -> None:
+    from ctr_common.control.trajectories import TRAJECTORIES
+
+    p.add_argument("--controller", choices=("reshaping", "jacobian", "dls"), default="reshaping")
+    p.add_argument("--trajectory", choices=sorted(TRAJECTORIES), default="circle",
+                   help="circle: the study's circle; others: around the start tip")
+    p.add_argument("--duration", type=float, default=18.0, metavar="S")
+    p.add_argument("--period", type=float, default=0.05, metavar="S", help="control period T")
+    p.add_argument("--upsilon", type=float, default=0.05, help="null-space gain (eq. 8)")
+    p.add_argument("--noise-mm", type=float, default=0.0, help="tip sensor noise (std, mm)")
+    p.add_argument("--seed", type=int, default=1, help="plant perturbation seed")
+    p.add_argument("--run-dir", default=None, help="folder for results.json and run.rrd")
+    p.add_argument("--robot", default=None, help="robot design TOML (default: khadem2019)")
+    p.add_argument("--no-progress", action="store_true")
+
+
+def trajectory_for(name: str, robot, duration: float):
+    """A trajectory of the given kind that starts at the paper's initial tip."""
+    import numpy as np
+
+    from ctr_common.control.trajectories import TRAJECTORIES
+    from ctr_common.model.mechanics import Model
+    from ctr_common.sim.study import study_circle
+
+    if name == "circle":
+        return study_circle(robot, period_s=duration)
+    x0 = Model(robot).solve(robot.start_q).tip
+    cls = TRAJECTORIES[name]
+    presets = {
+        "line": dict(start=x0, end=x0 + np.array([-0.010, 0.010, 0.005]), duration_s=duration),
+        "step": dict(start=x0, target=x0 + np.array([-0.010, 0.008, 0.004]), t_step=0.0),
+        "sinusoid": dict(center=x0, amplitude=np.array([0.0, 0.010, 0.0]),
+                         period_s=duration / 2, velocity=np.array([-0.0005, 0.0, 0.0])),
+        "helix": dict(center=x0 + np.array([0.0, 0.008, 0.0]), radius=0.008,
+                      normal=np.array([0.0, 0.0, 1.0]), period_s=duration / 2,
+                      pitch=0.002, phase=-np.pi / 2),
+    }
+    return cls(**presets[name])
+
+
+@command("simulate", "single-process closed-loop simulation on the perturbed plant",
+         _simulate_args)
+def _simulate(args: argparse.Namespace) -> int:
+    import json
+    import uuid
+    from dataclasses import replace
+    from pathlib import Path
+
+    from ctr_common.control.laws import ControlGains
+    from ctr_common.control.steering import SteeringConfig
+    from ctr_common.runtime.run_log import summarize
+    from ctr_common.runtime.telemetry import RunRecorder
+    from ctr_common.sim.closed_loop import Scenario, run_closed_loop, text_progress
+
+    if not (args.duration > 0 and args.period > 0 and args.noise_mm >= 0):
+        raise ValueError("--duration and --period must be > 0, --noise-mm >= 0")
+    robot = load_robot(args.robot)
+    traj = trajectory_for(args.trajectory, robot, args.duration)
+    cfg = SteeringConfig(law=args.controller, period_s=args.period,
+                         gains=ControlGains(K=5.0, upsilon=args.upsilon, dls_lambda=0.5))
+    sc = Scenario(trajectory=traj, controller=cfg, duration_s=args.duration,
+                  plant_seed=args.seed, noise_std_m=1e-3 * args.noise_mm)
+    run_dir = Path(args.run_dir) if args.run_dir else None
+    recorder = None
+    if run_dir is not None:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        recorder = RunRecorder(run_dir / "run.rrd", recording_id=str(uuid.uuid4()),
+                               tube_radii_m=[t.outer_diameter_m / 2 for t in robot.tubes])
+    try:
+        log = run_closed_loop(replace(sc), robot, recorder=recorder,
+                              progress=None if args.no_progress else text_progress(
+                                  args.controller))
+    finally:
+        if recorder is not None:
+            recorder.close()
+    summary = summarize(log)
+    if run_dir is not None:
+        (run_dir / "results.json").write_text(json.dumps(
+            {"controllers": {args.controller: summary}}, indent=2))
+    print(f"{args.controller}: RMSE {summary['rmse_mm']:.3f} mm, max {summary['max_error_mm']:.3f}"
+          f" mm, isotropy min {summary['isotropy_min']:.4f} mean {summary['isotropy_mean']:.4f},"
+          f" snaps {summary['snaps']}, limit clamps {summary['limit_clamps']}, step "
+          f"{summary['step_ms_median']:.2f} ms (median)")
+    if summary["stopped"]:
+        print(summary["stopped"])
+    return 0
+
+
+# ---------------------------------------------------------------------------- study
+def _study_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("which", choices=("circle",), help="the paper's Section V study")
+    p.add_argument("--run-dir", default="runs/study-circle")
+    p.add_argument("--duration", type=float, default=18.0, metavar="S")
+    p.add_argument("--seed", type=int, default=1, help="plant perturbation seed")
+    p.add_argument("--upsilon", type=float, default=0.05)
+    p.add_argument("--also-upsilon", type=float, nargs="*", default=[0.005],
+                   help="extra reshaping runs with these null-space gains")
+    p.add_argument("--no-record", action="store_true", help="skip the Rerun recordings")
+    p.add_argument("--no-progress", action="store_true")
+
+
+@command("study", "the paper's simulation study (Sec. V): three controllers, one plant",
+         _study_args)
+def _study(args: argparse.Namespace) -> int:
+    from ctr_common.sim.study import results_markdown, run_study
+
+    res = run_study(args.run_dir, duration_s=args.duration, plant_seed=args.seed,
+                    upsilon=args.upsilon, record=not args.no_record,
+                    progress=not args.no_progress, extra_upsilon=tuple(args.also_upsilon))
+    print(results_markdown(res))
+    print(f"written to {args.run_dir}")
+    return 0
+
+
+# ---------------------------------------------------------------------------- launch
+def _launch_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("deploy", nargs="?", default=None,
+                   help="deploy file, or a built-in one by name: sim (default), hil, multihost")
+    p.add_argument("--mode", choices=("lockstep", "realtime"), default=None)
+    p.add_argument("--duration", type=float, default=None, metavar="S")
+    p.add_argument("--run-dir", default=None, help="default: runs/<date-time>")
+    p.add_argument("--viewer", action="store_true", help="open the Rerun viewer at the end")
+    p.add_argument("--quiet", action="store_true", help="no live status line")
+
+
+@command("launch", "run the multiprocess system of a deploy file", _launch_args)
+def _launch(args: argparse.Namespace) -> int:
+    import time
+    from pathlib import Path
+
+    from ctr_common.runtime.config import load_deploy
+    from services.launcher import Launcher, merge_run_recordings
+
+    if args.duration is not None and not args.duration > 0:
+        raise ValueError("--duration must be > 0")
+    spec = load_deploy(args.deploy).with_run(mode=args.mode, duration_s=args.duration)
+    run_dir = Path(args.run_dir or time.strftime("runs/%Y%m%d-%H%M%S"))
+    deploy_arg = (str(Path(args.deploy).resolve())
+                  if args.deploy and not spec.source.startswith("<") else args.deploy)
+    launcher = Launcher(spec, run_dir, deploy_arg, status_line=not args.quiet)
+    rc, res = launcher.run(spec.run.duration_s)
+    merged = None
+    if spec.run.recording:
+        try:
+            merged = merge_run_recordings(run_dir)
+        except (RuntimeError, ImportError) as exc:
+            print(f"ctr launch: could not merge the recordings: {exc}", file=sys.stderr)
+    law = spec.controller.law
+    s = res["controllers"][law]
+    if s.get("steps"):
+        rows = [("controller", f"{law} ({res['mode']})"), ("steps", s["steps"]),
+                ("RMSE (mm)", f"{s['rmse_mm']:.3f}"), ("max error (mm)",
+                                                       f"{s['max_error_mm']:.3f}"),
+                ("isotropy min / mean", f"{s['isotropy_min']:.4f} / {s['isotropy_mean']:.4f}"),
+                ("snaps", s["snaps"]), ("limit clamps", s["limit_clamps"]),
+                ("step (ms, median)", f"{s['step_ms_median']:.2f}"),
+                ("measurement RMSE (mm)", f"{s['measurement_rmse_mm']:.3f}"),
+                ("deadline misses", s["deadline_misses"]),
+                ("rate (Hz)", f"{s.get('achieved_rate_hz', float('nan')):.1f}")]
+        width = max(len(k) for k, _ in rows)
+        for k, v in rows:
+            print(f"{k:<{width}}  {v}")
+    if res["message"]:
+        print(res["message"], file=sys.stderr if rc else sys.stdout)
+    print(f"run folder: {run_dir}" + (f" (recording {merged})" if merged else ""))
+    if args.viewer and merged:
+        import subprocess
+
+        from ctr_common.runtime.recordings import rerun_executable
+
+        exe = rerun_executable()
+        if exe is None:
+            print("ctr launch: no rerun viewer found (pip install rerun-sdk)", file=sys.stderr)
+        else:
+            subprocess.run([exe, str(merged)], check=False)
+    return rc
+
+
+# ---------------------------------------------------------------------------- view
+def _view_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("run_dir", metavar="RUN_DIR",
+                   help="run folder (its run.rrd, or its .rrd parts merged into run.rrd), "
+                        "or an .rrd file")
+    p.add_argument("--screenshot", metavar="PNG", default=None,
+                   help="render headless to this PNG instead of opening the viewer")
+    p.add_argument("--width", type=int, default=1600, help="screenshot width in pixels")
+    p.add_argument("--height", type=int, default=900, help="screenshot height in pixels")
+    p.add_argument("--timeout", type=float, default=120.0, metavar="S",
+                   help="give up on the screenshot after S seconds")
+
+
+@command("view", "open a run's Rerun recording, or render it headless to a PNG", _view_args)
+def _view(args: argparse.Namespace) -> int:
+    """Bad input (missing folder, no recording, bad sizes, no display for the viewer) is a
+    ValueError; a failed screenshot prints one ``ctr view: error: ...`` line and returns 1."""
+    import os
+    import subprocess
+
+    from ctr_common.runtime.recordings import rerun_executable, run_recording, screenshot
+
+    rrd = run_recording(args.run_dir)
+    if args.screenshot:
+        for name in ("width", "height"):
+            v = getattr(args, name)
+            if not 64 <= v <= 8192:
+                raise ValueError(f"--{name} must be in [64, 8192] pixels, got {v}")
+        try:
+            out = screenshot(rrd, args.screenshot, width=args.width, height=args.height,
+                             timeout_s=args.timeout)
+        except RuntimeError as e:
+            print(f"ctr view: error: {e}", file=sys.stderr)
+            return 1
+        print(out)
+        return 0
+    if sys.platform == "linux" and not any(
+            os.environ.get(v) for v in ("DISPLAY", "WAYLAND_DISPLAY", "WAYLAND_SOCKET")):
+        raise ValueError(
+            "no display (DISPLAY / WAYLAND_DISPLAY unset) for the Rerun viewer: use "
+            f"--screenshot PNG, or copy {rrd} to a machine with one and run `rerun {rrd.name}`")
+    exe = rerun_executable()
+    if exe is None:
+        raise ValueError("the `rerun` viewer was not found: pip install 'rerun-sdk>=0.41,<0.42'")
+    # foreground: returns when the user closes the viewer (or it hands the file to a running one)
+    return subprocess.call([exe, str(rrd)])
+
+
+# ---------------------------------------------------------------------------- service
+def _service_args(p: argparse.ArgumentParser) -> None:
+    from ctr_common.runtime.config import SERVICES
+
+    p.add_argument("service", choices=SERVICES)
+    p.add_argument("rest", nargs=argparse.REMAINDER,
+                   help="the service's own arguments (--deploy, --bus, --name, --mode, ...)")
+
+
+@command("service", "run one service in this process (what the launcher starts)",
+         _service_args)
+def _service(args: argparse.Namespace) -> int:
+    import importlib
+
+    mod = importlib.import_module(f"services.{args.service}")
+    from ctr_common.runtime.service import main as service_main
+
+    return service_main(args.service, mod.run, args.rest)
+
+
+# ---------------------------------------------------------------------------- hardware
+def _passthrough(p: argparse.ArgumentParser) -> None:
+    p.add_argument("argv", nargs=argparse.REMAINDER, help="see --help of the command")
+
+
+@command("firmware-emulator", "emulate the motor-controller board on a pseudo-terminal",
+         _passthrough)
+def _firmware_emulator(args: argparse.Namespace) -> int:
+    from services.firmware_emulator import main as emulator_main
+
+    return emulator_main(args.argv)
+
+
+def _find_port_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("ports", nargs="*", help="extra ports to consider (e.g. an emulator's pty)")
+    p.add_argument("--probe", action="store_true", help="ask each port for the board's STATE")
+    p.add_argument("--baud", type=int, default=115200)
+    p.add_argument("--json", action="store_true")
+
+
+@command("find-port", "list serial ports (and probe them for a motor board)", _find_port_args)
+def _find_port(args: argparse.Namespace) -> int:
+    """Exit 0 if a port (with ``--probe``: a board) was found, 1 if not."""
+    from ctr_common.hardware.serial_axes import list_ports
+
+    rows = list_ports(args.ports, args.baud if args.probe else None)
+    if args.json:
+        print(json.dumps(rows, indent=2))
+    else:
+        for r in rows:
+            mark = ("  BOARD" if r.get("board") else "  -") if args.probe else ""
+            print(f"{r['device']}\t{r['description']}\t{r['hwid']}{mark}")
+        if not rows:
+            print("no serial ports found", file=sys.stderr)
+    found = [r for r in rows if r.get("board")] if args.probe else rows
+    return 0 if found else 1
+
+
+# ---------------------------------------------------------------------------- cameras
+def _calibrate_args(p: argparse.ArgumentParser) -> None:
+    sub = p.add_subparsers(dest="what", required=True)
+    q = sub.add_parser("intrinsics", help="K and distortion from images or a video of the grid")
+    q.add_argument("sources", nargs="+", metavar="IMAGES|VIDEO",
+                   help="image files and/or video files showing the circle grid")
+    q.add_argument("--out", required=True, help="camera model JSON to write")
+    q.add_argument("--camera-id", default="0", help="camera id stored in the file")
+    q.add_argument("--cols", type=int, default=4, help="circles per row (default 4)")
+    q.add_argument("--rows", type=int, default=11, help="rows of circles (default 11)")
+    q.add_argument("--spacing-m", type=float, default=0.010,
+                   help="grid spacing in m (half the distance of circles in one row)")
+    q.add_argument("--every", type=int, default=15, help="use every N-th video frame")
+    q.add_argument("--min-views", type=int, default=8, help="fewest frames with the grid")
+
+
+@command("calibrate", "camera calibration from asymmetric circle-grid images or a video",
+         _calibrate_args)
+def _calibrate(args: argparse.Namespace) -> int:
+    """0 on success, 2 on bad input."""
+    from ctr_common.vision.calibrate import (
+        CalibrationError,
+        CircleGrid,
+        calibrate_intrinsics,
+        read_frames,
+    )
+
+    try:
+        grid = CircleGrid(cols=args.cols, rows=args.rows, spacing_m=args.spacing_m,
+                          circle_diameter_m=0.5 * args.spacing_m)
+        res = calibrate_intrinsics(read_frames(args.sources, max(1, args.every)), grid,
+                                   min_views=args.min_views)
+    except (CalibrationError, ValueError) as exc:
+        print(f"ctr calibrate: {exc}", file=sys.stderr)
+        return 2
+    path = res.camera(args.camera_id).save(args.out)
+    print(f"views     {res.n_used} used, {res.n_skipped} without the grid")
+    print(f"rms       {res.rms_px:.3f} px reprojection error")
+    print(f"coverage  {100 * res.coverage:.0f} % of the image (10 x 10 cells)")
+    print(f"focal     fx {res.K[0, 0]:.1f} px, fy {res.K[1, 1]:.1f} px; "
+          f"centre ({res.K[0, 2]:.1f}, {res.K[1, 2]:.1f}) px")
+    print(f"wrote     {path} (pose: identity; extrinsics come from the start-up grid)")
+    return 0
+
+
+def _find_cameras_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--max-index", type=int, default=8, help="highest device index to try")
+
+
+@command("find-cameras", "list the cameras OpenCV can open (index, resolution, fps)",
+         _find_cameras_args)
+def _find_cameras(args: argparse.Namespace) -> int:
+    import cv2
+
+    found = 0
+    for i in range(args.max_index + 1):
+        cap = cv2.VideoCapture(i)
+        try:
+            if cap.isOpened():
+                w, h = cap.get(cv2.CAP_PROP_FRAME_WIDTH), cap.get(cv2.CAP_PROP_FRAME_HEIGHT)
+                print(f"device {i}: {w:.0f}x{h:.0f} at {cap.get(cv2.CAP_PROP_FPS):.0f} fps")
+                found += 1
+        finally:
+            cap.release()
+    if not found:
+        print(f"no camera opened at indices 0..{args.max_index}")
+    return 0
+
+
+# ---------------------------------------------------------------------------- main
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="ctr", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for name, (_fn, configure, help_text) in sorted(_COMMANDS.items()):
+        configure(sub.add_parser(name, help=help_text, description=help_text))
+    return parser
+
+
+PASSTHROUGH = {"firmware-emulator", "service"}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv and argv[0] in PASSTHROUGH:  # these parse their own arguments
+        args = argparse.Namespace(command=argv[0], argv=argv[1:])
+        if argv[0] == "service":
+            from ctr_common.runtime.config import SERVICES
+
+            if len(argv) < 2 or argv[1] not in SERVICES:
+                parser.error(f"ctr service needs one of {', '.join(SERVICES)}")
+            args = argparse.Namespace(command="service", service=argv[1], rest=argv[2:])
+    else:
+        args = parser.parse_args(argv)
+    fn = _COMMANDS[args.command][0]
+    try:
+        return fn(args)
+    except (RobotFileError, DeployError, ValueError) as exc:
+        print(f"ctr {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except RuntimeError as exc:
+        print(f"ctr {args.command}: error: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print(f"ctr {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
