@@ -6,6 +6,10 @@ Renders N 1080p frames of a tip moving on a 20 mm circle (with the robot, the ci
 sensor noise), then times marker detection on each of them (median and p99 over the N frames),
 rendering, two-view triangulation, one update of the unsynchronised tracker, one start-up grid
 pose, and one automatic backbone extraction. Single-threaded OpenCV, as one core per camera.
+
+The unit tests do not time anything; the speed targets are checked here: rendering a frame
+within 1/30 s (30 fps), detecting the marker within 8 ms on an idle core (25 ms on a loaded
+machine, the bound tests/test_vision_detect.py used to assert).
 """
 
 from __future__ import annotations
@@ -36,11 +40,26 @@ def _times(fn: Callable[[int], object], n: int) -> np.ndarray:
     return out
 
 
-def _summary(name: str, seconds: np.ndarray, target_ms: float | None) -> dict:
+def _summary(name: str, seconds: np.ndarray, target_ms: float | None,
+             loaded_ms: float | None = None) -> dict:
+    """Print and return the median and p99; against ``target_ms`` (idle core) and, if given,
+    ``loaded_ms`` (the bound the unit tests used to assert on a loaded machine)."""
     med, p99 = 1e3 * float(np.median(seconds)), 1e3 * float(np.percentile(seconds, 99))
-    tgt = f"  [target <= {target_ms:g} ms]" if target_ms is not None else ""
+    tgt = ""
+    if target_ms is not None:
+        tgt = f"  [target <= {target_ms:.3g} ms: {'met' if med <= target_ms else 'MISSED'}"
+        if loaded_ms is not None:
+            tgt += f"; loaded-machine bound {loaded_ms:g} ms: " + (
+                "met" if med <= loaded_ms else "MISSED")
+        tgt += "]"
     print(f"{name:34s} median {med:8.3f} ms   p99 {p99:8.3f} ms{tgt}")
-    return {"median_ms": med, "p99_ms": p99, "target_ms": target_ms, "n": len(seconds)}
+    out = {"median_ms": med, "p99_ms": p99, "target_ms": target_ms, "n": len(seconds)}
+    if target_ms is not None:
+        out["target_met"] = med <= target_ms
+    if loaded_ms is not None:
+        out["loaded_bound_ms"] = loaded_ms
+        out["loaded_bound_met"] = med <= loaded_ms
+    return out
 
 
 def main() -> None:
@@ -74,7 +93,8 @@ def main() -> None:
     found = [det.detect(f) for f in frames]
     n_ok = sum(d.ok for d in found)
     results["detect_1080p"] = _summary("detect marker in 1080p frame",
-                                       _times(lambda k: det.detect(frames[k]), args.frames), 8.0)
+                                       _times(lambda k: det.detect(frames[k]), args.frames), 8.0,
+                                       loaded_ms=25.0)
     results["detect_1080p"]["ok_frames"] = n_ok
     px = [c.project(tip0[None])[0] for c in cams]
     results["triangulate"] = _summary("two-view triangulation", _times(

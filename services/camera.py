@@ -10,7 +10,6 @@ per plant tick; realtime: free-running at ``fps`` with the camera's own shutter 
 
 from __future__ import annotations
 
-import contextlib
 import json
 import queue
 import sys
@@ -21,34 +20,18 @@ import cv2
 import numpy as np
 
 from ctr_common.runtime.bus import Inbox
-from ctr_common.runtime.config import CamerasConfig
 from ctr_common.runtime.messages import CameraDetection, CameraInfo, PlantTruth, encode
 from ctr_common.runtime.service import Context, main
-from ctr_common.vision.calibrate import CircleGrid, calibrate_extrinsics
+from ctr_common.vision.calibrate import startup_extrinsics
 from ctr_common.vision.camera import (
-    CameraModel,
-    default_grid_pose,
-    load_camera,
+    RenderedSource,
     make_source,
+    put_newest,
+    rig_camera,
     save_camera,
-    two_orthogonal_cameras,
 )
 from ctr_common.vision.detect import DetectorConfig, MarkerDetector
-from ctr_common.vision.render import render_frame
-
-# how the simulated marker of each detector colour looks (BGR, fully lit)
-MARKER_BGR = {"green": (40, 190, 40), "red": (40, 40, 210), "blue": (210, 90, 30),
-              "orange": (20, 120, 240)}
-
-
-def _true_camera(cfg: CamerasConfig, cam_id: str) -> CameraModel:
-    """The camera as it really is: the simulated rig, or a model file (intrinsics from
-    ``ctr calibrate intrinsics``) for a device."""
-    if cfg.source == "rendered":
-        return {c.camera_id: c for c in two_orthogonal_cameras()}[cam_id]
-    if not cfg.camera_dir:
-        raise ValueError("[cameras] camera_dir must hold camera_<id>.json for device cameras")
-    return load_camera(cfg.camera_dir, cam_id)
+from ctr_common.vision.render import MARKER_BGR, render_frame
 
 
 def run(ctx: Context) -> int:
@@ -71,7 +54,7 @@ def run(ctx: Context) -> int:
         return {"backbones": bbs, "tube_diameters_m": diameters, "tip_m": tr.tip,
                 "marker_bgr": MARKER_BGR[cfg.marker]}
 
-    true_cam = _true_camera(cfg, cam_id)
+    true_cam = rig_camera(cfg.source, cam_id, cfg.camera_dir)
     source = None
     if cfg.source == "rendered":
         grab = None
@@ -81,27 +64,14 @@ def run(ctx: Context) -> int:
                               "height": cfg.height_px, "fps": cfg.fps}, true_cam)
         grab = source
 
-    # ------------------------------------------------ start-up extrinsics from the grid
-    model = true_cam
-    calib = "model file"
+    # start-up extrinsics from the grid (rendered, or the device's frames)
+    model, calib = true_cam, "model file"
     if cfg.calibrate_at_start:
-        grid_pose = default_grid_pose()
-        rng_seed = cfg.seed * 7919 + idx
-
-        def grid_frames():
-            for j in range(3 * cfg.calibration_poses):
-                if grab is not None:
-                    yield grab.wait_next(timeout_s=2.0).image
-                else:
-                    yield render_frame(true_cam, grid_pose=grid_pose,
-                                       noise_std=cfg.noise_std_grey, rng=rng_seed * 1000 + j)
-
-        start_model = true_cam.with_pose(np.eye(3), np.zeros(3)) if grab is None else true_cam
-        res = calibrate_extrinsics(start_model, grid_frames(), grid_pose, CircleGrid(),
-                                   n_poses=cfg.calibration_poses)
-        model = res.camera
-        calib = (f"circle grid, {res.n_used} poses ({res.n_skipped} frames skipped), spread "
-                 f"{res.rotation_spread_deg:.3f} deg / {1e3 * res.centre_spread_m:.3f} mm")
+        frames = (None if grab is None else
+                  (grab.wait_next(timeout_s=2.0).image for _ in range(3 * cfg.calibration_poses)))
+        res = startup_extrinsics(true_cam, frames, n_poses=cfg.calibration_poses,
+                                 noise_std=cfg.noise_std_grey, seed=cfg.seed * 7919 + idx)
+        model, calib = res.camera, res.describe()
         ctx.log.info("extrinsics from the circle grid: %s", calib)
     if ctx.run_dir is not None:
         save_camera(model, ctx.run_dir)
@@ -136,16 +106,9 @@ def run(ctx: Context) -> int:
         ctx.publish(key, msg)
         if not det.ok and frame_no % 30 == 0:
             ctx.log.warning("frame %d: %s %s", frame_no, det.status.name, det.reason)
-        rec = ctx.recorder
-        if rec is not None and frame_no % 5 == 0:
-            import rerun as rr
-
-            small = cv2.resize(image, (image.shape[1] // 4, image.shape[0] // 4))
-            rec.rec.set_time("tick", sequence=tick)
-            rec.rec.log(f"cameras/{cam_id}/image", rr.Image(small[:, :, ::-1]))
-            if det.ok:
-                rec.rec.log(f"cameras/{cam_id}/image/marker",
-                            rr.Points2D([np.asarray(det.centroid_px) / 4.0], radii=3.0))
+        if ctx.recorder is not None and frame_no % 5 == 0:
+            ctx.recorder.log_camera_frame(cam_id, tick, image,
+                                          det.centroid_px if det.ok else None)
 
     if not ctx.wait_for_start():
         info_q.undeclare()
@@ -168,8 +131,6 @@ def run(ctx: Context) -> int:
         phase = float(cfg.phase_s[idx])
 
         def capture() -> None:
-            from ctr_common.vision.camera import RenderedSource
-
             src = grab or RenderedSource(cam_id, true_cam, scene, cfg.fps, phase,
                                          cfg.noise_std_grey, seed, clock=time.time)
             while not ctx.stop.is_set():
@@ -180,7 +141,7 @@ def run(ctx: Context) -> int:
                     ctx.stop.wait(0.5)
                     continue
                 tr = truth_box[0]
-                _put_newest(newest, (fr, tr.tick if tr is not None else -1))
+                put_newest(newest, (fr, tr.tick if tr is not None else -1))
 
         th = threading.Thread(target=capture, daemon=True)
         th.start()
@@ -196,14 +157,6 @@ def run(ctx: Context) -> int:
     if source is not None:
         source.close()
     return 0
-
-
-def _put_newest(q: queue.Queue, item) -> None:
-    """Put into a 1-slot queue, dropping the older item (the analysis takes the newest)."""
-    with contextlib.suppress(queue.Empty):
-        q.get_nowait()
-    with contextlib.suppress(queue.Full):
-        q.put_nowait(item)
 
 
 if __name__ == "__main__":

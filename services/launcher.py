@@ -25,7 +25,6 @@ import uuid
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
 import zenoh
 
 from ctr_common.runtime.bus import BusConfig, live_names, open_session, service_bus
@@ -310,15 +309,7 @@ class Launcher:
 
     def _results(self, col: RunCollector, message: str, rc: int) -> dict:
         log = col.log(2 * self.robot.n, self.deploy.mode == "realtime")
-        summary = summarize(log) if log["steps_done"] else {"steps": 0}
-        ok = np.isfinite(log["x_true"]).all(axis=1)
-        dm = log["x_measured"][ok] - log["x_true"][ok]
-        summary["measurement_rmse_mm"] = (float(1e3 * np.sqrt(np.mean(np.sum(dm**2, axis=1))))
-                                          if ok.any() else float("nan"))
-        summary["deadline_misses"] = int(log["deadline_misses"])
-        ws = log["wall_stamp"]
-        summary["achieved_rate_hz"] = (float((ws.shape[0] - 1) / (ws[-1] - ws[0]))
-                                       if ws.shape[0] > 1 and ws[-1] > ws[0] else float("nan"))
+        summary = summarize(log)
         law = self.deploy.controller.law
         res = {"controllers": {law: summary}, "mode": self.deploy.mode, "exit": rc,
                "message": message, "recording_id": self.recording_id,

@@ -2,16 +2,17 @@
 
 from __future__ import annotations
 
+import json
 import socket
-import threading
 import time
 
 import numpy as np
 import pytest
 import zenoh
 
-from ctr_common.bus import BusConfig, Inbox, Keys, live_names, open_session, request
-from ctr_common.messages import JointCommand, TipMeasurement, encode
+from ctr_common.runtime.bus import BusConfig, Inbox, live_names, open_session, request
+from ctr_common.runtime.keys import Keys
+from ctr_common.runtime.messages import JointCommand, TipMeasurement, encode
 
 
 def _port() -> int:
@@ -82,5 +83,21 @@ def test_bus_config_is_checked():
         BusConfig(mode="mesh")
     with pytest.raises(ValueError, match="unknown key"):
         BusConfig.from_dict({"mode": "peer", "port": 7447})
-    cfg = BusConfig(listen=("tcp/127.0.0.1:7447",))
-    assert threading.active_count() >= 1 and '"multicast": false' in " ".join(cfg.to_args())
+    with pytest.raises(ValueError, match=r"bus endpoint '127\.0\.0\.1:7447'"):
+        BusConfig(connect=("127.0.0.1:7447",))
+    # what the launcher passes to a service is read back by the service as the same config
+    for cfg in (BusConfig(listen=("tcp/127.0.0.1:7447",)),
+                BusConfig(mode="client", connect=("tcp/127.0.0.1:7448", "tcp/127.0.0.1:7449"),
+                          multicast=True)):
+        flag, arg = cfg.to_args()
+        assert flag == "--bus"
+        assert BusConfig.from_dict(json.loads(arg)) == cfg
+    # and the Zenoh config has what was asked for: multicast scouting off unless asked for
+    z = BusConfig(listen=("tcp/127.0.0.1:7447",)).zenoh_config()
+    assert json.loads(z.get_json("mode")) == "peer"
+    assert json.loads(z.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7447"]
+    assert json.loads(z.get_json("connect/endpoints")) == []
+    assert json.loads(z.get_json("scouting/multicast/enabled")) is False
+    z = BusConfig(mode="client", connect=("tcp/127.0.0.1:7448",), multicast=True).zenoh_config()
+    assert json.loads(z.get_json("mode")) == "client"
+    assert json.loads(z.get_json("scouting/multicast/enabled")) is True

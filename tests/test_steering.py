@@ -8,16 +8,19 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from ctr_common import manipulability as um
-from ctr_common.control import ControlGains, ControlStop, Step
-from ctr_common.kinematics import jacobian_and_compliance
-from ctr_common.mechanics import Model
-from ctr_common.simulation import PAPER_Q0, Scenario, run_closed_loop, summarize
-from ctr_common.steering import Steering, SteeringConfig
-from ctr_common.study import study_circle
+from ctr_common.control import manipulability as um
+from ctr_common.control.laws import ControlGains, ControlStop
+from ctr_common.control.limits import LimitKind
+from ctr_common.control.steering import Steering, SteeringConfig
+from ctr_common.control.trajectories import Step
+from ctr_common.model.kinematics import jacobian_and_compliance
+from ctr_common.model.mechanics import Model
+from ctr_common.runtime.run_log import summarize
+from ctr_common.sim.closed_loop import Scenario, run_closed_loop
+from ctr_common.sim.study import study_circle
 from tests.builders import KHADEM
 
-Q0 = np.array(PAPER_Q0)
+Q0 = np.array(KHADEM.start_q)
 
 
 @pytest.fixture(scope="module")
@@ -125,19 +128,39 @@ def test_speed_limits_keep_the_task_first(model):
     rep = st.step(Q0, x, xd, np.zeros(3))
     q_dot = (rep.q_cmd - Q0) / cfg.period_s
     assert np.all(np.abs(q_dot[:3]) <= 0.01 + 1e-12) and np.all(np.abs(q_dot[3:]) <= 0.5 + 1e-9)
-    assert rep.speed_limited and "null-space" in rep.speed_limited[0]
+    assert rep.speed_limited and rep.speed_limited[0].kind == LimitKind.SPEED
+    assert "null-space" in str(rep.speed_limited[0])
     # the tip still moves as the task asks, to first order
     v = rep.J @ q_dot
     np.testing.assert_allclose(v, 5.0 * (xd - x), rtol=1e-6, atol=1e-9)
 
 
-def test_summary_keys(model):
-    sc = Scenario(trajectory=study_circle(KHADEM), duration_s=0.5,
-                  controller=SteeringConfig(law="dls"))
-    s = summarize(run_closed_loop(sc, KHADEM))
-    for key in ("rmse_mm", "max_error_mm", "isotropy_min", "isotropy_mean", "snaps",
-                "limit_clamps", "step_ms_median"):
-        assert key in s and math.isfinite(s[key])
+def test_summary_reports_the_run():
+    traj = study_circle(KHADEM)
+    sc = Scenario(trajectory=traj, duration_s=0.5, controller=SteeringConfig(law="dls"))
+    log = run_closed_loop(sc, KHADEM)
+    s = summarize(log)
+    assert sc.steps == 10 and s["steps"] == log["steps_done"] == 10
+    assert s["completed"] and s["stopped"] == "" and s["snaps"] == 0
+    # the log's error is |x_desired - x_true| along the scenario's trajectory
+    x_d = np.array([traj.at(k * sc.controller.period_s)[0] for k in range(sc.steps)])
+    np.testing.assert_allclose(log["x_desired"], x_d, rtol=0, atol=1e-15)
+    err = np.linalg.norm(x_d - log["x_true"], axis=1)
+    np.testing.assert_allclose(log["error_m"], err, rtol=0, atol=1e-15)
+    # the summary's figures are those of this log
+    assert s["rmse_mm"] == pytest.approx(1e3 * math.sqrt(np.mean(err**2)), rel=1e-12)
+    assert s["max_error_mm"] == pytest.approx(1e3 * err.max(), rel=1e-12)
+    assert s["isotropy_min"] == log["isotropy"].min() and 0 < s["isotropy_min"] < 1
+    assert s["isotropy_mean"] == pytest.approx(log["isotropy"].mean(), rel=1e-12)
+    assert s["limit_clamps"] == int(np.sum(log["clamps"] > 0)) == 0
+    assert s["speed_limited_steps"] == int(np.sum(log["speed_limited"]))
+    assert s["step_ms_median"] == pytest.approx(np.median(log["step_ms"]), rel=1e-12)
+    assert s["step_ms_median"] > 0
+    # the loop tracks: the start error (the plant is perturbed, the model is not) shrinks, and
+    # the RMS error is well below that of a tip that stood still at its start
+    still = np.linalg.norm(x_d - log["x_true"][0], axis=1)
+    assert err[0] > 1e-3 and err[-1] < 0.5 * err[0]
+    assert s["rmse_mm"] < 0.6 * 1e3 * math.sqrt(np.mean(still**2))
 
 
 def test_command_is_integrated_from_the_set_point_over_the_time_it_covers(model):

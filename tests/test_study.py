@@ -3,18 +3,23 @@
 from __future__ import annotations
 
 import json
+import math
 import subprocess
 import sys
 from pathlib import Path
 
-from ctr_common.telemetry import read_entities, read_timelines
+import numpy as np
+import pytest
+
+from ctr_common.runtime.run_log import summarize
+from ctr_common.runtime.telemetry import read_entities, read_timelines
 
 KEYS = ("rmse_mm", "max_error_mm", "isotropy_min", "isotropy_mean", "snaps", "limit_clamps",
         "step_ms_median")
 
 
 def _ctr(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "ctr_common.cli", *args], capture_output=True,
+    return subprocess.run([sys.executable, "-m", "services.cli", *args], capture_output=True,
                           text=True, timeout=timeout)
 
 
@@ -23,11 +28,53 @@ def test_study_writes_results_figures_and_recordings(tmp_path: Path):
     p = _ctr("study", "circle", "--duration", "1.0", "--run-dir", str(run), "--also-upsilon")
     assert p.returncode == 0, p.stderr
     res = json.loads((run / "results.json").read_text())
+    sc = res["scenario"]
+    assert sc["duration_s"] == 1.0 and sc["period_s"] == 0.05
+    assert sc["circle"]["radius_mm"] == 20.0
+    steps = round(sc["duration_s"] / sc["period_s"])
+    assert steps == 20
+    assert set(res["controllers"]) == {"reshaping", "jacobian", "dls"}  # no extra upsilon run
+    runs = np.load(run / "runs.npz")
+    md = (run / "results.md").read_text()
     for name in ("reshaping", "jacobian", "dls"):
-        for key in KEYS:
-            assert key in res["controllers"][name], (name, key)
-        assert res["controllers"][name]["steps"] == 20
-    assert "| reshaping |" in (run / "results.md").read_text()
+        r = res["controllers"][name]
+        assert r["steps"] == steps and r["completed"] and r["stopped"] == ""
+        arrays = {k.split("/", 1)[1]: runs[k] for k in runs.files if k.startswith(f"{name}/")}
+        assert arrays["error_m"].shape == (steps,) and np.all(np.isfinite(arrays["error_m"]))
+        np.testing.assert_allclose(arrays["t"], np.arange(steps) * sc["period_s"], atol=1e-12)
+        # the logged error is the distance between the desired and the true tip
+        np.testing.assert_allclose(
+            arrays["error_m"], np.linalg.norm(arrays["x_desired"] - arrays["x_true"], axis=1),
+            rtol=0, atol=1e-12)
+        # results.json holds the figures of merit of the saved run, not other numbers
+        log = {**arrays, "steps_done": r["steps"], "snap_events": r["snap_times_s"],
+               "stopped": r["stopped"], "deadline_misses": 0}  # none in a lockstep run
+        again = summarize(log)
+        assert set(KEYS) | {"speed_limited_steps", "steps", "completed"} <= set(again)
+        for key, value in again.items():
+            both_nan = (isinstance(value, float) and math.isnan(value)
+                        and isinstance(r[key], float) and math.isnan(r[key]))
+            assert value == r[key] or both_nan, (name, key, r[key], value)
+        assert r["rmse_mm"] == pytest.approx(1e3 * np.sqrt(np.mean(arrays["error_m"] ** 2)),
+                                             rel=1e-12)
+        assert r["snaps"] == len(r["snap_times_s"]) == 0 and r["limit_clamps"] == 0
+        assert 0 < r["isotropy_min"] <= r["isotropy_mean"] < 1
+        # the circle starts at the initial tip: only the plant's perturbation separates them
+        assert arrays["error_m"][0] < 2e-3
+        # results.md shows those numbers
+        assert (f"| {name} | {r['rmse_mm']:.2f} | {r['max_error_mm']:.2f} | "
+                f"{r['isotropy_min']:.4f} | {r['isotropy_mean']:.4f} | {r['snaps']} | "
+                f"{r['limit_clamps']} | {r['speed_limited_steps']} | "
+                f"{r['step_ms_median']:.2f} | yes |") in md
+    # the controllers move the tip along the circle: a tip that stood still would be off by
+    # ~R sqrt(2) = 28 mm RMS. In 1 s (one lap) the speed caps hold every controller back, so
+    # reshaping only gets ~15 % below that.
+    ref = runs["reshaping/x_desired"]
+    still_mm = 1e3 * np.sqrt(np.mean(np.sum((ref - runs["reshaping/x_true"][0]) ** 2, axis=1)))
+    assert 27.0 < still_mm < 29.5
+    for name in ("reshaping", "jacobian", "dls"):
+        assert res["controllers"][name]["rmse_mm"] < still_mm, name
+    assert res["controllers"]["reshaping"]["rmse_mm"] < 0.9 * still_mm
     for fig in ("fig3_tracking.png", "fig4_joints.png"):
         assert (run / fig).stat().st_size > 20_000
     ents = read_entities(run / "reshaping.rrd")

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from rerun.chunk import RrdReader
 
-from ctr_common.telemetry import (
+from ctr_common.runtime.telemetry import (
     ENTITY,
     TIMELINE_SIM_TIME,
     TIMELINE_TICK,
@@ -97,15 +97,80 @@ def good_rrd(tmp_path_factory):
     return path
 
 
-def test_entity_paths_match_the_brief():
-    assert ENTITY["tip_true"] == "world/tip/true"
-    assert ENTITY["tip_measured"] == "world/tip/measured"
-    assert ENTITY["tip_desired"] == "world/tip/desired"
-    assert ENTITY["desired_path"] == "world/desired_path"
-    assert ENTITY["ume"] == "world/ume"
-    assert ENTITY["events"] == "log/events"
-    assert tube_entity(1) == "world/tubes/1"
-    assert scalar_entity("tip_error_mm") == ENTITY["tip_error_mm"] == "plots/tip_error_mm"
+def _values(path, entity: str, column: str) -> dict[int, object]:
+    """tick -> the value of ``column`` in the temporal rows of ``entity`` (read from the file)."""
+    out: dict[int, object] = {}
+    for chunk in RrdReader(path).stream():
+        if chunk.is_static or str(chunk.entity_path).lstrip("/") != entity:
+            continue
+        batch = chunk.to_record_batch()
+        names = batch.schema.names
+        ticks = batch.column(names.index(TIMELINE_TICK)).to_pylist()
+        values = batch.column(names.index(column)).to_pylist()
+        out.update(zip(ticks, values, strict=True))
+    return out
+
+
+def test_recording_holds_the_steps_under_the_documented_paths(good_rrd):
+    """The paths the viewer blueprint and tools rely on, spelled out, hold what was logged."""
+    ticks = set(range(K))
+    f32 = dict(rtol=0, atol=1e-7)  # Rerun stores positions and radii as float32
+
+    def points(entity):
+        v = _values(good_rrd, entity, "Points3D:positions")
+        assert set(v) == ticks, entity
+        return np.array([v[k][0] for k in range(K)])
+
+    circle = np.array([_circle(k) for k in range(K + 1)])
+    np.testing.assert_allclose(points("world/tip/true"), circle[:K], **f32)
+    np.testing.assert_allclose(points("world/tip/measured"), circle[:K] + 1e-4, **f32)
+    np.testing.assert_allclose(points("world/tip/desired"), circle[1:], **f32)
+    sim_time = _values(good_rrd, "world/tip/true", TIMELINE_SIM_TIME)
+    np.testing.assert_allclose([sim_time[k].total_seconds() for k in range(K)],
+                               PERIOD_S * np.arange(K), rtol=0, atol=1e-9)
+    # the ellipsoid is drawn at the true tip, largest half-axis mu_scale_m
+    centres = _values(good_rrd, "world/ume", "Ellipsoids3D:centers")
+    halves = _values(good_rrd, "world/ume", "Ellipsoids3D:half_sizes")
+    assert set(centres) == set(halves) == ticks
+    for k in range(K):
+        np.testing.assert_allclose(centres[k][0], circle[k], **f32)
+        np.testing.assert_allclose(sorted(halves[k][0]), [0.0025, 0.005, 0.01], **f32)
+    # one strip per tube, the given backbone, drawn with the tube's radius
+    for i in range(1, N_TUBES + 1):
+        strips = _values(good_rrd, f"world/tubes/{i}", "LineStrips3D:strips")
+        radii = _values(good_rrd, f"world/tubes/{i}", "LineStrips3D:radii")
+        assert set(strips) == set(radii) == ticks
+        for k in (0, 7, K - 1):
+            np.testing.assert_allclose(strips[k][0], _backbones(_circle(k))[i - 1], **f32)
+            np.testing.assert_allclose(radii[k], [TUBE_RADII_M[i - 1]], **f32)
+    # scalars and joints: their values, per tick
+    for entity, expected in (
+        ("plots/tip_error_mm", 0.1 * np.arange(K)),
+        ("plots/cost", 1.0 / (np.arange(K) + 1)),
+        ("plots/isotropy", np.full(K, 0.03)),
+        ("plots/margin", np.full(K, 0.5)),
+        ("plots/step_ms", np.full(K, 4.0)),
+        ("plots/joints/beta_1", -0.28 + 0.001 * np.arange(K)),
+        ("plots/joints/beta_3", -0.09 + 0.001 * np.arange(K)),
+        ("plots/joints/alpha_1", 1.5 + 0.001 * np.arange(K)),
+        ("plots/joints/alpha_3", 1.7 + 0.001 * np.arange(K)),
+    ):
+        v = _values(good_rrd, entity, "Scalars:scalars")
+        assert set(v) == ticks, entity
+        np.testing.assert_allclose([v[k][0] for k in range(K)], expected, rtol=1e-12,
+                                   err_msg=entity)
+    # the desired path is one static strip of the points given
+    assert read_entities(good_rrd, static=True)["world/desired_path"] == 1
+    (strip,) = [c for c in RrdReader(good_rrd).stream()
+                if c.is_static and str(c.entity_path) == "/world/desired_path"]
+    batch = strip.to_record_batch()
+    path_pts = batch.column(batch.schema.names.index("LineStrips3D:strips")).to_pylist()[0][0]
+    np.testing.assert_allclose(path_pts, circle, **f32)
+    # the snap is a WARN on the text log
+    assert read_text_log(good_rrd, "log/events") == [
+        (SNAP_TICK, "WARN", "snap: tip jumped 12.3 mm")]
+    # the helpers build the same paths
+    assert tube_entity(2) == "world/tubes/2" and scalar_entity("cost") == ENTITY["cost"]
     assert joint_names(3) == ["beta_1", "beta_2", "beta_3", "alpha_1", "alpha_2", "alpha_3"]
     assert joint_entity("alpha_3") == "plots/joints/alpha_3"
     with pytest.raises(TypeError):

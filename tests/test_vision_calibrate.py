@@ -15,6 +15,7 @@ from ctr_common.vision.calibrate import (
     calibrate_extrinsics,
     calibrate_intrinsics,
     image_coverage,
+    startup_extrinsics,
 )
 from ctr_common.vision.camera import (
     CameraModel,
@@ -76,6 +77,16 @@ def test_startup_extrinsics_recover_the_camera_pose(index):
     assert pos_err < 0.5e-3
     assert rot_err < 0.05
     assert res.reprojection_rms_px < 0.3
+
+
+def test_rendered_startup_calibration_of_the_rig_finds_each_camera():
+    """What the camera service runs at start-up in simulation: the rig camera's pose from
+    rendered grid frames, starting from an unknown pose (so the answer is the fit's)."""
+    for true in CAMS:
+        res = startup_extrinsics(true, n_poses=12, seed=5)
+        pos_err, rot_err = _pose_errors(res.camera, true)
+        assert res.n_used == 12 and pos_err < 0.5e-3 and rot_err < 0.05, (pos_err, rot_err)
+        assert res.describe().startswith("circle grid, 12 poses (0 frames skipped), spread ")
 
 
 def test_intrinsics_then_extrinsics_recover_the_camera():

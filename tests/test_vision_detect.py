@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
 
@@ -102,17 +100,21 @@ def test_motion_blur_keeps_the_centroid():
     assert np.linalg.norm(d.centroid_px - cam.project(TIP[None])[0]) < 0.3
 
 
-def test_detection_is_fast_enough():
+def test_detection_of_a_frame_does_not_depend_on_earlier_frames():
+    # (its speed is measured by benchmarks/bench_vision.py: target 8 ms per 1080p frame)
     img = _frame(CAMS[0], TIP, noise_std=2.0)
     det = MarkerDetector()
-    det.detect(img)
-    times = []
-    for _ in range(20):
-        t0 = time.perf_counter()
-        det.detect(img)
-        times.append(time.perf_counter() - t0)
-    # target 8 ms on one idle core; generous bound for a loaded CI machine
-    assert np.median(times) < 0.025
+    first = det.detect(img)
+    assert first.status is DetectionStatus.OK, first.reason
+    assert np.linalg.norm(first.centroid_px - CAMS[0].project(TIP[None])[0]) < 0.1
+    for k in range(3):
+        other = det.detect(_frame(CAMS[0], TIP + np.array([0.0, 0.004 * (k + 1), 0.0]),
+                                  noise_std=2.0, rng=k))
+        assert other.status is DetectionStatus.OK
+        again = det.detect(img)
+        assert again.status is DetectionStatus.OK
+        np.testing.assert_array_equal(again.centroid_px, first.centroid_px)
+        assert again.confidence == first.confidence
 
 
 def test_detector_config_from_a_deploy_table():

@@ -1,8 +1,7 @@
-"""Rendered frames: size, geometry of grid and marker, occlusion order, noise, speed."""
+"""Rendered frames: size, geometry of grid and marker, occlusion order, seeded noise."""
 
 from __future__ import annotations
 
-import time
 from types import SimpleNamespace
 
 import numpy as np
@@ -108,14 +107,14 @@ def test_render_solution_uses_tube_backbones():
         render_frame(CAMS[0], backbones=BACKBONES, tube_diameters_m=DIAMETERS[:2])
 
 
-def test_render_is_fast_enough_for_30_fps():
+def test_full_scene_is_the_same_for_the_same_seed():
+    # (its speed is measured by benchmarks/bench_vision.py: target 1/30 s per 1080p frame)
     cam = CAMS[0]
     kw = dict(backbones=BACKBONES, tube_diameters_m=DIAMETERS, tip_m=TIP,
               grid_pose=default_grid_pose(), noise_std=2.0)
-    render_frame(cam, **kw)
-    times = []
-    for k in range(10):
-        t0 = time.perf_counter()
-        render_frame(cam, rng=k, **kw)
-        times.append(time.perf_counter() - t0)
-    assert np.median(times) < 1 / 30
+    first = render_frame(cam, rng=0, **kw)
+    assert first.shape == (1080, 1920, 3) and first.dtype == np.uint8
+    others = [render_frame(cam, rng=k, **kw) for k in range(1, 4)]
+    assert all(np.any(o != first) for o in others)
+    # the cached background and noise are not changed by rendering on top of them
+    np.testing.assert_array_equal(render_frame(cam, rng=0, **kw), first)

@@ -68,6 +68,9 @@ def summarize(log: dict) -> dict:
     iso = log["isotropy"][:done]
     ms = log["step_ms"][:done]
     ok = np.isfinite(err)
+    seen = np.isfinite(log["x_true"][:done]).all(axis=1)
+    dm = log["x_measured"][:done][seen] - log["x_true"][:done][seen]
+    ws = log["wall_stamp"][:done]
     return {
         "rmse_mm": float(1e3 * np.sqrt(np.mean(err[ok] ** 2))) if ok.any() else float("nan"),
         "max_error_mm": float(1e3 * np.max(err[ok])) if ok.any() else float("nan"),
@@ -80,6 +83,13 @@ def summarize(log: dict) -> dict:
         "steps": int(done),
         "completed": not log["stopped"],
         "stopped": log["stopped"],
+        # the sensor (cameras or ideal) against the plant's truth
+        "measurement_rmse_mm": (float(1e3 * np.sqrt(np.mean(np.sum(dm**2, axis=1))))
+                                if seen.any() else float("nan")),
+        "deadline_misses": int(log["deadline_misses"]),
+        # steps per second of wall clock (NaN without wall stamps: single-process runs)
+        "achieved_rate_hz": (float((done - 1) / (ws[-1] - ws[0]))
+                             if done > 1 and ws[-1] > ws[0] else float("nan")),
     }
 
 

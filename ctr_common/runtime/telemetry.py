@@ -37,6 +37,7 @@ from pathlib import Path
 from types import MappingProxyType, TracebackType
 from typing import Any
 
+import cv2
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
@@ -364,6 +365,19 @@ class RunRecorder:
                 static=True,
             ),
         )
+
+    def log_camera_frame(self, camera_id: str, tick: int, image_bgr: np.ndarray,
+                         marker_px: np.ndarray | None, scale: int = 4) -> None:
+        """A camera frame at ``1/scale`` of its size (``cameras/<id>/image``) on the ``tick``
+        timeline, with the detected marker (pixels of the full frame) if there is one."""
+        self._check_open()
+        small = cv2.resize(image_bgr, (image_bgr.shape[1] // scale,
+                                       image_bgr.shape[0] // scale))
+        self.rec.set_time("tick", sequence=tick)
+        self.rec.log(f"cameras/{camera_id}/image", rr.Image(small[:, :, ::-1]))
+        if marker_px is not None:
+            self.rec.log(f"cameras/{camera_id}/image/marker",
+                         rr.Points2D([np.asarray(marker_px) / scale], radii=3.0))
 
     def log_step(
         self,

@@ -214,6 +214,11 @@ class ExtrinsicsResult:
     centre_spread_m: float
     reprojection_rms_px: float
 
+    def describe(self) -> str:
+        """One line for a log or a camera file: poses used and their spread."""
+        return (f"circle grid, {self.n_used} poses ({self.n_skipped} frames skipped), spread "
+                f"{self.rotation_spread_deg:.3f} deg / {1e3 * self.centre_spread_m:.3f} mm")
+
 
 def calibrate_extrinsics(camera: CameraModel, frames: Iterable[np.ndarray],
                          grid_pose_world: Pose, grid: CircleGrid | None = None,
@@ -257,7 +262,27 @@ def calibrate_extrinsics(camera: CameraModel, frames: Iterable[np.ndarray],
                             reprojection_rms_px=float(np.sqrt(np.mean(np.square(rms)))))
 
 
-# ------------------------------------------------------------------ CLI
+def startup_extrinsics(camera: CameraModel, frames: Iterable[np.ndarray] | None = None, *,
+                       n_poses: int = 30, noise_std: float = 2.0, seed: int = 0
+                       ) -> ExtrinsicsResult:
+    """The paper's start-up calibration: ``camera``'s world pose from the asymmetric circle
+    grid at its default place (:func:`~ctr_common.vision.camera.default_grid_pose`), averaged
+    over ``n_poses`` views. ``frames``: a real camera's frames; None renders them for the
+    simulated ``camera`` (sensor noise ``noise_std`` grey levels, seeded), starting from an
+    unknown pose, so that the pose found is the calibration's, not the renderer's."""
+    from ctr_common.vision.camera import default_grid_pose
+    from ctr_common.vision.render import render_frame
+
+    grid_pose = default_grid_pose()
+    if frames is None:
+        true_camera = camera
+        frames = (render_frame(true_camera, grid_pose=grid_pose, noise_std=noise_std,
+                               rng=seed * 1000 + j) for j in range(3 * n_poses))
+        camera = true_camera.with_pose(np.eye(3), np.zeros(3))
+    return calibrate_extrinsics(camera, frames, grid_pose, CircleGrid(), n_poses=n_poses)
+
+
+# ------------------------------------------------------------------ reading frames
 VIDEO_SUFFIXES = {".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v"}
 
 

@@ -8,8 +8,10 @@ insertion, in metres. A camera's pose is the world-to-camera transform ``x_cam =
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
+import queue
 import threading
 import time
 from dataclasses import dataclass, field, replace
@@ -330,6 +332,25 @@ def default_grid_pose(target_m: np.ndarray | tuple = WORKSPACE_CENTRE_M,
 
 
 # ---------------------------------------------------------------------------- frame sources
+def rig_camera(source: str, camera_id: str, camera_dir: str = "") -> CameraModel:
+    """The camera ``camera_id`` as it really is: the simulated rig's
+    (:func:`two_orthogonal_cameras`) for a ``rendered`` source, else its model file
+    ``camera_<id>.json`` in ``camera_dir`` (intrinsics from ``ctr calibrate intrinsics``)."""
+    if source == "rendered":
+        return {c.camera_id: c for c in two_orthogonal_cameras()}[camera_id]
+    if not camera_dir:
+        raise CameraFileError("device cameras need camera_dir: a folder of camera_<id>.json")
+    return load_camera(camera_dir, camera_id)
+
+
+def put_newest(q: queue.Queue, item: Any) -> None:
+    """Put into a 1-slot queue, dropping the older item: a consumer takes the newest frame."""
+    with contextlib.suppress(queue.Empty):
+        q.get_nowait()
+    with contextlib.suppress(queue.Full):
+        q.put_nowait(item)
+
+
 class StaleFrameError(RuntimeError):
     """No frame, or the newest frame is older than the caller's bound."""
 

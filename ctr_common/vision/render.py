@@ -32,6 +32,11 @@ _CHUNK = 6                                  # backbone segments per depth-sorted
 _NOISE_PAD = 64
 
 
+#: how the simulated marker of each detector colour looks (BGR, fully lit)
+MARKER_BGR = {"green": (40, 190, 40), "red": (40, 40, 210), "blue": (210, 90, 30),
+              "orange": (20, 120, 240)}
+
+
 @functools.lru_cache(maxsize=8)
 def _default_background(width: int, height: int) -> np.ndarray:
     """A soft vertical grey-blue gradient with a faint vignette (read-only, cached)."""
