@@ -139,14 +139,17 @@ def run(ctx: Context) -> int:
         ctx.publish(ctx.keys.status("controller"), ControllerStatus(
             x_desired=xd, x_measured=meas.tip, mu=rep.mu, tick=k, t_sim=t,
             state=ControllerState.ENABLED, error_m=rep.error_m, isotropy=rep.isotropy,
-            cost=rep.cost, margin=rep.margin, step_ms=step_ms, meas_tick=meas.tick,
+            isotropy_mm=rep.isotropy_mm, isotropy_ume=rep.isotropy_ume, cost=rep.cost,
+            margin=rep.margin, step_ms=step_ms, meas_tick=meas.tick,
             deadline_missed=deadline_missed, due_stamp=due, lateness_ms=lateness_ms,
             limited=[str(e) for e in limits], limit_kinds=[str(e.kind) for e in limits]))
         if ctx.recorder is not None:
             ctx.recorder.log_step(
                 k, t, tip_measured=meas.tip, tip_desired=xd, mu=rep.mu, joints=js.q,
                 scalars={"tip_error_mm": 1e3 * rep.error_m, "isotropy": rep.isotropy,
-                         "cost": rep.cost, "step_ms": step_ms, "lateness_ms": lateness_ms},
+                         "isotropy_mm": rep.isotropy_mm, "isotropy_ume": rep.isotropy_ume,
+                         "cost": rep.cost, "model_margin": rep.margin, "step_ms": step_ms,
+                         "lateness_ms": lateness_ms},
                 events=[("INFO", str(r)) for r in rep.clamped])
         k += 1
     ctx.log.info("loop: %s", clock.summary())

@@ -308,7 +308,7 @@ class Launcher:
         sys.stderr.flush()
 
     def _results(self, col: RunCollector, message: str, rc: int) -> dict:
-        log = col.log(2 * self.robot.n, self.deploy.mode == "realtime")
+        log = col.log(self.robot, self.deploy.mode == "realtime")
         summary = summarize(log)
         law = self.deploy.controller.law
         res = {"controllers": {law: summary}, "mode": self.deploy.mode, "exit": rc,

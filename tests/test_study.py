@@ -7,12 +7,14 @@ import math
 import subprocess
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
 from ctr_common.runtime.run_log import summarize
 from ctr_common.runtime.telemetry import read_entities, read_timelines
+from ctr_common.sim.study import ROWS
 
 KEYS = ("rmse_mm", "max_error_mm", "isotropy_min", "isotropy_mean", "snaps", "limit_clamps",
         "step_ms_median")
@@ -33,11 +35,12 @@ def test_study_writes_results_figures_and_recordings(tmp_path: Path):
     assert sc["circle"]["radius_mm"] == 20.0
     steps = round(sc["duration_s"] / sc["period_s"])
     assert steps == 20
-    assert set(res["controllers"]) == {"reshaping", "jacobian", "dls"}  # no extra upsilon run
+    assert set(res["controllers"]) == set(ROWS)  # no extra upsilon run
     runs = np.load(run / "runs.npz")
     md = (run / "results.md").read_text()
-    for name in ("reshaping", "jacobian", "dls"):
+    for name in ROWS:
         r = res["controllers"][name]
+        assert r["safe"] == (not name.endswith("_literal"))
         assert r["steps"] == steps and r["completed"] and r["stopped"] == ""
         arrays = {k.split("/", 1)[1]: runs[k] for k in runs.files if k.startswith(f"{name}/")}
         assert arrays["error_m"].shape == (steps,) and np.all(np.isfinite(arrays["error_m"]))
@@ -47,7 +50,9 @@ def test_study_writes_results_figures_and_recordings(tmp_path: Path):
             arrays["error_m"], np.linalg.norm(arrays["x_desired"] - arrays["x_true"], axis=1),
             rtol=0, atol=1e-12)
         # results.json holds the figures of merit of the saved run, not other numbers
-        log = {**arrays, "steps_done": r["steps"], "snap_events": r["snap_times_s"],
+        snaps = [SimpleNamespace(t_s=t, tip_jump_m=1e-3 * j)
+                 for t, j in zip(r["snap_times_s"], r["snap_jumps_mm"], strict=True)]
+        log = {**arrays, "steps_done": r["steps"], "snap_events": snaps,
                "stopped": r["stopped"], "deadline_misses": 0}  # none in a lockstep run
         again = summarize(log)
         assert set(KEYS) | {"speed_limited_steps", "steps", "completed"} <= set(again)
@@ -57,15 +62,24 @@ def test_study_writes_results_figures_and_recordings(tmp_path: Path):
             assert value == r[key] or both_nan, (name, key, r[key], value)
         assert r["rmse_mm"] == pytest.approx(1e3 * np.sqrt(np.mean(arrays["error_m"] ** 2)),
                                              rel=1e-12)
-        assert r["snaps"] == len(r["snap_times_s"]) == 0 and r["limit_clamps"] == 0
+        assert r["snaps"] == len(r["snap_times_s"]) == len(r["snap_jumps_mm"])
+        assert all(0 < s < sc["duration_s"] for s in r["snap_times_s"])
+        if r["safe"]:  # (a literal law may snap even in this short run)
+            assert r["snaps"] == 0 and r["limit_clamps"] == 0
         assert 0 < r["isotropy_min"] <= r["isotropy_mean"] < 1
         # the circle starts at the initial tip: only the plant's perturbation separates them
         assert arrays["error_m"][0] < 2e-3
         # results.md shows those numbers
         assert (f"| {name} | {r['rmse_mm']:.2f} | {r['max_error_mm']:.2f} | "
-                f"{r['isotropy_min']:.4f} | {r['isotropy_mean']:.4f} | {r['snaps']} | "
-                f"{r['limit_clamps']} | {r['speed_limited_steps']} | "
+                f"{r['isotropy_min']:.4f} / {r['isotropy_mean']:.4f} | ") in md
+        assert (f"| {r['min_margin']:.3f} / {r['min_model_margin']:.3f} | {r['snaps']} | "
+                f"{r['limit_violations']} ({r['max_violation_mm']:.2f}) | {r['limit_clamps']} | "
+                f"{r['speed_limited_steps']} | {r['cost_mean']:.4f} | "
                 f"{r['step_ms_median']:.2f} | yes |") in md
+        # a safe law never leaves eq. 17; the margins are those of the saved arrays
+        if r["safe"]:
+            assert r["limit_violations"] == 0 and r["max_violation_mm"] == 0.0
+        assert r["min_margin"] == np.nanmin(arrays["margin"]) > 0
     # the controllers move the tip along the circle: a tip that stood still would be off by
     # ~R sqrt(2) = 28 mm RMS. In 1 s (one lap) the speed caps hold every controller back, so
     # reshaping only gets ~15 % below that.
@@ -75,7 +89,8 @@ def test_study_writes_results_figures_and_recordings(tmp_path: Path):
     for name in ("reshaping", "jacobian", "dls"):
         assert res["controllers"][name]["rmse_mm"] < still_mm, name
     assert res["controllers"]["reshaping"]["rmse_mm"] < 0.9 * still_mm
-    for fig in ("fig3_tracking.png", "fig4_joints.png"):
+    for fig in ("fig3_tracking.png", "fig4_joints.png", "fig3_tracking_literal.png",
+                "fig4_joints_literal.png"):
         assert (run / fig).stat().st_size > 20_000
     ents = read_entities(run / "reshaping.rrd")
     for e in ("world/tip/true", "world/tip/desired", "world/tubes/1", "world/tubes/3",

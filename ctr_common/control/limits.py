@@ -9,15 +9,15 @@ from __future__ import annotations
 
 import itertools
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from enum import StrEnum
 
 import numpy as np
 
 from ctr_common.control.laws import ControlStop, finite_array
-from ctr_common.model.robot import Robot
+from ctr_common.model.robot import JointLimits, Robot
 
-__all__ = ["LimitEvent", "LimitKind", "enforce_limits"]
+__all__ = ["LimitEvent", "LimitKind", "enforce_limits", "eq17_violation_m", "model_only_limits"]
 
 class LimitKind(StrEnum):
     """Why a command was changed on its way to the motors."""
@@ -185,3 +185,23 @@ def enforce_limits(
             )
     q_cmd[:n] = beta
     return q_cmd, reasons
+
+
+#: the least length of tube 1 a command must leave outside (m): the model needs a tip
+_MIN_EXPOSED_M = 1e-3
+
+
+def model_only_limits(robot: Robot) -> Robot:
+    """The robot with only the limits the model itself needs to be defined: the bases in order
+    (no gap, ``eps = 0``), ``beta_n <= 0``, tube 1's tip at least 1 mm out, and (always) the
+    tip order. What the paper's laws get when they run literally, without eq. 17."""
+    return replace(robot, limits=JointLimits(
+        beta_min_m=robot.tubes[0].length_m - _MIN_EXPOSED_M, eps_m=0.0))
+
+
+def eq17_violation_m(robot: Robot, beta: np.ndarray) -> float:
+    """How far (m) the translations ``beta`` are outside the limits of eq. 17: the largest
+    amount by which a base passes its bound (``robot.limits.bounds``); 0 inside."""
+    beta = np.asarray(beta, dtype=float)
+    lo, hi = robot.limits.bounds(beta)
+    return float(max(0.0, np.max(lo - beta), np.max(beta - hi)))

@@ -36,6 +36,8 @@ __all__ = [
     "desired_force",
     "desired_isotropic",
     "isotropy",
+    "isotropy_mm",
+    "isotropy_ume",
     "joint_penalty",
     "logdet_spd",
     "ume",
@@ -242,6 +244,23 @@ def isotropy(J: np.ndarray) -> float:
     J = _array("J", J, (3, None))
     s = np.linalg.svd(J, compute_uv=False)
     return float(s[-1] / s[0]) if s[0] > 0 else 0.0
+
+
+def isotropy_mm(J: np.ndarray) -> float:
+    """Isotropy of J with lengths in mm: the tip in mm, the translations in mm and the
+    rotations in rad, i.e. the rotation columns of the SI Jacobian times 1000 (a translation
+    column is m/m = mm/mm either way)."""
+    J = _array("J", J, (3, None))
+    n = _n_tubes(np.zeros(J.shape[1]))
+    return isotropy(np.concatenate([J[:, :n], 1e3 * J[:, n:]], axis=1))
+
+
+def isotropy_ume(Jc: np.ndarray, C: np.ndarray) -> float:
+    """Isotropy of ``C^T Jc``, whose singular values span the UME of eq. 10 (a scalar
+    Lambda scales them all alike, so it does not enter)."""
+    Jc = _array("Jc", Jc, (3, None))
+    C = _array("C", C, (3, 3))
+    return isotropy(C.T @ Jc)
 
 
 # ------------------------------------------------------------------------------- cost

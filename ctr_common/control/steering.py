@@ -21,7 +21,7 @@ import numpy as np
 
 from ctr_common.control import manipulability as um
 from ctr_common.control.laws import LAWS, ControlGains, ControlStop
-from ctr_common.control.limits import LimitEvent, LimitKind, enforce_limits
+from ctr_common.control.limits import LimitEvent, LimitKind, enforce_limits, model_only_limits
 from ctr_common.model.kinematics import (
     DEFAULT_OUTER,
     DEFAULT_STEPS,
@@ -47,7 +47,10 @@ class SteeringConfig:
     penalty of eq. 15 also sees the tip-order limit (beyond the paper, which penalises eq. 17
     only; the tip order is enforced on every command either way). ``max_speed_*``: joint speed
     limits; a faster command is scaled down as a whole (its direction, and so its null-space
-    part, is kept) and the scaling reported.
+    part, is kept) and the scaling reported. ``safe``: the law as a robot runs it, within the
+    speed limits and eq. 17 (clamped); ``False`` runs the paper's law literally, as published:
+    no speed limits and no eq. 17, only what the model needs to be defined (bases in order,
+    ``beta_n <= 0``, tube 1's tip out, tip order; :func:`model_only_limits`).
     """
 
     law: str = "reshaping"
@@ -63,6 +66,7 @@ class SteeringConfig:
     penalise_tip_order: bool = True
     max_speed_beta_m_s: float = 0.025
     max_speed_alpha_rad_s: float = 1.5
+    safe: bool = True
 
     def __post_init__(self) -> None:
         if self.law not in LAWS:
@@ -86,7 +90,9 @@ class StepReport:
     mu: np.ndarray
     mu_desired: np.ndarray
     cost: float
-    isotropy: float
+    isotropy: float            # sigma_min / sigma_max of J in SI (m per m | rad)
+    isotropy_mm: float         # the same with lengths in mm (mm per mm | rad)
+    isotropy_ume: float        # of C^T Jc, the UME's axes (eq. 10)
     margin: float              # nominal model's stability margin at q_now
     cost_grad: np.ndarray | None
     clamped: list[LimitEvent]  # joint-limit / tip-order clamps of the command (eq. 17)
@@ -104,6 +110,8 @@ class Steering:
         self.config = config or SteeringConfig()
         self.law = LAWS[self.config.law]
         self.rows: RowSolver | None = row_solver  # None: solved in this process
+        # the limits commands are kept in: eq. 17 and the tip order, or what the model needs
+        self._command_robot = self.robot if self.config.safe else model_only_limits(self.robot)
         self._sol: Solution | None = None
         self.mu_desired: np.ndarray | None = None
         self._timings: deque[dict[str, float]] = deque(maxlen=10000)  # latest steps' parts
@@ -231,8 +239,11 @@ class Steering:
         q_dot = self.law(J, x, xd_a, xd_dot_a, cfg.gains, grad)
         # task priority under the speed limits: the null-space part of eq. 7 is scaled first
         q_task = LAWS["jacobian"](J, x, xd_a, xd_dot_a, cfg.gains) if reshaping else q_dot
-        q_dot_safe, speed = self._speed_limited(q_task, q_dot - q_task)
-        q_cmd, clamped = enforce_limits(q_set + dt * q_dot_safe, q_set, self.robot)
+        if cfg.safe:
+            q_dot_safe, speed = self._speed_limited(q_task, q_dot - q_task)
+        else:  # literal: the law's velocity as it is
+            q_dot_safe, speed = q_dot, []
+        q_cmd, clamped = enforce_limits(q_set + dt * q_dot_safe, q_set, self._command_robot)
         t4 = time.perf_counter()
         timings = {"model": 1e3 * (t1 - t0), "kinematics": 1e3 * (t2 - t1),
                    "manipulability": 1e3 * (t3 - t2), "law": 1e3 * (t4 - t3),
@@ -241,7 +252,8 @@ class Steering:
         return StepReport(
             q_cmd=q_cmd, q_dot=q_dot, x_model=sol.tip.copy(),
             error_m=float(np.linalg.norm(np.asarray(xd, float) - x)), J=J, C=C, mu=mu,
-            mu_desired=mu_d, cost=cost, isotropy=um.isotropy(J), margin=sol.margin,
+            mu_desired=mu_d, cost=cost, isotropy=um.isotropy(J), isotropy_mm=um.isotropy_mm(J),
+            isotropy_ume=um.isotropy_ume(Jc, C), margin=sol.margin,
             cost_grad=grad, clamped=clamped, speed_limited=speed,
             timings_ms=timings,
         )

@@ -357,7 +357,8 @@ class ControllerStatus(Message):
     """
 
     SCHEMA: ClassVar[str] = "ctr.controller_status"
-    VERSION: ClassVar[int] = 3  # 2: due_stamp, lateness_ms; 3: limit_kinds, states enumerated
+    # 2: due_stamp, lateness_ms; 3: limit_kinds, states enumerated; 4: isotropy_mm, isotropy_ume
+    VERSION: ClassVar[int] = 4
     FINITE: ClassVar[bool] = False
     ARRAYS: ClassVar[dict] = {"x_desired": ("f8", 1), "x_measured": ("f8", 1),
                               "mu": ("f8", 2)}
@@ -368,9 +369,11 @@ class ControllerStatus(Message):
     t_sim: float = 0.0
     state: str = ControllerState.ENABLED
     error_m: float = 0.0
-    isotropy: float = 0.0
+    isotropy: float = 0.0             # of J in SI units
+    isotropy_mm: float = 0.0          # of J with lengths in mm
+    isotropy_ume: float = 0.0         # of C^T Jc
     cost: float = 0.0
-    margin: float = 0.0
+    margin: float = 0.0               # the controller's model's stability margin
     step_ms: float = 0.0
     meas_tick: int = 0                # the plant tick of the measurement used
     deadline_missed: bool = False     # no command, or published more than T after due_stamp
@@ -395,7 +398,8 @@ class ControllerStatus(Message):
         nan3 = np.full(3, np.nan)
         return cls(x_desired=nan3, x_measured=nan3 if x_measured is None else x_measured,
                    mu=np.full((3, 3), np.nan), tick=tick, t_sim=t_sim, state=state,
-                   error_m=math.nan, isotropy=math.nan, cost=math.nan, margin=math.nan,
+                   error_m=math.nan, isotropy=math.nan, isotropy_mm=math.nan,
+                   isotropy_ume=math.nan, cost=math.nan, margin=math.nan,
                    step_ms=0.0, meas_tick=meas_tick, deadline_missed=deadline_missed,
                    due_stamp=due_stamp, lateness_ms=math.nan, reason=reason)
 

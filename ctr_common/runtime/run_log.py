@@ -6,7 +6,9 @@ A run log is a dict. Per control step (arrays of length K, SI units, world frame
     t            simulated time of the step (s)          tick          the step's tick
     x_desired    desired tip (m, K x 3)                   x_true        the plant's true tip
     x_measured   measured tip the step acted on           q             joints at the step's start
-    isotropy     sigma_min / sigma_max of J               cost          manipulability cost (eq. 12)
+    isotropy     sigma_min / sigma_max of J (SI)          cost          manipulability cost (eq. 12)
+    isotropy_mm  the same with lengths in mm              isotropy_ume  of C^T Jc (the UME's axes)
+    limit_violation_mm  how far the joints at the step's start are outside eq. 17 (0 inside)
     margin       the plant's stability margin             model_margin  the nominal model's margin
     error_m      |x_desired - x_true| (m)                 step_ms       controller compute (ms)
     clamps       joint-limit clamps of the command        speed_limited velocity scaled to the caps
@@ -17,7 +19,8 @@ A run log is a dict. Per control step (arrays of length K, SI units, world frame
 
 and for the run: ``steps_done``, ``events`` ((t, level, text) tuples), ``snap_events``,
 ``stopped`` (why the run ended early, or ""), ``deadline_misses`` (every tick up to the last
-one reached that had no command in time; 0 in lockstep).
+one reached that had no command in time; 0 in lockstep). ``snap_events`` are
+:class:`ctr_common.sim.plant.SnapEvent` (time, tip jump, joints, tip before and after).
 
 :class:`RunCollector` builds the same log from the messages a multiprocess run publishes.
 """
@@ -30,7 +33,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ctr_common.control.limits import LimitKind
+from ctr_common.control.limits import LimitKind, eq17_violation_m
+from ctr_common.model.robot import Robot
 from ctr_common.runtime.messages import (
     ControllerStatus,
     DriverStatus,
@@ -51,6 +55,8 @@ def new_run_log(steps: int, n_joints: int) -> dict:
         "x_desired": np.full((K, 3), np.nan), "x_true": np.full((K, 3), np.nan),
         "x_measured": np.full((K, 3), np.nan), "q": np.full((K, n_joints), np.nan),
         "isotropy": np.full(K, np.nan), "cost": np.full(K, np.nan),
+        "isotropy_mm": np.full(K, np.nan), "isotropy_ume": np.full(K, np.nan),
+        "limit_violation_mm": np.zeros(K),
         "margin": np.full(K, np.nan), "model_margin": np.full(K, np.nan),
         "error_m": np.full(K, np.nan), "step_ms": np.full(K, np.nan),
         "clamps": np.zeros(K, dtype=int), "speed_limited": np.zeros(K, dtype=bool),
@@ -68,6 +74,12 @@ def summarize(log: dict) -> dict:
     iso = log["isotropy"][:done]
     ms = log["step_ms"][:done]
     ok = np.isfinite(err)
+    viol = log["limit_violation_mm"][:done]
+
+    def stat(key: str, fn) -> float:
+        a = log[key][:done]
+        return float(fn(a)) if done and np.isfinite(a).any() else float("nan")
+
     seen = np.isfinite(log["x_true"][:done]).all(axis=1)
     dm = log["x_measured"][:done][seen] - log["x_true"][:done][seen]
     ws = log["wall_stamp"][:done]
@@ -77,6 +89,19 @@ def summarize(log: dict) -> dict:
         "isotropy_min": float(np.nanmin(iso)) if done else float("nan"),
         "isotropy_mean": float(np.nanmean(iso)) if done else float("nan"),
         "snaps": len(log["snap_events"]),
+        "snap_times_s": [float(e.t_s) for e in log["snap_events"]],
+        "snap_jumps_mm": [1e3 * float(e.tip_jump_m) for e in log["snap_events"]],
+        # the least stability margin of the plant's truth and of the controller's model
+        "min_margin": stat("margin", np.nanmin),
+        "min_model_margin": stat("model_margin", np.nanmin),
+        # steps whose joints were outside eq. 17, and how far at most
+        "limit_violations": int(np.sum(viol > 0)),
+        "max_violation_mm": float(np.max(viol)) if done else 0.0,
+        "isotropy_mm_min": stat("isotropy_mm", np.nanmin),
+        "isotropy_mm_mean": stat("isotropy_mm", np.nanmean),
+        "isotropy_ume_min": stat("isotropy_ume", np.nanmin),
+        "isotropy_ume_mean": stat("isotropy_ume", np.nanmean),
+        "cost_mean": stat("cost", np.nanmean),
         "limit_clamps": int(np.sum(log["clamps"][:done] > 0)),
         "speed_limited_steps": int(np.sum(log["speed_limited"][:done])),
         "step_ms_median": float(np.nanmedian(ms)) if done else float("nan"),
@@ -142,13 +167,20 @@ class RunCollector:
             with self.lock:
                 self.driver.append(st)
 
-    def log(self, n_joints: int, realtime: bool) -> dict:
+    def log(self, robot: Robot, realtime: bool) -> dict:
         """The run log of the steps the controller reported (in tick order)."""
+        from ctr_common.sim.plant import SnapEvent
+
         with self.lock:
             ticks = sorted(self.statuses)
-            log = new_run_log(len(ticks), n_joints)
+            log = new_run_log(len(ticks), 2 * robot.n)
             log["steps_done"] = len(ticks)
-            log["snap_events"] = [t for t in self.truth.values() if t.snapped]
+            truths = [self.truth[k] for k in sorted(self.truth)]
+            log["snap_events"] = [
+                SnapEvent(tr.t_sim, tr.tip_jump_m, tuple(tr.q.tolist()),
+                          tuple((tr.tip if i == 0 else truths[i - 1].tip).tolist()),
+                          tuple(tr.tip.tolist()))
+                for i, tr in enumerate(truths) if tr.snapped]
             for i, k in enumerate(ticks):
                 st = self.statuses[k]
                 log["t"][i] = st.t_sim
@@ -160,6 +192,8 @@ class RunCollector:
                 log["x_desired"][i] = st.x_desired
                 log["x_measured"][i] = st.x_measured
                 log["isotropy"][i] = st.isotropy
+                log["isotropy_mm"][i] = st.isotropy_mm
+                log["isotropy_ume"][i] = st.isotropy_ume
                 log["cost"][i] = st.cost
                 log["model_margin"][i] = st.margin
                 log["step_ms"][i] = st.step_ms
@@ -170,6 +204,7 @@ class RunCollector:
                     log["x_true"][i] = tr.tip
                     log["q"][i] = tr.q
                     log["margin"][i] = tr.margin
+                    log["limit_violation_mm"][i] = 1e3 * eq17_violation_m(robot, tr.q[:robot.n])
                     log["snapped"][i] = tr.snapped
                     log["error_m"][i] = float(np.linalg.norm(st.x_desired - tr.tip))
             if self.final is not None and self.final.state == ControllerState.FAULT:

@@ -16,6 +16,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from ctr_common.control.laws import ControlStop
+from ctr_common.control.limits import eq17_violation_m
 from ctr_common.control.steering import Steering, SteeringConfig
 from ctr_common.control.trajectories import Trajectory
 from ctr_common.model.mechanics import Model
@@ -39,8 +40,9 @@ class Scenario:
     noise_std_m: float = 0.0
     sensor_seed: int = 2
 
-    def with_law(self, law: str) -> Scenario:
-        return replace(self, controller=replace(self.controller, law=law))
+    def with_law(self, law: str, safe: bool = True) -> Scenario:
+        """The same run with another law, safe (speed limits, eq. 17) or literal."""
+        return replace(self, controller=replace(self.controller, law=law, safe=safe))
 
     @property
     def steps(self) -> int:
@@ -98,6 +100,9 @@ def run_closed_loop(scenario: Scenario, robot: Robot | None = None, *, recorder=
         log["x_measured"][k] = x_meas
         log["q"][k] = q
         log["isotropy"][k] = rep.isotropy
+        log["isotropy_mm"][k] = rep.isotropy_mm
+        log["isotropy_ume"][k] = rep.isotropy_ume
+        log["limit_violation_mm"][k] = 1e3 * eq17_violation_m(robot, q[:robot.n])
         log["cost"][k] = rep.cost
         log["margin"][k] = state.margin
         log["model_margin"][k] = rep.margin
@@ -116,7 +121,9 @@ def run_closed_loop(scenario: Scenario, robot: Robot | None = None, *, recorder=
                 k, t, tip_true=state.tip, tip_measured=x_meas, tip_desired=xd,
                 backbones=state.backbones, mu=rep.mu,
                 scalars={"tip_error_mm": 1e3 * log["error_m"][k], "isotropy": rep.isotropy,
-                         "cost": rep.cost, "margin": state.margin,
+                         "isotropy_mm": rep.isotropy_mm, "isotropy_ume": rep.isotropy_ume,
+                         "cost": rep.cost, "margin": state.margin, "model_margin": rep.margin,
+                         "limit_violation_mm": log["limit_violation_mm"][k],
                          "step_ms": rep.timings_ms["total"]},
                 joints=q, events=events)
         q = rep.q_cmd

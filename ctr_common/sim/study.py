@@ -39,6 +39,17 @@ from ctr_common.sim.closed_loop import Scenario, run_closed_loop, text_progress
 __all__ = ["PAPER", "run_study", "study_circle"]
 
 CONTROLLERS = ("reshaping", "jacobian", "dls")
+#: the rows of the study: each law as a robot runs it (speed limits, eq. 17 clamps) and as
+#: the paper publishes it (``_literal``: no speed limits, no eq. 17; see SteeringConfig.safe)
+ROWS = (*CONTROLLERS, *(f"{c}_literal" for c in CONTROLLERS))
+
+
+def row_law(name: str) -> tuple[str, bool]:
+    """``(law, safe)`` of a study row name such as ``"jacobian_literal"``."""
+    law = name.removesuffix("_literal")
+    if law not in CONTROLLERS:
+        raise ValueError(f"unknown study row {name!r}; rows: {', '.join(ROWS)}")
+    return law, law == name
 
 # what the paper reports for its Section V study (qualitative) and Section VI experiments
 PAPER = {
@@ -66,7 +77,7 @@ def study_circle(robot: Robot, q0=None, radius_m: float = 0.020, period_s: float
 
 def run_study(run_dir: str | Path, *, robot: Robot | None = None, duration_s: float = 18.0,
               period_s: float = 0.05, plant_seed: int = 1, noise_std_m: float = 0.0,
-              upsilon: float = 0.05, controllers=CONTROLLERS, radius_m: float = 0.020,
+              upsilon: float = 0.05, controllers=ROWS, radius_m: float = 0.020,
               record: bool = True, figures: bool = True, progress: bool = True,
               extra_upsilon: tuple[float, ...] = ()) -> dict:
     """Run the study into ``run_dir``; returns the results dict written to results.json."""
@@ -85,7 +96,7 @@ def run_study(run_dir: str | Path, *, robot: Robot | None = None, duration_s: fl
     runs: dict[str, dict] = {}
     results: dict = {"controllers": {}, "scenario": _describe(base, robot)}
     rec_id = str(uuid.uuid4())
-    jobs = [(name, base.with_law(name)) for name in controllers]
+    jobs = [(name, base.with_law(*row_law(name))) for name in controllers]
     for u in extra_upsilon:
         sc = base.with_law("reshaping")
         sc = replace(sc, controller=replace(sc.controller, gains=replace(sc.controller.gains,
@@ -106,16 +117,18 @@ def run_study(run_dir: str | Path, *, robot: Robot | None = None, duration_s: fl
                 recorder.close()
         summary = summarize(log)
         summary["wall_s"] = time.perf_counter() - t0
-        summary["snap_times_s"] = [e.t_s for e in log["snap_events"]]
-        summary["snap_jumps_mm"] = [1e3 * e.tip_jump_m for e in log["snap_events"]]
         summary["upsilon"] = sc.controller.gains.upsilon
+        summary["safe"] = sc.controller.safe
         results["controllers"][name] = summary
         runs[name] = log
     results["paper"] = PAPER
-    if figures:
-        shown = {k: v for k, v in runs.items() if k in CONTROLLERS}
-        figs.figure_tracking(shown, run_dir / "fig3_tracking.png")
-        figs.figure_joints(shown, run_dir / "fig4_joints.png")
+    if figures:  # the paper's Fig. 3 and 4, for the safe laws and for the literal ones
+        for suffix, names in (("", CONTROLLERS), ("_literal", [f"{c}_literal" for c in
+                                                              CONTROLLERS])):
+            shown = {k.removesuffix("_literal"): runs[k] for k in names if k in runs}
+            if shown:
+                figs.figure_tracking(shown, run_dir / f"fig3_tracking{suffix}.png")
+                figs.figure_joints(shown, run_dir / f"fig4_joints{suffix}.png")
     (run_dir / "results.json").write_text(json.dumps(results, indent=2, default=_jsonable))
     (run_dir / "results.md").write_text(results_markdown(results))
     _save_logs(run_dir / "runs.npz", runs)
@@ -158,16 +171,22 @@ def _save_logs(path: Path, runs: dict[str, dict]) -> None:
 
 def results_markdown(results: dict) -> str:
     rows = [
-        "| controller | RMSE (mm) | max error (mm) | isotropy min | isotropy mean | snaps | "
-        "limit clamps | speed-limited | step (ms, median) | completed |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| controller | RMSE (mm) | max error (mm) | isotropy min / mean (SI) | isotropy min / "
+        "mean (mm) | isotropy of C^T Jc min / mean | least margin plant / model | snaps | "
+        "eq. 17 violations (max mm) | limit clamps | speed-limited | mean cost | step (ms, "
+        "median) | completed |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name, r in results["controllers"].items():
         rows.append(
-            f"| {name} | {r['rmse_mm']:.2f} | {r['max_error_mm']:.2f} | {r['isotropy_min']:.4f} "
-            f"| {r['isotropy_mean']:.4f} | {r['snaps']} | {r['limit_clamps']} | "
-            f"{r['speed_limited_steps']} | "
-            f"{r['step_ms_median']:.2f} | {'yes' if r['completed'] else 'no: ' + r['stopped']} |")
+            f"| {name} | {r['rmse_mm']:.2f} | {r['max_error_mm']:.2f} | "
+            f"{r['isotropy_min']:.4f} / {r['isotropy_mean']:.4f} | "
+            f"{r['isotropy_mm_min']:.4f} / {r['isotropy_mm_mean']:.4f} | "
+            f"{r['isotropy_ume_min']:.2g} / {r['isotropy_ume_mean']:.4f} | "
+            f"{r['min_margin']:.3f} / {r['min_model_margin']:.3f} | {r['snaps']} | "
+            f"{r['limit_violations']} ({r['max_violation_mm']:.2f}) | {r['limit_clamps']} | "
+            f"{r['speed_limited_steps']} | {r['cost_mean']:.4f} | {r['step_ms_median']:.2f} | "
+            f"{'yes' if r['completed'] else 'no: ' + r['stopped']} |")
     sc = results["scenario"]
     c = sc["circle"]
     paper = results["paper"]

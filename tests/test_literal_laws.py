@@ -1,0 +1,115 @@
+"""The paper's laws as published (literal) beside the safe ones, and the metrics every run
+reports: eq. 17 violations with their depth, isotropy in SI and mm units, of C^T Jc, margins."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from ctr_common.control import manipulability as um
+from ctr_common.control.limits import eq17_violation_m, model_only_limits
+from ctr_common.control.steering import Steering, SteeringConfig
+from ctr_common.model.kinematics import jacobian
+from ctr_common.model.mechanics import Model
+from ctr_common.runtime.run_log import summarize
+from ctr_common.sim.closed_loop import Scenario, run_closed_loop
+from ctr_common.sim.study import study_circle
+from tests.builders import KHADEM
+
+Q0 = np.array(KHADEM.start_q)
+
+
+@pytest.fixture(scope="module")
+def model() -> Model:
+    return Model(KHADEM)
+
+
+def test_isotropy_in_mm_is_the_si_isotropy_of_a_jacobian_differenced_in_mm(model):
+    """J differenced directly in mm (tip in mm, translations stepped in mm, rotations in rad)
+    has the isotropy that isotropy_mm computes from the SI Jacobian."""
+    q = Q0 + np.array([0.0, 0.0, 0.0, 0.0, 0.8, -0.6])
+    J = jacobian(model, q)
+    h_mm, h_rad = 0.02, 2e-4
+    sol = model.solve(q)
+    cols = []
+    for i in range(6):
+        step = np.zeros(6)
+        step[i] = 1e-3 * h_mm if i < 3 else h_rad
+        tp = 1e3 * model.solve(q + step, guess=sol.guess).tip
+        tm = 1e3 * model.solve(q - step, guess=sol.guess).tip
+        cols.append((tp - tm) / (2 * (h_mm if i < 3 else h_rad)))
+    J_mm = np.array(cols).T
+    assert um.isotropy_mm(J) == pytest.approx(um.isotropy(J_mm), rel=1e-4)
+    assert abs(um.isotropy_mm(J) - um.isotropy(J)) > 0.01  # the units really matter
+
+
+def test_lambda_scales_the_ume_and_nothing_else(model):
+    """A scalar Lambda scales mu by Lambda^2. With the desired size frozen from mu at the
+    start (the default), the cost, its gradient and the command cannot depend on it; with a
+    given size they do. Isotropies and J, C never do."""
+    x = model.solve(Q0).tip
+    xd = x + np.array([0.001, 0.0, 0.0])
+    reps = {}
+    for lam in (0.0015, 1.0, 100.0):
+        st = Steering(model, SteeringConfig(stiffness_n_per_m=lam))
+        reps[lam] = st.step(Q0, x, xd, np.zeros(3))
+    a, b = reps[1.0], reps[100.0]
+    np.testing.assert_allclose(b.mu, 1e4 * a.mu, rtol=1e-12)
+    np.testing.assert_array_equal(a.J, b.J)
+    assert a.isotropy_ume == pytest.approx(b.isotropy_ume, rel=1e-12)
+    assert a.cost == pytest.approx(b.cost, abs=1e-12)
+    np.testing.assert_allclose(a.q_cmd, reps[0.0015].q_cmd, rtol=0, atol=1e-10)
+    fixed = {lam: Steering(model, SteeringConfig(stiffness_n_per_m=lam, mu_scale=1e-6)).step(
+        Q0, x, xd, np.zeros(3)) for lam in (1.0, 100.0)}
+    assert abs(fixed[1.0].cost - fixed[100.0].cost) > 1.0
+
+
+def test_model_only_limits_keep_what_the_model_needs_and_drop_eq17():
+    relaxed = model_only_limits(KHADEM)
+    beta = np.array([-0.2858, -0.2025, -0.0945])
+    assert KHADEM.within_limits(beta) and relaxed.within_limits(beta)
+    touching = np.array([-0.2858, -0.2025, -0.2025])  # bases 2 and 3 touch: eq. 17 says no
+    assert not KHADEM.within_limits(touching) and relaxed.within_limits(touching)
+    assert eq17_violation_m(KHADEM, touching) == pytest.approx(0.010)
+    assert not relaxed.within_limits(np.array([-0.2, -0.25, -0.1]))  # bases out of order
+    assert not relaxed.within_limits(np.array([-0.2, -0.1, 0.001]))  # past the entry point
+    assert eq17_violation_m(KHADEM, beta) == 0.0
+
+
+@pytest.fixture(scope="module")
+def circle_runs():
+    """The study's circle (18 s) by the plain Jacobian law, literal and safe."""
+    traj = study_circle(KHADEM)
+    base = Scenario(trajectory=traj, duration_s=18.0)
+    return {safe: run_closed_loop(base.with_law("jacobian", safe=safe), KHADEM)
+            for safe in (True, False)}
+
+
+def test_a_literal_run_counts_its_eq17_violations_and_a_safe_one_makes_none(circle_runs):
+    for safe, log in circle_runs.items():
+        s = summarize(log)
+        done = log["steps_done"]
+        depth_mm = np.array([1e3 * eq17_violation_m(KHADEM, q[:3]) for q in log["q"][:done]])
+        assert s["limit_violations"] == int(np.sum(depth_mm > 0))
+        assert s["max_violation_mm"] == pytest.approx(float(depth_mm.max()), abs=1e-12)
+        if safe:
+            assert s["limit_violations"] == 0 and s["speed_limited_steps"] > 0
+        else:
+            assert s["limit_violations"] > 0 and s["max_violation_mm"] > 0.5
+            assert s["speed_limited_steps"] == 0
+        assert s["min_margin"] == pytest.approx(float(np.nanmin(log["margin"][:done])))
+        assert 0 < s["isotropy_ume_min"] <= s["isotropy_ume_mean"] < 1
+
+
+def test_safe_and_literal_commands_differ_only_where_a_limit_acts(model):
+    """Away from every limit and below the speed caps, the literal law commands exactly what
+    the safe one does."""
+    x = model.solve(Q0).tip
+    xd = x + np.array([0.0002, 0.0, 0.0])
+    cfg = SteeringConfig(law="jacobian")
+    safe = Steering(model, cfg).step(Q0, x, xd, np.zeros(3))
+    literal = Steering(model, replace(cfg, safe=False)).step(Q0, x, xd, np.zeros(3))
+    assert not safe.clamped and not safe.speed_limited
+    np.testing.assert_array_equal(safe.q_cmd, literal.q_cmd)
