@@ -182,6 +182,36 @@ def _study(args: argparse.Namespace) -> int:
     return 0
 
 
+# ---------------------------------------------------------------------------- experiment
+def _experiment_args(p: argparse.ArgumentParser) -> None:
+    from ctr_common.sim.study import ROWS
+
+    p.add_argument("which", choices=("snap",), help="snap: the Sec. VI snapping experiment")
+    p.add_argument("--run-dir", default=None, help="default: runs/<experiment>")
+    p.add_argument("--trials", type=int, default=3, help="plants (seeds) per row")
+    p.add_argument("--seed", type=int, default=1, help="first plant perturbation seed")
+    p.add_argument("--controller", nargs="+", choices=ROWS, default=list(ROWS),
+                   help="rows to run (default: every law, safe and literal)")
+    p.add_argument("--laps", type=float, default=2.0, help="laps of the circle (20 s each)")
+    p.add_argument("--no-record", action="store_true", help="skip the Rerun recordings")
+    p.add_argument("--no-progress", action="store_true")
+
+
+@command("experiment", "the paper's Sec. VI experiments in simulation", _experiment_args)
+def _experiment(args: argparse.Namespace) -> int:
+    from ctr_common.sim.experiments import run_snap_experiment, snap_markdown
+
+    if not (args.trials >= 1 and args.laps > 0):
+        raise ValueError("--trials must be >= 1 and --laps > 0")
+    run_dir = args.run_dir or f"runs/{args.which}"
+    res = run_snap_experiment(run_dir, trials=args.trials, seed=args.seed,
+                              rows=tuple(args.controller), laps=args.laps,
+                              record=not args.no_record, progress=not args.no_progress)
+    print(snap_markdown(res))
+    print(f"written to {run_dir}")
+    return 0
+
+
 # ---------------------------------------------------------------------------- launch
 def _launch_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("deploy", nargs="?", default=None,

@@ -135,7 +135,7 @@ def run(ctx: Context) -> int:
         if step_ms > 0.5e3 * period:
             ctx.log.warning("slow step %d: %.1f ms (%s)", k, step_ms, ", ".join(
                 f"{name} {v:.1f}" for name, v in rep.timings_ms.items()))
-        limits = rep.clamped + rep.speed_limited
+        limits = rep.clamped + rep.speed_limited + rep.stability
         ctx.publish(ctx.keys.status("controller"), ControllerStatus(
             x_desired=xd, x_measured=meas.tip, mu=rep.mu, tick=k, t_sim=t,
             state=ControllerState.ENABLED, error_m=rep.error_m, isotropy=rep.isotropy,

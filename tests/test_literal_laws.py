@@ -113,3 +113,54 @@ def test_safe_and_literal_commands_differ_only_where_a_limit_acts(model):
     literal = Steering(model, replace(cfg, safe=False)).step(Q0, x, xd, np.zeros(3))
     assert not safe.clamped and not safe.speed_limited
     np.testing.assert_array_equal(safe.q_cmd, literal.q_cmd)
+
+
+def test_experiment_snap_the_literal_jacobian_law_really_snaps(tmp_path):
+    """`ctr experiment snap` on one plant: the literal Jacobian law winds tube 2 against tube 3
+    going round the insertion axis and the plant snaps (a real jump of its tip)."""
+    import json
+    import subprocess
+    import sys
+
+    run = tmp_path / "snap"
+    p = subprocess.run([sys.executable, "-m", "services.cli", "experiment", "snap", "--trials",
+                        "1", "--controller", "jacobian_literal", "--no-record", "--no-progress",
+                        "--run-dir", str(run)], capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr
+    res = json.loads((run / "results.json").read_text())
+    summary, row = res["summary"], res["rows"]["jacobian_literal"]
+    assert summary["jacobian_literal_snaps"] == row["snaps"] >= 1
+    assert summary["reshaping_snaps"] is None  # not run
+    assert summary["paper_isotropy"] == {"reshaping": 0.0401, "jacobian": 0.0101, "dls": 0.007}
+    one = res["runs"]["jacobian_literal"]["1"]
+    assert one["snap_jumps_mm"][0] > 10.0 and 20.0 < one["snap_times_s"][0] < 40.0
+    assert row["min_margin"] < 0.1  # the margin warned of it: it fell towards the fold
+    assert (run / "fig8_tracking_literal.png").stat().st_size > 20_000
+
+
+def test_safe_reshaping_does_not_snap_on_the_snap_circle():
+    from ctr_common.sim.experiments import snap_circle
+
+    sc = Scenario(trajectory=snap_circle(KHADEM), duration_s=40.0,
+                  controller=SteeringConfig(law="reshaping"))
+    s = summarize(run_closed_loop(sc, KHADEM))
+    assert s["steps"] == 800 and s["snaps"] == 0 and s["limit_violations"] == 0
+    assert s["min_margin"] > 0.05
+
+
+def test_the_stability_filter_stops_the_safe_jacobian_law_short_of_the_snap():
+    """Beyond the paper: a safe law that sees the model's margin. Without the filter the safe
+    Jacobian law snaps on the snap circle (plant seed 1); with it the model's margin stays at
+    the floor, the plant's stays clear of zero, and nothing snaps."""
+    from ctr_common.sim.experiments import snap_circle
+
+    traj = snap_circle(KHADEM)
+    out = {}
+    for floor in (0.0, 0.3):
+        sc = Scenario(trajectory=traj, duration_s=40.0,
+                      controller=SteeringConfig(law="jacobian", min_margin=floor))
+        out[floor] = summarize(run_closed_loop(sc, KHADEM))
+    assert out[0.0]["snaps"] >= 1 and out[0.0]["stability_limited_steps"] == 0
+    held = out[0.3]
+    assert held["snaps"] == 0 and held["stability_limited_steps"] > 0
+    assert held["min_model_margin"] >= 0.3 - 1e-9 and held["min_margin"] > 0.1

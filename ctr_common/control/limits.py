@@ -25,6 +25,7 @@ class LimitKind(StrEnum):
     JOINT_LIMIT = "joint_limit"      # a translation clamped to eq. 17 / the tip order
     MEASURED_OUTSIDE = "measured_outside"  # the measured joints themselves violate the limits
     SPEED = "speed"                  # the joint velocity scaled to the speed limits
+    STABILITY = "stability"          # the step shortened or held: the model's margin too low
     REFUSED = "refused"              # the command was refused whole (not finite, wrong size)
 
 

@@ -13,6 +13,7 @@ Frames and units: world frame, m, rad, N, s. ``q = [beta_1..n, alpha_1..n]``.
 
 from __future__ import annotations
 
+import math
 import time
 from collections import deque
 from dataclasses import dataclass, field
@@ -51,6 +52,10 @@ class SteeringConfig:
     speed limits and eq. 17 (clamped); ``False`` runs the paper's law literally, as published:
     no speed limits and no eq. 17, only what the model needs to be defined (bases in order,
     ``beta_n <= 0``, tube 1's tip out, tip order; :func:`model_only_limits`).
+    ``min_margin``: beyond the paper, a safe law sees the model's stability margin: a command
+    whose configuration the nominal model predicts below this margin (and below the margin
+    now) is shortened to 1/2, 1/4, 1/8 of its step, or held, so the robot stops short of a
+    fold instead of snapping (0 turns it off; ignored by the literal laws).
     """
 
     law: str = "reshaping"
@@ -67,6 +72,7 @@ class SteeringConfig:
     max_speed_beta_m_s: float = 0.025
     max_speed_alpha_rad_s: float = 1.5
     safe: bool = True
+    min_margin: float = 0.3
 
     def __post_init__(self) -> None:
         if self.law not in LAWS:
@@ -75,6 +81,8 @@ class SteeringConfig:
             raise ValueError(f"period_s must be > 0, got {self.period_s}")
         if not (self.stiffness_n_per_m > 0):
             raise ValueError(f"stiffness_n_per_m must be > 0, got {self.stiffness_n_per_m}")
+        if not (0.0 <= self.min_margin < 1.0):
+            raise ValueError(f"min_margin must be in [0, 1), got {self.min_margin}")
 
 
 @dataclass
@@ -97,6 +105,8 @@ class StepReport:
     cost_grad: np.ndarray | None
     clamped: list[LimitEvent]  # joint-limit / tip-order clamps of the command (eq. 17)
     speed_limited: list[LimitEvent]  # how the velocity was scaled to the speed limits
+    stability: list[LimitEvent]  # the step shortened or held for the stability margin
+    predicted_margin: float    # the model's margin at the command (NaN: not predicted)
     timings_ms: dict[str, float]
 
 
@@ -168,6 +178,33 @@ class Steering:
                 s = min(s, max(0.0, float(bound)))
         return q_task + s * q_null, [LimitEvent(
             LimitKind.SPEED, f"null-space motion scaled by {s:.3g}", requested=1.0, applied=s)]
+
+    def _stability_filter(self, sol: Solution, q_set: np.ndarray, q_cmd: np.ndarray
+                          ) -> tuple[np.ndarray, float, list[LimitEvent]]:
+        """The command, shortened or held so that the nominal model's predicted margin stays at
+        ``min_margin`` or above (or does not fall, when it is already below). Every candidate
+        lies between the set-point and the safe command, so it keeps eq. 17 and the tip order
+        (their polytope is convex). Returns (command, predicted margin, events)."""
+        floor = min(self.config.min_margin, sol.margin)
+
+        def margin_at(q: np.ndarray) -> float:
+            p = self.model.solve(q, guess=sol.guess)
+            return p.margin if p.converged and not p.snapped else -math.inf
+
+        m = margin_at(q_cmd)
+        if m >= floor:
+            return q_cmd, m, []
+        for frac in (0.5, 0.25, 0.125):
+            q_try = q_set + frac * (q_cmd - q_set)
+            m_try = margin_at(q_try)
+            if m_try >= floor:
+                return q_try, m_try, [LimitEvent(
+                    LimitKind.STABILITY, f"step shortened to {frac:g}: the model predicts "
+                    f"margin {m:.3f} for the full step (floor {floor:.3f})",
+                    requested=m, applied=m_try)]
+        return q_set.copy(), float(sol.margin), [LimitEvent(
+            LimitKind.STABILITY, f"held: even 1/8 of the step drops the model's margin below "
+            f"{floor:.3f} (full step {m:.3f})", requested=m, applied=float(sol.margin))]
 
     def _desired(self, mu: np.ndarray) -> np.ndarray:
         if self.mu_desired is None:
@@ -245,16 +282,22 @@ class Steering:
             q_dot_safe, speed = q_dot, []
         q_cmd, clamped = enforce_limits(q_set + dt * q_dot_safe, q_set, self._command_robot)
         t4 = time.perf_counter()
+        stability: list[LimitEvent] = []
+        predicted = float("nan")
+        if cfg.safe and cfg.min_margin > 0:
+            q_cmd, predicted, stability = self._stability_filter(sol, q_set, q_cmd)
+        t5 = time.perf_counter()
         timings = {"model": 1e3 * (t1 - t0), "kinematics": 1e3 * (t2 - t1),
                    "manipulability": 1e3 * (t3 - t2), "law": 1e3 * (t4 - t3),
-                   "total": 1e3 * (t4 - t0)}
+                   "stability": 1e3 * (t5 - t4), "total": 1e3 * (t5 - t0)}
         self._timings.append(timings)
         return StepReport(
             q_cmd=q_cmd, q_dot=q_dot, x_model=sol.tip.copy(),
             error_m=float(np.linalg.norm(np.asarray(xd, float) - x)), J=J, C=C, mu=mu,
             mu_desired=mu_d, cost=cost, isotropy=um.isotropy(J), isotropy_mm=um.isotropy_mm(J),
             isotropy_ume=um.isotropy_ume(Jc, C), margin=sol.margin,
-            cost_grad=grad, clamped=clamped, speed_limited=speed,
+            cost_grad=grad, clamped=clamped, speed_limited=speed, stability=stability,
+            predicted_margin=predicted,
             timings_ms=timings,
         )
 

@@ -20,6 +20,7 @@ __all__ = [
     "Circle",
     "Helix",
     "Line",
+    "Path",
     "Sinusoid",
     "Step",
     "Trajectory",
@@ -210,9 +211,45 @@ class Step(Trajectory):
         return x.copy(), np.zeros(3)
 
 
+@dataclass(frozen=True, eq=False)
+class Path(Trajectory):
+    """A sampled path: points ``points_m`` (K x 3, m) at the times ``times_s`` (K, s,
+    increasing), linearly interpolated; the velocity is the slope of the current segment. Holds
+    the first point before the first time and the last after the last (velocity zero)."""
+
+    times_s: np.ndarray
+    points_m: np.ndarray
+
+    def __post_init__(self) -> None:
+        ts = np.asarray(self.times_s, dtype=float)
+        ps = np.asarray(self.points_m, dtype=float)
+        if ts.ndim != 1 or ts.size < 2 or not np.all(np.isfinite(ts)) or np.any(np.diff(ts) <= 0):
+            raise ValueError("Path: times_s must be at least 2 finite, increasing times (s)")
+        if ps.shape != (ts.size, 3) or not np.all(np.isfinite(ps)):
+            raise ValueError(f"Path: points_m must be {ts.size} x 3 finite points (m), got "
+                             f"shape {ps.shape}")
+        for name, a in (("times_s", ts), ("points_m", ps)):
+            a = a.copy()
+            a.setflags(write=False)
+            object.__setattr__(self, name, a)
+
+    def at(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        t = _time(t)
+        ts, ps = self.times_s, self.points_m
+        if t <= ts[0]:
+            return ps[0].copy(), np.zeros(3)
+        if t >= ts[-1]:
+            return ps[-1].copy(), np.zeros(3)
+        i = int(np.searchsorted(ts, t, side="right")) - 1
+        w = (t - ts[i]) / (ts[i + 1] - ts[i])
+        vel = (ps[i + 1] - ps[i]) / (ts[i + 1] - ts[i])
+        return ps[i] + w * (ps[i + 1] - ps[i]), vel
+
+
 #: Trajectory classes by the ``type`` key of a scenario entry.
 TRAJECTORIES: Mapping[str, type[Trajectory]] = MappingProxyType(
-    {"circle": Circle, "line": Line, "sinusoid": Sinusoid, "helix": Helix, "step": Step}
+    {"circle": Circle, "line": Line, "sinusoid": Sinusoid, "helix": Helix, "step": Step,
+     "path": Path}
 )
 
 

@@ -12,6 +12,7 @@ A run log is a dict. Per control step (arrays of length K, SI units, world frame
     margin       the plant's stability margin             model_margin  the nominal model's margin
     error_m      |x_desired - x_true| (m)                 step_ms       controller compute (ms)
     clamps       joint-limit clamps of the command        speed_limited velocity scaled to the caps
+    stability_limited  the step shortened or held for the model's stability margin
     snapped      the plant snapped on its way to the step
     wall_stamp   when the step's status was published (wall clock, s; NaN single-process)
     due_stamp    when the tick was due (wall clock, s)    lateness_ms   published - due (ms)
@@ -60,6 +61,7 @@ def new_run_log(steps: int, n_joints: int) -> dict:
         "margin": np.full(K, np.nan), "model_margin": np.full(K, np.nan),
         "error_m": np.full(K, np.nan), "step_ms": np.full(K, np.nan),
         "clamps": np.zeros(K, dtype=int), "speed_limited": np.zeros(K, dtype=bool),
+        "stability_limited": np.zeros(K, dtype=bool),
         "snapped": np.zeros(K, dtype=bool), "wall_stamp": np.full(K, np.nan),
         "due_stamp": np.full(K, np.nan), "lateness_ms": np.full(K, np.nan),
         "deadline_missed": np.zeros(K, dtype=bool),
@@ -104,6 +106,7 @@ def summarize(log: dict) -> dict:
         "cost_mean": stat("cost", np.nanmean),
         "limit_clamps": int(np.sum(log["clamps"][:done] > 0)),
         "speed_limited_steps": int(np.sum(log["speed_limited"][:done])),
+        "stability_limited_steps": int(np.sum(log["stability_limited"][:done])),
         "step_ms_median": float(np.nanmedian(ms)) if done else float("nan"),
         "steps": int(done),
         "completed": not log["stopped"],
@@ -197,8 +200,10 @@ class RunCollector:
                 log["cost"][i] = st.cost
                 log["model_margin"][i] = st.margin
                 log["step_ms"][i] = st.step_ms
-                log["clamps"][i] = sum(kind != LimitKind.SPEED for kind in st.limit_kinds)
+                log["clamps"][i] = sum(kind in (LimitKind.JOINT_LIMIT, LimitKind.MEASURED_OUTSIDE)
+                                       for kind in st.limit_kinds)
                 log["speed_limited"][i] = LimitKind.SPEED in st.limit_kinds
+                log["stability_limited"][i] = LimitKind.STABILITY in st.limit_kinds
                 tr = self.truth.get(st.meas_tick)
                 if tr is not None:
                     log["x_true"][i] = tr.tip

@@ -110,11 +110,14 @@ def run_closed_loop(scenario: Scenario, robot: Robot | None = None, *, recorder=
         log["step_ms"][k] = rep.timings_ms["total"]
         log["clamps"][k] = len(rep.clamped)
         log["speed_limited"][k] = bool(rep.speed_limited)
+        log["stability_limited"][k] = bool(rep.stability)
         log["snapped"][k] = state.snapped
         for r in rep.clamped:
             events.append(("INFO", f"limit: {r}"))
         for r in rep.speed_limited:
             events.append(("INFO", f"speed: {r}"))
+        for r in rep.stability:
+            events.append(("WARN", f"stability: {r}"))
         log["events"].extend((t, lvl, msg) for lvl, msg in events)
         if recorder is not None:
             recorder.log_step(
