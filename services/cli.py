@@ -84,8 +84,13 @@ def _simulate_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-progress", action="store_true")
 
 
-def trajectory_for(name: str, robot, duration: float):
-    """A trajectory of the given kind that starts at the paper's initial tip."""
+#: one lap of the study's circle (s): the trajectory's own period, whatever a run's duration
+STUDY_LAP_S = 18.0
+
+
+def trajectory_for(name: str, robot):
+    """A trajectory of the given kind that starts at the robot's start tip. Its timing is its
+    own: a run's duration only decides how much of it is run."""
     import numpy as np
 
     from ctr_common.control.trajectories import TRAJECTORIES
@@ -93,16 +98,16 @@ def trajectory_for(name: str, robot, duration: float):
     from ctr_common.sim.study import study_circle
 
     if name == "circle":
-        return study_circle(robot, period_s=duration)
+        return study_circle(robot, period_s=STUDY_LAP_S)
     x0 = Model(robot).solve(robot.start_q).tip
     cls = TRAJECTORIES[name]
     presets = {
-        "line": dict(start=x0, end=x0 + np.array([-0.010, 0.010, 0.005]), duration_s=duration),
+        "line": dict(start=x0, end=x0 + np.array([-0.010, 0.010, 0.005]), duration_s=10.0),
         "step": dict(start=x0, target=x0 + np.array([-0.010, 0.008, 0.004]), t_step=0.0),
         "sinusoid": dict(center=x0, amplitude=np.array([0.0, 0.010, 0.0]),
-                         period_s=duration / 2, velocity=np.array([-0.0005, 0.0, 0.0])),
+                         period_s=9.0, velocity=np.array([-0.0005, 0.0, 0.0])),
         "helix": dict(center=x0 + np.array([0.0, 0.008, 0.0]), radius=0.008,
-                      normal=np.array([0.0, 0.0, 1.0]), period_s=duration / 2,
+                      normal=np.array([0.0, 0.0, 1.0]), period_s=9.0,
                       pitch=0.002, phase=-np.pi / 2),
     }
     return cls(**presets[name])
@@ -125,7 +130,7 @@ def _simulate(args: argparse.Namespace) -> int:
     if not (args.duration > 0 and args.period > 0 and args.noise_mm >= 0):
         raise ValueError("--duration and --period must be > 0, --noise-mm >= 0")
     robot = load_robot(args.robot)
-    traj = trajectory_for(args.trajectory, robot, args.duration)
+    traj = trajectory_for(args.trajectory, robot)
     cfg = SteeringConfig(law=args.controller, period_s=args.period,
                          gains=ControlGains(K=5.0, upsilon=args.upsilon, dls_lambda=0.5))
     sc = Scenario(trajectory=traj, controller=cfg, duration_s=args.duration,

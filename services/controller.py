@@ -47,7 +47,7 @@ def run(ctx: Context) -> int:
         max_speed_beta_m_s=cfg.max_speed_beta_m_s,
         max_speed_alpha_rad_s=cfg.max_speed_alpha_rad_s), row_solver=pool)
     traj = study_circle(ctx.robot, q0=ctx.q0, radius_m=ctx.deploy.trajectory.radius_m,
-                        period_s=duration)
+                        period_s=ctx.deploy.trajectory.period_s)
     tips = Inbox(ctx.session, ctx.keys.measured_cp, TipMeasurement, on_reject=ctx.reject)
     unavailable = Inbox(ctx.session, ctx.keys.tip_unavailable, TipUnavailable,
                         on_reject=ctx.reject)

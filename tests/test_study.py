@@ -80,15 +80,15 @@ def test_study_writes_results_figures_and_recordings(tmp_path: Path):
         if r["safe"]:
             assert r["limit_violations"] == 0 and r["max_violation_mm"] == 0.0
         assert r["min_margin"] == np.nanmin(arrays["margin"]) > 0
-    # the controllers move the tip along the circle: a tip that stood still would be off by
-    # ~R sqrt(2) = 28 mm RMS. In 1 s (one lap) the speed caps hold every controller back, so
-    # reshaping only gets ~15 % below that.
+    # 1 s of the 18 s circle (the lap is the trajectory's own, a shorter run only cuts it
+    # short): the first ~7 mm of it. A tip that stood still would be ~4 mm off (RMS); every
+    # controller follows it to a fraction of that
+    assert sc["circle"]["period_s"] == 18.0
     ref = runs["reshaping/x_desired"]
     still_mm = 1e3 * np.sqrt(np.mean(np.sum((ref - runs["reshaping/x_true"][0]) ** 2, axis=1)))
-    assert 27.0 < still_mm < 29.5
-    for name in ("reshaping", "jacobian", "dls"):
-        assert res["controllers"][name]["rmse_mm"] < still_mm, name
-    assert res["controllers"]["reshaping"]["rmse_mm"] < 0.9 * still_mm
+    assert 3.0 < still_mm < 5.0
+    for name in ROWS:
+        assert res["controllers"][name]["rmse_mm"] < 0.3 * still_mm, name
     for fig in ("fig3_tracking.png", "fig4_joints.png", "fig3_tracking_literal.png",
                 "fig4_joints_literal.png"):
         assert (run / fig).stat().st_size > 20_000

@@ -114,7 +114,7 @@ def test_lockstep_equals_single_process_and_repeats_bit_for_bit(lockstep_runs):
     a, b = (np.load(d / "run_log.npz") for d in lockstep_runs)
     for key in ("x_true", "x_measured", "q", "isotropy", "cost", "error_m"):
         assert np.array_equal(a[key], b[key]), key
-    sc = Scenario(trajectory=study_circle(KHADEM, period_s=1.5), duration_s=1.5,
+    sc = Scenario(trajectory=study_circle(KHADEM, period_s=18.0), duration_s=1.5,
                   controller=SteeringConfig(law="reshaping", gains=ControlGains(
                       K=5.0, upsilon=0.05, dls_lambda=0.5)))
     single = run_closed_loop(sc, KHADEM)
@@ -290,7 +290,7 @@ def test_lockstep_through_the_rendered_cameras(tmp_path, lockstep_runs):
     """The default deploy: the loop closes through two rendered cameras and triangulation."""
     dirs = []
     for i in range(2):
-        deploy, _ = _deploy(tmp_path, cameras=True, duration_s=1.5)
+        deploy, _ = _deploy(tmp_path, cameras=True, duration_s=4.0)
         run_dir = tmp_path / f"cams{i}"
         rc, out, err = _finish(_launch(deploy, run_dir))
         assert rc == 0, out + err
@@ -302,14 +302,19 @@ def test_lockstep_through_the_rendered_cameras(tmp_path, lockstep_runs):
     res = json.loads((dirs[0] / "results.json").read_text())
     ideal = json.loads((lockstep_runs[0] / "results.json").read_text())
     r, ri = res["controllers"]["reshaping"], ideal["controllers"]["reshaping"]
-    assert r["steps"] == 30
+    assert r["steps"] == 80
     assert res["measurement_rmse_mm"] < 0.3  # camera measurement against the true tip
-    assert abs(r["rmse_mm"] - ri["rmse_mm"]) < 0.5  # tracks like the ideal-sensor run
-    print(f"cameras: tracking RMSE {r['rmse_mm']:.3f} mm (ideal sensor {ri['rmse_mm']:.3f}), "
-          f"measurement RMSE {res['measurement_rmse_mm']:.3f} mm")
+    # a 4 s run is the study's 18 s circle cut short, and tracks as the long run does (the
+    # circle's period is the trajectory's, not the run's: before, 4 s raced round it at 4.5x)
+    assert r["rmse_mm"] < 2.0
+    n = ri["steps"]  # the ideal-sensor run's 1.5 s are the first 30 ticks of this one
+    np.testing.assert_allclose(a["x_desired"][:n], np.load(
+        lockstep_runs[0] / "run_log.npz")["x_desired"], rtol=0, atol=1e-12)
+    print(f"cameras: tracking RMSE {r['rmse_mm']:.3f} mm (ideal sensor, 1.5 s: "
+          f"{ri['rmse_mm']:.3f}), measurement RMSE {res['measurement_rmse_mm']:.3f} mm")
     tri = (dirs[0] / "logs" / "triangulation.log").read_text()
     m = re.search(r"published (\d+) tips, refused (\d+)", tri)
-    # the 30 ticks of the run (and the plant's state after the last command, if it is
+    # the 80 ticks of the run (and the plant's state after the last command, if it is
     # rendered before the stop), none refused
-    assert m is not None and int(m.group(1)) >= 30 and int(m.group(2)) == 0, tri
+    assert m is not None and int(m.group(1)) >= 80 and int(m.group(2)) == 0, tri
     assert (dirs[0] / "camera_0.json").exists() and (dirs[0] / "camera_1.json").exists()

@@ -79,15 +79,17 @@ def run_study(run_dir: str | Path, *, robot: Robot | None = None, duration_s: fl
               period_s: float = 0.05, plant_seed: int = 1, noise_std_m: float = 0.0,
               upsilon: float = 0.05, controllers=ROWS, radius_m: float = 0.020,
               record: bool = True, figures: bool = True, progress: bool = True,
-              extra_upsilon: tuple[float, ...] = ()) -> dict:
-    """Run the study into ``run_dir``; returns the results dict written to results.json."""
+              extra_upsilon: tuple[float, ...] = (), lap_s: float = 18.0) -> dict:
+    """Run the study into ``run_dir``; returns the results dict written to results.json.
+    The circle takes ``lap_s`` for one lap whatever ``duration_s`` is: a shorter run is the
+    same circle cut short."""
     from ctr_common.runtime.telemetry import RunRecorder
     from ctr_common.sim import figures as figs
 
     robot = robot or Robot.default()
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
-    traj = study_circle(robot, radius_m=radius_m, period_s=duration_s)
+    traj = study_circle(robot, radius_m=radius_m, period_s=lap_s)
     base = Scenario(trajectory=traj, duration_s=duration_s, plant_seed=plant_seed,
                     noise_std_m=noise_std_m,
                     controller=SteeringConfig(period_s=period_s,
