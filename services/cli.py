@@ -14,6 +14,7 @@ import argparse
 import json
 import sys
 from collections.abc import Callable
+from pathlib import Path
 
 from ctr_common.model.robot import Robot, RobotFileError
 from ctr_common.runtime.config import DeployError
@@ -30,6 +31,22 @@ def command(name: str, help_text: str, configure: Callable[[argparse.ArgumentPar
         return fn
 
     return deco
+
+
+def run_folder(path: str) -> Path:
+    """``path`` as a run folder that exists and can be written; ValueError naming it (one
+    line, exit 2) if it is a file or cannot be created or written."""
+    p = Path(path)
+    if p.exists() and not p.is_dir():
+        raise ValueError(f"run folder {p} is a file, not a folder")
+    try:
+        p.mkdir(parents=True, exist_ok=True)
+        probe = p / ".ctr-write-test"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as exc:
+        raise ValueError(f"run folder {p} cannot be written: {exc.strerror or exc}") from exc
+    return p
 
 
 def load_robot(path: str | None) -> Robot:
@@ -119,7 +136,6 @@ def _simulate(args: argparse.Namespace) -> int:
     import json
     import uuid
     from dataclasses import replace
-    from pathlib import Path
 
     from ctr_common.control.laws import ControlGains
     from ctr_common.control.steering import SteeringConfig
@@ -135,7 +151,7 @@ def _simulate(args: argparse.Namespace) -> int:
                          gains=ControlGains(K=5.0, upsilon=args.upsilon, dls_lambda=0.5))
     sc = Scenario(trajectory=traj, controller=cfg, duration_s=args.duration,
                   plant_seed=args.seed, noise_std_m=1e-3 * args.noise_mm)
-    run_dir = Path(args.run_dir) if args.run_dir else None
+    run_dir = run_folder(args.run_dir) if args.run_dir else None
     recorder = None
     if run_dir is not None:
         run_dir.mkdir(parents=True, exist_ok=True)
@@ -179,7 +195,7 @@ def _study_args(p: argparse.ArgumentParser) -> None:
 def _study(args: argparse.Namespace) -> int:
     from ctr_common.sim.study import results_markdown, run_study
 
-    res = run_study(args.run_dir, duration_s=args.duration, plant_seed=args.seed,
+    res = run_study(run_folder(args.run_dir), duration_s=args.duration, plant_seed=args.seed,
                     upsilon=args.upsilon, record=not args.no_record,
                     progress=not args.no_progress, extra_upsilon=tuple(args.also_upsilon))
     print(results_markdown(res))
@@ -208,7 +224,7 @@ def _experiment(args: argparse.Namespace) -> int:
 
     if not (args.trials >= 1 and args.laps > 0):
         raise ValueError("--trials must be >= 1 and --laps > 0")
-    run_dir = args.run_dir or f"runs/{args.which}"
+    run_dir = run_folder(args.run_dir or f"runs/{args.which}")
     res = run_snap_experiment(run_dir, trials=args.trials, seed=args.seed,
                               rows=tuple(args.controller), laps=args.laps,
                               record=not args.no_record, progress=not args.no_progress)
@@ -231,7 +247,6 @@ def _launch_args(p: argparse.ArgumentParser) -> None:
 @command("launch", "run the multiprocess system of a deploy file", _launch_args)
 def _launch(args: argparse.Namespace) -> int:
     import time
-    from pathlib import Path
 
     from ctr_common.runtime.config import load_deploy
     from services.launcher import Launcher, merge_run_recordings
@@ -239,7 +254,7 @@ def _launch(args: argparse.Namespace) -> int:
     if args.duration is not None and not args.duration > 0:
         raise ValueError("--duration must be > 0")
     spec = load_deploy(args.deploy).with_run(mode=args.mode, duration_s=args.duration)
-    run_dir = Path(args.run_dir or time.strftime("runs/%Y%m%d-%H%M%S"))
+    run_dir = run_folder(args.run_dir or time.strftime("runs/%Y%m%d-%H%M%S"))
     deploy_arg = (str(Path(args.deploy).resolve())
                   if args.deploy and not spec.source.startswith("<") else args.deploy)
     launcher = Launcher(spec, run_dir, deploy_arg, status_line=not args.quiet)

@@ -134,3 +134,15 @@ def test_ctr_launch_refuses_a_bad_deploy_with_one_line(tmp_path):
     assert r.returncode == 2
     assert r.stderr.strip() == (f"ctr launch: error: {p}: [services] model_workers = -3: must "
                                 "be in [0, 256] (model worker processes (0: one per core))")
+
+
+def test_run_folder_that_is_a_file_is_one_line_and_exit_2(tmp_path):
+    f = tmp_path / "taken"
+    f.write_text("x")
+    for cmd in (["launch"], ["study", "circle"], ["simulate", "--duration", "0.1"],
+                ["experiment", "snap"]):
+        r = subprocess.run([sys.executable, "-m", "services.cli", *cmd, "--run-dir", str(f)],
+                           capture_output=True, text=True, timeout=60)
+        assert r.returncode == 2, (cmd, r.stderr)
+        assert r.stderr.strip().splitlines() == [
+            f"ctr {cmd[0]}: error: run folder {f} is a file, not a folder"], cmd
