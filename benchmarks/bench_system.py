@@ -17,6 +17,7 @@ import json
 import subprocess
 import sys
 import tempfile
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -24,23 +25,21 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import platform_stalls as ps
 
-ROOT = Path(__file__).resolve().parents[1]
+from ctr_common.runtime.config import load_deploy
 
 
 def launch(period: float, duration: float, workers: int, tmp: Path, tag: str,
            law: str = "reshaping", bus: str = "peer", priority: int = 10) -> dict:
-    text = (ROOT / "deploy" / "sim.toml").read_text()
-    text = text.replace('mode = "peer" ', f'mode = "{bus}" ')
-    text = text.replace("realtime_priority = 10 ", f"realtime_priority = {priority} ")
-    text = text.replace('law = "reshaping"', f'law = "{law}"')
-    text = text.replace("recording = true", "recording = false")
+    cfg = load_deploy("sim")
     # the plant's ideal sensor: the control path alone (the rendered cameras are measured apart)
-    text = text.replace('"motor_driver", "camera", "triangulation"]', '"motor_driver"]')
-    text = text.replace("ideal_sensor = false", "ideal_sensor = true")
-    text = text.replace("period_s = 0.05 ", f"period_s = {period} ")
-    text = text.replace("model_workers = 0 ", f"model_workers = {workers} ")
-    if workers == 0:
-        text = text.replace('"plant", "model_worker", "controller"', '"plant", "controller"')
+    start = tuple(s for s in cfg.services.start if s not in ("camera", "triangulation")
+                  and (workers or s != "model_worker"))
+    cfg = replace(cfg, bus=replace(cfg.bus, mode=bus),
+                  run=replace(cfg.run, realtime_priority=priority, recording=False,
+                              control_period_s=period),
+                  controller=replace(cfg.controller, law=law),
+                  services=replace(cfg.services, start=start, model_workers=workers))
+    text = cfg.to_toml()
     deploy = tmp / f"{tag}.toml"
     deploy.write_text(text)
     run_dir = tmp / tag

@@ -89,7 +89,7 @@ def _simulate_args(p: argparse.ArgumentParser) -> None:
     from ctr_common.control.trajectories import TRAJECTORIES
 
     p.add_argument("--controller", choices=("reshaping", "jacobian", "dls"), default="reshaping")
-    p.add_argument("--trajectory", choices=sorted(TRAJECTORIES), default="circle",
+    p.add_argument("--trajectory", choices=sorted(set(TRAJECTORIES) - {"path"}), default="circle",
                    help="circle: the study's circle; others: around the start tip")
     p.add_argument("--duration", type=float, default=18.0, metavar="S")
     p.add_argument("--period", type=float, default=0.05, metavar="S", help="control period T")

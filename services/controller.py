@@ -45,7 +45,8 @@ def run(ctx: Context) -> int:
         law=cfg.law, period_s=period,
         gains=ControlGains(K=cfg.K, upsilon=cfg.upsilon, dls_lambda=cfg.dls_lambda),
         max_speed_beta_m_s=cfg.max_speed_beta_m_s,
-        max_speed_alpha_rad_s=cfg.max_speed_alpha_rad_s), row_solver=pool)
+        max_speed_alpha_rad_s=cfg.max_speed_alpha_rad_s, min_margin=cfg.min_margin),
+        row_solver=pool)
     traj = study_circle(ctx.robot, q0=ctx.q0, radius_m=ctx.deploy.trajectory.radius_m,
                         period_s=ctx.deploy.trajectory.period_s)
     tips = Inbox(ctx.session, ctx.keys.measured_cp, TipMeasurement, on_reject=ctx.reject)
@@ -160,8 +161,9 @@ def run(ctx: Context) -> int:
            f"{pool.local} solved locally; measurement transport {lat50:.2f} ms median, "
            f"{lat99:.2f} ms p99")
     ctx.stop.wait(2.0)
-    tips.close()
-    joints.close()
+    for inbox in (tips, unavailable, joints):
+        inbox.close()
+    pool.close()
     return 0
 
 

@@ -146,3 +146,17 @@ def test_run_folder_that_is_a_file_is_one_line_and_exit_2(tmp_path):
         assert r.returncode == 2, (cmd, r.stderr)
         assert r.stderr.strip().splitlines() == [
             f"ctr {cmd[0]}: error: run folder {f} is a file, not a folder"], cmd
+
+
+@pytest.mark.parametrize(("text", "why"), [
+    ("[run]\nrobot_key = 'ctr/1'\n", r"\[run\] robot_key = 'ctr/1': must be names of letters"),
+    ("[cameras]\nids = ['0', '*']\n", r"\[cameras\] ids = \['0', '\*'\]: must be names"),
+    ("[bus]\nlisten = []\n", r"\[bus\] listen = \[\]: must give the launcher's router"),
+    ("[controller]\nmin_margin = 1.0\n", r"min_margin = 1.0: must be in \[0, 0.99\]"),
+    ("[trajectory]\nperiod_s = 0\n", r"\[trajectory\] period_s = 0.0: must be in \(0, 86400\]"),
+])
+def test_names_on_the_bus_and_new_keys_are_checked(tmp_path, text, why):
+    p = tmp_path / "bad.toml"
+    p.write_text(text)
+    with pytest.raises(DeployError, match=why):
+        load_deploy(p)

@@ -164,3 +164,22 @@ def test_the_stability_filter_stops_the_safe_jacobian_law_short_of_the_snap():
     held = out[0.3]
     assert held["snaps"] == 0 and held["stability_limited_steps"] > 0
     assert held["min_model_margin"] >= 0.3 - 1e-9 and held["min_margin"] > 0.1
+
+
+def test_the_stability_filter_only_ever_commands_within_eq17(model):
+    """Shortened or held, the filtered command satisfies eq. 17, even when the set-point it
+    starts from does not."""
+    q_twisted = Q0 + np.array([0.0, 0.0, 0.0, 0.0, 2.6, 0.0])  # margin well below 1
+    x = model.solve(q_twisted).tip
+    xd = x + np.array([0.004, 0.004, 0.0])  # a step that would lower the margin
+    bad_set = q_twisted.copy()
+    bad_set[2] = bad_set[1] + 0.005  # tube 3's base only 5 mm from tube 2's: outside eq. 17
+    reps = {}
+    for name, q_set in (("held", q_twisted), ("bad set-point", bad_set)):
+        st = Steering(model, SteeringConfig(law="jacobian", min_margin=0.99))
+        reps[name] = rep = st.step(q_twisted, x, xd, np.zeros(3), q_set=q_set)
+        assert KHADEM.within_limits(rep.q_cmd[:3]), name
+        assert rep.predicted_margin >= min(0.99, rep.margin) - 1e-12, name
+    held = reps["held"]
+    assert [e.kind.value for e in held.stability] == ["stability"]
+    assert str(held.stability[0]).startswith("held") and np.array_equal(held.q_cmd, q_twisted)

@@ -188,21 +188,27 @@ class Steering:
         floor = min(self.config.min_margin, sol.margin)
 
         def margin_at(q: np.ndarray) -> float:
-            p = self.model.solve(q, guess=sol.guess)
+            try:
+                p = self.model.solve(q, guess=sol.guess)
+            except ValueError:  # a configuration the model refuses is no candidate
+                return -math.inf
             return p.margin if p.converged and not p.snapped else -math.inf
+
+        def safe(q: np.ndarray) -> np.ndarray:  # (convexity, checked: no round-off leaves)
+            return enforce_limits(q, q_set, self._command_robot)[0]
 
         m = margin_at(q_cmd)
         if m >= floor:
             return q_cmd, m, []
         for frac in (0.5, 0.25, 0.125):
-            q_try = q_set + frac * (q_cmd - q_set)
+            q_try = safe(q_set + frac * (q_cmd - q_set))
             m_try = margin_at(q_try)
             if m_try >= floor:
                 return q_try, m_try, [LimitEvent(
                     LimitKind.STABILITY, f"step shortened to {frac:g}: the model predicts "
                     f"margin {m:.3f} for the full step (floor {floor:.3f})",
                     requested=m, applied=m_try)]
-        return q_set.copy(), float(sol.margin), [LimitEvent(
+        return safe(q_set.copy()), float(sol.margin), [LimitEvent(
             LimitKind.STABILITY, f"held: even 1/8 of the step drops the model's margin below "
             f"{floor:.3f} (full step {m:.3f})", requested=m, applied=float(sol.margin))]
 

@@ -1,7 +1,7 @@
 """Desired tip trajectories: ``at(t) -> (x (3,) m, x_dot (3,) m/s)``, world frame, t in s.
 
-Circle, Helix, Line, Sinusoid and Step, registered by name in :data:`TRAJECTORIES`, and
-built from a table with :func:`trajectory_from_dict`.
+Circle, Helix, Line, Sinusoid, Step and Path (sampled points), registered by name in
+:data:`TRAJECTORIES`, and built from a table with :func:`trajectory_from_dict`.
 """
 
 from __future__ import annotations

@@ -152,3 +152,7 @@ class WorkerPool:
         p50, p99 = np.percentile(tr, 50, axis=0), np.percentile(tr, 99, axis=0)
         return (f"worker shares (ms, median / p99): to worker {p50[0]:.2f} / {p99[0]:.2f}, "
                 f"compute {p50[1]:.2f} / {p99[1]:.2f}, back {p50[2]:.2f} / {p99[2]:.2f}")
+
+    def close(self) -> None:
+        """Stop following the workers' liveliness."""
+        self._sub.undeclare()

@@ -241,8 +241,9 @@ class MotorDriver:
                 self._publish_joints(self._joints(q, tick, t_sim))
                 self._publish_status(self.status())
             return
-        # the axes move for the time that passed, also over skipped periods
-        s.advance(self.loop_period_s * max(1, k - k_last), self.now())
+        # the axes move for the time that passed, also over skipped periods, but never for
+        # longer than the watchdog time: after a stall the set-point does not leap ahead
+        s.advance(min(self.loop_period_s * max(1, k - k_last), s.watchdog_s), self.now())
         self.axes.write(s.q if s.state == DriverState.ENABLED else None)
         self._publish_joints(self._joints(self.axes.read(), k, self.now()))
 

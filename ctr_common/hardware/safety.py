@@ -1,4 +1,4 @@
-"""Motor-side safety shared by every motor backend (``sim`` here, ``serial`` for hardware).
+"""Motor-side safety of the driver loop, whatever the axes (``sim`` or ``serial`` backend).
 
 Whatever it is sent, a driver only moves the axes to configurations that satisfy the joint
 limits of eq. 17 and the tip order, at no more than its speed limits, and holds position

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 import tomllib
 from dataclasses import dataclass, field, fields, replace
 from importlib import resources
@@ -47,6 +48,9 @@ __all__ = [
 SERVICES = ("model_worker", "motor_driver", "plant", "camera", "triangulation", "controller")
 #: deploy files shipped as package data, by name
 BUILTIN_DEPLOYS = ("sim", "hil", "multihost")
+
+
+_NAME = re.compile(r"[A-Za-z0-9_-]+")
 
 
 class DeployError(ValueError):
@@ -181,6 +185,8 @@ class ControllerConfig:
     first_input_timeout_s: float = _key(90.0, "realtime: the first tip measurement and joint "
                                         "state must come within this of the start, else FAULT "
                                         "(s)", lo=0.0, hi=3600.0, lo_open=True)
+    min_margin: float = _key(0.3, "a step the model predicts below this stability margin is "
+                             "shortened or held (0: off)", lo=0.0, hi=0.99)
     query_timeout_s: float = _key(2.0, "a worker's share is re-sent after this (s)", lo=0.0,
                                   hi=60.0, lo_open=True)
     max_workers: int = _key(0, "most model workers a step is spread over (0: all live)",
@@ -472,6 +478,13 @@ def _check_across(cfg: DeployConfig) -> None:
     if md.backend == "serial" and not md.port:
         _fail(src, "motor_driver", "port", md.port, "must name the serial device (or "
               "'emulator') for the serial backend")
+    for table, key, names in (("run", "robot_key", [cfg.run.robot_key]),
+                              ("cameras", "ids", list(cams.ids))):
+        if not all(_NAME.fullmatch(x) for x in names):
+            _fail(src, table, key, names if table == "cameras" else names[0],
+                  "must be names of letters, digits, '_' and '-' (they go into bus keys)")
+    if not cfg.bus.listen:
+        _fail(src, "bus", "listen", [], "must give the launcher's router at least one endpoint")
     r = cfg.robot
     if len(r.start_beta_m) != len(r.start_alpha_rad):
         _fail(src, "robot", "start_alpha_rad", list(r.start_alpha_rad),

@@ -1,2 +1,3 @@
 """Simulation without hardware: the perturbed plant that really snaps, the deterministic
-single-process closed loop, the paper's Sec. V study and its figures (docs/model.md §7)."""
+single-process closed loop, the paper's Sec. V study, the Sec. VI snapping experiment
+(experiments.py) and their figures (docs/model.md §7)."""

@@ -1,4 +1,5 @@
-"""The paper's Section V simulation study: three controllers on one perturbed plant, a circle.
+"""The paper's Section V simulation study: three controllers, safe and literal, on one
+perturbed plant, a circle.
 
 ``run_study`` runs manipulability reshaping (eq. 7-8), the plain Jacobian law (eq. 6) and damped
 least squares (eq. 16) from the paper's start (beta = [-0.2858, -0.2025, -0.0945] m,
