@@ -101,10 +101,6 @@ def _simulate_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-progress", action="store_true")
 
 
-#: one lap of the study's circle (s): the trajectory's own period, whatever a run's duration
-STUDY_LAP_S = 18.0
-
-
 def trajectory_for(name: str, robot):
     """A trajectory of the given kind that starts at the robot's start tip. Its timing is its
     own: a run's duration only decides how much of it is run."""
@@ -115,7 +111,7 @@ def trajectory_for(name: str, robot):
     from ctr_common.sim.study import study_circle
 
     if name == "circle":
-        return study_circle(robot, period_s=STUDY_LAP_S)
+        return study_circle(robot)
     x0 = Model(robot).solve(robot.start_q).tip
     cls = TRAJECTORIES[name]
     presets = {

@@ -200,7 +200,8 @@ class TrajectoryConfig:
     type: str = _key("study_circle", "study_circle: the circle of the Sec. V study",
                      choices=("study_circle",))
     radius_m: float = _key(0.02, "circle radius (m)", lo=0.0, hi=0.2, lo_open=True)
-    period_s: float = _key(18.0, "one lap of the circle (s); a shorter run is this circle cut "
+    period_s: float = _key(18.0, "one lap of the circle (s; the study's STUDY_LAP_S); a shorter "
+                           "run is this circle cut "
                            "short, a longer one goes round again", lo=0.0, hi=86400.0,
                            lo_open=True)
 

@@ -37,9 +37,11 @@ from ctr_common.model.robot import Robot
 from ctr_common.runtime.run_log import summarize
 from ctr_common.sim.closed_loop import Scenario, run_closed_loop, text_progress
 
-__all__ = ["PAPER", "run_study", "study_circle"]
+__all__ = ["PAPER", "ROWS", "STUDY_LAP_S", "row_law", "run_study", "study_circle"]
 
 CONTROLLERS = ("reshaping", "jacobian", "dls")
+#: one lap of the study's circle (s): the trajectory's own period, whatever a run's length
+STUDY_LAP_S = 18.0
 #: the rows of the study: each law as a robot runs it (speed limits, eq. 17 clamps) and as
 #: the paper publishes it (``_literal``: no speed limits, no eq. 17; see SteeringConfig.safe)
 ROWS = (*CONTROLLERS, *(f"{c}_literal" for c in CONTROLLERS))
@@ -61,7 +63,7 @@ PAPER = {
 }
 
 
-def study_circle(robot: Robot, q0=None, radius_m: float = 0.020, period_s: float = 18.0,
+def study_circle(robot: Robot, q0=None, radius_m: float = 0.020, period_s: float = STUDY_LAP_S,
                  offset=(0.0, 1.0, 0.0)) -> Circle:
     """The study's circle: through the tip at ``q0`` (default: the design's ``[start]``), centre
     ``radius_m`` along ``offset``, period ``period_s``."""
@@ -80,7 +82,7 @@ def run_study(run_dir: str | Path, *, robot: Robot | None = None, duration_s: fl
               period_s: float = 0.05, plant_seed: int = 1, noise_std_m: float = 0.0,
               upsilon: float = 0.05, controllers=ROWS, radius_m: float = 0.020,
               record: bool = True, figures: bool = True, progress: bool = True,
-              extra_upsilon: tuple[float, ...] = (), lap_s: float = 18.0) -> dict:
+              extra_upsilon: tuple[float, ...] = (), lap_s: float = STUDY_LAP_S) -> dict:
     """Run the study into ``run_dir``; returns the results dict written to results.json.
     The circle takes ``lap_s`` for one lap whatever ``duration_s`` is: a shorter run is the
     same circle cut short."""
