@@ -150,7 +150,6 @@ def _simulate(args: argparse.Namespace) -> int:
     run_dir = run_folder(args.run_dir) if args.run_dir else None
     recorder = None
     if run_dir is not None:
-        run_dir.mkdir(parents=True, exist_ok=True)
         recorder = RunRecorder(run_dir / "run.rrd", recording_id=str(uuid.uuid4()),
                                tube_radii_m=[t.outer_diameter_m / 2 for t in robot.tubes])
     try:

@@ -224,7 +224,7 @@ class Launcher:
             drainer = threading.Thread(target=drain, daemon=True)
             drainer.start()
             try:
-                warm_compiled_code(self.deploy)
+                warm_compiled_code(self.robot, self.q0)
                 plan = self._plan()
                 port = self._start_emulator()
                 env = {"CTR_MOTOR_PORT": port} if port else None
@@ -327,13 +327,12 @@ class Launcher:
         return res
 
 
-def warm_compiled_code(deploy: DeployConfig) -> None:
+def warm_compiled_code(robot, q0) -> None:
     """Compile (or load from the disk cache) the model's kernels once, here, before the
     services start: on a fresh install they would otherwise all compile at the same time."""
     from ctr_common.model.kinematics import jacobian_and_compliance
     from ctr_common.model.mechanics import Model
 
-    robot, q0 = check_against_robot(deploy)
     model = Model(robot)
     jacobian_and_compliance(model, q0)
     model.solve(q0, (0.01, 0.0, 0.0))

@@ -227,7 +227,8 @@ class MotorDriver:
                     self._publish_status(self.status())
             k_last = k
             k += 1
-        self.log.info("loop: %s%s", clock.summary(),
+        loop = "answered each command's tick" if self.lockstep else str(clock.summary())
+        self.log.info("loop: %s%s", loop,
                       f"; link {self.axes.summary()}" if self.axes.summary() else "")
 
     def _period(self, k: int, k_last: int) -> None:

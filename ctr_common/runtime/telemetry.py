@@ -37,7 +37,6 @@ from pathlib import Path
 from types import MappingProxyType, TracebackType
 from typing import Any
 
-import cv2
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
@@ -370,6 +369,8 @@ class RunRecorder:
                          marker_px: np.ndarray | None, scale: int = 4) -> None:
         """A camera frame at ``1/scale`` of its size (``cameras/<id>/image``) on the ``tick``
         timeline, with the detected marker (pixels of the full frame) if there is one."""
+        import cv2  # only the camera services log frames: the others need not load OpenCV
+
         self._check_open()
         small = cv2.resize(image_bgr, (image_bgr.shape[1] // scale,
                                        image_bgr.shape[0] // scale))
