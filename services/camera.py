@@ -19,7 +19,6 @@ import time
 import cv2
 import numpy as np
 
-from ctr_common.runtime.bus import Inbox
 from ctr_common.runtime.messages import CameraDetection, CameraInfo, PlantTruth, encode
 from ctr_common.runtime.service import Context, main
 from ctr_common.vision.calibrate import startup_extrinsics
@@ -93,8 +92,7 @@ def run(ctx: Context) -> int:
         if lockstep:
             ticks.put(tr)
 
-    inbox = Inbox(ctx.session, ctx.keys.truth, PlantTruth, on_reject=ctx.reject,
-                  on_message=on_truth)
+    inbox = ctx.inbox(ctx.keys.truth, PlantTruth, on_message=on_truth)
 
     def analyse(image: np.ndarray, frame_no: int, tick: int, t_capture: float) -> None:
         det = detector.detect(image)

@@ -21,7 +21,7 @@ from ctr_common.control.setpoint import set_point
 from ctr_common.control.steering import Steering, SteeringConfig
 from ctr_common.control.worker_pool import WorkerPool
 from ctr_common.model.mechanics import Model
-from ctr_common.runtime.bus import Inbox, wait_first, wait_tick
+from ctr_common.runtime.bus import wait_first, wait_tick
 from ctr_common.runtime.clock import make_clock
 from ctr_common.runtime.messages import (
     ControllerStatus,
@@ -31,7 +31,7 @@ from ctr_common.runtime.messages import (
     TipUnavailable,
 )
 from ctr_common.runtime.service import Context, main
-from ctr_common.runtime.states import ControllerState
+from ctr_common.runtime.states import ControllerState, DriverState
 from ctr_common.sim.study import study_circle
 
 
@@ -49,10 +49,9 @@ def run(ctx: Context) -> int:
         row_solver=pool)
     traj = study_circle(ctx.robot, q0=ctx.q0, radius_m=ctx.deploy.trajectory.radius_m,
                         period_s=ctx.deploy.trajectory.period_s)
-    tips = Inbox(ctx.session, ctx.keys.measured_cp, TipMeasurement, on_reject=ctx.reject)
-    unavailable = Inbox(ctx.session, ctx.keys.tip_unavailable, TipUnavailable,
-                        on_reject=ctx.reject)
-    joints = Inbox(ctx.session, ctx.keys.measured_js, JointState, on_reject=ctx.reject)
+    tips = ctx.inbox(ctx.keys.measured_cp, TipMeasurement)
+    unavailable = ctx.inbox(ctx.keys.tip_unavailable, TipUnavailable)
+    joints = ctx.inbox(ctx.keys.measured_js, JointState)
 
     def status(state: ControllerState, k: int, t: float, reason: str, **kw) -> None:
         ctx.publish(ctx.keys.status("controller"),
@@ -112,6 +111,13 @@ def run(ctx: Context) -> int:
                        "command sent", deadline_missed=True, due_stamp=due)
                 k += 1
                 continue
+        if js.state == DriverState.FAULT:  # the driver holds until reset: hold with it
+            last = JointCommand(q=js.setpoint, tick=k, t_sim=t)
+            ctx.publish(ctx.keys.servo_jp, last)
+            status(ControllerState.PAUSED, k, t, "driver FAULT: holding until it is reset",
+                   due_stamp=due)
+            k += 1
+            continue
         xd, xd_dot = traj.at(t)
         t0 = time.perf_counter()
         q_set, dt = set_point(js, js_recv, last, k, period)
@@ -156,8 +162,10 @@ def run(ctx: Context) -> int:
     ctx.log.info("loop: %s", clock.summary())
     ctx.log.info("step parts (ms, median): %s; %s", steering.timing_summary(), pool.summary())
     lat50, lat99 = tips.latency_ms()
-    status(ControllerState.DONE, K, K * period,
-           f"{K} steps, {misses} deadline misses, {pool.resent} shares re-sent, "
+    k = min(k, K)
+    early = "" if k >= K else " (stopped early: the run was stopped)"
+    status(ControllerState.DONE, k, k * period,
+           f"{k} of {K} steps{early}, {misses} deadline misses, {pool.resent} shares re-sent, "
            f"{pool.local} solved locally; measurement transport {lat50:.2f} ms median, "
            f"{lat99:.2f} ms p99")
     ctx.stop.wait(2.0)

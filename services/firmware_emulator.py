@@ -18,6 +18,7 @@ from collections.abc import Sequence
 from ctr_common.hardware.firmware_emulator import FirmwareEmulator
 from ctr_common.hardware.protocol import Scales
 from ctr_common.runtime.config import DeployError, check_against_robot, load_deploy
+from ctr_common.runtime.supervision import die_with_parent
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -27,6 +28,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                    help="deploy file (or built-in name) whose encoder scales and start to use")
     p.add_argument("--baud", type=int, default=115200, help="baud rate set on the pty")
     p.add_argument("--no-home", action="store_true", help="accept targets before HOME")
+    p.add_argument("--launcher-pid", type=int, default=None,
+                   help="stop when this process (the launcher) dies")
     args = p.parse_args(argv)
     scales, q0 = Scales(), None
     if args.deploy:
@@ -41,6 +44,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     done = threading.Event()
     for s in (signal.SIGINT, signal.SIGTERM):
         signal.signal(s, lambda _sig, _frm: done.set())
+    die_with_parent(args.launcher_pid)
     try:
         emu_cm = FirmwareEmulator(scales, q0=q0, baud=args.baud, require_home=not args.no_home)
     except ValueError as exc:

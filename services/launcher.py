@@ -30,11 +30,16 @@ import zenoh
 from ctr_common.runtime.bus import BusConfig, live_names, open_session, service_bus
 from ctr_common.runtime.config import SERVICES, DeployConfig, check_against_robot
 from ctr_common.runtime.keys import Keys
-from ctr_common.runtime.messages import (
-    RunControl,
-    encode,
-)
+from ctr_common.runtime.messages import Message, RunControl, encode
 from ctr_common.runtime.run_log import RunCollector, save_run_log, summarize
+from ctr_common.runtime.security import RunSecrets
+
+# exit codes of ``ctr launch`` (docs/architecture.md, "Exit codes")
+EXIT_OK = 0          # every planned step ran; no FAULT, no watchdog hold
+EXIT_FAILED = 1      # a service died, a FAULT (controller or driver), a timeout
+EXIT_BAD_INPUT = 2   # bad deploy file, argument or run folder
+EXIT_DEGRADED = 3    # stopped early, or more deadline misses than the deploy allows
+EXIT_INTERRUPTED = 130
 
 SERVICE_MODULES = {name: f"services.{name}" for name in SERVICES}
 
@@ -63,10 +68,15 @@ class Launcher:
         self.run_dir = run_dir
         self.deploy_path = deploy_path
         self.robot, self.q0 = check_against_robot(deploy)
-        self.keys = Keys(deploy.run.robot_key)
+        self.run_id = uuid.uuid4().hex
+        self.keys = Keys(deploy.run.robot_key, self.run_id)
         self.children: list[Child] = []
         self.status_line = status_line
         self.recording_id = str(uuid.uuid4())
+        self.secrets: RunSecrets | None = None
+        self.source = uuid.uuid4().hex[:16]
+        self._seq = 0
+        self.stopped_by = ""  # who ended the run early ("" when it ran to its end)
         self.interrupted = False
         self.lost_workers: list[str] = []
         self.warnings: list[str] = []
@@ -95,7 +105,8 @@ class Launcher:
             return None
         logs = self.run_dir / "logs"
         logs.mkdir(parents=True, exist_ok=True)
-        cmd = [sys.executable, "-m", "services.firmware_emulator", "--baud", str(md.baud)]
+        cmd = [sys.executable, "-m", "services.firmware_emulator", "--baud", str(md.baud),
+               "--launcher-pid", str(os.getpid())]
         if self.deploy_path:
             cmd += ["--deploy", self.deploy_path]
         err = (logs / "firmware_emulator.log").open("w")
@@ -117,7 +128,10 @@ class Launcher:
                "--mode", self.deploy.mode,
                "--duration", str(self.deploy.run.duration_s),
                "--run-dir", str(self.run_dir), "--recording-id", self.recording_id,
+               "--run-id", self.run_id, "--launcher-pid", str(os.getpid()),
                *service_bus(self.deploy.bus_config).to_args()]
+        if self.secrets is not None:
+            cmd += ["--secrets", str(self.secrets.folder)]
         if self.deploy_path:
             cmd += ["--deploy", self.deploy_path]
         fh = log_path.open("w")
@@ -184,16 +198,64 @@ class Launcher:
                 if c.proc.stdout is not None:
                     c.proc.stdout.close()
 
+    def _check_no_live_run(self) -> None:
+        """Refuse a run folder whose earlier run still has live processes (by its
+        ``pids.json``): their tokens and recordings would mix with this run's."""
+        try:
+            pids = json.loads((self.run_dir / "pids.json").read_text())
+        except (OSError, json.JSONDecodeError):
+            return
+        live = []
+        for name, pid in (pids.items() if isinstance(pids, dict) else ()):
+            try:
+                cmdline = Path(f"/proc/{int(pid)}/cmdline").read_bytes()
+            except (OSError, ValueError, TypeError):
+                continue
+            if b"services." in cmdline:
+                live.append(f"{name} (pid {pid})")
+        if live:
+            raise RuntimeError(f"{self.run_dir} belongs to a run that is still running: "
+                               f"{', '.join(live)}; stop it first (kill those PIDs) or use "
+                               "another --run-dir")
+
+    def _send(self, session: zenoh.Session, key: str, msg: Message) -> None:
+        """Publish as the launcher (run id, source, sequence number)."""
+        self._seq += 1
+        msg.seq, msg.stamp = self._seq, time.time()
+        msg.run_id, msg.source = self.run_id, self.source
+        session.put(key, encode(msg))
+
     # ------------------------------------------------------------------ run
     def run(self, duration_s: float) -> tuple[int, dict]:
-        """Run; returns (exit status, results)."""
+        """Run; returns (exit status, results). SIGTERM stops it as Ctrl-C does (services
+        stopped, results written, exit 130); a second signal while stopping is ignored."""
+        if threading.current_thread() is threading.main_thread():
+            def on_term(_sig, _frm):
+                signal.signal(signal.SIGTERM, signal.SIG_IGN)
+                raise KeyboardInterrupt("SIGTERM")
+
+            signal.signal(signal.SIGTERM, on_term)
+        try:
+            return self._run(duration_s)
+        finally:
+            if threading.current_thread() is threading.main_thread():
+                signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+    def _run(self, duration_s: float) -> tuple[int, dict]:
         self.run_dir.mkdir(parents=True, exist_ok=True)
+        self._check_no_live_run()
         bus = self.deploy.bus_config
         collector = RunCollector()
         rc = 0
         message = ""
+        plan = self._plan()
         router = BusConfig(mode="router", listen=bus.listen, connect=bus.connect,
                            multicast=bus.multicast)
+        if self.deploy.bus.security == "password":
+            self.secrets = RunSecrets.generate(
+                self.run_dir / "secrets", self.run_id, self.keys.robot, [n for n, _ in plan],
+                plant_measures=not self.deploy.uses_cameras)
+            router = router.with_settings(self.secrets.zenoh_settings("launcher"))
         try:
             session_cm = open_session(router)
         except zenoh.ZError as exc:
@@ -223,20 +285,22 @@ class Launcher:
 
             drainer = threading.Thread(target=drain, daemon=True)
             drainer.start()
+            # services stop when this token goes (this process died, or its session ended)
+            token = session.liveliness().declare_token(self.keys.launcher_alive)
             try:
                 warm_compiled_code(self.robot, self.q0)
-                plan = self._plan()
                 port = self._start_emulator()
                 env = {"CTR_MOTOR_PORT": port} if port else None
-                self.children += [self._spawn(n, s, env if s == "motor_driver" else None)
-                                  for n, s in plan]
-                (self.run_dir / "pids.json").write_text(json.dumps(
-                    {c.name: c.proc.pid for c in self.children}, indent=2))
+                for n, s in plan:  # one at a time: a failed spawn stops the ones before it
+                    self.children.append(self._spawn(n, s, env if s == "motor_driver"
+                                                     else None))
+                    (self.run_dir / "pids.json").write_text(json.dumps(
+                        {c.name: c.proc.pid for c in self.children}, indent=2))
                 expected = {self._alive_name(n, s) for n, s in plan}
                 timeout = self.deploy.run.start_timeout_s
                 t_wait = time.monotonic()
                 while True:
-                    have = set(live_names(session, f"ctr/{self.keys.robot}/alive", 0.5))
+                    have = set(live_names(session, self.keys.alive_prefix, 0.5))
                     if expected <= have:
                         break
                     d = self.dead()
@@ -247,9 +311,9 @@ class Launcher:
                                            f"{sorted(expected - have)}")
                     time.sleep(0.2)
                 self._realtime_priorities()  # now that their threads exist
-                session.put(self.keys.run_control, encode(RunControl(
+                self._send(session, self.keys.run_control, RunControl(
                     command="start", mode=self.deploy.mode, run_dir=str(self.run_dir),
-                    recording_id=self.recording_id)))
+                    recording_id=self.recording_id))
                 t0 = time.monotonic()
                 limit = duration_s * (40.0 if self.deploy.mode == "lockstep" else 1.0) + 60.0
                 while not collector.done.wait(0.25):
@@ -260,34 +324,38 @@ class Launcher:
                         raise RuntimeError(f"run did not finish within {limit:.0f} s")
                     self._show(collector, duration_s)
                 if collector.final is not None and collector.final.state == "FAULT":
-                    rc, message = 1, f"controller fault: {collector.final.reason}"
+                    rc, message = EXIT_FAILED, f"controller fault: {collector.final.reason}"
+                    self.stopped_by = "controller (FAULT)"
                 else:
                     message = collector.final.reason if collector.final else ""
             except _ServiceDiedError as exc:
                 c = exc.child
-                rc = 1
+                rc = EXIT_FAILED
+                self.stopped_by = f"launcher: service {c.name} died"
                 # let the survivors' own safety reactions (the driver's watchdog) happen and
                 # be heard before they are stopped
                 time.sleep(0.5)
                 message = (f"service {c.name} died (exit {c.proc.returncode}); its last log "
                            f"lines:\n{c.tail()}")
-            except KeyboardInterrupt:
-                rc, message, self.interrupted = 130, "interrupted", True
-            except RuntimeError as exc:
-                rc, message = 1, str(exc)
+            except KeyboardInterrupt as exc:
+                rc, message, self.interrupted = EXIT_INTERRUPTED, "interrupted", True
+                self.stopped_by = f"operator ({exc or 'Ctrl-C'})"
+            except (RuntimeError, OSError) as exc:
+                rc, message = EXIT_FAILED, str(exc)
+                self.stopped_by = f"launcher: {exc}"
             finally:
                 if self.status_line:
                     sys.stderr.write("\n")
                 with contextlib.suppress(Exception):  # the stop is also sent by signals below
-                    session.put(self.keys.run_control, encode(RunControl(command="stop")))
+                    self._send(session, self.keys.run_control, RunControl(command="stop"))
                 self.stop_all()
+                token.undeclare()
                 time.sleep(0.05)
                 draining.set()
                 drainer.join(timeout=5)
                 for sub, _fn in subs:
                     sub.undeclare()
-        results = self._results(collector, message, rc)
-        return rc, results
+        return self._results(collector, message, rc)
 
     def _alive_name(self, name: str, service: str) -> str:
         if service == "model_worker":
@@ -301,30 +369,62 @@ class Launcher:
             if not col.statuses:
                 return
             last = col.statuses[max(col.statuses)]
-            drv = col.driver[-1].state if col.driver else "?"
+            drv = col.driver_last.state if col.driver_last else "?"
         sys.stderr.write(f"\rt = {last.t_sim:6.2f} / {duration_s:.1f} s  error "
                          f"{1e3 * last.error_m:7.3f} mm  isotropy {last.isotropy:.4f}  step "
                          f"{last.step_ms:6.2f} ms  driver {drv}   ")
         sys.stderr.flush()
 
-    def _results(self, col: RunCollector, message: str, rc: int) -> dict:
+    def _results(self, col: RunCollector, message: str, rc: int) -> tuple[int, dict]:
+        """results.json, and the exit code it implies: what ran, who stopped it, every
+        FAULT, hold and deadline miss (docs/architecture.md, "Exit codes")."""
         log = col.log(self.robot, self.deploy.mode == "realtime")
         summary = summarize(log)
         law = self.deploy.controller.law
+        planned = round(self.deploy.run.duration_s / self.deploy.run.control_period_s)
+        final = col.final
+        steps_run = (final.tick if final is not None
+                     else (max(col.statuses) + 1 if col.statuses else 0))
+        faults = [{"reason": d.reason, "hold_since_s": d.hold_since_s,
+                   "last_command_s": d.last_command_s}
+                  for d in col.driver if d.state == "FAULT"]
+        misses = summary["deadline_misses"]
+        problems = []
+        if rc == EXIT_OK:
+            if faults:
+                rc = EXIT_FAILED
+                problems.append(f"motor driver FAULT: {faults[0]['reason']}"
+                                + (f" (and {len(faults) - 1} more)" if len(faults) > 1 else ""))
+            if steps_run < planned:
+                rc = rc or EXIT_DEGRADED
+                self.stopped_by = self.stopped_by or "the run was stopped before its end"
+                problems.append(f"only {steps_run} of {planned} steps ran")
+            allowed = self.deploy.run.max_deadline_miss_fraction * planned
+            if self.deploy.mode == "realtime" and misses > allowed:
+                rc = rc or EXIT_DEGRADED
+                problems.append(f"{misses} deadline misses (the deploy allows "
+                                f"{allowed:.0f})")
+        if problems:
+            message = "; ".join([*problems, *([message] if message else [])])
         res = {"controllers": {law: summary}, "mode": self.deploy.mode, "exit": rc,
-               "message": message, "recording_id": self.recording_id,
+               "message": message, "run_id": self.run_id, "recording_id": self.recording_id,
+               "steps_planned": planned, "steps_run": steps_run,
+               "completed": rc == EXIT_OK, "stopped_by": self.stopped_by,
+               "controller_final": (None if final is None else
+                                    {"state": final.state, "reason": final.reason}),
+               "paused_steps": col.paused, "pause_reasons": col.pause_reasons,
                "measurement_rmse_mm": summary["measurement_rmse_mm"],
-               "deadline_misses": summary["deadline_misses"],
+               "deadline_misses": misses,
                "driver_states": sorted({d.state for d in col.driver}),
                # the last watchdog hold of the run (with its own timestamps)
-               "driver_fault": next(({"reason": d.reason, "last_command_s": d.last_command_s,
-                                      "hold_since_s": d.hold_since_s}
-                                     for d in reversed(col.driver) if d.state == "FAULT"), None),
-               "driver_faults": len({d.hold_since_s for d in col.driver if d.state == "FAULT"}),
-               "rejected_by_launcher": col.rejected, "warnings": self.warnings}
+               "driver_fault": faults[-1] if faults else None,
+               "driver_faults": len(faults), "driver_fault_list": faults[:100],
+               "rejected_by_launcher": col.rejected,
+               "driver_rejected": col.driver_last.rejected if col.driver_last else 0,
+               "warnings": self.warnings}
         (self.run_dir / "results.json").write_text(json.dumps(res, indent=2, default=str))
         save_run_log(log, self.run_dir / "run_log.npz")
-        return res
+        return rc, res
 
 
 def warm_compiled_code(robot, q0) -> None:

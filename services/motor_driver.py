@@ -13,7 +13,6 @@ import os
 import sys
 
 from ctr_common.hardware.driver import AxesError, MotorDriver
-from ctr_common.runtime.bus import Inbox
 from ctr_common.runtime.messages import JointCommand
 from ctr_common.runtime.service import Context, main
 
@@ -54,8 +53,7 @@ def run(ctx: Context) -> int:
     except AxesError as exc:
         ctx.log.error("cannot open the axes: %s", exc)
         return 1
-    inbox = Inbox(ctx.session, ctx.keys.servo_jp, JointCommand, on_reject=ctx.reject,
-                  on_message=driver.on_command)
+    inbox = ctx.inbox(ctx.keys.servo_jp, JointCommand, on_message=driver.on_command)
     driver.inbox_rejected = lambda: inbox.rejected
     try:
         if not ctx.wait_for_start():

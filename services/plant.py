@@ -12,7 +12,6 @@ import sys
 
 import numpy as np
 
-from ctr_common.runtime.bus import Inbox
 from ctr_common.runtime.clock import make_clock
 from ctr_common.runtime.messages import JointState, PlantTruth, TipMeasurement
 from ctr_common.runtime.service import Context, main
@@ -61,8 +60,7 @@ def run(ctx: Context) -> int:
             k_pub[0] = msg.tick + 2
             publish(msg.tick + 1, t_next)
 
-        inbox = Inbox(ctx.session, ctx.keys.measured_js, JointState, on_reject=ctx.reject,
-                      on_message=on_joints)
+        inbox = ctx.inbox(ctx.keys.measured_js, JointState, on_message=on_joints)
         if not ctx.wait_for_start():
             return 0
         publish(0, 0.0)
@@ -71,7 +69,7 @@ def run(ctx: Context) -> int:
         inbox.close()
         return 0
 
-    inbox = Inbox(ctx.session, ctx.keys.measured_js, JointState, on_reject=ctx.reject)
+    inbox = ctx.inbox(ctx.keys.measured_js, JointState)
     if not ctx.wait_for_start():
         return 0
     clock = make_clock("realtime", 1.0 / cfg.rate_hz, ctx.stop)

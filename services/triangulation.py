@@ -16,7 +16,7 @@ import time
 
 import numpy as np
 
-from ctr_common.runtime.bus import Inbox, request
+from ctr_common.runtime.bus import request
 from ctr_common.runtime.messages import (
     CameraDetection,
     CameraInfo,
@@ -103,7 +103,7 @@ def run(ctx: Context) -> int:
         publish_estimate(tri.update(second.camera_id, second.capture_time, second.centroid_px),
                          det.tick)
 
-    inboxes = [Inbox(ctx.session, ctx.keys.detection(i), CameraDetection, on_reject=ctx.reject,
+    inboxes = [ctx.inbox(ctx.keys.detection(i), CameraDetection, on_reject=ctx.reject,
                      on_message=on_detection) for i in ids]
     models = _camera_models(ctx, ids)
     state["tri"] = UnsynchronisedTriangulator(models, max_age_s=cfg.max_age_s,

@@ -54,7 +54,7 @@ def _header_of(payload: bytes) -> tuple[dict, bytes]:
 def _with_header(payload: bytes, header: dict) -> bytes:
     _, body = _header_of(payload)
     head = json.dumps(header).encode()
-    return struct.pack("<3sBI", b"CTR", 1, len(head)) + head + body
+    return struct.pack("<3sBI", b"CTR", m.FORMAT, len(head)) + head + body
 
 
 GOOD = m.encode(m.JointCommand(q=np.zeros(6)))

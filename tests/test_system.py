@@ -229,7 +229,9 @@ def test_garbage_on_every_key_is_rejected_while_the_run_goes_on(tmp_path, lockst
     from ctr_common.runtime.keys import Keys
     from ctr_common.runtime.messages import JointCommand, TipMeasurement, encode
 
-    deploy, port = _deploy(tmp_path, duration_s=1.5)
+    # an open bus ([bus] security = "none"): with the run's credentials on, an outsider
+    # cannot connect at all (tests/test_security.py); here the services' own checks are tried
+    deploy, port = _deploy(tmp_path, duration_s=1.5, bus__security="none")
     run_dir = tmp_path / "garbage"
     proc = _launch(deploy, run_dir)
     log = run_dir / "logs" / "controller.log"

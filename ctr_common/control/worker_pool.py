@@ -38,7 +38,7 @@ class WorkerPool:
         self.model = model
         self.timeout_s = timeout_s
         self.max_workers = max_workers
-        self.prefix = keys.worker_alive("")[:-1].rstrip("/")
+        self.prefix = keys.workers_alive
         self.alive: set[str] = set(live_names(session, self.prefix))
         self.lock = threading.Lock()
         self.resent = 0

@@ -24,6 +24,7 @@ from ctr_common.runtime.messages import Message, MessageError, decode
 __all__ = [
     "BusConfig",
     "Inbox",
+    "SenderGuard",
     "live_names",
     "open_session",
     "request",
@@ -47,6 +48,10 @@ class BusConfig:
     listen: tuple[str, ...] = ()
     connect: tuple[str, ...] = ()
     multicast: bool = False
+    # further Zenoh settings (path -> value): a run member's id, credentials and access
+    # control (:meth:`ctr_common.runtime.security.RunSecrets.zenoh_settings`); never on a
+    # command line
+    settings: tuple[tuple[str, Any], ...] = field(default=(), compare=False, repr=False)
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -64,6 +69,12 @@ class BusConfig:
         return cls(mode=d.get("mode", "peer"), listen=tuple(d.get("listen", ())),
                    connect=tuple(d.get("connect", ())), multicast=bool(d.get("multicast", False)))
 
+    def with_settings(self, settings: dict[str, Any]) -> BusConfig:
+        """The same bus with further Zenoh settings (path -> JSON-able value)."""
+        return BusConfig(mode=self.mode, listen=self.listen, connect=self.connect,
+                         multicast=self.multicast,
+                         settings=(*self.settings, *settings.items()))
+
     def to_args(self) -> list[str]:
         """Command-line form, for the launcher to pass to a service."""
         return ["--bus", json.dumps({"mode": self.mode, "listen": list(self.listen),
@@ -76,6 +87,8 @@ class BusConfig:
         cfg.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
         cfg.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
         cfg.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast))
+        for path, value in self.settings:
+            cfg.insert_json5(path, json.dumps(value))
         return cfg
 
 
@@ -103,12 +116,48 @@ def open_session(cfg: BusConfig) -> zenoh.Session:
 
 
 @dataclass
+class SenderGuard:
+    """The application-level check of a receiver's inputs (docs/security.md).
+
+    A message is refused when it belongs to another run (``run_id``), when its sequence
+    number does not increase over the last one accepted from its source (a replay, or out of
+    order), and, with ``single_source``, when it comes from another source than the first one
+    accepted (a second controller). Call :meth:`check` once per message, in arrival order.
+    """
+
+    run_id: str
+    single_source: bool = False
+    source: str = ""   # the source adopted (single_source), "" until the first message
+    _last: dict[str, int] = field(default_factory=dict)
+
+    def check(self, msg: Message) -> str:
+        """"" if ``msg`` is accepted (and recorded), else why it is refused."""
+        if msg.run_id != self.run_id:
+            return f"message of run {msg.run_id!r}, not of this run ({self.run_id!r})"
+        if not msg.source:
+            return "message without a source"
+        if self.single_source and self.source and msg.source != self.source:
+            return (f"second source {msg.source!r}: only {self.source!r}, the first, is "
+                    "obeyed")
+        last = self._last.get(msg.source, -1)
+        if msg.seq <= last:
+            return f"seq {msg.seq} after {last} from {msg.source!r}: replayed or out of order"
+        self._last[msg.source] = msg.seq
+        self.source = self.source or msg.source
+        return ""
+
+
+@dataclass
 class Inbox:
     """A typed subscriber: decodes and validates every sample, keeps the latest good one.
 
-    Rejected payloads (garbage, wrong type or version, NaN) are counted and reported through
-    ``on_reject(reason)``; the subscriber keeps running. ``wait(pred, timeout)`` blocks until
-    a message satisfying ``pred`` has arrived.
+    Rejected payloads (garbage, wrong type or version, NaN, refused by ``guard`` or
+    ``accept``) are counted and reported through ``on_reject(reason)``; the subscriber keeps
+    running. ``wait(pred, timeout)`` blocks until a message satisfying ``pred`` has arrived.
+
+    With ``newest_only``, Zenoh's delivery thread only keeps the newest payload, and a thread
+    of the inbox decodes and checks it: a flood of samples costs their copies, not their
+    decoding, and the newest one is acted on next whatever arrived before it.
     """
 
     session: zenoh.Session
@@ -117,22 +166,57 @@ class Inbox:
     on_reject: Callable[[str], None] = lambda reason: None
     on_message: Callable[[Message], None] | None = None
     accept: Callable[[Message], str] | None = None  # returns "" or why the message is refused
+    guard: SenderGuard | None = None
+    newest_only: bool = False
     latest: Message | None = None
     received_at: float = 0.0       # monotonic clock, for ages
     received_stamp: float = 0.0    # wall clock, to compare with the sender's stamp
     rejected: int = 0
     count: int = 0
+    dropped: int = 0               # newest_only: payloads overtaken before they were decoded
     _cond: threading.Condition = field(default_factory=threading.Condition)
     latency_s: deque = field(default_factory=lambda: deque(maxlen=5000))
 
     def __post_init__(self) -> None:
-        self._last_seq = -1
-        self._sub = self.session.declare_subscriber(self.key, self._on_sample)
+        self._raw: bytes | None = None
+        self._raw_cond = threading.Condition()
+        self._closed = False
+        self._thread: threading.Thread | None = None
+        if self.newest_only:
+            self._thread = threading.Thread(target=self._drain, daemon=True,
+                                            name=f"inbox {self.key}")
+            self._thread.start()
+            self._sub = self.session.declare_subscriber(self.key, self._keep_newest)
+        else:
+            self._sub = self.session.declare_subscriber(self.key, self._on_sample)
+
+    def _keep_newest(self, sample: zenoh.Sample) -> None:
+        raw = sample.payload.to_bytes()
+        with self._raw_cond:
+            if self._raw is not None:
+                self.dropped += 1
+            self._raw = raw
+            self._raw_cond.notify()
+
+    def _drain(self) -> None:
+        while True:
+            with self._raw_cond:
+                while self._raw is None and not self._closed:
+                    self._raw_cond.wait()
+                if self._closed:
+                    return
+                raw, self._raw = self._raw, None
+            self._on_payload(raw)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
+        self._on_payload(sample.payload.to_bytes())
+
+    def _on_payload(self, raw: bytes) -> None:
         try:
-            msg = decode(sample.payload.to_bytes(), self.kind)
-            why = self.accept(msg) if self.accept is not None else ""
+            msg = decode(raw, self.kind)
+            why = self.guard.check(msg) if self.guard is not None else ""
+            if not why and self.accept is not None:
+                why = self.accept(msg)
         except MessageError as exc:
             why = str(exc)
         except Exception as exc:  # a consumer never dies of a payload
@@ -183,6 +267,11 @@ class Inbox:
 
     def close(self) -> None:
         self._sub.undeclare()
+        with self._raw_cond:
+            self._closed = True
+            self._raw_cond.notify()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
 
 
 def wait_tick(inboxes: list[Inbox], tick: int, timeout_s: float) -> Message | None:

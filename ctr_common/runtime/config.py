@@ -84,6 +84,9 @@ class RunConfig:
                                   "install compiles the model first)",
                                   lo=0.0, hi=3600.0, lo_open=True)
     recording: bool = _key(True, "each service writes <run_dir>/<service>.rrd")
+    max_deadline_miss_fraction: float = _key(0.05, "realtime: a run that misses more of its "
+                                             "deadlines than this fraction exits 3 (degraded)",
+                                             lo=0.0, hi=1.0)
     realtime_priority: int = _key(10, "realtime: SCHED_FIFO priority of the controller, driver "
                                   "and workers (0: normal scheduling)", lo=0, hi=99)
 
@@ -99,6 +102,9 @@ class BusTable:
     connect: tuple[str, ...] = _key((), "endpoints the services dial (default: listen)",
                                     item=str)
     multicast: bool = _key(False, "multicast scouting (loopback has none)")
+    security: str = _key("password", "password: per-run credentials and access control on "
+                         "every link (docs/security.md); none: an open bus, for debugging",
+                         choices=("password", "none"))
 
 
 @dataclass(frozen=True)
@@ -220,6 +226,12 @@ class MotorDriverConfig:
                                      lo_open=True)
     max_speed_alpha_rad_s: float = _key(3.0, "rotation speed limit (rad/s)", lo=0.0, hi=100.0,
                                         lo_open=True)
+    clearance_m: float = _key(0.0005, "set-points stay this far inside eq. 17 and the tip "
+                              "order (m)", lo=0.0, hi=0.01)
+    following_error_m: float = _key(0.002, "measured translation this far from the driver's "
+                                    "set-point: FAULT (m)", lo=0.0, hi=0.1, lo_open=True)
+    following_error_rad: float = _key(0.1, "measured rotation this far from the driver's "
+                                      "set-point: FAULT (rad)", lo=0.0, hi=10.0, lo_open=True)
     port: str = _key("", "serial: the board's device, or 'emulator'")
     baud: int = _key(460800, "serial baud rate", lo=1200, hi=20_000_000)
     counts_per_m: tuple[float, ...] = _key((1e6, 1e6, 1e6), "encoder counts per metre of each "

@@ -12,9 +12,18 @@ class Keys:
     """Key expressions of one robot, CRTK-style verbs (docs/architecture.md)."""
 
     robot: str = "ctr1"
+    run_id: str = ""  # liveliness tokens of a run live under alive/<run_id>/
 
     def _k(self, *parts: str) -> str:
         return "/".join(("ctr", self.robot, *parts))
+
+    def _alive(self, *parts: str) -> str:
+        return self._k("alive", *((self.run_id,) if self.run_id else ()), *parts)
+
+    @property
+    def all(self) -> str:
+        """Every key of this robot."""
+        return self._k("**")
 
     @property
     def servo_jp(self) -> str:
@@ -54,6 +63,10 @@ class Keys:
     def run_control(self) -> str:
         return self._k("run", "control")
 
+    @property
+    def driver_reset(self) -> str:
+        return self._k("driver", "reset")
+
     def solve(self, worker: str) -> str:
         return self._k("model", worker, "solve")
 
@@ -61,11 +74,26 @@ class Keys:
         return self._k("status", service)
 
     def alive(self, service: str) -> str:
-        return self._k("alive", service)
+        return self._alive(service)
+
+    @property
+    def alive_prefix(self) -> str:
+        """The prefix of this run's liveliness tokens (for ``bus.live_names``)."""
+        return self._alive()
 
     @property
     def alive_all(self) -> str:
-        return self._k("alive", "**")
+        return self._alive("**")
+
+    @property
+    def workers_alive(self) -> str:
+        """The prefix of the model workers' tokens."""
+        return self._alive("model_worker")
 
     def worker_alive(self, worker: str) -> str:
-        return self._k("alive", "model_worker", worker)
+        return self._alive("model_worker", worker)
+
+    @property
+    def launcher_alive(self) -> str:
+        """The launcher's token: services stop when it goes (its process died)."""
+        return self._alive("launcher")

@@ -35,6 +35,7 @@ __all__ = [
     "CameraInfo",
     "ClockTick",
     "ControllerStatus",
+    "DriverReset",
     "DriverStatus",
     "JointCommand",
     "JointState",
@@ -51,7 +52,7 @@ __all__ = [
 ]
 
 MAGIC = b"CTR"
-FORMAT = 1
+FORMAT = 2  # 2: run_id and source in every message
 _HDR = struct.Struct("<3sBI")
 _DTYPES = {"f8": np.dtype("<f8"), "i8": np.dtype("<i8"), "b1": np.dtype("bool")}
 MAX_PAYLOAD = 64 * 1024 * 1024
@@ -63,7 +64,11 @@ class MessageError(ValueError):
 
 @dataclass
 class Message:
-    """Base of all messages: sequence number and sender timestamp (s)."""
+    """Base of all messages: the sender's sequence number and timestamp (s, wall clock), the
+    run it belongs to (``run_id``, the launcher's id of the run) and the sender (``source``, an
+    id the sending process draws once at start). A receiver that guards its inputs
+    (:class:`ctr_common.runtime.bus.SenderGuard`) refuses messages of another run, a second
+    source, and sequence numbers that do not increase (replays)."""
 
     SCHEMA: ClassVar[str] = ""
     VERSION: ClassVar[int] = 1
@@ -72,6 +77,8 @@ class Message:
 
     seq: int = 0
     stamp: float = 0.0
+    run_id: str = ""
+    source: str = ""
 
     def validate(self) -> None:
         """Type-specific checks beyond types and shapes (raise MessageError)."""
@@ -446,6 +453,16 @@ class RunControl(Message):
     def validate(self) -> None:
         if self.command not in ("start", "stop"):
             raise MessageError(f"{self.SCHEMA}: command {self.command!r} is not start/stop")
+
+
+@register
+@dataclass
+class DriverReset(Message):
+    """``driver/reset``: clear the motor driver's latched FAULT (``ctr driver reset``, or the
+    launcher). ``by`` names who asked, for the driver's log."""
+
+    SCHEMA: ClassVar[str] = "ctr.driver_reset"
+    by: str = ""
 
 
 @register

@@ -133,10 +133,13 @@ class RunCollector:
     count the ones they cannot decode in ``rejected``."""
 
     statuses: dict[int, ControllerStatus] = field(default_factory=dict)
-    truth: dict[int, PlantTruth] = field(default_factory=dict)
-    driver: list[DriverStatus] = field(default_factory=list)
+    truth: dict[int, PlantTruth] = field(default_factory=dict)  # without their backbones
+    driver: list[DriverStatus] = field(default_factory=list)   # each change of state/reason
+    driver_last: DriverStatus | None = None
     done: threading.Event = field(default_factory=threading.Event)
     final: ControllerStatus | None = None
+    paused: int = 0          # controller ticks held (no tip, driver FAULT, stale input)
+    pause_reasons: dict[str, int] = field(default_factory=dict)
     rejected: int = 0
     lock: threading.Lock = field(default_factory=threading.Lock)
 
@@ -157,10 +160,15 @@ class RunCollector:
                 self.done.set()
             elif st.state == ControllerState.ENABLED:
                 self.statuses[st.tick] = st
+            elif st.state == ControllerState.PAUSED:
+                self.paused += 1
+                why = st.reason.split(":")[0]
+                self.pause_reasons[why] = self.pause_reasons.get(why, 0) + 1
 
     def on_truth(self, sample) -> None:
         tr = self._decode(sample, PlantTruth)
         if tr is not None:
+            tr.backbone = tr.backbone[:0]  # the run log keeps tips and joints only
             with self.lock:
                 self.truth[tr.tick] = tr
 
@@ -168,7 +176,10 @@ class RunCollector:
         st = self._decode(sample, DriverStatus)
         if st is not None:
             with self.lock:
-                self.driver.append(st)
+                last = self.driver[-1] if self.driver else None
+                if last is None or (last.state, last.reason) != (st.state, st.reason):
+                    self.driver.append(st)
+                self.driver_last = st
 
     def log(self, robot: Robot, realtime: bool) -> dict:
         """The run log of the steps the controller reported (in tick order)."""

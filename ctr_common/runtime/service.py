@@ -1,9 +1,14 @@
 """What every service process shares: arguments, its bus session, liveliness, logging, stop.
 
 A service module defines ``run(ctx)`` and calls ``main(name, run)``; ``ctx`` carries the
-deploy spec, the open Zenoh session, the keys, a stop event (SIGTERM/SIGINT), a logger and,
-when the run is recorded, the service's own Rerun recorder (``<run_dir>/<service>.rrd``, the
-run's recording id).
+deploy spec, the open Zenoh session, the keys, a stop event (SIGTERM/SIGINT, the launcher's
+death, its stop), a logger and, when the run is recorded, the service's own Rerun recorder
+(``<run_dir>/<service>.rrd``, the run's recording id).
+
+The session is a member of the run's bus (``--secrets``: credentials and access control,
+docs/security.md); every message the service publishes carries the run id, the service's
+source id and its sequence number, and the inboxes made by :meth:`Context.inbox` refuse
+messages of other runs and replays.
 """
 
 from __future__ import annotations
@@ -16,6 +21,7 @@ import signal
 import sys
 import threading
 import time
+import uuid
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,10 +30,12 @@ import numpy as np
 import zenoh
 
 from ctr_common.model.robot import Robot
-from ctr_common.runtime.bus import BusConfig, open_session, service_bus
+from ctr_common.runtime.bus import BusConfig, Inbox, SenderGuard, open_session, service_bus
 from ctr_common.runtime.config import DeployConfig, check_against_robot, load_deploy
 from ctr_common.runtime.keys import Keys
 from ctr_common.runtime.messages import Message, RunControl, encode
+from ctr_common.runtime.security import RunSecrets, SecretsError
+from ctr_common.runtime.supervision import die_with_parent, watch_launcher
 
 
 @dataclass
@@ -45,6 +53,8 @@ class Context:
     run_dir: Path | None
     recording_id: str
     recorder: object | None = None
+    run_id: str = ""
+    source: str = field(default_factory=lambda: uuid.uuid4().hex[:16])
     started: threading.Event = field(default_factory=threading.Event)
     alive_key: str = ""
     _seq: int = 0
@@ -56,6 +66,7 @@ class Context:
         self._seq += 1
         msg.seq = self._seq
         msg.stamp = time.time()
+        msg.run_id, msg.source = self.run_id, self.source
         pub = self._pubs.get(key)
         if pub is None:
             pub = self.session.declare_publisher(key, express=express)
@@ -64,6 +75,14 @@ class Context:
 
     def reject(self, reason: str) -> None:
         self.log.warning(reason)
+
+    def inbox(self, key: str, kind: type[Message], *, single_source: bool = False,
+              **kw) -> Inbox:
+        """A subscriber to ``key`` that takes only this run's messages, in sequence (and,
+        with ``single_source``, from one sender only); rejections are logged."""
+        kw.setdefault("on_reject", self.reject)
+        return Inbox(self.session, key, kind,
+                     guard=SenderGuard(self.run_id, single_source=single_source), **kw)
 
     def wait_for_start(self) -> bool:
         """Announce the service, then wait for the launcher's start; False if stopped first."""
@@ -94,6 +113,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--name", default=None, help="instance name (model workers)")
     p.add_argument("--run-dir", default=None)
     p.add_argument("--recording-id", default="")
+    p.add_argument("--run-id", default="", help="the launcher's id of the run")
+    p.add_argument("--secrets", default=None,
+                   help="the run's secrets folder (bus credentials and access control)")
+    p.add_argument("--launcher-pid", type=int, default=None,
+                   help="stop when this process (the launcher) dies")
     p.add_argument("--duration", type=float, default=None)
     return p.parse_args(argv)
 
@@ -104,14 +128,6 @@ def main(service: str, run: Callable[[Context], int], argv: list[str] | None = N
     logging.basicConfig(level=logging.INFO, stream=sys.stderr,
                         format=f"%(asctime)s {name} %(levelname)s %(message)s")
     log = logging.getLogger(name)
-    try:
-        deploy = load_deploy(args.deploy).with_run(mode=args.mode, duration_s=args.duration)
-        robot, q0 = check_against_robot(deploy)
-        bus = (BusConfig.from_dict(json.loads(args.bus)) if args.bus
-               else service_bus(deploy.bus_config))
-    except (ValueError, json.JSONDecodeError) as exc:
-        log.error("bad configuration: %s", exc)
-        return 2
     stop = threading.Event()
 
     def on_signal(_sig, _frm):
@@ -119,30 +135,53 @@ def main(service: str, run: Callable[[Context], int], argv: list[str] | None = N
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
-    keys = Keys(deploy.run.robot_key)
+    die_with_parent(args.launcher_pid)
+    try:
+        deploy = load_deploy(args.deploy).with_run(mode=args.mode, duration_s=args.duration)
+        robot, q0 = check_against_robot(deploy)
+        bus = (BusConfig.from_dict(json.loads(args.bus)) if args.bus
+               else service_bus(deploy.bus_config))
+        if args.secrets:
+            secrets = RunSecrets.load(Path(args.secrets))
+            if secrets.run_id != args.run_id:
+                raise SecretsError(f"{args.secrets} holds run {secrets.run_id}, not "
+                                   f"{args.run_id}")
+            bus = bus.with_settings(secrets.zenoh_settings(name))
+        elif deploy.bus.security != "none":
+            raise SecretsError("[bus] security = \"password\" needs --secrets (the launcher "
+                               "passes its run's)")
+    except (ValueError, json.JSONDecodeError) as exc:
+        log.error("bad configuration: %s", exc)
+        return 2
+    keys = Keys(deploy.run.robot_key, args.run_id)
     run_dir = Path(args.run_dir) if args.run_dir else None
-    with open_session(bus) as session:
+    try:
+        session_cm = open_session(bus)
+    except zenoh.ZError as exc:
+        log.error("cannot join the run's bus: %s", str(exc).split(" at ")[0])
+        return 1
+    with session_cm as session:
         ctx = Context(name=name, service=service, deploy=deploy, robot=robot, q0=q0,
                       session=session, keys=keys, stop=stop, log=log, mode=deploy.mode,
-                      run_dir=run_dir,
-                      recording_id=args.recording_id)
+                      run_dir=run_dir, recording_id=args.recording_id, run_id=args.run_id)
         alive_key = (keys.worker_alive(name) if service == "model_worker"
                      else keys.alive(name if service == "camera" else service))
 
-        def on_control(sample: zenoh.Sample) -> None:
-            from ctr_common.runtime.messages import MessageError, decode
-
-            try:
-                msg = decode(sample.payload.to_bytes(), RunControl)
-            except MessageError as exc:
-                log.warning("%s: rejected: %s", keys.run_control, exc)
-                return
+        def on_control(msg: RunControl) -> None:
             if msg.command == "start":
                 ctx.started.set()
             else:
+                log.info("stop from the launcher")
                 stop.set()
 
-        ctl = session.declare_subscriber(keys.run_control, on_control)
+        def on_launcher_gone() -> None:
+            if not stop.is_set():
+                log.error("the launcher is gone: stopping")
+                stop.set()
+
+        ctl = ctx.inbox(keys.run_control, RunControl, single_source=True,
+                        on_message=on_control)
+        watcher = watch_launcher(session, keys.launcher_alive, on_launcher_gone)
         recorder = None
         try:
             if run_dir is not None and deploy.run.recording:
@@ -165,7 +204,8 @@ def main(service: str, run: Callable[[Context], int], argv: list[str] | None = N
             log.exception("%s failed", name)
             rc = 1
         finally:
-            ctl.undeclare()
+            ctl.close()
+            watcher.undeclare()
             if recorder is not None:
                 recorder.close()
     log.info("stopped (exit %d)", rc)

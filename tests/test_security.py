@@ -1,0 +1,182 @@
+"""Who may join a run's bus and what each member may do: real Zenoh sessions over loopback
+with the run's credentials and access control, and the application-level sender guard."""
+
+from __future__ import annotations
+
+import socket
+import stat
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+
+from ctr_common.runtime.bus import BusConfig, Inbox, SenderGuard, open_session
+from ctr_common.runtime.keys import Keys
+from ctr_common.runtime.messages import JointCommand, RunControl, encode
+from ctr_common.runtime.security import RunSecrets, SecretsError
+
+RUN = "0123456789abcdef0123456789abcdef"
+MEMBERS = ["controller", "motor_driver", "plant", "camera0", "worker0"]
+
+
+def _port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _cmd(seq: int, run_id: str = RUN, source: str = "ctl", tick: int = 0) -> JointCommand:
+    return JointCommand(q=np.array([-0.1, -0.05, -0.02, 0.0, 0.0, 0.0]), tick=tick, seq=seq,
+                        run_id=run_id, source=source)
+
+
+@pytest.fixture
+def secrets(tmp_path) -> RunSecrets:
+    return RunSecrets.generate(tmp_path / "secrets", RUN, "sec", MEMBERS, plant_measures=True)
+
+
+def test_secrets_are_private_and_read_back(secrets, tmp_path):
+    folder = tmp_path / "secrets"
+    assert stat.S_IMODE(folder.stat().st_mode) == 0o700
+    for f in folder.iterdir():
+        assert stat.S_IMODE(f.stat().st_mode) == 0o600, f
+    back = RunSecrets.load(folder)
+    assert back.members == secrets.members and back.run_id == RUN
+    # a password never repeats between members, nor between runs
+    again = RunSecrets.generate(tmp_path / "other", RUN, "sec", MEMBERS, plant_measures=True)
+    pw = [m.password for m in secrets.members.values()]
+    assert len(set(pw)) == len(pw)
+    assert not set(pw) & {m.password for m in again.members.values()}
+    (folder / "members.json").chmod(0o644)
+    with pytest.raises(SecretsError, match="readable by others"):
+        RunSecrets.load(folder)
+    with pytest.raises(SecretsError, match="cannot read"):
+        RunSecrets.load(tmp_path / "nowhere")
+
+
+def test_only_the_controller_may_put_commands(secrets):
+    """The access rules give joints/servo_jp to the controller alone, run/control to the
+    launcher alone, and a worker's solve key to that worker alone."""
+    acl = secrets.access_control()
+    keys = Keys("sec", RUN)
+    by_subject = {p["subjects"][0]: p["rules"] for p in acl["policies"]
+                  if p["subjects"][0] != "router"}  # the router forwards what it checked
+    rules = {r["id"]: r for r in acl["rules"]}
+
+    def who_may(message: str, key: str) -> set[str]:
+        return {s for s, ids in by_subject.items() for i in ids
+                if message in rules[i]["messages"] and "ingress" in rules[i]["flows"]
+                and key in rules[i]["key_exprs"]}
+
+    assert acl["default_permission"] == "deny"
+    assert who_may("put", keys.servo_jp) == {"controller"}
+    assert who_may("put", keys.measured_js) == {"motor_driver"}
+    assert who_may("put", keys.run_control) == {"launcher"}
+    assert who_may("put", keys.driver_reset) == {"launcher", "operator"}
+    assert who_may("reply", keys.solve("worker0")) == {"worker0"}
+    assert who_may("put", keys.detection("0")) == {"camera0"}
+
+
+def _member(secrets: RunSecrets, name: str, port: int, mode: str = "peer") -> zenoh.Session:
+    router = f"tcp/127.0.0.1:{port}"
+    if name == "launcher":
+        cfg = BusConfig(mode="router", listen=(router,))
+    else:
+        cfg = BusConfig(mode=mode, connect=(router,),
+                        listen=("tcp/127.0.0.1:0",) if mode == "peer" else ())
+    return open_session(cfg.with_settings(secrets.zenoh_settings(name)))
+
+
+@pytest.mark.parametrize("mode", ["peer", "client"])
+def test_the_bus_refuses_outsiders_and_keeps_members_to_their_keys(secrets, mode):
+    port = _port()
+    keys = Keys("sec", RUN)
+    got: list[bytes] = []
+    with _member(secrets, "launcher", port) as _router, \
+            _member(secrets, "motor_driver", port, mode) as driver, \
+            _member(secrets, "controller", port, mode) as ctl, \
+            _member(secrets, "camera0", port, mode) as cam:
+        sub = driver.declare_subscriber(keys.servo_jp, lambda s: got.append(s.payload.to_bytes()))
+        time.sleep(1.0)  # the declarations reach every node
+        # an anonymous client, or one with a wrong password, cannot even connect
+        anon = BusConfig(mode="client", connect=(f"tcp/127.0.0.1:{port}",))
+        with pytest.raises(zenoh.ZError):
+            open_session(anon)
+        wrong = dict(secrets.zenoh_settings("controller"))
+        wrong["transport/auth/usrpwd"] = {**wrong["transport/auth/usrpwd"], "password": "x"}
+        wrong.pop("id")
+        with pytest.raises(zenoh.ZError):
+            open_session(anon.with_settings(wrong))
+        # a member puts only its own keys: the camera's command never reaches the driver
+        cam.put(keys.servo_jp, b"from the camera")
+        ctl.put(keys.servo_jp, b"from the controller")
+        deadline = time.monotonic() + 3.0
+        while b"from the controller" not in got and time.monotonic() < deadline:
+            time.sleep(0.05)
+        time.sleep(0.3)
+        sub.undeclare()
+    assert got == [b"from the controller"]
+
+
+def test_the_guard_refuses_other_runs_replays_and_a_second_source():
+    g = SenderGuard(RUN, single_source=True)
+    assert g.check(_cmd(5)) == ""
+    assert "not of this run" in g.check(_cmd(6, run_id="f" * 32))
+    assert "replayed" in g.check(_cmd(5))
+    assert "replayed" in g.check(_cmd(2))
+    assert "second source" in g.check(_cmd(7, source="rogue"))
+    assert "without a source" in g.check(_cmd(8, source=""))
+    assert g.check(_cmd(6)) == "" and g.source == "ctl"
+
+
+def test_a_flood_does_not_delay_the_newest_command():
+    """10 000 commands, then the real one: a newest-only inbox acts on the real one next,
+    having decoded only a few of the flood."""
+    port = _port()
+    key = "ctr/flood/joints/servo_jp"
+    seen: list[int] = []
+    with open_session(BusConfig(mode="peer", listen=(f"tcp/127.0.0.1:{port}",))) as rx, \
+            open_session(BusConfig(mode="peer", connect=(f"tcp/127.0.0.1:{port}",))) as tx:
+        inbox = Inbox(rx, key, JointCommand, guard=SenderGuard(RUN, single_source=True),
+                      newest_only=True, on_message=lambda m: (seen.append(m.tick),
+                                                              time.sleep(0.001)))
+        time.sleep(0.5)
+        pub = tx.declare_publisher(key)
+        for i in range(1, 10_001):
+            pub.put(encode(_cmd(i, tick=i)))
+        pub.put(encode(_cmd(10_001, tick=-7)))  # the real one, last
+        got = inbox.wait(lambda m: m.tick == -7, 10.0)
+        inbox.close()
+    assert got is not None and seen[-1] == -7
+    assert len(seen) < 10_000 and inbox.dropped > 0
+    assert seen == sorted(seen[:-1]) + [-7]  # never an older one after a newer one
+
+
+def test_run_control_of_another_run_is_refused(tmp_path):
+    port = _port()
+    key = "ctr/other/run/control"
+    with open_session(BusConfig(mode="peer", listen=(f"tcp/127.0.0.1:{port}",))) as rx, \
+            open_session(BusConfig(mode="peer", connect=(f"tcp/127.0.0.1:{port}",))) as tx:
+        stops, why = [], []
+        inbox = Inbox(rx, key, RunControl, guard=SenderGuard(RUN, single_source=True),
+                      on_message=stops.append, on_reject=why.append)
+        time.sleep(0.5)
+        tx.put(key, encode(RunControl(command="stop", seq=1, run_id="e" * 32, source="old")))
+        tx.put(key, encode(RunControl(command="stop", seq=1, run_id=RUN, source="launcher")))
+        inbox.wait(lambda m: True, 5.0)
+        inbox.close()
+    assert len(stops) == 1 and stops[0].source == "launcher"
+    assert any("not of this run" in w for w in why)
+
+
+def test_a_service_without_the_runs_secrets_does_not_start(tmp_path):
+    import subprocess
+    import sys
+
+    p = subprocess.run([sys.executable, "-m", "services.plant", "--run-id", RUN,
+                        "--secrets", str(tmp_path / "none")], capture_output=True, text=True,
+                       timeout=120, cwd=Path(__file__).resolve().parents[1])
+    assert p.returncode == 2
+    assert "cannot read the run's secrets" in p.stderr

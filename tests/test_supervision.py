@@ -1,0 +1,88 @@
+"""Every run ends cleanly or says why: the launcher killed, a failed spawn, a run folder in
+use, a stop before the end, outsiders on the bus. Real launcher, real service processes."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import time
+
+import pytest
+import zenoh
+
+from ctr_common.runtime.bus import BusConfig, open_session
+from tests.test_system import _deploy, _finish, _launch, _no_process_left, _wait_for
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().split()[2] != "Z"
+    except OSError:
+        return False
+
+
+def _started(run_dir) -> None:
+    log = run_dir / "logs" / "controller.log"
+    _wait_for(lambda: log.exists() and "running" in log.read_text(), 180, "the run to start")
+
+
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM])
+def test_no_service_outlives_its_launcher(tmp_path, sig):
+    deploy, port = _deploy(tmp_path, duration_s=60.0)
+    run_dir = tmp_path / f"killed-{sig.name}"
+    proc = _launch(deploy, run_dir, "--mode", "realtime")
+    _started(run_dir)
+    time.sleep(1.0)
+    # the launcher (`python -m services.cli launch`) is proc itself
+    pids = json.loads((run_dir / "pids.json").read_text())
+    assert len(pids) >= 5
+    t0 = time.monotonic()
+    proc.send_signal(sig)
+    rc, out, err = _finish(proc, timeout=60)
+    _wait_for(lambda: not any(_alive(p) for p in pids.values()), 20, "every service to stop")
+    gone_s = time.monotonic() - t0
+    print(f"{sig.name}: every service gone {gone_s:.2f} s after the signal")
+    _no_process_left(run_dir)
+    if sig == signal.SIGTERM:  # a stop, not a crash: results say so
+        assert rc == 130, out + err
+        res = json.loads((run_dir / "results.json").read_text())
+        assert res["completed"] is False and res["stopped_by"] == "operator (SIGTERM)"
+        assert 0 < res["steps_run"] < res["steps_planned"] == 1200
+    # the bus is free again: a new run on the same port can open it
+    with open_session(BusConfig(mode="router", listen=(f"tcp/127.0.0.1:{port}",))):
+        pass
+
+
+def test_a_failed_spawn_stops_what_it_started(tmp_path):
+    deploy, _ = _deploy(tmp_path, duration_s=1.5)
+    run_dir = tmp_path / "bad-spawn"
+    (run_dir / "logs" / "controller.log").mkdir(parents=True)  # the controller cannot start
+    rc, out, err = _finish(_launch(deploy, run_dir), timeout=120)
+    assert rc == 1 and "controller.log" in err, out + err
+    pids = json.loads((run_dir / "pids.json").read_text())
+    assert "plant" in pids and "controller" not in pids  # started before it, then stopped
+    _no_process_left(run_dir)
+
+
+def test_a_run_folder_in_use_is_refused_and_outsiders_cannot_join(tmp_path):
+    deploy, port = _deploy(tmp_path, duration_s=15.0)
+    run_dir = tmp_path / "busy"
+    first = _launch(deploy, run_dir)
+    _started(run_dir)
+    other, _ = _deploy(tmp_path, duration_s=1.0)
+    rc, out, err = _finish(_launch(other, run_dir), timeout=60)
+    assert rc == 1 and "still running" in err, out + err
+    # an anonymous session cannot join the running run's bus
+    with pytest.raises(zenoh.ZError):
+        open_session(BusConfig(mode="client", connect=(f"tcp/127.0.0.1:{port}",)))
+    rc, out, err = _finish(first)
+    assert rc == 0, out + err
+    res = json.loads((run_dir / "results.json").read_text())
+    assert res["completed"] and res["steps_run"] == res["steps_planned"] == 300
+    _no_process_left(run_dir)
