@@ -94,6 +94,8 @@ def run(ctx: Context) -> int:
 
     inbox = ctx.inbox(ctx.keys.truth, PlantTruth, on_message=on_truth)
 
+    recorded = [0, 0]  # JPEG bytes and frames recorded
+
     def analyse(image: np.ndarray, frame_no: int, tick: int, t_capture: float) -> None:
         det = detector.detect(image)
         msg = CameraDetection(
@@ -104,9 +106,12 @@ def run(ctx: Context) -> int:
         ctx.publish(key, msg)
         if not det.ok and frame_no % 30 == 0:
             ctx.log.warning("frame %d: %s %s", frame_no, det.status.name, det.reason)
-        if ctx.recorder is not None and frame_no % 5 == 0:
-            ctx.recorder.log_camera_frame(cam_id, tick, image,
-                                          det.centroid_px if det.ok else None)
+        every = cfg.record_every_n
+        if ctx.recorder is not None and every and frame_no % every == 0:
+            recorded[0] += ctx.recorder.log_camera_frame(
+                cam_id, tick, image, det.centroid_px if det.ok else None,
+                jpeg_quality=cfg.record_jpeg_quality)
+            recorded[1] += 1
 
     if not ctx.wait_for_start():
         info_q.undeclare()
@@ -154,6 +159,10 @@ def run(ctx: Context) -> int:
     info_q.undeclare()
     if source is not None:
         source.close()
+    if recorded[1]:
+        ctx.log.info("recorded %d frames as JPEG (quality %d): %.1f kB each, %.2f MB in all",
+                     recorded[1], cfg.record_jpeg_quality, recorded[0] / recorded[1] / 1e3,
+                     recorded[0] / 1e6)
     return 0
 
 

@@ -13,6 +13,8 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
+import uuid
 from collections.abc import Callable
 from pathlib import Path
 
@@ -241,8 +243,6 @@ def _launch_args(p: argparse.ArgumentParser) -> None:
 
 @command("launch", "run the multiprocess system of a deploy file", _launch_args)
 def _launch(args: argparse.Namespace) -> int:
-    import time
-
     from ctr_common.runtime.config import load_deploy
     from services.launcher import Launcher, merge_run_recordings
 
@@ -289,6 +289,61 @@ def _launch(args: argparse.Namespace) -> int:
         else:
             subprocess.run([exe, str(merged)], check=False)
     return rc
+
+
+# ---------------------------------------------------------------------------- driver
+def _driver_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("action", choices=("reset",),
+                   help="reset: clear the motor driver's latched FAULT")
+    p.add_argument("--run-dir", required=True,
+                   help="the running run's folder (its secrets/ and deploy.toml)")
+    p.add_argument("--timeout", type=float, default=5.0, metavar="S",
+                   help="wait this long for the driver to confirm (s)")
+
+
+@command("driver", "talk to a running run's motor driver (reset a latched FAULT)",
+         _driver_args)
+def _driver(args: argparse.Namespace) -> int:
+    from ctr_common.runtime.bus import Inbox, open_session, service_bus
+    from ctr_common.runtime.config import load_deploy
+    from ctr_common.runtime.keys import Keys
+    from ctr_common.runtime.messages import DriverReset, DriverStatus, encode
+    from ctr_common.runtime.security import RunSecrets
+
+    run_dir = Path(args.run_dir)
+    if not (run_dir / "deploy.toml").is_file():
+        raise ValueError(f"{run_dir} is not a run folder (no deploy.toml)")
+    spec = load_deploy(str(run_dir / "deploy.toml"))
+    bus = service_bus(spec.bus_config)
+    bus = type(bus)(mode="client", connect=bus.connect)
+    if spec.bus.security == "password":
+        secrets = RunSecrets.load(run_dir / "secrets")
+        run_id = secrets.run_id
+        bus = bus.with_settings(secrets.zenoh_settings("operator"))
+    else:
+        run_id = json.loads((run_dir / "run.json").read_text())["run_id"]
+    keys = Keys(spec.run.robot_key, run_id)
+    try:
+        session_cm = open_session(bus)
+    except Exception as exc:
+        raise RuntimeError(f"cannot reach the run's bus ({', '.join(bus.connect)}): "
+                           f"{str(exc).split(' at ')[0]}") from exc
+    with session_cm as session:
+        status = Inbox(session, keys.status("motor_driver"), DriverStatus)
+        time.sleep(0.3)
+        session.put(keys.driver_reset, encode(DriverReset(
+            by="ctr driver reset", seq=1, stamp=time.time(), run_id=run_id,
+            source=uuid.uuid4().hex[:16])))
+        st = status.wait(lambda m: m.state != "FAULT", args.timeout)
+        last = status.latest
+        status.close()
+    if st is None:
+        why = f"it still reports FAULT: {last.reason}" if last else "no driver status heard"
+        print(f"ctr driver reset: the driver did not reset within {args.timeout:g} s ({why})",
+              file=sys.stderr)
+        return 1
+    print(f"motor driver {st.state}: {st.reason or 'reset'}")
+    return 0
 
 
 # ---------------------------------------------------------------------------- view

@@ -244,6 +244,10 @@ class Launcher:
     def _run(self, duration_s: float) -> tuple[int, dict]:
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self._check_no_live_run()
+        # the run's deploy as it ran (``ctr driver reset --run-dir`` finds the bus in it)
+        (self.run_dir / "deploy.toml").write_text(self.deploy.to_toml())
+        (self.run_dir / "run.json").write_text(json.dumps(
+            {"run_id": self.run_id, "recording_id": self.recording_id}))
         bus = self.deploy.bus_config
         collector = RunCollector()
         rc = 0

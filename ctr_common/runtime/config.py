@@ -168,6 +168,10 @@ class CamerasConfig:
     interpolate: bool = _key(True, "bring it to the new frame's capture time")
     devices: tuple[int | str, ...] = _key((0, 1), "device: cv2.VideoCapture index or URL; "
                                           "video: file paths", item=(int, str), length=2)
+    record_every_n: int = _key(5, "record every n-th frame in the run's recording (0: none)",
+                               lo=0, hi=100000)
+    record_jpeg_quality: int = _key(75, "JPEG quality of recorded frames (1-100)", lo=1,
+                                    hi=100)
     width_px: int = _key(1920, "frame width (px)", lo=16, hi=16384)
     height_px: int = _key(1080, "frame height (px)", lo=16, hi=16384)
     camera_dir: str = _key("", "device/video: folder of camera_<id>.json (ctr calibrate)")

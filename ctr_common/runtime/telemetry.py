@@ -366,19 +366,27 @@ class RunRecorder:
         )
 
     def log_camera_frame(self, camera_id: str, tick: int, image_bgr: np.ndarray,
-                         marker_px: np.ndarray | None, scale: int = 4) -> None:
-        """A camera frame at ``1/scale`` of its size (``cameras/<id>/image``) on the ``tick``
-        timeline, with the detected marker (pixels of the full frame) if there is one."""
+                         marker_px: np.ndarray | None, scale: int = 4,
+                         jpeg_quality: int = 75) -> int:
+        """A camera frame at ``1/scale`` of its size (``cameras/<id>/image``), JPEG-compressed
+        at ``jpeg_quality`` (1-100), on the ``tick`` timeline, with the detected marker
+        (pixels of the full frame) if there is one. Returns the bytes recorded."""
         import cv2  # only the camera services log frames: the others need not load OpenCV
 
         self._check_open()
         small = cv2.resize(image_bgr, (image_bgr.shape[1] // scale,
                                        image_bgr.shape[0] // scale))
+        ok, jpeg = cv2.imencode(".jpg", small, [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)])
+        if not ok:
+            raise ValueError(f"camera {camera_id}: frame of shape {small.shape} does not "
+                             "encode as JPEG")
         self.rec.set_time("tick", sequence=tick)
-        self.rec.log(f"cameras/{camera_id}/image", rr.Image(small[:, :, ::-1]))
+        self.rec.log(f"cameras/{camera_id}/image",
+                     rr.EncodedImage(contents=jpeg.tobytes(), media_type="image/jpeg"))
         if marker_px is not None:
             self.rec.log(f"cameras/{camera_id}/image/marker",
                          rr.Points2D([np.asarray(marker_px) / scale], radii=3.0))
+        return int(jpeg.nbytes)
 
     def log_step(
         self,
