@@ -257,7 +257,8 @@ class Launcher:
                            multicast=bus.multicast)
         if self.deploy.bus.security == "password":
             self.secrets = RunSecrets.generate(
-                self.run_dir / "secrets", self.run_id, self.keys.robot, [n for n, _ in plan],
+                self.run_dir / "secrets", self.run_id, self.keys.robot,
+                [n for n, _ in plan] + list(self.deploy.services.remote_workers),
                 plant_measures=not self.deploy.uses_cameras)
             router = router.with_settings(self.secrets.zenoh_settings("launcher"))
         try:

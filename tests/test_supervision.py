@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import time
 
@@ -85,4 +86,39 @@ def test_a_run_folder_in_use_is_refused_and_outsiders_cannot_join(tmp_path):
     assert rc == 0, out + err
     res = json.loads((run_dir / "results.json").read_text())
     assert res["completed"] and res["steps_run"] == res["steps_planned"] == 300
+    _no_process_left(run_dir)
+
+
+def test_a_remote_worker_joins_with_the_runs_secrets_and_not_without(tmp_path):
+    """A worker started by hand (as on another host) with the run's copied secrets serves the
+    controller; the same worker with the secrets of another run is refused at connect."""
+    import subprocess
+    import sys
+
+    deploy, port = _deploy(tmp_path, duration_s=20.0, services__model_workers=1,
+                           services__remote_workers=("worker-box1",))
+    run_dir = tmp_path / "remote"
+    proc = _launch(deploy, run_dir)
+    _started(run_dir)
+    bus = ["--bus", json.dumps({"mode": "client", "connect": [f"tcp/127.0.0.1:{port}"]})]
+    base = [sys.executable, "-m", "services.cli", "service", "model_worker",
+            "--name", "worker-box1", "--deploy", str(deploy), *bus]
+    other = tmp_path / "other-run"
+    from ctr_common.runtime.security import RunSecrets
+
+    RunSecrets.generate(other / "secrets", "9" * 32, "ctr1", ["worker-box1"], True)
+    refused = subprocess.run([*base, "--secrets", str(other / "secrets")], capture_output=True,
+                             text=True, timeout=120)
+    assert refused.returncode == 1 and "cannot join the run's bus" in refused.stderr
+    remote = subprocess.Popen([*base, "--secrets", str(run_dir / "secrets")],
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        rc, out, err = _finish(proc, timeout=300)
+    finally:
+        remote.terminate()
+        text, _ = remote.communicate(timeout=30)
+    assert rc == 0, out + err
+    served = int(re.search(r"served (\d+) batches", text).group(1))
+    assert served > 0, text
+    print(f"remote worker served {served} batches")
     _no_process_left(run_dir)

@@ -52,8 +52,8 @@ def _deploy(tmp: Path, cameras: bool = False, base: str = "sim", start: tuple | 
         tables.setdefault(table, {})[name] = run.pop(key)
     cfg = replace(cfg, bus=replace(cfg.bus, listen=(f"tcp/127.0.0.1:{port}",)),
                   services=replace(cfg.services, start=start or services, model_workers=2),
-                  run=replace(cfg.run, **run),
-                  **{t: replace(getattr(cfg, t), **kv) for t, kv in tables.items()})
+                  run=replace(cfg.run, **run))
+    cfg = replace(cfg, **{t: replace(getattr(cfg, t), **kv) for t, kv in tables.items()})
     path = tmp / f"deploy-{port}.toml"
     path.write_text(cfg.to_toml())
     assert load_deploy(path) == replace(cfg, source=str(path))  # the file says what we meant

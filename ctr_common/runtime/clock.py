@@ -15,6 +15,7 @@ from __future__ import annotations
 import math
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass, field
 
 __all__ = ["Clock", "LockstepClock", "RealtimeClock", "make_clock"]
@@ -28,7 +29,8 @@ class Clock:
     stop: threading.Event = field(default_factory=threading.Event)
     skipped: int = 0
     ticks: int = 0
-    lateness_s: list[float] = field(default_factory=list)
+    # the latest ticks' lateness (bounded: a long run's memory stays flat)
+    lateness_s: deque[float] = field(default_factory=lambda: deque(maxlen=100_000))
 
     def __post_init__(self) -> None:
         if not (self.period_s > 0):

@@ -130,6 +130,9 @@ class ServicesConfig:
                                   "without them the plant's ideal sensor measures the tip)",
                                   item=str, choices=SERVICES)
     model_workers: int = _key(0, "model worker processes (0: one per core)", lo=0, hi=256)
+    remote_workers: tuple[str, ...] = _key((), "names of workers other hosts start "
+                                           "(worker-...): the run draws their credentials, "
+                                           "does not start them nor wait for them", item=str)
 
 
 @dataclass(frozen=True)
@@ -500,6 +503,11 @@ def _check_across(cfg: DeployConfig) -> None:
         if not all(_NAME.fullmatch(x) for x in names):
             _fail(src, table, key, names if table == "cameras" else names[0],
                   "must be names of letters, digits, '_' and '-' (they go into bus keys)")
+    remote = cfg.services.remote_workers
+    if any(not (_NAME.fullmatch(w) and w.startswith("worker-")) for w in remote) or len(
+            set(remote)) != len(remote):
+        _fail(src, "services", "remote_workers", list(remote),
+              "must be distinct names 'worker-<host>...' of letters, digits, '_' and '-'")
     if not cfg.bus.listen:
         _fail(src, "bus", "listen", [], "must give the launcher's router at least one endpoint")
     r = cfg.robot

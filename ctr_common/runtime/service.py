@@ -143,6 +143,7 @@ def main(service: str, run: Callable[[Context], int], argv: list[str] | None = N
                else service_bus(deploy.bus_config))
         if args.secrets:
             secrets = RunSecrets.load(Path(args.secrets))
+            args.run_id = args.run_id or secrets.run_id  # a remote worker: the folder says
             if secrets.run_id != args.run_id:
                 raise SecretsError(f"{args.secrets} holds run {secrets.run_id}, not "
                                    f"{args.run_id}")

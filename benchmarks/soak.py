@@ -1,0 +1,114 @@
+"""A long realtime run: does every service's memory stay flat, and what do deadlines and
+latency look like over it? (issue target: < 5 MB growth per service over 10 min)
+
+    python benchmarks/soak.py [--minutes 10] [--cameras] [--period 0.05]
+
+Runs `ctr launch` in realtime with recording on (the default deploy, cameras optional),
+samples every process's resident memory (VmRSS, /proc) every 5 s by the PIDs the launcher
+writes, and reports per process: RSS after the first minute (warm-up: compilation, caches,
+first allocations), at the end, the growth between, and the slope (MB/min, least squares
+over the samples after warm-up). Then the run's deadline misses and the driver's messaging
+latency. Run it alone on the machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from ctr_common.runtime.config import load_deploy
+
+
+def rss_mb(pid: int) -> float:
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return float("nan")
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--minutes", type=float, default=10.0)
+    ap.add_argument("--period", type=float, default=0.05, help="control period (s)")
+    ap.add_argument("--cameras", action="store_true", help="close the loop through cameras")
+    ap.add_argument("--every", type=float, default=5.0, help="sampling interval (s)")
+    args = ap.parse_args()
+    cfg = load_deploy("sim")
+    start = cfg.services.start if args.cameras else tuple(
+        s for s in cfg.services.start if s not in ("camera", "triangulation"))
+    duration = 60.0 * args.minutes
+    # the circle goes round again: a 10 min run is 33 laps of the study's 18 s circle
+    cfg = replace(cfg, run=replace(cfg.run, control_period_s=args.period, duration_s=duration),
+                  services=replace(cfg.services, start=start))
+    tmp = Path(tempfile.mkdtemp(prefix="ctr-soak-"))
+    deploy = tmp / "soak.toml"
+    deploy.write_text(cfg.to_toml())
+    run_dir = tmp / "run"
+    proc = subprocess.Popen([sys.executable, "-m", "services.cli", "launch", str(deploy),
+                             "--mode", "realtime", "--run-dir", str(run_dir), "--quiet"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    samples: dict[str, list[tuple[float, float]]] = {}
+    t_start = None
+    try:
+        while proc.poll() is None:
+            time.sleep(args.every)
+            log = run_dir / "logs" / "controller.log"
+            if t_start is None:
+                if log.exists() and "running" in log.read_text():
+                    t_start = time.monotonic()
+                continue
+            try:
+                pids = json.loads((run_dir / "pids.json").read_text())
+            except (OSError, json.JSONDecodeError):
+                continue
+            pids["launcher"] = proc.pid
+            t = time.monotonic() - t_start
+            for name, pid in pids.items():
+                m = rss_mb(pid)
+                if m == m:
+                    samples.setdefault(name, []).append((t, m))
+        out, err = proc.communicate()
+    finally:
+        if proc.poll() is None:
+            proc.terminate()
+            proc.wait(30)
+    print(f"soak: {args.minutes:g} min realtime, T = {1e3 * args.period:g} ms, "
+          f"{'cameras' if args.cameras else 'ideal sensor'}; exit {proc.returncode}")
+    print(f"{'process':<16}{'RSS @1 min':>12}{'RSS end':>10}{'growth':>9}{'MB/min':>9}")
+    worst = 0.0
+    for name, rows in sorted(samples.items()):
+        a = np.array(rows)
+        warm = a[a[:, 0] >= 60.0]
+        if len(warm) < 3:
+            continue
+        slope = np.polyfit(warm[:, 0] / 60.0, warm[:, 1], 1)[0]
+        growth = warm[-1, 1] - warm[0, 1]
+        worst = max(worst, growth)
+        print(f"{name:<16}{warm[0, 1]:>10.1f}MB{warm[-1, 1]:>8.1f}MB{growth:>7.2f}MB"
+              f"{slope:>9.3f}")
+    res = json.loads((run_dir / "results.json").read_text())
+    s = next(iter(res["controllers"].values()))
+    print(f"largest growth after warm-up: {worst:.2f} MB")
+    print(f"steps {res['steps_run']} of {res['steps_planned']}, deadline misses "
+          f"{res['deadline_misses']}, RMSE {s['rmse_mm']:.3f} mm, driver faults "
+          f"{res['driver_faults']}, message: {res['message']}")
+    drv = (run_dir / "logs" / "motor_driver.log").read_text().splitlines()
+    print("\n".join(line.split(" INFO ")[-1] for line in drv if "latency" in line
+                    or "transport" in line))
+    print(f"run folder: {run_dir}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
