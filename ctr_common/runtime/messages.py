@@ -511,6 +511,10 @@ class SolveReply(Message):
         b = self.tips.shape[0]
         if self.ok.shape != (b,) or self.Z.shape[0] != b:
             raise MessageError(f"{self.SCHEMA}: tips, ok and Z must have the same rows")
+        bad = self.ok & ~(np.isfinite(self.tips).all(axis=1) & np.isfinite(self.Z).all(axis=1))
+        if bad.any():
+            raise MessageError(f"{self.SCHEMA}: {int(bad.sum())} row(s) flagged ok carry "
+                               "non-finite values")
         if not math.isfinite(self.compute_ms):
             raise MessageError(f"{self.SCHEMA}: compute_ms is not finite")
 
