@@ -30,6 +30,7 @@ from ctr_common.vision.camera import (
     save_camera,
 )
 from ctr_common.vision.detect import DetectorConfig, MarkerDetector
+from ctr_common.vision.freeze import FreezeWatch
 from ctr_common.vision.render import MARKER_BGR, render_frame
 
 
@@ -96,7 +97,20 @@ def run(ctx: Context) -> int:
 
     recorded = [0, 0]  # JPEG bytes and frames recorded
 
+    freeze = FreezeWatch()
+    # a noiseless rendered camera of a still robot repeats its frames by design
+    watch_freeze = not (cfg.source == "rendered" and cfg.noise_std_grey == 0.0)
+
     def analyse(image: np.ndarray, frame_no: int, tick: int, t_capture: float) -> None:
+        if watch_freeze and freeze.update(image):  # its detections would look fine and never move
+            ctx.publish(key, CameraDetection(
+                centroid_px=np.full(2, np.nan), camera_id=cam_id, tick=tick, frame=frame_no,
+                capture_time=t_capture, status="FROZEN",
+                reason=f"the same frame {freeze.repeats + 1} times: camera frozen"))
+            if freeze.repeats % 30 == freeze.limit:
+                ctx.log.error("camera %s frozen: the same frame %d times", cam_id,
+                              freeze.repeats + 1)
+            return
         det = detector.detect(image)
         msg = CameraDetection(
             centroid_px=(np.asarray(det.centroid_px, float) if det.ok else np.full(2, np.nan)),
