@@ -13,7 +13,7 @@ import os
 import sys
 
 from ctr_common.hardware.driver import AxesError, MotorDriver
-from ctr_common.runtime.messages import JointCommand
+from ctr_common.runtime.messages import DriverReset, JointCommand
 from ctr_common.runtime.service import Context, main
 
 
@@ -44,7 +44,8 @@ def run(ctx: Context) -> int:
         ctx.robot, axes, control_period_s=ctx.deploy.run.control_period_s,
         loop_period_s=cfg.loop_period_s, max_speed_beta_m_s=cfg.max_speed_beta_m_s,
         max_speed_alpha_rad_s=cfg.max_speed_alpha_rad_s, watchdog_s=cfg.watchdog_s,
-        lockstep=ctx.mode == "lockstep",
+        clearance_m=cfg.clearance_m, following_error_m=cfg.following_error_m,
+        following_error_rad=cfg.following_error_rad, lockstep=ctx.mode == "lockstep",
         publish_joints=lambda m: ctx.publish(ctx.keys.measured_js, m),
         publish_status=lambda m: ctx.publish(ctx.keys.status("motor_driver"), m),
         log=ctx.log, on_event=on_event)
@@ -53,8 +54,14 @@ def run(ctx: Context) -> int:
     except AxesError as exc:
         ctx.log.error("cannot open the axes: %s", exc)
         return 1
-    inbox = ctx.inbox(ctx.keys.servo_jp, JointCommand, on_message=driver.on_command)
+    # one controller, this run's, newest command first (docs/security.md)
+    inbox = ctx.inbox(ctx.keys.servo_jp, JointCommand, on_message=driver.on_command,
+                      single_source=True, newest_only=True)
     driver.inbox_rejected = lambda: inbox.rejected
+
+    # a latched FAULT is cleared only by an explicit reset: the launcher or `ctr driver reset`
+    resets = ctx.inbox(ctx.keys.driver_reset, DriverReset,
+                       on_message=lambda m: driver.reset(m.by or m.source))
     try:
         if not ctx.wait_for_start():
             return 0
@@ -65,7 +72,10 @@ def run(ctx: Context) -> int:
             return 1
     finally:
         inbox.close()
+        resets.close()
         axes.close()
+    for t, why in driver.faults:
+        ctx.log.error("FAULT at %.3f s: %s", t, why)
     lat50, lat99 = inbox.latency_ms()
     if lat50 == lat50:  # not NaN: commands came
         ctx.log.info("command transport %.2f ms median, %.2f ms p99", lat50, lat99)

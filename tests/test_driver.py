@@ -7,6 +7,7 @@ import threading
 import time
 
 import numpy as np
+import pytest
 
 from ctr_common.hardware.driver import MotorDriver
 from ctr_common.hardware.sim_axes import SimAxes
@@ -43,15 +44,16 @@ def test_lockstep_answers_each_command_with_its_own_tick_and_speed_limited_motio
     try:
         _wait(lambda: len(joints) == 1)
         assert joints[0].tick == -1 and np.array_equal(joints[0].q, Q0)
-        target = Q0 + np.array([0.01, 0.0, 0.0, 0.5, 0.0, 0.0])   # beyond one period's reach
+        # beyond one period's reach, within the watchdog time's (5 mm, 0.3 rad)
+        target = Q0 + np.array([0.004, 0.0, 0.0, 0.25, 0.0, 0.0])
         for k in range(3):
             d.on_command(JointCommand(q=target, tick=k, t_sim=0.05 * k))
             _wait(lambda k=k: len(joints) == k + 2)
             js = joints[-1]
             assert js.tick == k and js.cmd_tick == k and js.state == DriverState.ENABLED
             # one period at the driver's speed limits: 2.5 mm, 0.15 rad a tick
-            expected = Q0 + np.array([min(0.0025 * (k + 1), 0.01), 0, 0,
-                                      min(0.15 * (k + 1), 0.5), 0, 0])
+            expected = Q0 + np.array([min(0.0025 * (k + 1), 0.004), 0, 0,
+                                      min(0.15 * (k + 1), 0.25), 0, 0])
             np.testing.assert_allclose(js.q, expected, atol=1e-12)
             np.testing.assert_array_equal(js.setpoint, target)
     finally:
@@ -62,9 +64,15 @@ def test_lockstep_answers_each_command_with_its_own_tick_and_speed_limited_motio
 
 def test_realtime_motion_after_a_stall_is_capped_at_the_watchdog_time():
     """A loop that comes round late moves the axes for the time that passed, but never for
-    longer than the watchdog: the set-point does not leap ahead after a stall."""
+    longer than the watchdog: the set-point does not leap ahead after a stall. (Targets are
+    never farther than the watchdog time's reach, 0.3 rad here, plus 1 %, or are refused.)"""
     d, _, _ = _driver(lockstep=False, watchdog_s=0.1)
-    target = Q0 + np.array([0.0, 0.0, 0.0, 3.0, 0.0, 0.0])
+    target = Q0 + np.array([0.0, 0.0, 0.0, 0.3, 0.0, 0.0])
     d.on_command(JointCommand(q=target, tick=0))
-    d._period(k=200, k_last=0)  # 1 s of skipped periods
-    assert d.safety.q[3] - Q0[3] == 3.0 * 0.1  # 0.1 s at 3 rad/s, not 1 s
+    d._period(k=10, k_last=0)   # 50 ms of skipped periods: 0.15 rad at 3 rad/s
+    assert d.safety.q[3] - Q0[3] == pytest.approx(3.0 * 0.05, abs=1e-12)
+    q1 = d.safety.q.copy()
+    d.on_command(JointCommand(q=q1 + np.array([0, 0, 0, 0.3 * 1.005, 0, 0]), tick=1))
+    d._period(k=210, k_last=10)  # 1 s of skipped periods: 0.1 s at 3 rad/s, not 1 s
+    assert d.safety.q[3] - q1[3] == pytest.approx(3.0 * 0.1, abs=1e-12)
+    assert d.safety.state == DriverState.ENABLED

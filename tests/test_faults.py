@@ -63,3 +63,47 @@ def test_a_worker_answering_nan_is_ignored_and_its_share_moves(tmp_path):
     assert res["completed"] and r["steps"] == 120 and r["rmse_mm"] < 2.0
     print(f"NaN worker: asked {answered[0]} times, run RMSE {r['rmse_mm']:.3f} mm")
     _no_process_left(run_dir)
+
+
+def test_a_watchdog_fault_latches_until_ctr_driver_reset(tmp_path):
+    """The controller frozen for 0.5 s (SIGSTOP): the driver's watchdog FAULTs and holds; the
+    controller, back, holds with it instead of re-enabling it; `ctr driver reset` clears it
+    and the run goes on. The run then says what happened, and exits 1."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    deploy, _ = _deploy(tmp_path, duration_s=14.0)
+    run_dir = tmp_path / "latched"
+    proc = _launch(deploy, run_dir, "--mode", "realtime")
+    _started(run_dir)
+    time.sleep(3.0)
+    pids = json.loads((run_dir / "pids.json").read_text())
+    os.kill(pids["controller"], signal.SIGSTOP)
+    time.sleep(0.5)
+    os.kill(pids["controller"], signal.SIGCONT)
+    time.sleep(2.0)
+    drv = (run_dir / "logs" / "motor_driver.log").read_text()
+    assert "watchdog" in drv, drv
+    ctl = (run_dir / "logs" / "controller.log").read_text()
+    reset = subprocess.run([sys.executable, "-m", "services.cli", "driver", "reset",
+                            "--run-dir", str(run_dir)], capture_output=True, text=True,
+                           timeout=60)
+    assert reset.returncode == 0, reset.stdout + reset.stderr
+    assert "motor driver" in reset.stdout
+    rc, out, err = _finish(proc, timeout=120)
+    assert rc == 1, out + err
+    res = json.loads((run_dir / "results.json").read_text())
+    assert res["driver_faults"] >= 1 and "watchdog" in res["driver_fault_list"][0]["reason"]
+    assert res["pause_reasons"].get("driver FAULT", 0) > 0
+    assert "motor driver FAULT" in res["message"] and not res["completed"]
+    # motion resumed after the reset: commands were obeyed again until the end
+    log = np.load(run_dir / "run_log.npz")
+    assert log["t"][-1] > 12.0
+    drv = (run_dir / "logs" / "motor_driver.log").read_text()
+    assert "FAULT cleared" in drv, drv
+    print(f"latched FAULT: {res['pause_reasons']['driver FAULT']} ticks held, "
+          f"{res['controllers']['reshaping']['steps']} steps commanded; {ctl.count('WARN')} "
+          "controller warnings")
+    _no_process_left(run_dir)

@@ -194,9 +194,12 @@ def test_backend_never_sends_a_target_outside_the_limits(rig, commands, extra_st
     safety = DriverSafety(KHADEM, state.q)
     start = len(e.received)
     t = 0.0
-    for cmd in commands:
+    for k, cmd in enumerate(commands):
         t += 0.005
-        b.command(np.array(cmd), t, safety, 0.005)
+        # from the set-point in units of the watchdog time's reach (as a controller's), or
+        # anywhere at all (refused, FAULT latched: nothing more is sent)
+        q_cmd = safety.q + np.array(cmd) * safety.reach if k % 2 == 0 else np.array(cmd)
+        b.command(q_cmd, t, safety, 0.005)
         for _ in range(extra_steps):
             t += 0.005
             b.step(t, safety, 0.005)
@@ -260,7 +263,7 @@ def test_board_watchdog_stops_the_axes_200_ms_after_the_last_frame(emu, backend)
 
 def test_driver_safety_watchdog_holds_within_100_ms_and_feeds_the_board(emu, backend):
     safety = DriverSafety(KHADEM, backend.last.q, watchdog_s=0.1)
-    target = backend.last.q + 2.0 * ALPHA3
+    target = backend.last.q + 0.2 * ALPHA3        # within the reach of the watchdog time
     t, dt = 0.0, 0.005                           # DriverSafety's clock: one step per period
     for _ in range(10):
         t += dt
@@ -319,9 +322,9 @@ def test_heartbeats_keep_the_board_enabled_and_disable_stops_it(emu, backend):
 def test_command_without_dt_uses_the_time_since_the_last_step(emu, backend):
     safety = DriverSafety(KHADEM, backend.last.q, max_speed_alpha_rad_s=3.0)
     q0 = safety.q.copy()
-    backend.command(q0 + ALPHA3, 1.0, safety)    # first step: dt 0, nothing moves yet
+    backend.command(q0 + 0.2 * ALPHA3, 1.0, safety)    # first step: dt 0, nothing moves yet
     assert np.array_equal(safety.q, q0)
-    res = backend.command(q0 + ALPHA3, 1.01, safety)   # 10 ms at 3 rad/s
+    res = backend.command(q0 + 0.2 * ALPHA3, 1.01, safety)   # 10 ms at 3 rad/s
     assert res.sent_q[5] - q0[5] == pytest.approx(0.03, abs=1e-12)
 
 
@@ -369,7 +372,7 @@ def test_pty_closed_mid_run_faults_cleanly_then_reconnect_works():
         for _ in range(400):
             t += 0.005
             try:
-                b.command(state.q + ALPHA3, t, safety, 0.005)
+                b.command(state.q + 0.2 * ALPHA3, t, safety, 0.005)
             except SerialLinkError as exc:
                 errors.append(exc)
                 break
@@ -387,7 +390,10 @@ def test_pty_closed_mid_run_faults_cleanly_then_reconnect_works():
     assert b.state == "FAULT"
     emu2 = FirmwareEmulator(q0=safety.q).start()
     try:
-        state2 = b.reconnect(emu2.device_path)
+        state2 = b.reconnect(emu2.device_path)   # the link only: the board stays disabled
+        assert b.state == "DISABLED" and not state2.enabled and not state2.homed
+        assert emu2.event_times("enable") == [] and emu2.requests["Enable"] == 0
+        state2 = b.enable()                      # on purpose
         assert b.state == "ENABLED" and state2.enabled and state2.homed
         safety2 = DriverSafety(KHADEM, state2.q)
         res = b.command(state2.q + 0.1 * ALPHA3, 0.005, safety2, 0.005)

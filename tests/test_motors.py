@@ -22,12 +22,14 @@ def _safe(q: np.ndarray) -> bool:
 
 @settings(max_examples=150, deadline=None)
 @given(st.lists(st.lists(st.floats(-1.0, 1.0), min_size=6, max_size=6), min_size=1,
-                max_size=20))
-def test_never_moves_outside_the_limits(commands):
-    d = DriverSafety(KHADEM, Q0)
+                max_size=20), st.sampled_from([0.0, 0.0005]))
+def test_never_moves_outside_the_limits(steps, clearance_m):
+    """Commands within the reach of the watchdog time (steps in units of it), from the set-point
+    (as controllers integrate them) or from the start (a drifting controller)."""
+    d = DriverSafety(KHADEM, Q0, clearance_m=clearance_m)
     t = 0.0
-    for c in commands:
-        d.command(np.array(c), t)
+    for i, c in enumerate(steps):
+        d.command((d.q if i % 2 else Q0) + np.array(c) * d.reach, t)
         for _ in range(5):
             t += 0.005
             q = d.advance(0.005, t)
@@ -36,7 +38,7 @@ def test_never_moves_outside_the_limits(commands):
 
 def test_speed_limit_and_exact_arrival():
     d = DriverSafety(KHADEM, Q0, max_speed_beta_m_s=0.05, max_speed_alpha_rad_s=3.0)
-    target = Q0 + np.array([0.0, 0.0, 0.01, 0.0, 0.0, 0.3])
+    target = Q0 + np.array([0.0, 0.0, 0.004, 0.0, 0.0, 0.3])   # reach: 5 mm, 0.3 rad
     d.command(target, 0.0)
     q1 = d.advance(0.01, 0.01)
     np.testing.assert_allclose(q1 - Q0, [0, 0, 0.0005, 0, 0, 0.03], atol=1e-15)
@@ -49,7 +51,7 @@ def test_speed_limit_and_exact_arrival():
 def test_watchdog_holds_and_faults_after_100_ms():
     d = DriverSafety(KHADEM, Q0, watchdog_s=0.1)
     assert d.state == "DISABLED"
-    d.command(Q0 + np.array([0, 0, 0.02, 0, 0, 0]), 0.0)
+    d.command(Q0 + np.array([0, 0, 0.004, 0, 0, 0]), 0.0)
     t = 0.0
     while d.state == "ENABLED":
         t += 0.005
@@ -62,4 +64,5 @@ def test_watchdog_holds_and_faults_after_100_ms():
         assert np.array_equal(d.advance(0.005, t), held)  # holds position
     (refused,) = d.command(np.array([np.nan] * 6), t)
     assert refused.kind == LimitKind.REFUSED and str(refused).startswith("refused")
+    assert "FAULT latched: no valid command" in str(refused) and "reset needed" in str(refused)
     assert d.state == "FAULT"

@@ -1,21 +1,30 @@
 """The motor driver's one loop, whatever the axes are: commands in, safe motion, joint states out.
 
-Every command goes through :class:`~ctr_common.hardware.safety.DriverSafety` (eq. 17, tip
-order, speed limits, command watchdog). The loop then drives an :class:`AxesBackend`, the way
-ros2_control drives a hardware interface: once a period it ``write()``s the position the
-safety approved (``None`` while the driver holds: the axes keep their last target) and
-``read()``s where the axes are, which it publishes as ``joints/measured_js``.
+Every command goes through :class:`~ctr_common.hardware.safety.DriverSafety` (eq. 17 and the
+tip order with a clearance, reach, speed limits, command watchdog). The loop then drives an
+:class:`AxesBackend`, the way ros2_control drives a hardware interface: once a period it
+``write()``s the position the safety approved (``None`` while the driver does not move them:
+the axes keep their last target) and ``read()``s where the axes are, which the safety checks
+(eq. 17 and the tip order exactly, following error) and the loop publishes as
+``joints/measured_js``.
+
+FAULT is latched (:class:`DriverSafety`): watchdog, measured joints outside the limits,
+following error, a refused command, and a lost link all hold position until an explicit
+:meth:`MotorDriver.reset`. A backend that loses its link raises :class:`AxesError`; the loop
+tries ``reconnect()`` once a second, which only re-opens the link and reads the axes: they are
+not enabled again (a latch on the board, such as its ESTOP, stays) until ``reset()``.
 
 Backends: :class:`~ctr_common.hardware.sim_axes.SimAxes` (ideal axes: the state mirrors the
 command) and :class:`~ctr_common.hardware.serial_axes.SerialAxes` (the board of
-docs/serial-protocol.md). A backend that loses its link raises :class:`AxesError`: the driver
-reports FAULT and tries ``reconnect()`` once a second.
+docs/serial-protocol.md).
 
 Timing: realtime, the loop runs every ``loop_period_s`` on the wall clock and the axes move for
 the time that passed. lockstep, a command of tick k moves the safety's set-point by one control
 period at once; tick k is answered (its joint state published) as soon as the axes have
-reached that set-point (at once for ideal axes), and simulated time stands still meanwhile,
-so the watchdog sees simulated time.
+reached that set-point (at once for ideal axes), or at once when the driver is not moving them
+(FAULT: holding), and simulated time stands still meanwhile, so the watchdog sees simulated
+time. A tick is answered only with joints really read from the axes: not while the link is
+lost.
 """
 
 from __future__ import annotations
@@ -41,7 +50,8 @@ __all__ = ["AxesBackend", "AxesError", "LoopLatency", "MotorDriver"]
 
 
 class AxesError(RuntimeError):
-    """The axes cannot be reached (link lost, board refused): the driver holds with FAULT."""
+    """The axes cannot be reached (link lost) or refused a request (a board's latch): the
+    driver holds with FAULT."""
 
 
 class AxesBackend(Protocol):
@@ -51,10 +61,11 @@ class AxesBackend(Protocol):
     reach_tolerance: np.ndarray
 
     def open(self) -> np.ndarray:
-        """Connect without moving; returns the measured joints."""
+        """Connect without moving or enabling; returns the measured joints."""
 
     def enable(self) -> np.ndarray:
-        """Power the axes (they hold where they are); returns the measured joints."""
+        """Power the axes (they hold where they are; a board clears its latches); returns
+        the measured joints. AxesError if the axes refuse (e.g. a board's ESTOP input)."""
 
     def write(self, q: np.ndarray | None) -> None:
         """Send the approved position ``q``; ``None``: send no new target (holding)."""
@@ -63,7 +74,8 @@ class AxesBackend(Protocol):
         """Where the axes are now."""
 
     def reconnect(self) -> np.ndarray:
-        """Re-open and re-enable after an :class:`AxesError`; returns the measured joints."""
+        """Re-open the link after an :class:`AxesError`, without enabling the axes (only
+        :meth:`enable` does, on an explicit reset); returns the measured joints."""
 
     def close(self) -> None:
         """Release the axes (idempotent)."""
@@ -104,7 +116,13 @@ class LoopLatency:
 class MotorDriver:
     """Commands -> :class:`DriverSafety` -> an :class:`AxesBackend`, one loop for every
     backend. ``publish_joints`` / ``publish_status`` put the driver's messages on the bus;
-    ``on_event(level, text)`` (optional) records state changes."""
+    ``on_event(k, t, text)`` (optional) records each FAULT cause.
+
+    Speed limits (m/s, rad/s), ``watchdog_s`` (s), ``clearance_m`` (m), ``following_error_m``
+    (m) and ``following_error_rad`` (rad) are those of :class:`DriverSafety`. ``faults`` lists
+    ``(time s, reason)`` of every FAULT cause of the run (driver clock, :meth:`now`), across
+    resets.
+    """
 
     def __init__(self, robot: Robot, axes: AxesBackend, *, control_period_s: float,
                  loop_period_s: float, max_speed_beta_m_s: float, max_speed_alpha_rad_s: float,
@@ -112,10 +130,15 @@ class MotorDriver:
                  publish_joints: Callable[[JointState], None],
                  publish_status: Callable[[DriverStatus], None],
                  log: logging.Logger,
-                 on_event: Callable[[int, float, str], None] | None = None) -> None:
+                 on_event: Callable[[int, float, str], None] | None = None,
+                 clearance_m: float = 0.0005, following_error_m: float = 0.002,
+                 following_error_rad: float = 0.1) -> None:
         self.robot, self.axes, self.log = robot, axes, log
         self.control_period_s, self.loop_period_s = control_period_s, loop_period_s
-        self._limits = (max_speed_beta_m_s, max_speed_alpha_rad_s, watchdog_s)
+        self._safety_args = dict(
+            max_speed_beta_m_s=max_speed_beta_m_s, max_speed_alpha_rad_s=max_speed_alpha_rad_s,
+            watchdog_s=watchdog_s, clearance_m=clearance_m,
+            following_error_m=following_error_m, following_error_rad=following_error_rad)
         self.lockstep = lockstep
         self._publish_joints, self._publish_status = publish_joints, publish_status
         self._on_event = on_event
@@ -127,8 +150,14 @@ class MotorDriver:
         self._lock = threading.Lock()
         self._wake = threading.Event()
         self._pending: list[tuple[int, float]] = []  # lockstep: (tick, t_sim) to answer
+        self._reported = 0              # faults already logged and sent to on_event
         self._sim_now = 0.0
         self._t0 = time.monotonic()
+
+    @property
+    def faults(self) -> list[tuple[float, str]]:
+        """Every FAULT cause so far, ``(time s, reason)`` (see :class:`DriverSafety`)."""
+        return self.safety.faults if self.safety is not None else []
 
     # ------------------------------------------------------------------ clock
     def now(self) -> float:
@@ -136,14 +165,10 @@ class MotorDriver:
         since the driver started."""
         return self._sim_now if self.lockstep else time.monotonic() - self._t0
 
-    def _new_safety(self, q: np.ndarray) -> DriverSafety:
-        vb, va, wd = self._limits
-        return DriverSafety(self.robot, q, vb, va, wd)
-
     # ------------------------------------------------------------------ inputs
     def open(self) -> None:
         """Connect to the axes (not yet enabled); the safety starts where they are."""
-        self.safety = self._new_safety(self.axes.open())
+        self.safety = DriverSafety(self.robot, self.axes.open(), **self._safety_args)
 
     def on_command(self, msg: JointCommand) -> None:
         """A validated ``joints/servo_jp`` (called from the bus)."""
@@ -154,25 +179,79 @@ class MotorDriver:
                 return
             if self.lockstep:
                 self._sim_now = msg.t_sim
+            latched = s.state == DriverState.FAULT
             reasons = s.command(msg.q, self.now(), msg.tick)
             if self.lockstep:
                 s.advance(self.control_period_s, self.now())
                 self._pending.append((msg.tick, msg.t_sim))
-            for r in reasons:
-                self.log.info("command limited: %s", r)
-            self.limited.extend(reasons)
-            del self.limited[:-50]
+            if latched:  # refused for the latch, which the status already says
+                self.log.debug("command refused: %s", reasons[0])
+            else:
+                for r in reasons:
+                    self.log.info("command limited: %s", r)
+                self.limited.extend(reasons)
+                del self.limited[:-50]
         self._wake.set()
+
+    def reset(self, by: str) -> str:
+        """Clear a latched FAULT on the explicit request of ``by`` (who asks, for the log).
+
+        If the link is lost, reconnect first; then read the axes, which must satisfy eq. 17
+        and the tip order, and enable them (a board: ENABLE, which clears its watchdog and
+        ESTOP latches, and is refused while its emergency-stop input is active). On success
+        the safety restarts at the measured joints in DISABLED (the next valid command
+        enables, as at the start) and "" is returned; otherwise the reason it cannot reset,
+        and the driver stays in FAULT. Not in FAULT: nothing to clear, "".
+        """
+        with self._lock:
+            latched = self.safety is not None and self.safety.state == DriverState.FAULT
+            why = self._reset()
+            if why:
+                self.log.warning("reset by %s refused: %s", by, why)
+            elif latched:
+                self.log.warning("reset by %s: FAULT cleared, waiting for a command", by)
+            else:
+                self.log.info("reset by %s: not in FAULT, nothing to clear", by)
+            if self.safety is not None:
+                self._publish_status(self.status())
+            return why
+
+    def _reset(self) -> str:
+        s = self.safety
+        if s is None:
+            return "the driver is not open"
+        if s.state != DriverState.FAULT:
+            return ""
+        if self.link_fault:
+            why = self._reconnect()
+            if why:
+                return f"axes unreachable: {why}"
+        try:
+            q = self.axes.read()
+        except AxesError as exc:
+            self._lost(-1, str(exc))
+            return f"axes unreachable: {exc}"
+        n = self.robot.n
+        if not (np.all(np.isfinite(q)) and self.robot.within_limits(q[:n])):
+            return ("measured joints outside eq. 17 / the tip order: beta = "
+                    f"{np.array2string(q[:n], precision=6)} m")
+        try:
+            q = self.axes.enable()
+        except AxesError as exc:
+            return f"the axes refused to enable: {exc}"
+        try:
+            s.reset(q)
+        except ValueError as exc:
+            return str(exc)
+        return ""
 
     # ------------------------------------------------------------------ outputs
     def status(self) -> DriverStatus:
         s = self.safety
         assert s is not None
-        state, reason = ((DriverState.FAULT, self.link_fault) if self.link_fault
-                         else (s.state, s.reason))
         now = self.now()
         age = now - s.last_command_s if s.last_command_s >= 0 else -1.0
-        return DriverStatus(state=state, reason=reason, last_command_age_s=age,
+        return DriverStatus(state=s.state, reason=s.reason, last_command_age_s=age,
                             hold_since_s=s.hold_since_s, last_command_s=s.last_command_s,
                             limited=[str(r) for r in self.limited[-5:]],
                             rejected=s.rejected + self.inbox_rejected())
@@ -190,12 +269,14 @@ class MotorDriver:
         assert self.safety is not None
         q = self.axes.enable()
         with self._lock:
+            self.safety.check_measured(q, self.now())
             self._publish_joints(self._joints(q, -1, 0.0))  # the initial state
+            self._report(0)
             self._publish_status(self.status())
         clock = make_clock("realtime", self.loop_period_s, stop)
         clock.start()
-        k = k_last = 0
-        last_state = self.safety.state
+        k = k_last = k_shown = 0
+        shown = (self.safety.state, self.safety.reason)
         next_reconnect = 0.0
         while not stop.is_set():
             if self.lockstep:
@@ -204,40 +285,37 @@ class MotorDriver:
             else:
                 k = clock.next_tick(k)
             with self._lock:
-                if self.link_fault:
-                    if time.monotonic() < next_reconnect:
-                        k += 1
-                        continue
+                if self.link_fault and time.monotonic() >= next_reconnect:
                     next_reconnect = time.monotonic() + 1.0
-                    if not self._reconnect():
-                        k += 1
-                        continue
-                try:
-                    self._period(k, k_last)
-                except AxesError as exc:
-                    self._lost(k, str(exc))
-                    next_reconnect = time.monotonic() + 1.0
-                    k += 1
-                    continue
+                    self._reconnect()
+                if not self.link_fault:
+                    try:
+                        self._period(k, k_last)
+                    except AxesError as exc:
+                        self._lost(k, str(exc))
+                        next_reconnect = time.monotonic() + 1.0
+                    k_last = k
+                self._report(k)
                 s = self.safety
-                if s.state != last_state or (not self.lockstep and k // 10 != k_last // 10):
-                    if s.state == DriverState.FAULT and last_state != DriverState.FAULT:
-                        self._event(k, f"driver FAULT: {s.reason}")
-                    last_state = s.state
+                if (s.state, s.reason) != shown or (not self.lockstep and k >= k_shown + 10):
+                    shown, k_shown = (s.state, s.reason), k
                     self._publish_status(self.status())
-            k_last = k
             k += 1
         loop = "answered each command's tick" if self.lockstep else str(clock.summary())
         self.log.info("loop: %s%s", loop,
                       f"; link {self.axes.summary()}" if self.axes.summary() else "")
 
     def _period(self, k: int, k_last: int) -> None:
-        """One pass: move, write, read, publish (under the lock)."""
+        """One pass: move, write, read, check, publish (under the lock)."""
         s = self.safety
         if self.lockstep:
-            self.axes.write(s.q if self._pending else None)
+            moving = s.state == DriverState.ENABLED
+            self.axes.write(s.q if moving and self._pending else None)
             q = self.axes.read()
-            if self._pending and np.all(np.abs(q - s.q) <= self.axes.reach_tolerance):
+            s.check_measured(q, self.now())
+            moving = s.state == DriverState.ENABLED
+            if self._pending and (not moving
+                                  or np.all(np.abs(q - s.q) <= self.axes.reach_tolerance)):
                 tick, t_sim = self._pending.pop(0)
                 self._publish_joints(self._joints(q, tick, t_sim))
                 self._publish_status(self.status())
@@ -246,24 +324,37 @@ class MotorDriver:
         # longer than the watchdog time: after a stall the set-point does not leap ahead
         s.advance(min(self.loop_period_s * max(1, k - k_last), s.watchdog_s), self.now())
         self.axes.write(s.q if s.state == DriverState.ENABLED else None)
-        self._publish_joints(self._joints(self.axes.read(), k, self.now()))
+        q = self.axes.read()
+        s.check_measured(q, self.now())
+        self._publish_joints(self._joints(q, k, self.now()))
 
     def _lost(self, k: int, why: str) -> None:
+        """The axes cannot be reached: FAULT (latched), reconnect attempts from the loop."""
         if not self.link_fault:
-            self.link_fault = f"axes: {why}"
-            self._event(k, self.link_fault)
+            self.link_fault = why
+            self.safety.fault(f"axes: {why}", self.now())
+            self._report(k)
             self._publish_status(self.status())
 
-    def _reconnect(self) -> bool:
+    def _reconnect(self) -> str:
+        """Re-open the link (the axes are not enabled: the FAULT stays latched until reset);
+        returns "" or why the axes are still unreachable."""
         try:
-            q = self.axes.reconnect()
+            self.axes.reconnect()
         except AxesError as exc:
             self.log.warning("axes still unreachable: %s", exc)
-            return False
-        self.safety = self._new_safety(q)
+            return str(exc)
+        self.safety.reason = f"axes reconnected after: {self.link_fault}; reset needed"
         self.link_fault = ""
-        self.log.info("axes back")
-        return True
+        self.log.warning("axes back, not enabled: FAULT latched until reset")
+        return ""
+
+    def _report(self, k: int) -> None:
+        """Log each new FAULT cause and hand it to ``on_event``."""
+        faults = self.safety.faults
+        for _t, why in faults[self._reported:]:
+            self._event(k, f"driver FAULT: {why}")
+        self._reported = len(faults)
 
     def _event(self, k: int, text: str) -> None:
         self.log.error("FAULT: %s", text)

@@ -5,7 +5,10 @@ protocol of docs/serial-protocol.md on the master side while the driver opens th
 (``.device_path``) with pyserial, exactly as it would open the board's USB serial port. It
 simulates six axes in encoder counts (per-axis velocity and acceleration limits; reported
 positions are integer counts), the board's link watchdog (no valid frame for 200 ms: the
-axes stop, WATCHDOG is flagged, ENABLE re-arms), and ESTOP (latched until ENABLE).
+axes stop, WATCHDOG is flagged, ENABLE re-arms), ESTOP (latched until ENABLE), and the
+board's emergency-stop input (:meth:`FirmwareEmulator.press_estop`: the operator's button,
+which latches ESTOP like the ESTOP request and, while it is held, makes the board NAK ENABLE
+with ESTOP_LATCHED, so no host can re-enable the axes).
 
 Time is the emulator's own ``time.monotonic()``; the motion is integrated in sub-steps up to
 each event (a frame's arrival, the watchdog deadline), so event times in :attr:`events` and
@@ -151,6 +154,7 @@ class FirmwareEmulator:
         self.last_valid_s = -math.inf
         self.stopped_at_s = -math.inf                # axes last came to rest (s)
         self._stopping = False                       # decelerating to rest (watchdog/disable)
+        self.estop_input = False                     # the emergency-stop input is held
         self._stop_factor = 1.0
         self._lock = threading.Lock()
         self._stop = threading.Event()
@@ -214,6 +218,25 @@ class FirmwareEmulator:
     @property
     def running(self) -> bool:
         return self._thread is not None and self._thread.is_alive()
+
+    # ------------------------------------------------------------------ the ESTOP input
+    def press_estop(self) -> None:
+        """The emergency-stop input goes active (the operator presses the button): the axes
+        stop at once and ESTOP latches, as on an ESTOP request; while the input stays active
+        ENABLE is NAKed ESTOP_LATCHED."""
+        with self._lock:
+            now = time.monotonic()
+            self._advance_to(now)
+            self.estop_input = True
+            self.flags = (self.flags | Flags.ESTOP | Flags.FAULT) & ~Flags.ENABLED
+            self._event(now, "estop input")
+            self._begin_stop(now, math.inf)
+
+    def release_estop(self) -> None:
+        """The emergency-stop input is released; ESTOP stays latched until ENABLE."""
+        with self._lock:
+            self.estop_input = False
+            self._event(time.monotonic(), "estop input released")
 
     # ------------------------------------------------------------------ observation
     def now(self) -> float:
@@ -399,6 +422,8 @@ class FirmwareEmulator:
             self._set_targets(msg, seq, now)
         elif isinstance(msg, ReadState):
             self._reply(self._state_msg(), seq)
+        elif isinstance(msg, Enable) and self.estop_input:
+            self._nak(frame.type, ErrorCode.ESTOP_LATCHED, seq)
         elif isinstance(msg, Enable):
             self.flags = (self.flags | Flags.ENABLED) & ~(Flags.ESTOP | Flags.WATCHDOG
                                                           | Flags.FAULT)

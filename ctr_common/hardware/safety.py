@@ -1,8 +1,32 @@
 """Motor-side safety of the driver loop, whatever the axes (``sim`` or ``serial`` backend).
 
-Whatever it is sent, a driver only moves the axes to configurations that satisfy the joint
-limits of eq. 17 and the tip order, at no more than its speed limits, and holds position
-(FAULT) when no valid command has arrived within its watchdog time.
+Whatever it is sent, a driver only moves its set-point to configurations that satisfy the joint
+limits of eq. 17 and the tip order with a clearance to spare, at no more than its speed limits;
+it checks that the axes really are where it sends them; and once anything is wrong it holds
+position in FAULT until it is explicitly reset. The rules, all in :class:`DriverSafety`:
+
+* **Clearance.** Every accepted set-point keeps ``clearance_m`` inside every constraint of
+  eq. 17 and the tip order (``a . beta <= b`` becomes ``a . beta <= b - clearance``), so no
+  set-point sits on a boundary that the axes, which do not follow the set-point exactly, could
+  then cross. A set-point already inside the clearance band (the start, or the measured joints
+  after a reset, may lie on a bound) is never commanded deeper into it: each constraint's
+  bound is ``max(b - clearance, a . beta_now)`` with ``beta_now`` the current set-point, so the
+  current set-point is always allowed, a command can move it out of the band but never
+  further in, and once out it cannot return. A command outside these bounds is projected
+  onto them (the nearest allowed translations; rotations untouched).
+* **Reach.** A command farther from the current set-point, in any joint, than the speed limits
+  cover in the watchdog time (``cap * watchdog_s``, 1 % tolerance) is no set-point a
+  controller integrating from the driver's set-point can send: refused, FAULT. So are
+  commands that are not finite or have the wrong size.
+* **Measured joints.** Every pass, the joints read back from the axes must satisfy eq. 17 and
+  the tip order exactly (:meth:`Robot.within_limits`, no clearance) and follow the set-point
+  within ``following_error_m`` / ``following_error_rad`` (see :meth:`following_error`);
+  otherwise FAULT.
+* **Watchdog.** No valid command for ``watchdog_s`` while ENABLED: FAULT.
+* **Latch.** FAULT holds the set-point where it is (the target becomes the current set-point)
+  and refuses every command ("FAULT latched: <reason>; reset needed") until :meth:`reset`,
+  which restarts at the measured joints in DISABLED; the next valid command enables, as at the
+  start. Nothing else leaves FAULT.
 """
 
 from __future__ import annotations
@@ -12,74 +36,223 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ctr_common.control.laws import ControlStop
-from ctr_common.control.limits import LimitEvent, LimitKind, enforce_limits
+from ctr_common.control.laws import ControlStop, finite_array
+
+# The rows of eq. 17 and the tip order, and the exact projection onto a polytope of them: the
+# one definition in limits.py, used here with per-row bounds (the clearance rule above), which
+# the public enforce_limits does not take.
+from ctr_common.control.limits import (
+    LimitEvent,
+    LimitKind,
+    _beta_constraints,
+    _project_polytope,
+)
 from ctr_common.model.robot import Robot
 from ctr_common.runtime.states import DriverState
 
-__all__ = ["DriverSafety"]
+__all__ = ["DriverSafety", "clearance_limits"]
+
+#: a command may be this fraction beyond the reach of the watchdog time (round-off, jitter)
+REACH_TOLERANCE = 0.01
+#: round-off allowed on the clearance bounds, and the inward margin of a projection onto them
+#: (m): far below any encoder's resolution; the true limits are always checked exactly
+_ROUND_OFF_M = 1e-12
+
+
+def clearance_limits(q_cmd: np.ndarray, q_now: np.ndarray, robot: Robot, clearance_m: float
+                     ) -> tuple[np.ndarray, list[LimitEvent]]:
+    """``q_cmd`` with its translations kept ``clearance_m`` (m) inside eq. 17 and the tip
+    order, never deeper into that band than ``q_now`` (the current set-point, which must
+    satisfy the limits) already is; rotations untouched (m, rad; shape (2n,), both finite).
+
+    Each constraint ``a . beta <= b`` of eq. 17 and the tip order is replaced by
+    ``a . beta <= max(b - clearance_m, a . beta_now)``. A command that satisfies them (and the
+    exact limits) is returned unchanged; otherwise its translations are projected exactly onto
+    them (Euclidean, all constraints at once; 1e-12 m inwards so that round-off cannot leave
+    them) and verified; should that ever fail, the translations stay at ``q_now``'s, which
+    satisfy every bound by construction. Returns ``(q_safe, events)``, one ``JOINT_LIMIT``
+    event per changed translation.
+    """
+    n = robot.n
+    beta_now = q_now[:n]
+    requested = q_cmd[:n]
+    A, b, labels = _beta_constraints(robot, 0.0)
+    bound = np.maximum(b - clearance_m, A @ beta_now)
+
+    def allowed(beta: np.ndarray) -> bool:
+        return bool(robot.within_limits(beta)) and bool(np.all(A @ beta <= bound + _ROUND_OFF_M))
+
+    if allowed(requested):
+        return q_cmd, []
+    beta = _project_polytope(requested, A, bound - _ROUND_OFF_M)
+    if beta is None or not allowed(beta):
+        beta = beta_now.copy()
+    active = np.abs(A @ beta - bound) <= 1e-9
+    deeper = bound > b - clearance_m   # rows where the set-point itself is inside the band
+    events = []
+    for i in range(n):
+        if beta[i] != requested[i]:
+            why = [f"{lab} with {1e3 * clearance_m:g} mm clearance"
+                   + (" (kept at the set-point's depth in it)" if deep else "")
+                   for lab, row, act, deep in zip(labels, A, active, deeper, strict=True)
+                   if act and row[i] != 0.0]
+            events.append(LimitEvent(
+                LimitKind.JOINT_LIMIT,
+                f"beta_{i + 1} requested {requested[i]:.6g} m, clamped to {beta[i]:.6g} m"
+                + (f" ({'; '.join(why)})" if why else ""),
+                joint=f"beta_{i + 1}", requested=float(requested[i]), applied=float(beta[i])))
+    q_safe = q_cmd.copy()
+    q_safe[:n] = beta
+    return q_safe, events
 
 
 @dataclass
 class DriverSafety:
-    """Limits, rate limiting and the command watchdog of a motor driver (SI units, s)."""
+    """Limits with clearance, rate limiting, the checks of the measured joints, the command
+    watchdog and the FAULT latch of a motor driver (SI units: m, rad, s; see the module).
+
+    ``q0``: where the set-point starts (m, rad): it must satisfy eq. 17 and the tip order (it
+    may lie in the clearance band). ``max_speed_beta_m_s`` (m/s), ``max_speed_alpha_rad_s``
+    (rad/s): the set-point's speed limits; ``watchdog_s`` (s): longest time without a valid
+    command while ENABLED; ``clearance_m`` (m, >= 0): how far accepted set-points stay inside
+    the limits; ``following_error_m`` (m), ``following_error_rad`` (rad): how far the measured
+    translations / rotations may be from the set-point.
+
+    ``q`` is the set-point (where the axes are sent now, rate limited), ``target`` the
+    accepted command it moves towards (the hold position in FAULT), ``q_from`` the set-point
+    where the latest :meth:`advance` began. ``faults`` lists ``(time s, reason)`` of every
+    FAULT cause, in order (the one that latched it, and a lost link while latched); it and
+    ``rejected`` (commands refused for what they were, not for the latch) survive
+    :meth:`reset`.
+    """
 
     robot: Robot
     q0: np.ndarray
     max_speed_beta_m_s: float = 0.05
     max_speed_alpha_rad_s: float = 3.0
     watchdog_s: float = 0.1
-    state: str = DriverState.DISABLED          # DISABLED (no command yet) / ENABLED / FAULT
-    reason: str = "waiting for the first command"
-    target: np.ndarray = field(init=False)
+    clearance_m: float = 0.0005
+    following_error_m: float = 0.002
+    following_error_rad: float = 0.1
+    state: str = field(init=False, default=DriverState.DISABLED)  # DISABLED / ENABLED / FAULT
+    reason: str = field(init=False, default="")
     q: np.ndarray = field(init=False)
-    target_tick: int = -1  # the command tick of the target (-1: none yet)
-    last_command_s: float = -1.0
-    hold_since_s: float = -1.0
-    rejected: int = 0
+    target: np.ndarray = field(init=False)
+    q_from: np.ndarray = field(init=False)
+    target_tick: int = field(init=False, default=-1)  # command tick of the target (-1: none)
+    last_command_s: float = field(init=False, default=-1.0)
+    hold_since_s: float = field(init=False, default=-1.0)
+    rejected: int = field(init=False, default=0)
+    faults: list[tuple[float, str]] = field(init=False, default_factory=list)
 
     def __post_init__(self) -> None:
-        for name in ("max_speed_beta_m_s", "max_speed_alpha_rad_s", "watchdog_s"):
+        for name in ("max_speed_beta_m_s", "max_speed_alpha_rad_s", "watchdog_s",
+                     "following_error_m", "following_error_rad"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
                 raise ValueError(f"DriverSafety {name} must be a finite number > 0, got {v!r}")
-        q0 = np.array(self.q0, dtype=float)
-        safe, reasons = enforce_limits(q0, q0, self.robot)
-        if reasons:
-            raise ValueError("initial joints violate the limits: "
-                             f"{'; '.join(map(str, reasons))}")
-        self.q = safe
-        self.target = safe.copy()
+        c = self.clearance_m
+        if not (isinstance(c, int | float) and math.isfinite(c) and c >= 0):
+            raise ValueError(f"DriverSafety clearance_m must be a finite number >= 0, got {c!r}")
+        self._start(self.q0, "waiting for the first command")
 
+    # ------------------------------------------------------------------ parameters
     @property
     def cap(self) -> np.ndarray:
+        """Speed limit of each joint: n translations (m/s), then n rotations (rad/s)."""
         n = self.robot.n
         return np.array([self.max_speed_beta_m_s] * n + [self.max_speed_alpha_rad_s] * n)
 
-    def command(self, q_cmd: np.ndarray, now_s: float, tick: int = -1) -> list[LimitEvent]:
-        """Accept a set-point (of command tick ``tick``): made safe (eq. 17, tip order);
-        returns why it was changed."""
+    @property
+    def reach(self) -> np.ndarray:
+        """How far each joint's set-point moves in the watchdog time (m, rad): a command
+        farther than this (plus REACH_TOLERANCE) from the set-point is refused."""
+        return self.cap * self.watchdog_s
+
+    @property
+    def following_tolerance(self) -> np.ndarray:
+        """Largest following error of each joint (m, rad)."""
+        n = self.robot.n
+        return np.array([self.following_error_m] * n + [self.following_error_rad] * n)
+
+    # ------------------------------------------------------------------ state
+    def _start(self, q: np.ndarray, reason: str) -> None:
+        n = self.robot.n
         try:
-            safe, reasons = enforce_limits(np.asarray(q_cmd, dtype=float), self.q, self.robot)
+            q = finite_array("q", q, (2 * n,), "joints").copy()
         except (ControlStop, ValueError) as exc:
+            raise ValueError(f"joints to start from: {exc}") from exc
+        if not self.robot.within_limits(q[:n]):
+            raise ValueError(f"joints to start from violate the limits (eq. 17 / tip order): "
+                             f"beta = {np.array2string(q[:n], precision=6)} m")
+        self.q, self.target, self.q_from = q, q.copy(), q.copy()
+        self.state, self.reason = DriverState.DISABLED, reason
+        self.target_tick, self.last_command_s, self.hold_since_s = -1, -1.0, -1.0
+
+    def reset(self, q: np.ndarray) -> None:
+        """Clear a FAULT: restart at ``q`` (the measured joints, m, rad) in DISABLED; the next
+        valid command enables. ValueError (nothing changed) if ``q`` is not finite or
+        violates eq. 17 / the tip order. ``faults`` and ``rejected`` are kept."""
+        self._start(q, "reset: waiting for the first command")
+
+    def fault(self, reason: str, now_s: float) -> bool:
+        """Latch FAULT for ``reason`` at ``now_s`` (s): hold the set-point where it is; record
+        it in ``faults``. Returns whether FAULT was newly entered."""
+        entered = self.state != DriverState.FAULT
+        if entered:
+            self.hold_since_s = now_s
+        self.state, self.reason = DriverState.FAULT, reason
+        self.target = self.q.copy()
+        self.faults.append((now_s, reason))
+        return entered
+
+    # ------------------------------------------------------------------ commands
+    def command(self, q_cmd: np.ndarray, now_s: float, tick: int = -1) -> list[LimitEvent]:
+        """Accept a set-point (of command tick ``tick``, at ``now_s`` s) as the target, made
+        safe (eq. 17 and the tip order with the clearance); returns why it was changed.
+
+        Refused (one ``REFUSED`` event, the target unchanged): every command while FAULT is
+        latched; a command that is not 2n finite numbers, or is beyond the reach of the
+        watchdog time from the current set-point, which also latches FAULT."""
+        if self.state == DriverState.FAULT:
+            return [LimitEvent(LimitKind.REFUSED,
+                               f"refused: FAULT latched: {self.reason}; reset needed")]
+        n = self.robot.n
+        why = ""
+        try:
+            q_cmd = finite_array("q_cmd", q_cmd, (2 * n,), "commanded joints")
+        except (ControlStop, ValueError) as exc:
+            why = str(exc)
+        else:
+            far = np.abs(q_cmd - self.q) / (self.reach * (1.0 + REACH_TOLERANCE))
+            j = int(np.argmax(far))
+            if far[j] > 1.0:
+                unit = "m" if j < n else "rad"
+                why = (f"{_joint_name(j, n)} = {q_cmd[j]:.6g} {unit} is "
+                       f"{abs(q_cmd[j] - self.q[j]):.6g} {unit} from the set-point "
+                       f"{self.q[j]:.6g} {unit}, beyond the {self.reach[j]:.6g} {unit} its "
+                       f"speed limit covers in the watchdog time ({1e3 * self.watchdog_s:.0f} "
+                       "ms)")
+        if why:
             self.rejected += 1
-            return [LimitEvent(LimitKind.REFUSED, f"refused: {exc}")]
+            self.fault(f"command refused: {why}", now_s)
+            return [LimitEvent(LimitKind.REFUSED, f"refused: {why}; FAULT latched")]
+        safe, reasons = clearance_limits(q_cmd, self.q, self.robot, self.clearance_m)
         self.target = safe
         self.target_tick = tick
         self.last_command_s = now_s
-        if self.state != DriverState.ENABLED:
+        if self.state == DriverState.DISABLED:
             self.state, self.reason, self.hold_since_s = DriverState.ENABLED, "", -1.0
         return reasons
 
     def advance(self, dt_s: float, now_s: float) -> np.ndarray:
-        """Move the axes toward the target for dt_s at the speed limits; the watchdog holds."""
+        """Move the set-point toward the target for ``dt_s`` (s) at the speed limits (each
+        joint at its own cap); the watchdog latches FAULT. Returns the set-point (m, rad)."""
+        self.q_from = self.q.copy()
         if (self.state == DriverState.ENABLED and self.last_command_s >= 0
                 and now_s - self.last_command_s > self.watchdog_s):
-            self.state = DriverState.FAULT
-            self.reason = (f"no valid command for {1e3 * (now_s - self.last_command_s):.0f} ms "
-                           f"(watchdog {1e3 * self.watchdog_s:.0f} ms): holding position")
-            self.hold_since_s = now_s
-            self.target = self.q.copy()
+            self.fault(f"no valid command for {1e3 * (now_s - self.last_command_s):.0f} ms "
+                       f"(watchdog {1e3 * self.watchdog_s:.0f} ms): holding position", now_s)
         if self.state != DriverState.ENABLED:
             return self.q
         delta = self.target - self.q
@@ -89,3 +262,49 @@ class DriverSafety:
         else:
             self.q = self.q + np.clip(delta, -reach, reach)
         return self.q
+
+    # ------------------------------------------------------------------ measured joints
+    def following_error(self, q_meas: np.ndarray) -> np.ndarray:
+        """How far each measured joint (m, rad) is from the set-point's latest motion: the
+        distance to the interval between ``q_from`` and ``q`` (0 inside it). Realtime, that
+        is one loop period's motion and the error is the axes' lag; lockstep, a command
+        steps the set-point by a whole control period at once and the axes, on their way,
+        are inside the interval: what counts is that they are not elsewhere."""
+        lo, hi = np.minimum(self.q_from, self.q), np.maximum(self.q_from, self.q)
+        return np.maximum(0.0, np.maximum(lo - q_meas, q_meas - hi))
+
+    def check_measured(self, q_meas: np.ndarray, now_s: float) -> str:
+        """Check the joints read back from the axes (m, rad) at ``now_s`` (s): finite, within
+        eq. 17 and the tip order (exactly, no clearance), within the following error of the
+        set-point. A failure latches FAULT; returns its reason ("" if they pass, or if FAULT
+        is already latched: then there is nothing more to stop)."""
+        if self.state == DriverState.FAULT:
+            return ""
+        n = self.robot.n
+        why = ""
+        q_meas = np.asarray(q_meas, dtype=float)
+        if q_meas.shape != (2 * n,) or not np.all(np.isfinite(q_meas)):
+            why = f"measured joints are not {2 * n} finite numbers: {q_meas!r}"
+        elif not self.robot.within_limits(q_meas[:n]):
+            A, b, labels = _beta_constraints(self.robot, 0.0)
+            over = A @ q_meas[:n] - b
+            j = int(np.argmax(over))
+            why = (f"measured joints outside eq. 17 / the tip order ({labels[j]}: "
+                   f"{1e3 * over[j]:.4g} mm beyond; beta = "
+                   f"{np.array2string(q_meas[:n], precision=6)} m)")
+        else:
+            ratio = self.following_error(q_meas) / self.following_tolerance
+            j = int(np.argmax(ratio))
+            if ratio[j] > 1.0:
+                unit = "m" if j < n else "rad"
+                why = (f"following error: {_joint_name(j, n)} measured {q_meas[j]:.6g} {unit}, "
+                       f"set-point {self.q[j]:.6g} {unit} (from {self.q_from[j]:.6g}): "
+                       f"{ratio[j] * self.following_tolerance[j]:.4g} {unit} off, limit "
+                       f"{self.following_tolerance[j]:.4g} {unit}")
+        if why:
+            self.fault(why, now_s)
+        return why
+
+
+def _joint_name(j: int, n: int) -> str:
+    return f"beta_{j + 1}" if j < n else f"alpha_{j - n + 1}"

@@ -4,13 +4,15 @@
 :class:`ctr_common.hardware.firmware_emulator.FirmwareEmulator` on a pty). Every request waits
 for its reply (``response_timeout_s``) and is retransmitted with a fresh sequence number at most
 ``retries`` times; a port that closes or fails, or a board that stops answering, ends in a
-:class:`SerialLinkError` and state FAULT, and :meth:`SerialMotorBackend.reconnect` brings it
-back when the port is there again.
+:class:`SerialLinkError` and state FAULT, and :meth:`SerialMotorBackend.reconnect` brings the
+link back when the port is there again, without enabling the board: a latch on the board
+(ESTOP, link watchdog) stays until an explicit :meth:`SerialMotorBackend.enable`.
 
 Safety: the only ways to move an axis are :meth:`SerialMotorBackend.command` and
 :meth:`SerialMotorBackend.step`, which put every set-point through
-:class:`ctr_common.hardware.safety.DriverSafety` (eq. 17, tip order, speed limits, 100 ms command
-watchdog) and send the position it approved (``safety.q``), and
+:class:`ctr_common.hardware.safety.DriverSafety` (eq. 17 and tip order with clearance, reach,
+speed limits, 100 ms command watchdog), send the position it approved (``safety.q``) and have
+it check the positions the board reports (eq. 17, following error), and
 :meth:`SerialMotorBackend.send_targets`, which refuses (:class:`UnsafeTargetError`, nothing
 sent) any configuration that violates eq. 17 or the tip order after rounding to counts. So
 no target outside the limits reaches the wire, whoever calls.
@@ -241,15 +243,18 @@ class SerialMotorBackend:
 
     def reconnect(self, port: str | None = None, baud: int | None = None, *,
                   attempts: int = 1, delay_s: float = 0.1) -> BoardState:
-        """Close, reopen (``port`` or the last one) and :meth:`enable`; tries ``attempts``
-        times ``delay_s`` apart, then raises the last SerialLinkError."""
+        """Close, reopen (``port`` or the last one) and read the board's state; tries
+        ``attempts`` times ``delay_s`` apart, then raises the last SerialLinkError.
+
+        The board is not enabled: whatever it latched while the link was down (ESTOP, its
+        link watchdog) stays latched, and it stays disabled, until :meth:`enable` is called
+        on purpose."""
         last_exc: Exception | None = None
         for k in range(max(1, attempts)):
             if k:
                 time.sleep(delay_s)
             try:
-                self.open(port or self.port, baud or self.baud)
-                state = self.enable()
+                state = self.open(port or self.port, baud or self.baud)
                 self.stats.reconnects += 1
                 return state
             except (SerialLinkError, BoardRefusedError) as exc:
@@ -276,7 +281,9 @@ class SerialMotorBackend:
 
     def enable(self) -> BoardState:
         """ENABLE (clears ESTOP / watchdog latches, opens the sequence window), HOME if the
-        board is not homed, then READ_STATE. Clears a link FAULT if all of it succeeds."""
+        board is not homed, then READ_STATE. Clears a link FAULT if all of it succeeds.
+        BoardRefusedError if the board NAKs (ESTOP_LATCHED while its emergency-stop input
+        is active)."""
         with self._lock:
             self._expect_ack(self._transact(Enable()), MsgType.ENABLE)
             state = self.read_state()
@@ -369,9 +376,10 @@ class SerialMotorBackend:
              dt_s: float | None = None) -> CommandResult:
         """One driver period: ``safety.advance(dt_s, now_s)``; if DriverSafety is ENABLED send
         its approved position ``safety.q`` (SET_TARGETS), otherwise (DISABLED: no command
-        yet; FAULT: its 100 ms watchdog holds) only READ_STATE, so the board keeps the last
-        approved target and its link watchdog stays fed. Call it every driver period.
-        ``dt_s`` as in :meth:`command`."""
+        yet; FAULT: latched, holding) only READ_STATE, so the board keeps the last approved
+        target and its link watchdog stays fed; then ``safety.check_measured`` on the
+        positions the board answered with (a failure latches FAULT). Call it every driver
+        period. ``dt_s`` as in :meth:`command`."""
         if dt_s is None:  # time since the last step, never more than the watchdog time
             dt_s = (0.0 if self._last_step_s is None
                     else min(max(0.0, now_s - self._last_step_s), safety.watchdog_s))
@@ -379,8 +387,11 @@ class SerialMotorBackend:
         q = safety.advance(dt_s, now_s)
         if safety.state == "ENABLED":
             q_sent = np.array(q, dtype=float)
-            return CommandResult(self.send_targets(q_sent), [], q_sent)
-        return CommandResult(self.read_state(), [], None)
+            res = CommandResult(self.send_targets(q_sent), [], q_sent)
+        else:
+            res = CommandResult(self.read_state(), [], None)
+        safety.check_measured(res.state.q, now_s)
+        return res
 
     # ------------------------------------------------------------------ internals
     def _fault(self, reason: str) -> None:
@@ -580,7 +591,8 @@ class SerialAxes:
         return self._io(self.backend.open, self.port, self.baud).q
 
     def enable(self) -> np.ndarray:
-        """From here on the board expects a frame every < 200 ms."""
+        """ENABLE (and HOME if needed): from here on the board expects a frame every < 200 ms.
+        AxesError if the board refuses (its emergency-stop input is active)."""
         return self._io(self.backend.enable).q
 
     def write(self, q: np.ndarray | None) -> None:
@@ -594,7 +606,8 @@ class SerialAxes:
         return state.q
 
     def reconnect(self) -> np.ndarray:
-        return self._io(self.backend.reconnect).q
+        """Re-open ``port`` and read the board; it is not enabled (see :meth:`enable`)."""
+        return self._io(self.backend.reconnect, self.port, self.baud).q
 
     def close(self) -> None:
         self.backend.close()

@@ -2,7 +2,9 @@
 
 They are exactly where they were last sent (ros2_control's mock hardware, which mirrors
 commands into states): the motion limits are those of the driver's safety, which moves the
-set-point at its speed limits. A simulated plant follows the joint states they produce.
+set-point at its speed limits, and the driver's checks of the measured joints (eq. 17,
+following error) always pass. They have no link to lose and nothing to enable. A simulated
+plant follows the joint states they produce.
 """
 
 from __future__ import annotations
@@ -34,6 +36,7 @@ class SimAxes:
         return self._q.copy()
 
     def reconnect(self) -> np.ndarray:
+        """Nothing to re-open; the axes are where they were (not re-enabled: nothing is)."""
         return self._q.copy()
 
     def close(self) -> None:

@@ -1,0 +1,374 @@
+"""The driver guards what the axes really do: clearance to the limits, measured joints within
+eq. 17, following error, refused absurd commands, and a FAULT latch that only reset() clears
+(also across a board that is lost and comes back). Real parts: DriverSafety, MotorDriver,
+SimAxes, and SerialAxes on the firmware emulator over a pseudo-terminal.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import fields
+
+import numpy as np
+import pytest
+
+from ctr_common.control.limits import LimitKind
+from ctr_common.hardware.driver import MotorDriver
+from ctr_common.hardware.firmware_emulator import FirmwareEmulator
+from ctr_common.hardware.protocol import Flags
+from ctr_common.hardware.safety import DriverSafety
+from ctr_common.hardware.serial_axes import SerialAxes, SerialMotorBackend
+from ctr_common.hardware.sim_axes import SimAxes
+from ctr_common.runtime.messages import JointCommand
+from ctr_common.runtime.states import DriverState
+from tests.builders import KHADEM
+
+Q0 = np.array(KHADEM.start_q)
+ALPHA1 = np.array([0, 0, 0, 1.0, 0, 0])  # a turn of tube 1 (rad)
+C = 0.0005  # the default clearance (m)
+
+
+def slacks(beta: np.ndarray) -> np.ndarray:
+    """How far (m) ``beta`` is inside each limit of the khadem2019 design, written out:
+    beta_min 0.300 m, eps 0.010 m, tube lengths 0.431, 0.332, 0.174 m."""
+    b1, b2, b3 = beta
+    return np.array([
+        b1 + 0.300,                        # beta_1 >= -beta_min
+        b2 - b1 - 0.010,                   # beta_2 >= beta_1 + eps
+        (b1 + 0.431) - (b2 + 0.332),       # tip order 1-2
+        b3 - b2 - 0.010,                   # beta_3 >= beta_2 + eps
+        (b2 + 0.332) - (b3 + 0.174),       # tip order 2-3
+        -b3,                               # beta_3 <= 0
+    ])
+
+
+def _wait(pred, timeout: float = 10.0, what: str = "") -> None:
+    t0 = time.monotonic()
+    while not pred():
+        assert time.monotonic() - t0 < timeout, f"timed out waiting for {what}"
+        time.sleep(0.002)
+
+
+class OffsetAxes(SimAxes):
+    """Ideal axes whose encoders can be made to lie: ``offset`` (m, rad) is added to what they
+    report (a slipped encoder), a fault the real parts cannot otherwise produce."""
+
+    def __init__(self, q0: np.ndarray) -> None:
+        super().__init__(q0)
+        self.offset = np.zeros_like(self._q)
+        self.written: list[np.ndarray] = []
+
+    def write(self, q: np.ndarray | None) -> None:
+        if q is not None:
+            self.written.append(np.array(q))
+        super().write(q)
+
+    def read(self) -> np.ndarray:
+        return super().read() + self.offset
+
+
+def _driver(axes, lockstep: bool, **kw) -> tuple[MotorDriver, list, list]:
+    joints, statuses = [], []
+    d = MotorDriver(KHADEM, axes, control_period_s=0.05, loop_period_s=0.005,
+                    max_speed_beta_m_s=0.05, max_speed_alpha_rad_s=3.0,
+                    watchdog_s=kw.pop("watchdog_s", 0.1), lockstep=lockstep,
+                    publish_joints=joints.append, publish_status=statuses.append,
+                    log=logging.getLogger("test-guard"), **kw)
+    d.open()
+    return d, joints, statuses
+
+
+class Running:
+    """MotorDriver.run in a thread, stopped and joined on exit."""
+
+    def __init__(self, d: MotorDriver) -> None:
+        self.stop = threading.Event()
+        self.th = threading.Thread(target=d.run, args=(self.stop,), daemon=True)
+
+    def __enter__(self) -> Running:
+        self.th.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop.set()
+        self.th.join(timeout=5)
+        assert not self.th.is_alive()
+
+
+# ------------------------------------------------------------------ clearance
+@pytest.mark.parametrize("start_beta", [
+    [-0.299, -0.201, -0.044],   # 1 mm inside beta_min and both tip orders
+    [-0.023, -0.012, -0.001],   # 1 mm inside both eps gaps and the entry point
+])
+def test_clearance_keeps_targets_inside_for_commands_on_and_over_the_bounds(start_beta):
+    q0 = np.r_[start_beta, Q0[3:]]
+    near = np.flatnonzero(slacks(q0[:3]) < 0.002)             # the limits 1 mm away
+    assert near.size == 3
+    np.testing.assert_allclose(slacks(q0[:3])[near], 0.001, atol=1e-12)
+    s = DriverSafety(KHADEM, q0, clearance_m=C)
+    rng = np.random.default_rng(17)
+    # the rows a of the limits a . beta <= b, in the order of slacks()
+    A = np.array([[-1, 0, 0], [1, -1, 0], [-1, 1, 0], [0, 1, -1], [0, -1, 1], [0, 0, 1.0]])
+    t, on_bound, over_bound, clamped = 0.0, 0, 0, 0
+    for _ in range(300):
+        cmd = s.q + np.r_[rng.uniform(-0.0005, 0.0005, 3), rng.uniform(-0.1, 0.1, 3)]
+        j = rng.choice(near)
+        over = rng.choice([0.0, rng.uniform(0.0, 0.002)])   # on the bound, or beyond it
+        cmd[:3] += (slacks(cmd[:3])[j] + over) * A[j] / (A[j] @ A[j])   # limit j's bound + over
+        assert abs(slacks(cmd[:3])[j] + over) < 1e-12
+        on_bound += over == 0.0
+        over_bound += over > 0.0
+        events = s.command(cmd, t)
+        assert s.state == DriverState.ENABLED, s.reason
+        clamped += bool(events)
+        assert all(e.kind == LimitKind.JOINT_LIMIT for e in events)
+        assert np.all(slacks(s.target[:3]) >= C - 1e-12), slacks(s.target[:3])
+        np.testing.assert_array_equal(s.target[3:], cmd[3:])  # rotations untouched
+        for _ in range(10):
+            t += 0.005
+            s.advance(0.005, t)
+            assert np.all(slacks(s.q[:3]) >= C - 1e-12)
+    assert on_bound > 50 and over_bound > 50 and clamped == 300
+
+
+def test_a_start_on_a_bound_is_accepted_and_never_commanded_deeper():
+    q0 = Q0.copy()
+    q0[0] = -0.300                                 # exactly on beta_1 >= -beta_min
+    s = DriverSafety(KHADEM, q0, clearance_m=C)   # no error
+    assert slacks(s.q[:3])[0] == 0.0
+
+    def goto(beta_1: float) -> float:
+        s.command(np.r_[beta_1, q0[1:]], 0.0)
+        for _ in range(20):
+            s.advance(0.005, 0.0)
+        return float(s.target[0])
+
+    assert goto(-0.301) == pytest.approx(-0.300, abs=1e-11)   # deeper: kept where it is
+    assert goto(-0.2997) == -0.2997                 # out into the band: accepted
+    assert goto(-0.300) == pytest.approx(-0.2997, abs=1e-11)   # not back to where it was
+    assert goto(-0.2990) == -0.2990                 # out of the band (1 mm inside)
+    assert goto(-0.302) == pytest.approx(-0.2995, abs=1e-11)   # now the full 0.5 mm clearance
+    assert s.state == DriverState.ENABLED
+    with pytest.raises(ValueError, match="clearance_m"):
+        DriverSafety(KHADEM, q0, clearance_m=-1e-3)
+
+
+def test_emulated_encoders_stay_inside_while_commands_push_into_the_tip_order():
+    """Lockstep on the emulated board: tube 2 pushed into the tip order with tube 1 every
+    tick, tube 1 moving in and out at the controller's speed (1.25 mm a tick). The board's
+    axes, which do not move together, never cross the tip order: no FAULT on any pass."""
+    q0 = Q0.copy()
+    q0[1] = -0.1878                                   # 1 mm inside the tip order 1-2
+    emu = FirmwareEmulator(q0=q0).start()
+    axes = SerialAxes(SerialMotorBackend(KHADEM), emu.device_path, 115200)
+    try:
+        d, joints, _ = _driver(axes, lockstep=True)
+        rng = np.random.default_rng(3)
+        with Running(d):
+            _wait(lambda: len(joints) == 1, what="the initial state")
+            for k in range(40):
+                step = np.array([rng.choice([-1.0, 1.0]), 1.0, 0, 0, 0, 0]) * 0.025 * 0.05
+                d.on_command(JointCommand(q=joints[-1].setpoint + step, tick=k, t_sim=0.05 * k))
+                _wait(lambda k=k: len(joints) == k + 2, what=f"tick {k}")
+        assert d.faults == [] and d.safety.state == DriverState.ENABLED
+        tip_order = np.array([slacks(j.q[:3])[2] for j in joints[1:]])
+        set_points = np.array([slacks(j.setpoint[:3])[2] for j in joints[1:]])
+        assert set_points.min() == pytest.approx(C, abs=1e-9)   # pushed onto the clearance
+        assert tip_order.min() >= 0.0                          # measured: never across
+    finally:
+        axes.close()
+        emu.stop()
+
+
+# ------------------------------------------------------------------ absurd commands
+def test_alpha_of_1e6_rad_is_refused_latches_fault_and_the_axes_do_not_move():
+    axes = OffsetAxes(Q0)
+    d, joints, _ = _driver(axes, lockstep=True)
+    with Running(d):
+        _wait(lambda: len(joints) == 1, what="the initial state")
+        ok = Q0 + np.array([0, 0, 0, 0.1, 0, 0])
+        d.on_command(JointCommand(q=ok, tick=0, t_sim=0.0))
+        _wait(lambda: len(joints) == 2, what="tick 0")
+        sent = len(axes.written)
+        d.on_command(JointCommand(q=Q0 + np.array([0, 0, 0, 1e6, 0, 0]), tick=1, t_sim=0.05))
+        _wait(lambda: len(joints) == 3, what="tick 1")   # answered even so
+        d.on_command(JointCommand(q=ok, tick=2, t_sim=0.1))   # a valid one does not re-enable
+        _wait(lambda: len(joints) == 4, what="tick 2")
+    assert [j.tick for j in joints] == [-1, 0, 1, 2]
+    assert joints[2].state == joints[3].state == DriverState.FAULT
+    np.testing.assert_array_equal(joints[3].q, ok)      # held where tick 0 left them
+    np.testing.assert_array_equal(joints[3].setpoint, ok)
+    assert len(axes.written) == sent                    # nothing sent after the refusal
+    assert d.safety.state == DriverState.FAULT and "alpha_1 = 1e+06 rad" in d.safety.reason
+    assert next(str(e) for e in d.limited if e.kind == LimitKind.REFUSED).startswith(
+        "refused: alpha_1 = 1e+06 rad")
+    assert len(d.faults) == 1 and d.faults[0][0] == 0.05
+    st = d.status()
+    assert st.state == DriverState.FAULT and st.rejected == 1 and "1e+06" in st.reason
+
+
+# ------------------------------------------------------------------ measured joints
+def test_measured_joints_outside_eq17_latch_fault_and_reset_needs_them_inside():
+    axes = OffsetAxes(Q0)
+    d, joints, _ = _driver(axes, lockstep=True)
+    with Running(d):
+        _wait(lambda: len(joints) == 1, what="the initial state")
+        d.on_command(JointCommand(q=Q0, tick=0, t_sim=0.0))
+        _wait(lambda: len(joints) == 2, what="tick 0")
+        assert joints[1].state == DriverState.ENABLED
+        axes.offset[0] = -0.0145      # beta_1 reads -0.3003 m: 0.3 mm behind -beta_min
+        _wait(lambda: d.safety.state == DriverState.FAULT, what="the FAULT")
+        assert "measured joints outside eq. 17" in d.safety.reason
+        assert "beta_1 >= -beta_min: 0.3 mm beyond" in d.safety.reason
+        d.on_command(JointCommand(q=Q0 + 0.1 * ALPHA1, tick=1, t_sim=0.05))
+        _wait(lambda: len(joints) == 3, what="tick 1")
+        assert joints[2].state == DriverState.FAULT
+        np.testing.assert_array_equal(axes._q, Q0)          # the axes did not move
+        why = d.reset("test")
+        assert why.startswith("measured joints outside eq. 17") and d.safety.state == "FAULT"
+        axes.offset[0] = 0.0
+        assert d.reset("test") == ""
+        assert d.safety.state == DriverState.DISABLED
+        d.on_command(JointCommand(q=Q0 + 0.1 * ALPHA1, tick=2, t_sim=0.1))
+        _wait(lambda: len(joints) == 4, what="tick 2")
+    assert joints[3].state == DriverState.ENABLED
+    np.testing.assert_allclose(joints[3].q, Q0 + 0.1 * ALPHA1, atol=1e-15)
+    assert len(d.faults) == 1
+
+
+def test_following_error_latches_fault_on_a_board_whose_axis_cannot_keep_up():
+    """The emulated board's alpha_1 turns at 0.3 rad/s while the driver's set-point moves at
+    3 rad/s: the axis falls behind and the driver stops it."""
+    emu = FirmwareEmulator(max_speed_alpha_rad_s=0.3).start()
+    axes = SerialAxes(SerialMotorBackend(KHADEM), emu.device_path, 115200)
+    try:
+        d, joints, _ = _driver(axes, lockstep=False, watchdog_s=1.0)   # reach: 3 rad
+        with Running(d):
+            _wait(lambda: len(joints) > 0, what="the initial state")
+            d.on_command(JointCommand(q=Q0 + 1.0 * ALPHA1, tick=0))
+            _wait(lambda: d.safety.state == DriverState.FAULT, what="the FAULT")
+            reason = d.safety.reason
+            held = d.safety.q.copy()
+            _wait(lambda: emu.velocities_counts() == (0,) * 6, what="the axes to stop")
+            sent = emu.received_total
+            time.sleep(0.05)
+            assert emu.received_total == sent      # FAULT: READ_STATE only, no target
+        assert reason.startswith("following error: alpha_1 measured")
+        assert "limit 0.1 rad" in reason
+        np.testing.assert_array_equal(d.safety.target, held)
+        assert emu.targets_counts() == axes.backend.last_sent_counts   # it holds there
+        np.testing.assert_allclose(axes.backend.scales.to_q(axes.backend.last_sent_counts),
+                                   held, atol=1e-4)
+        assert len(d.faults) == 1
+    finally:
+        axes.close()
+        emu.stop()
+
+
+# ------------------------------------------------------------------ the latch
+def test_watchdog_fault_is_latched_a_valid_command_does_not_re_enable_reset_does():
+    d, joints, statuses = _driver(SimAxes(Q0), lockstep=False, watchdog_s=0.2)
+    target = Q0 + np.array([0, 0, 0.002, 0.1, 0, 0])
+    d.on_command(JointCommand(q=target, tick=0))
+    d._period(1, 0)
+    assert d.safety.state == DriverState.ENABLED
+    time.sleep(0.3)                               # no command for longer than the watchdog
+    d._period(2, 1)
+    assert d.safety.state == DriverState.FAULT and "watchdog" in d.safety.reason
+    held = d.safety.q.copy()
+    d.on_command(JointCommand(q=held, tick=1))    # valid, but FAULT is latched
+    d._period(3, 2)
+    assert d.safety.state == DriverState.FAULT
+    (refused,) = d.safety.command(held, d.now())
+    assert refused.kind == LimitKind.REFUSED
+    assert str(refused).startswith("refused: FAULT latched: no valid command for")
+    assert str(refused).endswith("; reset needed")
+    np.testing.assert_array_equal(joints[-1].q, held)
+    assert d.reset("test") == ""
+    assert d.safety.state == DriverState.DISABLED and statuses[-1].state == "DISABLED"
+    d.on_command(JointCommand(q=held + 0.01 * ALPHA1, tick=2))
+    d._period(4, 3)
+    assert d.safety.state == DriverState.ENABLED and joints[-1].state == DriverState.ENABLED
+    assert len(d.faults) == 1 and "watchdog" in d.faults[0][1]
+    assert {f.name for f in fields(d.status())} == {
+        "seq", "stamp", "run_id", "source",  # every message's
+        "state", "reason", "last_command_age_s", "hold_since_s", "last_command_s", "limited",
+        "rejected"}
+
+
+# ------------------------------------------------------------------ a board lost and back
+def test_board_killed_and_back_stays_fault_not_enabled_until_reset():
+    emu = FirmwareEmulator().start()
+    axes = SerialAxes(SerialMotorBackend(KHADEM), emu.device_path, 115200)
+    emu2 = None
+    try:
+        d, joints, _ = _driver(axes, lockstep=False, watchdog_s=2.0)
+        with Running(d):
+            _wait(lambda: len(joints) > 0, what="the initial state")
+            d.on_command(JointCommand(q=Q0 + 0.2 * ALPHA1, tick=0))
+            _wait(lambda: emu.received_total > 0, what="a target on the board")
+            emu.stop()                                        # the board is gone
+            _wait(lambda: d.safety.reason.startswith("axes: "), what="the link FAULT")
+            assert d.safety.state == DriverState.FAULT
+            assert d.reset("test").startswith("axes unreachable: ")
+            here = joints[-1].q
+            emu2 = FirmwareEmulator(q0=here).start()          # back, at another device
+            axes.port = emu2.device_path
+            _wait(lambda: "axes reconnected after: " in d.safety.reason, what="reconnect")
+            assert d.safety.state == DriverState.FAULT
+            assert d.safety.reason.endswith("; reset needed")
+            time.sleep(0.05)
+            assert Flags.ENABLED not in emu2.flags and emu2.requests["Enable"] == 0
+            d.on_command(JointCommand(q=here, tick=1))         # does not re-enable
+            time.sleep(0.05)
+            assert d.safety.state == DriverState.FAULT and emu2.received_total == 0
+            assert d.reset("test") == ""                      # ENABLE (and HOME) on the board
+            assert Flags.ENABLED in emu2.flags and d.safety.state == DriverState.DISABLED
+            d.on_command(JointCommand(q=d.safety.q + 0.05 * ALPHA1, tick=2))
+            _wait(lambda: emu2.received_total > 0, what="a target on the new board")
+            assert d.safety.state == DriverState.ENABLED
+        assert [why.split(":")[0] for _t, why in d.faults] == ["axes"]
+    finally:
+        axes.close()
+        emu.stop()
+        if emu2 is not None:
+            emu2.stop()
+
+
+@pytest.mark.parametrize("how", ["request", "input"])
+def test_reconnect_leaves_a_board_estop_latched_and_reset_reports_a_refusal(how):
+    """ESTOP latched on the board while the driver moves: the next target is refused, FAULT;
+    reconnecting does not clear the latch. ``request``: the ESTOP request (protocol) — an
+    explicit reset's ENABLE clears it. ``input``: the board's emergency-stop input — while
+    it is held the board refuses ENABLE, and reset says so."""
+    emu = FirmwareEmulator().start()
+    axes = SerialAxes(SerialMotorBackend(KHADEM), emu.device_path, 115200)
+    try:
+        d, joints, _ = _driver(axes, lockstep=False, watchdog_s=2.0)
+        with Running(d):
+            _wait(lambda: len(joints) > 0, what="the initial state")
+            d.on_command(JointCommand(q=Q0 + 0.2 * ALPHA1, tick=0))
+            _wait(lambda: emu.received_total > 0, what="a target on the board")
+            if how == "request":
+                axes.backend.estop()
+            else:
+                emu.press_estop()
+            _wait(lambda: "ESTOP_LATCHED" in d.safety.reason, what="the FAULT")
+            assert d.safety.state == DriverState.FAULT
+            _wait(lambda: "axes reconnected after: " in d.safety.reason, what="reconnect")
+            time.sleep(0.05)
+            assert Flags.ESTOP in emu.flags and Flags.ENABLED not in emu.flags
+            held = emu.positions_counts()
+            if how == "input":
+                why = d.reset("test")
+                assert "ENABLE refused: ESTOP_LATCHED" in why, why
+                assert d.safety.state == DriverState.FAULT and Flags.ESTOP in emu.flags
+                emu.release_estop()
+            assert d.reset("test") == ""
+            assert Flags.ESTOP not in emu.flags and Flags.ENABLED in emu.flags
+            assert emu.positions_counts() == held and d.safety.state == DriverState.DISABLED
+    finally:
+        axes.close()
+        emu.stop()
