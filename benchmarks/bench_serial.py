@@ -74,8 +74,9 @@ def main() -> None:
             for k in range(args.cycles):
                 now = time.monotonic() - t0
                 # a slow circle in the rotations and a small in/out of tube 3 (m, rad)
+                # (all start at q0: the driver refuses a first command beyond its reach)
                 q_cmd = q0 + np.array([0.0, 0.0, 0.005 * math.sin(now), 0.5 * math.sin(now),
-                                       0.5 * math.cos(now), 0.2 * math.sin(2 * now)])
+                                       0.5 * (1.0 - math.cos(now)), 0.2 * math.sin(2 * now)])
                 s = time.perf_counter()
                 backend.command(q_cmd, now, safety)  # dt: time since the last step
                 lat[k] = time.perf_counter() - s

@@ -78,7 +78,7 @@ def main() -> int:
                 m = rss_mb(pid)
                 if m == m:
                     samples.setdefault(name, []).append((t, m))
-        out, err = proc.communicate()
+        proc.communicate()
     finally:
         if proc.poll() is None:
             proc.terminate()
