@@ -151,7 +151,7 @@ def test_a_flood_does_not_delay_the_newest_command():
         inbox.close()
     assert got is not None and seen[-1] == -7
     assert len(seen) < 10_000 and inbox.dropped > 0
-    assert seen == sorted(seen[:-1]) + [-7]  # never an older one after a newer one
+    assert seen == [*sorted(seen[:-1]), -7]  # never an older one after a newer one
 
 
 def test_run_control_of_another_run_is_refused(tmp_path):
