@@ -299,6 +299,8 @@ def _driver_args(p: argparse.ArgumentParser) -> None:
                    help="the running run's folder (its secrets/ and deploy.toml)")
     p.add_argument("--timeout", type=float, default=5.0, metavar="S",
                    help="wait this long for the driver to confirm (s)")
+    p.add_argument("--tls-host", default=None,
+                   help="this host's certificate name (with [bus] tls_dir; default tls_host)")
 
 
 @command("driver", "talk to a running run's motor driver (reset a latched FAULT)",
@@ -309,13 +311,14 @@ def _driver(args: argparse.Namespace) -> int:
     from ctr_common.runtime.keys import Keys
     from ctr_common.runtime.messages import DriverReset, DriverStatus, encode
     from ctr_common.runtime.security import RunSecrets
+    from ctr_common.runtime.service import with_tls
 
     run_dir = Path(args.run_dir)
     if not (run_dir / "deploy.toml").is_file():
         raise ValueError(f"{run_dir} is not a run folder (no deploy.toml)")
     spec = load_deploy(str(run_dir / "deploy.toml"))
     bus = service_bus(spec.bus_config)
-    bus = type(bus)(mode="client", connect=bus.connect)
+    bus = with_tls(type(bus)(mode="client", connect=bus.connect), spec, args.tls_host)
     if spec.bus.security == "password":
         secrets = RunSecrets.load(run_dir / "secrets")
         run_id = secrets.run_id
@@ -343,6 +346,33 @@ def _driver(args: argparse.Namespace) -> int:
               file=sys.stderr)
         return 1
     print(f"motor driver {st.state}: {st.reason or 'reset'}")
+    return 0
+
+
+# ---------------------------------------------------------------------------- keys
+def _keys_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("action", choices=("generate",),
+                   help="generate: a lab CA (kept if the folder has one) and host certificates")
+    p.add_argument("--out", required=True, help="the certificate folder ([bus] tls_dir)")
+    p.add_argument("--host", action="append", required=True, metavar="NAME[=ADDR,...]",
+                   help="a host and the addresses (IPs, DNS names) it is reached at; repeat")
+    p.add_argument("--days", type=int, default=825, help="validity (days)")
+
+
+@command("keys", "certificates for mutual TLS between the run's hosts", _keys_args)
+def _keys(args: argparse.Namespace) -> int:
+    from ctr_common.runtime.tls import generate_keys
+
+    if not 1 <= args.days <= 36500:
+        raise ValueError(f"--days {args.days}: must be in [1, 36500]")
+    hosts = {}
+    for h in args.host:
+        name, _, addrs = h.partition("=")
+        hosts[name.strip()] = [a.strip() for a in addrs.split(",") if a.strip()]
+    for path in generate_keys(Path(args.out), hosts, args.days):
+        print(path)
+    print(f"copy ca.pem and <host>.pem/.key to each host; keep {Path(args.out) / 'ca.key'} "
+          "off the robot's network")
     return 0
 
 

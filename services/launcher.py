@@ -22,7 +22,7 @@ import sys
 import threading
 import time
 import uuid
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import zenoh
@@ -33,6 +33,7 @@ from ctr_common.runtime.keys import Keys
 from ctr_common.runtime.messages import Message, RunControl, encode
 from ctr_common.runtime.run_log import RunCollector, save_run_log, summarize
 from ctr_common.runtime.security import RunSecrets
+from ctr_common.runtime.service import with_tls
 
 # exit codes of ``ctr launch`` (docs/architecture.md, "Exit codes")
 EXIT_OK = 0          # every planned step ran; no FAULT, no watchdog hold
@@ -245,7 +246,10 @@ class Launcher:
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self._check_no_live_run()
         # the run's deploy as it ran (``ctr driver reset --run-dir`` finds the bus in it)
-        (self.run_dir / "deploy.toml").write_text(self.deploy.to_toml())
+        tls = self.deploy.tls_folder
+        (self.run_dir / "deploy.toml").write_text(replace(  # its own paths, absolute
+            self.deploy, bus=replace(self.deploy.bus, tls_dir=str(tls) if tls else "")
+        ).to_toml())
         (self.run_dir / "run.json").write_text(json.dumps(
             {"run_id": self.run_id, "recording_id": self.recording_id}))
         bus = self.deploy.bus_config
@@ -253,8 +257,8 @@ class Launcher:
         rc = 0
         message = ""
         plan = self._plan()
-        router = BusConfig(mode="router", listen=bus.listen, connect=bus.connect,
-                           multicast=bus.multicast)
+        router = with_tls(BusConfig(mode="router", listen=bus.listen, connect=bus.connect,
+                                    multicast=bus.multicast), self.deploy)
         if self.deploy.bus.security == "password":
             self.secrets = RunSecrets.generate(
                 self.run_dir / "secrets", self.run_id, self.keys.robot,

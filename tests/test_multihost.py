@@ -1,9 +1,11 @@
 """Two hosts: the robot PC's services in one network namespace, a compute host's worker in
-another, joined by a veth pair (real kernel network stack, real TCP between two addresses).
+another, joined by a veth pair (real kernel network stack, real TCP between two addresses),
+every link mutual TLS with certificates from `ctr keys generate`.
 
-The worker joins with the run's secrets folder (as copied from the robot PC) and serves the
-controller's steps; the same worker with another run's secrets, and an anonymous session, are
-refused. Skips (saying why) where namespaces cannot be made (not root, no iproute2).
+The worker joins with its host's certificate and the run's secrets folder (as copied from the
+robot PC) and serves the controller's steps. A host whose certificate is of another CA, the
+same worker with another run's secrets, and a plain session are all refused. Skips (saying
+why) where namespaces cannot be made (not root, no iproute2).
 """
 
 from __future__ import annotations
@@ -71,7 +73,14 @@ def test_a_worker_on_another_host_serves_the_run_and_strangers_are_refused(tmp_p
     robot_ns, worker_ns = two_hosts
     deploy, port = _deploy(tmp_path, duration_s=15.0, services__model_workers=1,
                            services__remote_workers=("worker-box1",))
-    text = deploy.read_text().replace("127.0.0.1", ROBOT_IP)
+    certs, foreign = tmp_path / "certs", tmp_path / "foreign-certs"
+    for folder, hosts in ((certs, ["robot-pc=" + ROBOT_IP, "box1=" + WORKER_IP]),
+                          (foreign, ["box1=" + WORKER_IP])):
+        subprocess.run([sys.executable, "-m", "services.cli", "keys", "generate", "--out",
+                        str(folder), *[a for h in hosts for a in ("--host", h)]],
+                       check=True, capture_output=True, timeout=60, cwd=ROOT)
+    text = deploy.read_text().replace("tcp/127.0.0.1", f"tls/{ROBOT_IP}").replace(
+        'tls_dir = ""', f'tls_dir = "{certs}"').replace('tls_host = ""', 'tls_host = "robot-pc"')
     deploy.write_text(text)
     run_dir = tmp_path / "two-hosts"
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
@@ -90,20 +99,28 @@ def test_a_worker_on_another_host_serves_the_run_and_strangers_are_refused(tmp_p
         # "copied" to the compute host: a folder of its own, as scp would leave it
         copied = tmp_path / "box1-secrets"
         shutil.copytree(run_dir / "secrets", copied)
-        bus = json.dumps({"mode": "client", "connect": [f"tcp/{ROBOT_IP}:{port}"]})
+        bus = json.dumps({"mode": "client", "connect": [f"tls/{ROBOT_IP}:{port}"]})
         worker = [sys.executable, "-m", "services.cli", "service", "model_worker", "--name",
-                  "worker-box1", "--deploy", str(deploy), "--bus", bus]
+                  "worker-box1", "--deploy", str(deploy), "--bus", bus, "--tls-host", "box1"]
         # strangers on the compute host: another run's secrets, and no secrets at all
         other = tmp_path / "other-run"
         RunSecrets.generate(other, "9" * 32, "ctr1", ["worker-box1"], True)
         refused = subprocess.run(_in(worker_ns, *worker, "--secrets", str(other)),
                                  capture_output=True, text=True, timeout=120, env=env, cwd=ROOT)
         assert refused.returncode == 1 and "cannot join the run's bus" in refused.stderr
-        anon = subprocess.run(_in(worker_ns, sys.executable, "-c", (
-            "import zenoh, json; c = zenoh.Config(); c.insert_json5('mode', '\"client\"'); "
-            f"c.insert_json5('connect/endpoints', json.dumps(['tcp/{ROBOT_IP}:{port}'])); "
-            "zenoh.open(c)")), capture_output=True, text=True, timeout=60, env=env)
-        assert anon.returncode != 0 and "Unable to connect" in anon.stderr
+        # the right secrets, but the certificate of another CA: refused at the TLS handshake
+        foreign_deploy = tmp_path / "foreign.toml"
+        foreign_deploy.write_text(text.replace(str(certs), str(foreign)))
+        no_cert = subprocess.run(_in(worker_ns, *[foreign_deploy if a == str(deploy) else a
+                                                  for a in worker], "--secrets", str(copied)),
+                                 capture_output=True, text=True, timeout=120, env=env, cwd=ROOT)
+        assert no_cert.returncode == 1 and "cannot join the run's bus" in no_cert.stderr
+        for scheme in ("tcp", "tls"):  # a plain session, and TLS without a certificate
+            anon = subprocess.run(_in(worker_ns, sys.executable, "-c", (
+                "import zenoh, json; c = zenoh.Config(); c.insert_json5('mode', '\"client\"'); "
+                f"c.insert_json5('connect/endpoints', json.dumps(['{scheme}/{ROBOT_IP}:{port}'])"
+                "); zenoh.open(c)")), capture_output=True, text=True, timeout=60, env=env)
+            assert anon.returncode != 0 and "Unable to connect" in anon.stderr, scheme
         remote = subprocess.Popen(_in(worker_ns, *worker, "--secrets", str(copied)),
                                   stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                                   env=env, cwd=ROOT)
@@ -119,5 +136,6 @@ def test_a_worker_on_another_host_serves_the_run_and_strangers_are_refused(tmp_p
     assert m is not None and int(m.group(1)) > 0, served_text
     res = json.loads((run_dir / "results.json").read_text())
     assert res["completed"] and res["controllers"]["reshaping"]["rmse_mm"] < 2.0
-    print(f"two hosts: the remote worker served {m.group(1)} batches over the veth pair")
+    print(f"two hosts: the remote worker served {m.group(1)} batches over mTLS on the veth "
+          "pair")
     _no_process_left(run_dir)

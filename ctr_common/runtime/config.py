@@ -102,6 +102,10 @@ class BusTable:
     connect: tuple[str, ...] = _key((), "endpoints the services dial (default: listen)",
                                     item=str)
     multicast: bool = _key(False, "multicast scouting (loopback has none)")
+    tls_dir: str = _key("", "folder of ctr keys generate (relative to the deploy file): "
+                        "mutual TLS on every link, with tls/ endpoints")
+    tls_host: str = _key("", "this host's certificate name in tls_dir (services started "
+                         "elsewhere pass --tls-host)")
     security: str = _key("password", "password: per-run credentials and access control on "
                          "every link (docs/security.md); none: an open bus, for debugging",
                          choices=("password", "none"))
@@ -297,6 +301,17 @@ class DeployConfig:
         b = self.bus
         return BusConfig(mode=b.mode, listen=b.listen, connect=b.connect,
                          multicast=b.multicast)
+
+    @property
+    def tls_folder(self) -> Path | None:
+        """``[bus] tls_dir`` as a path (relative to the deploy file's folder), or None."""
+        d = self.bus.tls_dir
+        if not d:
+            return None
+        p = Path(d)
+        if not p.is_absolute() and not self.source.startswith("<"):
+            p = Path(self.source).parent / p
+        return p.resolve()
 
     @property
     def uses_cameras(self) -> bool:
@@ -508,6 +523,14 @@ def _check_across(cfg: DeployConfig) -> None:
             set(remote)) != len(remote):
         _fail(src, "services", "remote_workers", list(remote),
               "must be distinct names 'worker-<host>...' of letters, digits, '_' and '-'")
+    endpoints = (*cfg.bus.listen, *cfg.bus.connect)
+    tls_eps = [ep for ep in endpoints if ep.startswith("tls/")]
+    if cfg.bus.tls_dir and len(tls_eps) != len(endpoints):
+        _fail(src, "bus", "listen", list(endpoints), "must all be tls/ endpoints when "
+              "[bus] tls_dir is set (a tcp/ link would bypass TLS)")
+    if tls_eps and not (cfg.bus.tls_dir and cfg.bus.tls_host):
+        _fail(src, "bus", "tls_dir", cfg.bus.tls_dir, "tls/ endpoints need [bus] tls_dir "
+              "and tls_host (ctr keys generate)")
     if not cfg.bus.listen:
         _fail(src, "bus", "listen", [], "must give the launcher's router at least one endpoint")
     r = cfg.robot

@@ -36,6 +36,7 @@ from ctr_common.runtime.keys import Keys
 from ctr_common.runtime.messages import Message, RunControl, encode
 from ctr_common.runtime.security import RunSecrets, SecretsError
 from ctr_common.runtime.supervision import die_with_parent, watch_launcher
+from ctr_common.runtime.tls import tls_settings
 
 
 @dataclass
@@ -105,6 +106,15 @@ class Context:
             self.log.info("alive as %s (%s mode)", self.alive_key, self.mode)
 
 
+def with_tls(bus: BusConfig, deploy: DeployConfig, host: str | None = None) -> BusConfig:
+    """``bus`` with the deploy's mutual TLS (``[bus] tls_dir``) as ``host`` (default
+    ``[bus] tls_host``), or unchanged without TLS."""
+    folder = deploy.tls_folder
+    if folder is None:
+        return bus
+    return bus.with_settings(tls_settings(folder, host or deploy.bus.tls_host))
+
+
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser()
     p.add_argument("--deploy", default=None, help="deploy TOML (default: embedded sim)")
@@ -116,6 +126,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--run-id", default="", help="the launcher's id of the run")
     p.add_argument("--secrets", default=None,
                    help="the run's secrets folder (bus credentials and access control)")
+    p.add_argument("--tls-host", default=None,
+                   help="this host's certificate name in [bus] tls_dir (default: tls_host)")
     p.add_argument("--launcher-pid", type=int, default=None,
                    help="stop when this process (the launcher) dies")
     p.add_argument("--duration", type=float, default=None)
@@ -141,6 +153,7 @@ def main(service: str, run: Callable[[Context], int], argv: list[str] | None = N
         robot, q0 = check_against_robot(deploy)
         bus = (BusConfig.from_dict(json.loads(args.bus)) if args.bus
                else service_bus(deploy.bus_config))
+        bus = with_tls(bus, deploy, args.tls_host)
         if args.secrets:
             secrets = RunSecrets.load(Path(args.secrets))
             args.run_id = args.run_id or secrets.run_id  # a remote worker: the folder says
