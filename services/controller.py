@@ -94,7 +94,9 @@ def run(ctx: Context) -> int:
             js_recv = joints.received_stamp
             meas = wait_tick([tips, unavailable], k, 20.0)
             if js is None or meas is None:
-                ctx.log.error("lockstep: no measurement for tick %d", k)
+                ctx.log.error("lockstep: no %s for tick %d", " and no ".join(
+                    what for what, m in (("joint state", js), ("tip measurement", meas))
+                    if m is None), k)
                 return 1
             if isinstance(meas, TipUnavailable):  # no tip from bad data: hold, say why
                 last = JointCommand(q=js.setpoint, tick=k, t_sim=t)

@@ -375,9 +375,9 @@ class Launcher:
         if not self.status_line:
             return
         with col.lock:
-            if not col.statuses:
+            last = col.last_status
+            if last is None:
                 return
-            last = col.statuses[max(col.statuses)]
             drv = col.driver_last.state if col.driver_last else "?"
         sys.stderr.write(f"\rt = {last.t_sim:6.2f} / {duration_s:.1f} s  error "
                          f"{1e3 * last.error_m:7.3f} mm  isotropy {last.isotropy:.4f}  step "
@@ -393,7 +393,7 @@ class Launcher:
         planned = round(self.deploy.run.duration_s / self.deploy.run.control_period_s)
         final = col.final
         steps_run = (final.tick if final is not None
-                     else (max(col.statuses) + 1 if col.statuses else 0))
+                     else (col.last_status.tick + 1 if col.last_status is not None else 0))
         faults = [{"reason": d.reason, "hold_since_s": d.hold_since_s,
                    "last_command_s": d.last_command_s}
                   for d in col.driver if d.state == "FAULT"]

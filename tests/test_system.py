@@ -218,7 +218,8 @@ def test_killed_controller_driver_holds_and_launcher_names_it(tmp_path):
     fault = res["driver_fault"]
     assert fault is not None and "watchdog" in fault["reason"]
     period = 0.005
-    assert 0.0 < fault["hold_since_s"] - fault["last_command_s"] <= 0.1 + period + 0.002
+    watchdog = load_deploy(str(deploy)).motor_driver.watchdog_s
+    assert 0.0 < fault["hold_since_s"] - fault["last_command_s"] <= watchdog + period + 0.002
     _no_process_left(run_dir)
 
 
@@ -227,7 +228,7 @@ def test_garbage_on_every_key_is_rejected_while_the_run_goes_on(tmp_path, lockst
 
     from ctr_common.runtime.bus import BusConfig, open_session
     from ctr_common.runtime.keys import Keys
-    from ctr_common.runtime.messages import JointCommand, TipMeasurement, encode
+    from ctr_common.runtime.messages import JointState, TipMeasurement, encode
 
     # an open bus ([bus] security = "none"): with the run's credentials on, an outsider
     # cannot connect at all (tests/test_security.py); here the services' own checks are tried
@@ -237,8 +238,10 @@ def test_garbage_on_every_key_is_rejected_while_the_run_goes_on(tmp_path, lockst
     log = run_dir / "logs" / "controller.log"
     _wait_for(lambda: log.exists() and "alive" in log.read_text(), 120, "the services")
     keys = Keys("ctr1")
-    good_cmd = encode(JointCommand(q=np.zeros(6)))
-    wrong_version = good_cmd.replace(b'"v":2', b'"v":9')
+    # a joint state: the plant and the controller decode every one they get (the driver's
+    # command inbox decodes only the newest of a burst, so most of a flood is dropped unread)
+    good_js = encode(JointState(q=np.zeros(6), setpoint=np.zeros(6)))
+    wrong_version = good_js.replace(b'"v":2', b'"v":9')
     nan_tip = encode(TipMeasurement(tip=np.zeros(3))).replace(
         np.zeros(3).tobytes(), np.full(3, np.nan).tobytes())
     payloads = [b"", b"\x00garbage\xff", wrong_version, nan_tip, b"CTR\x01" + b"\xff" * 40]

@@ -95,8 +95,8 @@ class RunConfig:
 class BusTable:
     """``[bus]``: how the processes meet (the launcher's session is the router)."""
 
-    mode: str = _key("peer", "services link directly (peer) or all through the router "
-                     "(client)", choices=("peer", "client"))
+    mode: str = _key("client", "all through the router (client) or services link directly "
+                     "(peer; only with security = \"none\")", choices=("peer", "client"))
     listen: tuple[str, ...] = _key(("tcp/127.0.0.1:7447",), "the launcher's router endpoints",
                                    item=str)
     connect: tuple[str, ...] = _key((), "endpoints the services dial (default: listen)",
@@ -231,7 +231,8 @@ class MotorDriverConfig:
                         "docs/serial-protocol.md)", choices=("sim", "serial"))
     loop_period_s: float = _key(0.005, "realtime driver loop period (s)", lo=0.0, hi=0.1,
                                 lo_open=True)
-    watchdog_s: float = _key(0.1, "no valid command for this long: hold, FAULT (s)", lo=0.0,
+    watchdog_s: float = _key(0.25, "no valid command for this long: hold, FAULT (latched) "
+                             "(s; 5 control periods)", lo=0.0,
                              hi=10.0, lo_open=True)
     max_speed_beta_m_s: float = _key(0.05, "translation speed limit (m/s)", lo=0.0, hi=1.0,
                                      lo_open=True)
@@ -523,6 +524,10 @@ def _check_across(cfg: DeployConfig) -> None:
             set(remote)) != len(remote):
         _fail(src, "services", "remote_workers", list(remote),
               "must be distinct names 'worker-<host>...' of letters, digits, '_' and '-'")
+    if cfg.bus.mode == "peer" and cfg.bus.security != "none":
+        _fail(src, "bus", "mode", "peer", "peer links with password authentication lost a "
+              "run's first messages (3 of 20 lockstep runs here, docs/security.md): use "
+              "mode = \"client\", or security = \"none\" on a bus you trust")
     endpoints = (*cfg.bus.listen, *cfg.bus.connect)
     tls_eps = [ep for ep in endpoints if ep.startswith("tls/")]
     if cfg.bus.tls_dir and len(tls_eps) != len(endpoints):

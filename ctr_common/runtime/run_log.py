@@ -126,22 +126,38 @@ def save_run_log(log: dict, path: str | Path) -> None:
     np.savez_compressed(path, **{k: v for k, v in log.items() if isinstance(v, np.ndarray)})
 
 
+# the columns of one controller step as the collector keeps it (one float64 row)
+_STEP = ("t", "tick", "wall_stamp", "due_stamp", "lateness_ms", "deadline_missed",
+         "isotropy", "isotropy_mm", "isotropy_ume", "cost", "model_margin", "step_ms",
+         "clamps", "speed_limited", "stability_limited", "meas_tick")
+# the plant's truth kept per tick: t_sim, margin, snapped, tip (3), q (2n)
+_TRUTH_KEEP = 4096  # plant ticks kept for joining (40 s at 100 Hz; statuses follow in ms)
+
+
 @dataclass
 class RunCollector:
-    """What a multiprocess run publishes, gathered into a run log: the controller's statuses,
-    the plant's truth and the driver's states. The ``on_*`` methods take Zenoh samples and
-    count the ones they cannot decode in ``rejected``."""
+    """What a multiprocess run publishes, aggregated into a run log as it arrives: one compact
+    row per controller step (joined with the plant's truth of the tick it acted on), the snap
+    events, and the driver's changes of state. Memory grows by one row per control step and
+    nothing else: the truth is kept for the latest plant ticks only. The ``on_*`` methods take
+    Zenoh samples and count the ones they cannot decode in ``rejected``."""
 
-    statuses: dict[int, ControllerStatus] = field(default_factory=dict)
-    truth: dict[int, PlantTruth] = field(default_factory=dict)  # without their backbones
+    steps: list[np.ndarray] = field(default_factory=list)   # rows of _STEP + x_d + x_m
+    truth_of: list[np.ndarray | None] = field(default_factory=list)  # per step: its truth
+    truth: dict[int, np.ndarray] = field(default_factory=dict)
+    snap_events: list = field(default_factory=list)
     driver: list[DriverStatus] = field(default_factory=list)   # each change of state/reason
     driver_last: DriverStatus | None = None
+    last_status: ControllerStatus | None = None
     done: threading.Event = field(default_factory=threading.Event)
     final: ControllerStatus | None = None
     paused: int = 0          # controller ticks held (no tip, driver FAULT, stale input)
+    held: int = 0            # of those, held on purpose in time (no tip, driver FAULT)
     pause_reasons: dict[str, int] = field(default_factory=dict)
     rejected: int = 0
     lock: threading.Lock = field(default_factory=threading.Lock)
+    _waiting: dict[int, list[int]] = field(default_factory=dict)  # meas_tick -> step rows
+    _last_tip: np.ndarray | None = None
 
     def _decode(self, sample, kind):
         try:
@@ -159,18 +175,44 @@ class RunCollector:
                 self.final = st
                 self.done.set()
             elif st.state == ControllerState.ENABLED:
-                self.statuses[st.tick] = st
+                kinds = st.limit_kinds
+                row = np.array([
+                    st.t_sim, st.tick, st.stamp, st.due_stamp, st.lateness_ms,
+                    st.deadline_missed, st.isotropy, st.isotropy_mm, st.isotropy_ume, st.cost,
+                    st.margin, st.step_ms,
+                    sum(k in (LimitKind.JOINT_LIMIT, LimitKind.MEASURED_OUTSIDE) for k in kinds),
+                    LimitKind.SPEED in kinds, LimitKind.STABILITY in kinds, st.meas_tick,
+                    *st.x_desired, *st.x_measured], dtype=float)
+                self.steps.append(row)
+                tr = self.truth.get(st.meas_tick)
+                self.truth_of.append(tr)
+                if tr is None:
+                    self._waiting.setdefault(st.meas_tick, []).append(len(self.steps) - 1)
+                self.last_status = st
             elif st.state == ControllerState.PAUSED:
                 self.paused += 1
+                self.held += not st.deadline_missed  # held on purpose, in time
                 why = st.reason.split(":")[0]
                 self.pause_reasons[why] = self.pause_reasons.get(why, 0) + 1
 
     def on_truth(self, sample) -> None:
+        from ctr_common.sim.plant import SnapEvent
+
         tr = self._decode(sample, PlantTruth)
-        if tr is not None:
-            tr.backbone = tr.backbone[:0]  # the run log keeps tips and joints only
-            with self.lock:
-                self.truth[tr.tick] = tr
+        if tr is None:
+            return
+        row = np.concatenate([[tr.t_sim, tr.margin, tr.snapped], tr.tip, tr.q])
+        with self.lock:
+            if tr.snapped:
+                before = tr.tip if self._last_tip is None else self._last_tip
+                self.snap_events.append(SnapEvent(tr.t_sim, tr.tip_jump_m, tuple(tr.q.tolist()),
+                                                  tuple(before.tolist()), tuple(tr.tip.tolist())))
+            self._last_tip = tr.tip
+            self.truth[tr.tick] = row
+            for i in self._waiting.pop(tr.tick, ()):
+                self.truth_of[i] = row
+            while len(self.truth) > _TRUTH_KEEP:
+                del self.truth[next(iter(self.truth))]
 
     def on_driver(self, sample) -> None:
         st = self._decode(sample, DriverStatus)
@@ -183,52 +225,40 @@ class RunCollector:
 
     def log(self, robot: Robot, realtime: bool) -> dict:
         """The run log of the steps the controller reported (in tick order)."""
-        from ctr_common.sim.plant import SnapEvent
-
+        n = robot.n
         with self.lock:
-            ticks = sorted(self.statuses)
-            log = new_run_log(len(ticks), 2 * robot.n)
-            log["steps_done"] = len(ticks)
-            truths = [self.truth[k] for k in sorted(self.truth)]
-            log["snap_events"] = [
-                SnapEvent(tr.t_sim, tr.tip_jump_m, tuple(tr.q.tolist()),
-                          tuple((tr.tip if i == 0 else truths[i - 1].tip).tolist()),
-                          tuple(tr.tip.tolist()))
-                for i, tr in enumerate(truths) if tr.snapped]
-            for i, k in enumerate(ticks):
-                st = self.statuses[k]
-                log["t"][i] = st.t_sim
-                log["tick"][i] = k
-                log["wall_stamp"][i] = st.stamp
-                log["due_stamp"][i] = st.due_stamp
-                log["lateness_ms"][i] = st.lateness_ms
-                log["deadline_missed"][i] = st.deadline_missed
-                log["x_desired"][i] = st.x_desired
-                log["x_measured"][i] = st.x_measured
-                log["isotropy"][i] = st.isotropy
-                log["isotropy_mm"][i] = st.isotropy_mm
-                log["isotropy_ume"][i] = st.isotropy_ume
-                log["cost"][i] = st.cost
-                log["model_margin"][i] = st.margin
-                log["step_ms"][i] = st.step_ms
-                log["clamps"][i] = sum(kind in (LimitKind.JOINT_LIMIT, LimitKind.MEASURED_OUTSIDE)
-                                       for kind in st.limit_kinds)
-                log["speed_limited"][i] = LimitKind.SPEED in st.limit_kinds
-                log["stability_limited"][i] = LimitKind.STABILITY in st.limit_kinds
-                tr = self.truth.get(st.meas_tick)
+            rows = sorted(zip(self.steps, self.truth_of, strict=True), key=lambda r: r[0][1])
+            log = new_run_log(len(rows), 2 * n)
+            log["steps_done"] = len(rows)
+            log["snap_events"] = list(self.snap_events)
+            c = {name: i for i, name in enumerate(_STEP)}
+            for i, (st, tr) in enumerate(rows):
+                for name in ("t", "wall_stamp", "due_stamp", "lateness_ms", "isotropy",
+                             "isotropy_mm", "isotropy_ume", "cost", "step_ms"):
+                    log[name][i] = st[c[name]]
+                log["tick"][i] = int(st[c["tick"]])
+                log["deadline_missed"][i] = bool(st[c["deadline_missed"]])
+                log["model_margin"][i] = st[c["model_margin"]]
+                log["clamps"][i] = int(st[c["clamps"]])
+                log["speed_limited"][i] = bool(st[c["speed_limited"]])
+                log["stability_limited"][i] = bool(st[c["stability_limited"]])
+                x_d, x_m = st[len(_STEP):len(_STEP) + 3], st[len(_STEP) + 3:len(_STEP) + 6]
+                log["x_desired"][i], log["x_measured"][i] = x_d, x_m
                 if tr is not None:
-                    log["x_true"][i] = tr.tip
-                    log["q"][i] = tr.q
-                    log["margin"][i] = tr.margin
-                    log["limit_violation_mm"][i] = 1e3 * eq17_violation_m(robot, tr.q[:robot.n])
-                    log["snapped"][i] = tr.snapped
-                    log["error_m"][i] = float(np.linalg.norm(st.x_desired - tr.tip))
+                    tip, q = tr[3:6], tr[6:6 + 2 * n]
+                    log["x_true"][i] = tip
+                    log["q"][i] = q
+                    log["margin"][i] = tr[1]
+                    log["limit_violation_mm"][i] = 1e3 * eq17_violation_m(robot, q[:n])
+                    log["snapped"][i] = bool(tr[2])
+                    log["error_m"][i] = float(np.linalg.norm(x_d - tip))
             if self.final is not None and self.final.state == ControllerState.FAULT:
                 log["stopped"] = f"controller fault: {self.final.reason}"
             # every tick up to the last one reached is due a command within T: those without
-            # one (skipped, held, late) are misses
-            met = int(np.sum(~log["deadline_missed"]))
+            # one (skipped, stale input, late) are misses; a tick held on purpose in time (no
+            # tip, the driver in FAULT) is not
+            met = int(np.sum(~log["deadline_missed"])) + self.held
             reached = (self.final.tick if self.final is not None
-                       else (ticks[-1] + 1 if ticks else 0))
+                       else (int(rows[-1][0][1]) + 1 if rows else 0))
             log["deadline_misses"] = max(0, reached - met) if realtime else 0
         return log

@@ -1,0 +1,84 @@
+"""The camera against the encoders: the driver's check that the tip the cameras see is where the
+model puts it at the joints the encoders read (the way the dVRK checks its potentiometers
+against its encoders).
+
+Two independent sensors of one robot must agree within what the model's own error allows.
+When they do not, one of them is wrong: a slipped or mis-homed axis, a camera knocked out of
+its calibration, a marker that came loose, a tube that is not the one in the design file.
+Whichever it is, the controller would steer with a false picture. :class:`TipConsistency`
+solves the model at the measured joints for each tip measurement and compares (world frame,
+m). Beyond ``warn_m`` it warns, at most once a second. Beyond ``hold_m`` for ``persist``
+measurements in a row it asks for a FAULT. A single outlier of the triangulation does not
+stop the robot; a disagreement that lasts does.
+
+The bounds must lie above the model's own error on the real robot. With the design's moduli
+off by up to 10 % (the simulated plant's default), the model and the plant differ by at most
+a few mm over the study's workspace. The defaults are 10 mm to warn and 20 mm to hold.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ctr_common.model.mechanics import Model
+
+__all__ = ["TipConsistency", "TipVerdict"]
+
+
+@dataclass(frozen=True)
+class TipVerdict:
+    """One comparison: ``distance_m`` between the measured and the model tip (NaN when the
+    model cannot solve the measured joints), and what to do: ``ok``, ``warn`` or ``hold``."""
+
+    action: str
+    distance_m: float
+    reason: str = ""
+
+
+@dataclass
+class TipConsistency:
+    """Compares each measured tip with the model's tip at the measured joints (see module)."""
+
+    model: Model
+    warn_m: float = 0.01
+    hold_m: float = 0.02
+    persist: int = 3
+    force_n: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    beyond: int = 0              # measurements in a row beyond hold_m
+    worst_m: float = 0.0
+    checked: int = 0
+    _guess: object | None = None
+    _last_warn: float = -1e9
+
+    def __post_init__(self) -> None:
+        if not (0 < self.warn_m <= self.hold_m and self.persist >= 1):
+            raise ValueError(f"TipConsistency: need 0 < warn_m <= hold_m and persist >= 1, "
+                             f"got {self.warn_m}, {self.hold_m}, {self.persist}")
+
+    def check(self, q_measured: np.ndarray, tip_measured: np.ndarray) -> TipVerdict:
+        """Compare one measured tip (m, world) with the model at ``q_measured`` (m, rad)."""
+        sol = self.model.solve(np.asarray(q_measured, float), self.force_n, guess=self._guess)
+        if not sol.converged:
+            self._guess = None
+            return TipVerdict("ok", float("nan"), f"model: {sol.reason}")
+        self._guess = sol.guess
+        d = float(np.linalg.norm(np.asarray(tip_measured, float) - sol.tip))
+        self.checked += 1
+        self.worst_m = max(self.worst_m, d)
+        text = (f"the measured tip is {1e3 * d:.1f} mm from the model's tip at the measured "
+                "joints")
+        if d > self.hold_m:
+            self.beyond += 1
+            if self.beyond >= self.persist:
+                return TipVerdict("hold", d, f"{text} ({self.beyond} measurements beyond "
+                                             f"{1e3 * self.hold_m:g} mm): camera and "
+                                             "encoders disagree")
+        else:
+            self.beyond = 0
+        if d > self.warn_m and time.monotonic() - self._last_warn >= 1.0:
+            self._last_warn = time.monotonic()
+            return TipVerdict("warn", d, f"{text} (warning beyond {1e3 * self.warn_m:g} mm)")
+        return TipVerdict("ok", d)
