@@ -13,7 +13,7 @@ import os
 import sys
 
 from ctr_common.hardware.driver import AxesError, MotorDriver
-from ctr_common.runtime.messages import DriverReset, JointCommand
+from ctr_common.runtime.messages import DriverReset, JointCommand, TipMeasurement
 from ctr_common.runtime.service import Context, main
 
 
@@ -59,6 +59,28 @@ def run(ctx: Context) -> int:
                       single_source=True, newest_only=True)
     driver.inbox_rejected = lambda: inbox.rejected
 
+    # the camera against the encoders: the measured tip against the model at the measured
+    # joints (newest measurement only: a solve each, never a backlog)
+    tips = None
+    if cfg.tip_hold_m > 0:
+        from ctr_common.hardware.tip_check import TipConsistency
+        from ctr_common.model.mechanics import Model
+
+        check = TipConsistency(Model(ctx.robot), warn_m=cfg.tip_warn_m, hold_m=cfg.tip_hold_m)
+        check.model.solve(ctx.q0)  # load the compiled code now, not at the first tip
+
+        def on_tip(msg: TipMeasurement) -> None:
+            q = driver.measured_q
+            if q is None:
+                return
+            verdict = check.check(q, msg.tip)
+            if verdict.action == "warn":
+                ctx.log.warning("tip check: %s", verdict.reason)
+            elif verdict.action == "hold":
+                driver.fault(f"tip check: {verdict.reason}")
+
+        tips = ctx.inbox(ctx.keys.measured_cp, TipMeasurement, on_message=on_tip,
+                         newest_only=True)
     # a latched FAULT is cleared only by an explicit reset: the launcher or `ctr driver reset`
     resets = ctx.inbox(ctx.keys.driver_reset, DriverReset,
                        on_message=lambda m: driver.reset(m.by or m.source))
@@ -73,6 +95,10 @@ def run(ctx: Context) -> int:
     finally:
         inbox.close()
         resets.close()
+        if tips is not None:
+            tips.close()
+            ctx.log.info("tip check: %d tips, the farthest %.2f mm from the model", check.checked,
+                         1e3 * check.worst_m)
         axes.close()
     for t, why in driver.faults:
         ctx.log.error("FAULT at %.3f s: %s", t, why)

@@ -107,3 +107,23 @@ def test_a_watchdog_fault_latches_until_ctr_driver_reset(tmp_path):
           f"{res['controllers']['reshaping']['steps']} steps commanded; {ctl.count('WARN')} "
           "controller warnings")
     _no_process_left(run_dir)
+
+
+def test_a_tip_that_disagrees_with_the_encoders_holds_the_robot(tmp_path):
+    """The driver compares each measured tip with the model's tip at the joints it reads. The
+    plant's moduli are 10 % off the design's, so the two differ by about 1.5 mm: with bounds
+    of 0.5 mm (warn) and 1 mm (hold) that is a lasting disagreement, and the driver FAULTs;
+    with the default bounds (10 and 20 mm) the same run goes through (the system tests)."""
+    deploy, _ = _deploy(tmp_path, duration_s=1.5, motor_driver__tip_warn_m=0.0005,
+                        motor_driver__tip_hold_m=0.001)
+    run_dir = tmp_path / "tip-check"
+    rc, out, err = _finish(_launch(deploy, run_dir), timeout=300)
+    assert rc == 1, out + err
+    res = json.loads((run_dir / "results.json").read_text())
+    reasons = [f["reason"] for f in res["driver_fault_list"]]
+    assert reasons and "camera and encoders disagree" in reasons[0], reasons
+    assert res["pause_reasons"].get("driver FAULT", 0) > 0
+    drv = (run_dir / "logs" / "motor_driver.log").read_text()
+    assert "tip check" in drv
+    _no_process_left(run_dir)
+

@@ -323,3 +323,11 @@ def test_lockstep_through_the_rendered_cameras(tmp_path, lockstep_runs):
     # rendered before the stop), none refused
     assert m is not None and int(m.group(1)) >= 80 and int(m.group(2)) == 0, tri
     assert (dirs[0] / "camera_0.json").exists() and (dirs[0] / "camera_1.json").exists()
+
+
+def test_the_tip_check_stays_quiet_on_a_healthy_run(lockstep_runs):
+    drv = (lockstep_runs[0] / "logs" / "motor_driver.log").read_text()
+    m = re.search(r"tip check: (\d+) tips, the farthest ([\d.]+) mm", drv)
+    assert m is not None and int(m.group(1)) >= 29, drv
+    assert 0.0 < float(m.group(2)) < 10.0  # the model's own error, far below the bounds
+    print(f"healthy run: {m.group(1)} tips, the farthest {m.group(2)} mm from the model")

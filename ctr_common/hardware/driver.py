@@ -153,6 +153,7 @@ class MotorDriver:
         self._reported = 0              # faults already logged and sent to on_event
         self._sim_now = 0.0
         self._t0 = time.monotonic()
+        self.measured_q: np.ndarray | None = None  # the axes' last read-back (m, rad)
 
     @property
     def faults(self) -> list[tuple[float, str]]:
@@ -312,6 +313,7 @@ class MotorDriver:
             moving = s.state == DriverState.ENABLED
             self.axes.write(s.q if moving and self._pending else None)
             q = self.axes.read()
+            self.measured_q = q
             s.check_measured(q, self.now())
             moving = s.state == DriverState.ENABLED
             if self._pending and (not moving
@@ -325,8 +327,17 @@ class MotorDriver:
         s.advance(min(self.loop_period_s * max(1, k - k_last), s.watchdog_s), self.now())
         self.axes.write(s.q if s.state == DriverState.ENABLED else None)
         q = self.axes.read()
+        self.measured_q = q
         s.check_measured(q, self.now())
         self._publish_joints(self._joints(q, k, self.now()))
+
+    def fault(self, reason: str) -> None:
+        """Latch a FAULT for a reason found outside the loop (e.g. the tip check): hold,
+        report it; only :meth:`reset` clears it."""
+        with self._lock:
+            if self.safety is not None:
+                self.safety.fault(reason, self.now())
+                self._publish_status(self.status())
 
     def _lost(self, k: int, why: str) -> None:
         """The axes cannot be reached: FAULT (latched), reconnect attempts from the loop."""

@@ -244,6 +244,10 @@ class MotorDriverConfig:
                                     "set-point: FAULT (m)", lo=0.0, hi=0.1, lo_open=True)
     following_error_rad: float = _key(0.1, "measured rotation this far from the driver's "
                                       "set-point: FAULT (rad)", lo=0.0, hi=10.0, lo_open=True)
+    tip_warn_m: float = _key(0.01, "the measured tip this far from the model's tip at the "
+                             "measured joints: warn (m)", lo=0.0, hi=1.0, lo_open=True)
+    tip_hold_m: float = _key(0.02, "... this far for 3 measurements in a row: FAULT (m; 0: no "
+                             "check)", lo=0.0, hi=1.0)
     port: str = _key("", "serial: the board's device, or 'emulator'")
     baud: int = _key(460800, "serial baud rate", lo=1200, hi=20_000_000)
     counts_per_m: tuple[float, ...] = _key((1e6, 1e6, 1e6), "encoder counts per metre of each "
@@ -519,6 +523,10 @@ def _check_across(cfg: DeployConfig) -> None:
         if not all(_NAME.fullmatch(x) for x in names):
             _fail(src, table, key, names if table == "cameras" else names[0],
                   "must be names of letters, digits, '_' and '-' (they go into bus keys)")
+    md = cfg.motor_driver
+    if md.tip_hold_m and md.tip_hold_m < md.tip_warn_m:
+        _fail(src, "motor_driver", "tip_hold_m", md.tip_hold_m,
+              f"must be 0 (no check) or >= tip_warn_m ({md.tip_warn_m})")
     remote = cfg.services.remote_workers
     if any(not (_NAME.fullmatch(w) and w.startswith("worker-")) for w in remote) or len(
             set(remote)) != len(remote):
