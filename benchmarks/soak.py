@@ -43,13 +43,15 @@ def main() -> int:
     ap.add_argument("--period", type=float, default=0.05, help="control period (s)")
     ap.add_argument("--cameras", action="store_true", help="close the loop through cameras")
     ap.add_argument("--every", type=float, default=5.0, help="sampling interval (s)")
+    ap.add_argument("--no-recording", action="store_true", help="services record no .rrd")
     args = ap.parse_args()
     cfg = load_deploy("sim")
     start = cfg.services.start if args.cameras else tuple(
         s for s in cfg.services.start if s not in ("camera", "triangulation"))
     duration = 60.0 * args.minutes
     # the circle goes round again: a 10 min run is 33 laps of the study's 18 s circle
-    cfg = replace(cfg, run=replace(cfg.run, control_period_s=args.period, duration_s=duration),
+    cfg = replace(cfg, run=replace(cfg.run, control_period_s=args.period, duration_s=duration,
+                                   recording=not args.no_recording),
                   services=replace(cfg.services, start=start))
     tmp = Path(tempfile.mkdtemp(prefix="ctr-soak-"))
     deploy = tmp / "soak.toml"
@@ -84,7 +86,8 @@ def main() -> int:
             proc.terminate()
             proc.wait(30)
     print(f"soak: {args.minutes:g} min realtime, T = {1e3 * args.period:g} ms, "
-          f"{'cameras' if args.cameras else 'ideal sensor'}; exit {proc.returncode}")
+          f"{'cameras' if args.cameras else 'ideal sensor'}, recording "
+          f"{'off' if args.no_recording else 'on'}; exit {proc.returncode}")
     print(f"{'process':<16}{'RSS @1 min':>12}{'RSS end':>10}{'growth':>9}{'MB/min':>9}")
     worst = 0.0
     for name, rows in sorted(samples.items()):

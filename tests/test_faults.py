@@ -61,6 +61,7 @@ def test_a_worker_answering_nan_is_ignored_and_its_share_moves(tmp_path):
     res = json.loads((run_dir / "results.json").read_text())
     r = res["controllers"]["reshaping"]
     assert res["completed"] and r["steps"] == 120 and r["rmse_mm"] < 2.0
+    assert r["limit_violations"] == 0
     print(f"NaN worker: asked {answered[0]} times, run RMSE {r['rmse_mm']:.3f} mm")
     _no_process_left(run_dir)
 
@@ -98,6 +99,7 @@ def test_a_watchdog_fault_latches_until_ctr_driver_reset(tmp_path):
     assert res["driver_faults"] >= 1 and "watchdog" in res["driver_fault_list"][0]["reason"]
     assert res["pause_reasons"].get("driver FAULT", 0) > 0
     assert "motor driver FAULT" in res["message"] and not res["completed"]
+    assert res["controllers"]["reshaping"]["limit_violations"] == 0  # eq. 17 held throughout
     # motion resumed after the reset: commands were obeyed again until the end
     log = np.load(run_dir / "run_log.npz")
     assert log["t"][-1] > 12.0
@@ -123,6 +125,7 @@ def test_a_tip_that_disagrees_with_the_encoders_holds_the_robot(tmp_path):
     reasons = [f["reason"] for f in res["driver_fault_list"]]
     assert reasons and "camera and encoders disagree" in reasons[0], reasons
     assert res["pause_reasons"].get("driver FAULT", 0) > 0
+    assert res["controllers"]["reshaping"]["limit_violations"] == 0
     drv = (run_dir / "logs" / "motor_driver.log").read_text()
     assert "tip check" in drv
     _no_process_left(run_dir)

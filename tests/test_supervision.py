@@ -55,6 +55,7 @@ def test_no_service_outlives_its_launcher(tmp_path, sig):
         res = json.loads((run_dir / "results.json").read_text())
         assert res["completed"] is False and res["stopped_by"] == "operator (SIGTERM)"
         assert 0 < res["steps_run"] < res["steps_planned"] == 1200
+        assert res["controllers"]["reshaping"]["limit_violations"] == 0
     # the bus is free again: a new run on the same port can open it
     with open_session(BusConfig(mode="router", listen=(f"tcp/127.0.0.1:{port}",))):
         pass

@@ -124,7 +124,7 @@ class Steering:
         self._command_robot = self.robot if self.config.safe else model_only_limits(self.robot)
         self._sol: Solution | None = None
         self.mu_desired: np.ndarray | None = None
-        self._timings: deque[dict[str, float]] = deque(maxlen=10000)  # latest steps' parts
+        self._timings: deque[dict[str, float]] = deque(maxlen=2000)  # latest steps' parts (bounded)
 
     # ------------------------------------------------------------------ pieces
     def nominal(self, q_now: np.ndarray) -> Solution:
