@@ -130,3 +130,27 @@ def test_a_tip_that_disagrees_with_the_encoders_holds_the_robot(tmp_path):
     assert "tip check" in drv
     _no_process_left(run_dir)
 
+
+
+def test_the_board_killed_mid_run_latches_a_fault_and_the_run_says_so(tmp_path):
+    """HIL in realtime: the emulated board's process is killed (a board that loses power).
+    The driver loses the link and latches FAULT; the launcher stops the run naming the dead
+    board; nothing is left running, and no joint state was outside eq. 17."""
+    import os
+    import signal
+
+    deploy, _ = _deploy(tmp_path, base="hil", duration_s=20.0)
+    run_dir = tmp_path / "board-killed"
+    proc = _launch(deploy, run_dir, "--mode", "realtime")
+    _started(run_dir)
+    time.sleep(2.0)
+    pids = json.loads((run_dir / "pids.json").read_text())
+    os.kill(pids["firmware_emulator"], signal.SIGKILL)
+    rc, out, err = _finish(proc, timeout=120)
+    assert rc == 1 and "firmware_emulator died" in out + err, out + err
+    res = json.loads((run_dir / "results.json").read_text())
+    assert not res["completed"] and "firmware_emulator" in res["stopped_by"]
+    assert res["controllers"]["reshaping"]["limit_violations"] == 0
+    drv = (run_dir / "logs" / "motor_driver.log").read_text()
+    assert "FAULT" in drv, drv
+    _no_process_left(run_dir)
