@@ -14,7 +14,6 @@ import argparse
 import json
 import sys
 import time
-import uuid
 from collections.abc import Callable
 from pathlib import Path
 
@@ -306,10 +305,10 @@ def _driver_args(p: argparse.ArgumentParser) -> None:
 @command("driver", "talk to a running run's motor driver (reset a latched FAULT)",
          _driver_args)
 def _driver(args: argparse.Namespace) -> int:
-    from ctr_common.runtime.bus import Inbox, open_session, service_bus
+    from ctr_common.runtime.bus import Inbox, Sender, open_session, service_bus
     from ctr_common.runtime.config import load_deploy
     from ctr_common.runtime.keys import Keys
-    from ctr_common.runtime.messages import DriverReset, DriverStatus, encode
+    from ctr_common.runtime.messages import DriverReset, DriverStatus
     from ctr_common.runtime.security import RunSecrets
     from ctr_common.runtime.service import with_tls
 
@@ -334,9 +333,7 @@ def _driver(args: argparse.Namespace) -> int:
     with session_cm as session:
         status = Inbox(session, keys.status("motor_driver"), DriverStatus)
         time.sleep(0.3)
-        session.put(keys.driver_reset, encode(DriverReset(
-            by="ctr driver reset", seq=1, stamp=time.time(), run_id=run_id,
-            source=uuid.uuid4().hex[:16])))
+        session.put(keys.driver_reset, Sender(run_id).encode(DriverReset(by="ctr driver reset")))
         st = status.wait(lambda m: m.state != "FAULT", args.timeout)
         last = status.latest
         status.close()

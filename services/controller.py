@@ -57,6 +57,13 @@ def run(ctx: Context) -> int:
         ctx.publish(ctx.keys.status("controller"),
                     ControllerStatus.without_step(state, reason, tick=k, t_sim=t, **kw))
 
+    def hold(js: JointState, k: int, t: float, reason: str, due: float) -> JointCommand:
+        """Send the driver's own set-point back for tick k (PAUSED, why); the command sent."""
+        cmd = JointCommand(q=js.setpoint, tick=k, t_sim=t)
+        ctx.publish(ctx.keys.servo_jp, cmd)
+        status(ControllerState.PAUSED, k, t, reason, due_stamp=due)
+        return cmd
+
     K = round(duration / period)
     if not ctx.wait_for_start():
         return 0
@@ -99,9 +106,7 @@ def run(ctx: Context) -> int:
                     if m is None), k)
                 return 1
             if isinstance(meas, TipUnavailable):  # no tip from bad data: hold, say why
-                last = JointCommand(q=js.setpoint, tick=k, t_sim=t)
-                ctx.publish(ctx.keys.servo_jp, last)
-                status(ControllerState.PAUSED, k, t, f"no tip: {meas.reason}", due_stamp=due)
+                last = hold(js, k, t, f"no tip: {meas.reason}", due)
                 k += 1
                 continue
         else:
@@ -114,10 +119,7 @@ def run(ctx: Context) -> int:
                 k += 1
                 continue
         if js.state == DriverState.FAULT:  # the driver holds until reset: hold with it
-            last = JointCommand(q=js.setpoint, tick=k, t_sim=t)
-            ctx.publish(ctx.keys.servo_jp, last)
-            status(ControllerState.PAUSED, k, t, "driver FAULT: holding until it is reset",
-                   due_stamp=due)
+            last = hold(js, k, t, "driver FAULT: holding until it is reset", due)
             k += 1
             continue
         xd, xd_dot = traj.at(t)

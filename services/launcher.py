@@ -27,10 +27,10 @@ from pathlib import Path
 
 import zenoh
 
-from ctr_common.runtime.bus import BusConfig, live_names, open_session, service_bus
+from ctr_common.runtime.bus import BusConfig, Sender, live_names, open_session, service_bus
 from ctr_common.runtime.config import SERVICES, DeployConfig, check_against_robot
 from ctr_common.runtime.keys import Keys
-from ctr_common.runtime.messages import Message, RunControl, encode
+from ctr_common.runtime.messages import Message, RunControl
 from ctr_common.runtime.run_log import RunCollector, save_run_log, summarize
 from ctr_common.runtime.security import RunSecrets
 from ctr_common.runtime.service import with_tls
@@ -38,7 +38,7 @@ from ctr_common.runtime.service import with_tls
 # exit codes of ``ctr launch`` (docs/architecture.md, "Exit codes")
 EXIT_OK = 0          # every planned step ran; no FAULT, no watchdog hold
 EXIT_FAILED = 1      # a service died, a FAULT (controller or driver), a timeout
-EXIT_BAD_INPUT = 2   # bad deploy file, argument or run folder
+# 2: bad deploy file, argument or run folder (services/cli.py, before a run starts)
 EXIT_DEGRADED = 3    # stopped early, or more deadline misses than the deploy allows
 EXIT_INTERRUPTED = 130
 
@@ -75,8 +75,7 @@ class Launcher:
         self.status_line = status_line
         self.recording_id = str(uuid.uuid4())
         self.secrets: RunSecrets | None = None
-        self.source = uuid.uuid4().hex[:16]
-        self._seq = 0
+        self.sender = Sender(self.run_id)
         self.stopped_by = ""  # who ended the run early ("" when it ran to its end)
         self.interrupted = False
         self.lost_workers: list[str] = []
@@ -221,10 +220,7 @@ class Launcher:
 
     def _send(self, session: zenoh.Session, key: str, msg: Message) -> None:
         """Publish as the launcher (run id, source, sequence number)."""
-        self._seq += 1
-        msg.seq, msg.stamp = self._seq, time.time()
-        msg.run_id, msg.source = self.run_id, self.source
-        session.put(key, encode(msg))
+        session.put(key, self.sender.encode(msg))
 
     # ------------------------------------------------------------------ run
     def run(self, duration_s: float) -> tuple[int, dict]:

@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import threading
 import time
+import uuid
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -19,11 +20,12 @@ from typing import Any
 
 import zenoh
 
-from ctr_common.runtime.messages import Message, MessageError, decode
+from ctr_common.runtime.messages import Message, MessageError, decode, encode
 
 __all__ = [
     "BusConfig",
     "Inbox",
+    "Sender",
     "SenderGuard",
     "live_names",
     "open_session",
@@ -113,6 +115,24 @@ def service_bus(run_bus: BusConfig) -> BusConfig:
 def open_session(cfg: BusConfig) -> zenoh.Session:
     """Open a session (use it as a context manager so that it is closed)."""
     return zenoh.open(cfg.zenoh_config())
+
+
+@dataclass
+class Sender:
+    """What a sender puts in every message it publishes (docs/security.md): the run id, its
+    own source id (drawn once) and a sequence number that increases by one per message, with
+    the wall-clock stamp. The receiving end's :class:`SenderGuard` checks them."""
+
+    run_id: str
+    source: str = field(default_factory=lambda: uuid.uuid4().hex[:16])
+    seq: int = 0
+
+    def encode(self, msg: Message) -> bytes:
+        """``msg`` stamped as this sender's next message, encoded."""
+        self.seq += 1
+        msg.seq, msg.stamp = self.seq, time.time()
+        msg.run_id, msg.source = self.run_id, self.source
+        return encode(msg)
 
 
 @dataclass

@@ -82,10 +82,6 @@ class Keys:
         return self._alive()
 
     @property
-    def alive_all(self) -> str:
-        return self._alive("**")
-
-    @property
     def workers_alive(self) -> str:
         """The prefix of the model workers' tokens."""
         return self._alive("model_worker")

@@ -36,7 +36,7 @@ from pathlib import Path
 
 from ctr_common.runtime.keys import Keys
 
-__all__ = ["Member", "RunSecrets", "SecretsError", "role_of"]
+__all__ = ["Member", "RunSecrets", "SecretsError", "role_of", "write_private"]
 
 USERS_FILE = "users.txt"
 MEMBERS_FILE = "members.json"
@@ -132,9 +132,9 @@ class RunSecrets:
         os.chmod(folder, 0o700)
         out = cls(run_id=run_id, robot_key=robot_key, plant_measures=plant_measures,
                   members=members, folder=folder)
-        _write_private(folder / USERS_FILE,
+        write_private(folder / USERS_FILE,
                        "".join(f"{m.user}:{m.password}\n" for m in members.values()))
-        _write_private(folder / MEMBERS_FILE, json.dumps({
+        write_private(folder / MEMBERS_FILE, json.dumps({
             "run_id": run_id, "robot_key": robot_key, "plant_measures": plant_measures,
             "members": [asdict(m) for m in members.values()]}, indent=1))
         return out
@@ -219,8 +219,10 @@ def _zid() -> str:
     return "1" + secrets.token_hex(15)  # 31 hex digits; the leading 1 keeps it non-zero
 
 
-def _write_private(path: Path, text: str) -> None:
+def write_private(path: Path, data: str | bytes) -> None:
+    """Write a secret (a password file, a private key): created 0600, never readable by
+    others, not even for a moment."""
     fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-    with os.fdopen(fd, "w") as fh:
-        fh.write(text)
+    with os.fdopen(fd, "wb") as fh:
+        fh.write(data.encode() if isinstance(data, str) else data)
     os.chmod(path, 0o600)

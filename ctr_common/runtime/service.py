@@ -20,8 +20,6 @@ import logging
 import signal
 import sys
 import threading
-import time
-import uuid
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -30,10 +28,17 @@ import numpy as np
 import zenoh
 
 from ctr_common.model.robot import Robot
-from ctr_common.runtime.bus import BusConfig, Inbox, SenderGuard, open_session, service_bus
+from ctr_common.runtime.bus import (
+    BusConfig,
+    Inbox,
+    Sender,
+    SenderGuard,
+    open_session,
+    service_bus,
+)
 from ctr_common.runtime.config import DeployConfig, check_against_robot, load_deploy
 from ctr_common.runtime.keys import Keys
-from ctr_common.runtime.messages import Message, RunControl, encode
+from ctr_common.runtime.messages import Message, RunControl
 from ctr_common.runtime.security import RunSecrets, SecretsError
 from ctr_common.runtime.supervision import die_with_parent, watch_launcher
 from ctr_common.runtime.tls import tls_settings
@@ -55,24 +60,21 @@ class Context:
     recording_id: str
     recorder: object | None = None
     run_id: str = ""
-    source: str = field(default_factory=lambda: uuid.uuid4().hex[:16])
     started: threading.Event = field(default_factory=threading.Event)
     alive_key: str = ""
-    _seq: int = 0
     _pubs: dict = field(default_factory=dict)
     _token: object | None = None
 
+    def __post_init__(self) -> None:
+        self.sender = Sender(self.run_id)
+
     def publish(self, key: str, msg: Message, express: bool = True) -> None:
-        """Publish a message with this service's sequence number and wall-clock stamp."""
-        self._seq += 1
-        msg.seq = self._seq
-        msg.stamp = time.time()
-        msg.run_id, msg.source = self.run_id, self.source
+        """Publish a message stamped by this service (:class:`Sender`)."""
         pub = self._pubs.get(key)
         if pub is None:
             pub = self.session.declare_publisher(key, express=express)
             self._pubs[key] = pub
-        pub.put(encode(msg))
+        pub.put(self.sender.encode(msg))
 
     def reject(self, reason: str) -> None:
         self.log.warning(reason)

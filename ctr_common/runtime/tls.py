@@ -17,20 +17,15 @@ from __future__ import annotations
 
 import datetime as dt
 import ipaddress
-import os
 from pathlib import Path
+
+from ctr_common.runtime.security import write_private
 
 __all__ = ["TlsError", "generate_keys", "tls_settings"]
 
 
 class TlsError(ValueError):
     """A certificate folder is missing a file, or a host has no certificate in it."""
-
-
-def _write(path: Path, data: bytes, private: bool) -> None:
-    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600 if private else 0o644)
-    with os.fdopen(fd, "wb") as fh:
-        fh.write(data)
 
 
 def generate_keys(folder: Path, hosts: dict[str, list[str]], days: int = 825) -> list[Path]:
@@ -70,9 +65,9 @@ def generate_keys(folder: Path, hosts: dict[str, list[str]], days: int = 825) ->
                   key_agreement=False, encipher_only=False, decipher_only=False),
                   critical=True)
               .sign(ca_key, hashes.SHA256()))
-        _write(ca_key_path, ca_key.private_bytes(pem, serialization.PrivateFormat.PKCS8,
-                                                 serialization.NoEncryption()), True)
-        _write(ca_path, ca.public_bytes(pem), False)
+        write_private(ca_key_path, ca_key.private_bytes(
+            pem, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()))
+        ca_path.write_bytes(ca.public_bytes(pem))
         written += [ca_path, ca_key_path]
     for name, addresses in hosts.items():
         sans: list[x509.GeneralName] = []
@@ -94,9 +89,9 @@ def generate_keys(folder: Path, hosts: dict[str, list[str]], days: int = 825) ->
                                                       ExtendedKeyUsageOID.CLIENT_AUTH]),
                                critical=False)
                 .sign(ca_key, hashes.SHA256()))
-        _write(folder / f"{name}.key", key.private_bytes(
-            pem, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()), True)
-        _write(folder / f"{name}.pem", cert.public_bytes(pem), False)
+        write_private(folder / f"{name}.key", key.private_bytes(
+            pem, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()))
+        (folder / f"{name}.pem").write_bytes(cert.public_bytes(pem))
         written += [folder / f"{name}.pem", folder / f"{name}.key"]
     return written
 
