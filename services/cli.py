@@ -60,22 +60,49 @@ def _fk_args(p: argparse.ArgumentParser) -> None:
                    help="joint values beta_1..n (m) then alpha_1..n (rad)")
     p.add_argument("--force", nargs=3, type=float, default=(0.0, 0.0, 0.0),
                    metavar=("FX", "FY", "FZ"), help="tip force in N, world frame")
+    p.add_argument("--spring", nargs=4, type=float, action="append", default=[],
+                   metavar=("AX", "AY", "AZ", "K"),
+                   help="a linear spring at the tip: anchor (m, world frame) and stiffness "
+                        "(N/m; the paper's 0.154 N/mm is 154); repeat for several")
     p.add_argument("--robot", default=None, help="robot design TOML (default: khadem2019)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
+
+
+def springs_from_args(values: list[list[float]]):
+    """``--spring AX AY AZ K`` values as springs (ValueError naming a bad one)."""
+    from ctr_common.model.springs import springs_from_config
+
+    return springs_from_config({"anchor_m": v[:3], "stiffness_n_per_m": v[3]} for v in values)
 
 
 @command("fk", "forward kinematics: equilibrium shape and tip of one configuration", _fk_args)
 def _fk(args: argparse.Namespace) -> int:
     from ctr_common.model.mechanics import Model
+    from ctr_common.model.springs import solve_with_springs
 
     robot = load_robot(args.robot)
-    sol = Model(robot).solve(args.q, args.force)
+    springs = springs_from_args(args.spring)
+    model = Model(robot)
+    if springs:
+        sol = solve_with_springs(model, args.q, springs, force=args.force)
+    else:
+        sol = model.solve(args.q, args.force)
+    out = sol.summary()
+    if springs:
+        # force_n: the springs' total force on the tip at equilibrium; tip_force_n adds --force
+        out["tip_force_n"] = out["force_n"]
+        out["force_n"] = (sol.details["springs"]["force_n"] if sol.converged
+                          else [float("nan")] * 3)
+        out["springs"] = [sp.to_dict() for sp in springs]
     if args.json:
-        print(json.dumps(sol.summary(), indent=2))
+        print(json.dumps(out, indent=2))
     else:
         if sol.converged:
             x, y, z = (1e3 * sol.tip).tolist()
             print(f"tip       [{x:9.4f} {y:9.4f} {z:9.4f}] mm")
+            if springs:
+                fx, fy, fz = out["force_n"]
+                print(f"springs   [{fx:9.5f} {fy:9.5f} {fz:9.5f}] N on the tip")
             print(f"converged yes ({sol.iterations} Newton iterations, residual "
                   f"{sol.residual:.1e} 1/m)")
             print(f"margin    {sol.margin:.4f}  (1 = aligned; -> 0 at a snap)")
@@ -97,6 +124,9 @@ def _simulate_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--upsilon", type=float, default=0.05, help="null-space gain (eq. 8)")
     p.add_argument("--noise-mm", type=float, default=0.0, help="tip sensor noise (std, mm)")
     p.add_argument("--seed", type=int, default=1, help="plant perturbation seed")
+    p.add_argument("--spring", nargs=4, type=float, action="append", default=[],
+                   metavar=("AX", "AY", "AZ", "K"),
+                   help="a spring at the plant's tip: anchor (m, world frame), stiffness (N/m)")
     p.add_argument("--run-dir", default=None, help="folder for results.json and run.rrd")
     p.add_argument("--robot", default=None, help="robot design TOML (default: khadem2019)")
     p.add_argument("--no-progress", action="store_true")
@@ -147,7 +177,8 @@ def _simulate(args: argparse.Namespace) -> int:
     cfg = SteeringConfig(law=args.controller, period_s=args.period,
                          gains=ControlGains(K=5.0, upsilon=args.upsilon, dls_lambda=0.5))
     sc = Scenario(trajectory=traj, controller=cfg, duration_s=args.duration,
-                  plant_seed=args.seed, noise_std_m=1e-3 * args.noise_mm)
+                  plant_seed=args.seed, noise_std_m=1e-3 * args.noise_mm,
+                  springs=springs_from_args(args.spring))
     run_dir = run_folder(args.run_dir) if args.run_dir else None
     recorder = None
     if run_dir is not None:

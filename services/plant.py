@@ -22,7 +22,8 @@ def run(ctx: Context) -> int:
     cfg = ctx.deploy.plant
     period = ctx.deploy.run.control_period_s
     ideal_sensor = not ctx.deploy.uses_cameras  # no camera measures the tip: the plant does
-    plant = SimulatedPlant(ctx.robot, ctx.q0, seed=cfg.seed, perturbation=cfg.perturbation)
+    plant = SimulatedPlant(ctx.robot, ctx.q0, seed=cfg.seed, perturbation=cfg.perturbation,
+                           springs=cfg.springs)
     sensor = TipSensor(cfg.noise_std_m, cfg.sensor_seed)
     k_pub = [0]
 
@@ -33,7 +34,7 @@ def run(ctx: Context) -> int:
         ctx.publish(ctx.keys.truth, PlantTruth(tip=st.tip, q=st.q, backbone=bb, tube_ends=ends,
                                                tick=tick, t_sim=t_sim, margin=st.margin,
                                                snapped=st.snapped, tip_jump_m=st.tip_jump_m,
-                                               fault=st.fault))
+                                               fault=st.fault, force=st.force_n))
         if ideal_sensor:
             x = sensor.measure(st)
             ctx.publish(ctx.keys.measured_cp, TipMeasurement(tip=x, tick=tick,
@@ -49,7 +50,9 @@ def run(ctx: Context) -> int:
             if st.snapped:
                 events.append(("WARN", f"snap: tip jumped {1e3 * st.tip_jump_m:.2f} mm"))
             rec.log_step(tick, t_sim, tip_true=st.tip, backbones=st.backbones,
-                         scalars={"margin": st.margin}, events=events)
+                         scalars={"margin": st.margin,
+                                  "tip_force_n": float(np.linalg.norm(st.force_n))},
+                         events=events)
 
     if ctx.mode == "lockstep":
         def on_joints(msg: JointState) -> None:

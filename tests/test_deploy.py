@@ -57,6 +57,15 @@ def test_to_toml_round_trips():
     assert _same(again, cfg) and again.run.duration_s == 4.0
 
 
+def test_springs_table_loads_and_round_trips():
+    cfg = parse_deploy("[plant]\nsprings = [{anchor_m = [0.07, 0.02, 0.1], stiffness_n_per_m = "
+                       "154}, {anchor_m = [0, 0, 0.2], stiffness_n_per_m = 10.5}]\n")
+    assert [s.stiffness_n_per_m for s in cfg.plant.springs] == [154.0, 10.5]
+    assert cfg.plant.springs[0].anchor_m == (0.07, 0.02, 0.1)
+    again = parse_deploy(cfg.to_toml(), "<round trip>")
+    assert again.plant.springs == cfg.plant.springs
+
+
 @pytest.mark.parametrize(("text", "why"), [
     # values out of their range, named with the range and the key's meaning
     ("[cameras]\nfps = 0\n", r"\[cameras\] fps = 0.0: must be in \(0, 240\] \(realtime frame"),
@@ -96,6 +105,14 @@ def test_to_toml_round_trips():
     ("[cameras]\nnoise_std = 2.0\n", r"\[cameras\] noise_std is now called noise_std_grey"),
     ("[plant]\nideal_sensor = true\n", r"\[plant\] ideal_sensor is gone"),
     ("not toml [", "not valid TOML"),
+    # springs at the plant's tip
+    ("[plant]\nsprings = 3\n", r"\[plant\] springs = 3: must be a list"),
+    ("[plant]\nsprings = [{anchor_m = [0, 0], stiffness_n_per_m = 154.0}]\n",
+     r"\[plant\] springs: springs\[0\]: spring anchor_m must be 3"),
+    ("[plant]\nsprings = [{anchor_m = [0, 0, 0.1], stiffness_n_per_m = -1}]\n",
+     r"\[plant\] springs: springs\[0\]: spring stiffness_n_per_m must be .* >= 0"),
+    ("[plant]\nsprings = [{anchor_m = [0, 0, 0.1], k = 1}]\n", r"springs\[0\]: .*unknown k"),
+    ("[plant]\nsprings = ['x']\n", r"springs\[0\]: a spring must be a table"),
 ])
 def test_bad_deploy_files(tmp_path, text, why):
     p = tmp_path / "bad.toml"

@@ -449,6 +449,12 @@ class Model:
             snapped=snapped, tip_jump=tip_jump, details=details or {},
         )
 
+    def unsolved(self, q, force, reason: str, guess: Guess | None = None) -> Solution:
+        """A ``converged=False`` solution at (q, force) saying ``reason`` (for solvers built on
+        this one, such as the springs' :func:`~ctr_common.model.springs.solve_with_springs`)."""
+        return self._failed(np.asarray(q, dtype=float), np.asarray(force, dtype=float), reason,
+                            guess)
+
     def _failed(self, q: np.ndarray, f: np.ndarray, reason: str, guess: Guess | None,
                 iterations: int = 0, residual: float = math.nan) -> Solution:
         nan3 = np.full(3, math.nan)

@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from ctr_common.model.springs import Spring, springs_from_config
 from ctr_common.runtime.bus import BusConfig, service_bus
 
 __all__ = [
@@ -150,6 +151,9 @@ class PlantConfig:
     sensor_seed: int = _key(2, "seed of the ideal sensor's noise", lo=0, hi=2**63 - 1)
     rate_hz: float = _key(100.0, "realtime: plant update rate (Hz)", lo=0.0, hi=1000.0,
                           lo_open=True)
+    springs: tuple[Spring, ...] = _key((), "linear springs at the tip, solved with the "
+                                       "equilibrium: [{anchor_m = [x, y, z] (m, world frame), "
+                                       "stiffness_n_per_m = K (N/m)}, ...]", item=Spring)
 
 
 @dataclass(frozen=True)
@@ -440,6 +444,11 @@ def _coerce(v: Any, f: dataclasses.Field, table: str, source: str) -> Any:
         return float(v)
     if t == "tuple" and isinstance(v, list):
         item = f.metadata["item"]
+        if item is Spring:
+            try:
+                return springs_from_config(v)
+            except ValueError as exc:
+                raise DeployError(f"{source}: [{table}] {f.name}: {exc}") from None
         if item is float:
             v = [float(x) if isinstance(x, int) and not isinstance(x, bool) else x for x in v]
         return tuple(v)
@@ -492,6 +501,10 @@ def _check_table(obj: Any, table: str, source: str) -> None:
             for x in v:
                 if item is float:
                     _check_number(x, float, m, source, table, key, list(v))
+                elif item is Spring:
+                    if not isinstance(x, Spring):
+                        _fail(source, table, key, list(v), "entries must be springs "
+                              "{anchor_m = [x, y, z], stiffness_n_per_m = K}")
                 elif not isinstance(x, item) or isinstance(x, bool):
                     names = ("integer or string" if isinstance(item, tuple) else "string")
                     _fail(source, table, key, list(v), f"entries must be {names}s")
@@ -587,4 +600,6 @@ def _toml_value(v: Any) -> str:
         return repr(v)
     if isinstance(v, tuple | list):
         return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, Spring):
+        return "{" + ", ".join(f"{k} = {_toml_value(x)}" for k, x in v.to_dict().items()) + "}"
     return str(v)

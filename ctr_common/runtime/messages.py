@@ -332,11 +332,13 @@ class TipMeasurement(Message):
 @register
 @dataclass
 class PlantTruth(Message):
-    """``plant/truth``: the simulated robot's true state (world frame, m)."""
+    """``plant/truth``: the simulated robot's true state (world frame, m; ``force``: the tip
+    force at equilibrium, N, springs included)."""
 
     SCHEMA: ClassVar[str] = "ctr.plant_truth"
+    VERSION: ClassVar[int] = 2  # 2: force
     ARRAYS: ClassVar[dict] = {"tip": ("f8", 1), "q": ("f8", 1), "backbone": ("f8", 2),
-                              "tube_ends": ("i8", 1)}
+                              "tube_ends": ("i8", 1), "force": ("f8", 1)}
     tip: np.ndarray = field(default_factory=lambda: np.zeros(3))
     q: np.ndarray = field(default_factory=lambda: np.zeros(6))
     backbone: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
@@ -347,10 +349,12 @@ class PlantTruth(Message):
     snapped: bool = False
     tip_jump_m: float = 0.0
     fault: str = ""
+    force: np.ndarray = field(default_factory=lambda: np.zeros(3))
 
     def validate(self) -> None:
-        if self.tip.shape != (3,) or (self.backbone.size and self.backbone.shape[1] != 3):
-            raise MessageError(f"{self.SCHEMA}: tip must be (3,), backbone (N, 3)")
+        if (self.tip.shape != (3,) or self.force.shape != (3,)
+                or (self.backbone.size and self.backbone.shape[1] != 3)):
+            raise MessageError(f"{self.SCHEMA}: tip and force must be (3,), backbone (N, 3)")
 
 
 @register

@@ -17,6 +17,7 @@ A run log is a dict. Per control step (arrays of length K, SI units, world frame
     wall_stamp   when the step's status was published (wall clock, s; NaN single-process)
     due_stamp    when the tick was due (wall clock, s)    lateness_ms   published - due (ms)
     deadline_missed  the command came later than T after due (realtime only)
+    force        the tip force at the plant's equilibrium (N, K x 3; springs included)
 
 and for the run: ``steps_done``, ``events`` ((t, level, text) tuples), ``snap_events``,
 ``stopped`` (why the run ended early, or ""), ``deadline_misses`` (every tick up to the last
@@ -64,7 +65,7 @@ def new_run_log(steps: int, n_joints: int) -> dict:
         "stability_limited": np.zeros(K, dtype=bool),
         "snapped": np.zeros(K, dtype=bool), "wall_stamp": np.full(K, np.nan),
         "due_stamp": np.full(K, np.nan), "lateness_ms": np.full(K, np.nan),
-        "deadline_missed": np.zeros(K, dtype=bool),
+        "deadline_missed": np.zeros(K, dtype=bool), "force": np.full((K, 3), np.nan),
         "steps_done": 0, "events": [], "snap_events": [], "stopped": "", "deadline_misses": 0,
     }
 
@@ -201,7 +202,7 @@ class RunCollector:
         tr = self._decode(sample, PlantTruth)
         if tr is None:
             return
-        row = np.concatenate([[tr.t_sim, tr.margin, tr.snapped], tr.tip, tr.q])
+        row = np.concatenate([[tr.t_sim, tr.margin, tr.snapped], tr.tip, tr.force, tr.q])
         with self.lock:
             if tr.snapped:
                 before = tr.tip if self._last_tip is None else self._last_tip
@@ -245,8 +246,9 @@ class RunCollector:
                 x_d, x_m = st[len(_STEP):len(_STEP) + 3], st[len(_STEP) + 3:len(_STEP) + 6]
                 log["x_desired"][i], log["x_measured"][i] = x_d, x_m
                 if tr is not None:
-                    tip, q = tr[3:6], tr[6:6 + 2 * n]
+                    tip, q = tr[3:6], tr[9:9 + 2 * n]
                     log["x_true"][i] = tip
+                    log["force"][i] = tr[6:9]
                     log["q"][i] = q
                     log["margin"][i] = tr[1]
                     log["limit_violation_mm"][i] = 1e3 * eq17_violation_m(robot, q[:n])

@@ -21,6 +21,7 @@ from ctr_common.control.steering import Steering, SteeringConfig
 from ctr_common.control.trajectories import Trajectory
 from ctr_common.model.mechanics import Model
 from ctr_common.model.robot import Robot
+from ctr_common.model.springs import Spring
 from ctr_common.runtime.run_log import new_run_log
 from ctr_common.sim.plant import SimulatedPlant, TipSensor
 
@@ -39,6 +40,7 @@ class Scenario:
     perturbation: float = 0.10
     noise_std_m: float = 0.0
     sensor_seed: int = 2
+    springs: tuple[Spring, ...] = ()      # at the plant's tip (docs/model.md §3.8)
 
     def with_law(self, law: str, safe: bool = True) -> Scenario:
         """The same run with another law, safe (speed limits, eq. 17) or literal."""
@@ -65,7 +67,7 @@ def run_closed_loop(scenario: Scenario, robot: Robot | None = None, *, recorder=
         raise ValueError(f"robot {robot.name!r} has no [start]; give the scenario a q0")
     q0 = np.array(robot.start_q if scenario.q0 is None else scenario.q0, dtype=float)
     plant = SimulatedPlant(robot, q0, seed=scenario.plant_seed,
-                           perturbation=scenario.perturbation)
+                           perturbation=scenario.perturbation, springs=scenario.springs)
     sensor = TipSensor(scenario.noise_std_m, scenario.sensor_seed)
     K = scenario.steps
     T = cfg.period_s
@@ -97,6 +99,7 @@ def run_closed_loop(scenario: Scenario, robot: Robot | None = None, *, recorder=
         log["t"][k] = t
         log["x_desired"][k] = xd
         log["x_true"][k] = state.tip
+        log["force"][k] = state.force_n
         log["x_measured"][k] = x_meas
         log["q"][k] = q
         log["isotropy"][k] = rep.isotropy
@@ -127,7 +130,8 @@ def run_closed_loop(scenario: Scenario, robot: Robot | None = None, *, recorder=
                          "isotropy_mm": rep.isotropy_mm, "isotropy_ume": rep.isotropy_ume,
                          "cost": rep.cost, "margin": state.margin, "model_margin": rep.margin,
                          "limit_violation_mm": log["limit_violation_mm"][k],
-                         "step_ms": rep.timings_ms["total"]},
+                         "step_ms": rep.timings_ms["total"],
+                         "tip_force_n": float(np.linalg.norm(state.force_n))},
                 joints=q, events=events)
         q = rep.q_cmd
         plant.move_to(q, t + T)

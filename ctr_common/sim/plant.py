@@ -4,7 +4,8 @@ The plant is the mechanics model of a robot whose Young's and shear moduli are p
 to +-10 % (seeded, docs/model.md §7), so that the controller's nominal model is wrong as in the
 paper. It follows its joints quasi-statically, branch by branch; when its equilibrium
 disappears it snaps to the stable equilibrium it lands on and records a snap event. Its tip
-can be read by an ideal sensor with Gaussian noise (seeded).
+carries a fixed force and any number of springs (docs/model.md §3.8), solved with each
+equilibrium. Its tip can be read by an ideal sensor with Gaussian noise (seeded).
 """
 
 from __future__ import annotations
@@ -13,8 +14,9 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from ctr_common.model.mechanics import Model, Solution
+from ctr_common.model.mechanics import Guess, Model, Solution
 from ctr_common.model.robot import Robot
+from ctr_common.model.springs import Spring, solve_with_springs, springs_from_config
 
 __all__ = ["PlantState", "SimulatedPlant", "SnapEvent", "TipSensor"]
 
@@ -40,25 +42,32 @@ class PlantState:
     snapped: bool
     tip_jump_m: float
     fault: str                          # "" or why the last motion could not be followed
+    force_n: np.ndarray = field(default_factory=lambda: np.zeros(3))  # tip force (N)
 
 
 @dataclass
 class SimulatedPlant:
-    """Perturbed-model plant. ``move_to(q, t)`` follows the joints to q at time t."""
+    """Perturbed-model plant. ``move_to(q, t)`` follows the joints to q at time t.
+
+    ``force_n``: a fixed tip force (N, world frame); ``springs``: springs at the tip (their
+    force is solved with each equilibrium and reported in ``state.force_n``, the total)."""
 
     robot: Robot
     q0: np.ndarray
     seed: int = 0
     perturbation: float = 0.10
     force_n: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    springs: tuple[Spring, ...] = ()
     events: list[SnapEvent] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         self.true_robot = (self.robot.perturbed(self.seed, self.perturbation)
                            if self.perturbation > 0 else self.robot)
         self.model = Model(self.true_robot, recover=True)
+        self.force_n = Model.check_force(self.force_n)
+        self.springs = springs_from_config(self.springs)
         q0 = self.model.check_q(self.q0)
-        sol = self.model.solve(q0, self.force_n)
+        sol = self._solve(q0, None)
         if not sol.converged:
             raise ValueError(f"the plant has no stable equilibrium at q0: {sol.reason}")
         self._sol = sol
@@ -70,7 +79,12 @@ class SimulatedPlant:
                           backbones=tuple(sol.tube_backbone(i).copy()
                                           for i in range(self.robot.n)),
                           margin=float(sol.margin), snapped=snapped, tip_jump_m=jump,
-                          fault=fault)
+                          fault=fault, force_n=sol.force.copy())
+
+    def _solve(self, q: np.ndarray, guess: Guess | None) -> Solution:
+        if self.springs:
+            return solve_with_springs(self.model, q, self.springs, guess, force=self.force_n)
+        return self.model.solve(q, self.force_n, guess=guess)
 
     def move_to(self, q, t_s: float) -> PlantState:
         """Quasi-static motion from the current joints to q; snaps if the branch ends."""
@@ -80,7 +94,7 @@ class SimulatedPlant:
             self.state = replace(self.state, t_s=t_s, snapped=False, tip_jump_m=0.0,
                                  fault=f"refused: {exc}")
             return self.state
-        sol = self.model.solve(qa, self.force_n, guess=self._sol.guess)
+        sol = self._solve(qa, self._sol.guess)
         if not sol.converged:
             self.state = replace(self.state, t_s=t_s, snapped=False, tip_jump_m=0.0,
                                  fault=f"no equilibrium followed: {sol.reason}")
