@@ -8,6 +8,7 @@ import math
 import numpy as np
 import pytest
 
+from ctr_common.model.kinematics import compliance
 from ctr_common.model.mechanics import Model
 from ctr_common.model.springs import Spring, solve_with_springs, spring_force, springs_from_config
 from tests.builders import KHADEM, robot_from_tubes, tube_dict, two_tube_robot
@@ -39,8 +40,15 @@ def test_spring_equilibrium_is_its_force_and_a_fixed_force_solve(model, free, of
     assert (sol.tip - free.tip) @ (np.asarray(spring.anchor_m) - free.tip) > 0
     fixed = model.solve(START, sol.force)
     np.testing.assert_allclose(fixed.tip, sol.tip, rtol=0, atol=1e-11)
-    # a spring only stiffens: the spring-loaded margin is above the dead-load one
-    assert sol.details["springs"]["spring_margin"] > sol.margin > 0
+    # the spring-loaded margin is det of the whole system's Jacobian over its value at the
+    # aligned, unloaded robot: dead-load margin x det(I + K C) / det(I + K C_aligned)
+    # (docs/model.md §3.8; START is aligned, so C_aligned is C at START unloaded)
+    c_here = compliance(model, START, sol.force)
+    c_aligned = compliance(model, START)
+    eye = np.eye(3)
+    expected = sol.details["springs"]["dead_load_margin"] * (
+        np.linalg.det(eye + PAPER_K * c_here) / np.linalg.det(eye + PAPER_K * c_aligned))
+    assert sol.margin == pytest.approx(expected, rel=1e-5) and sol.margin > 0
     # the potential counts the spring's energy, not the dead load's work
     stretch = np.asarray(spring.anchor_m) - sol.tip
     assert sol.potential == pytest.approx(sol.energy + 0.5 * PAPER_K * stretch @ stretch,
@@ -48,7 +56,7 @@ def test_spring_equilibrium_is_its_force_and_a_fixed_force_solve(model, free, of
 
 
 def test_several_springs_add_up(model, free):
-    a, b = free.tip + [0.0, 0.015, 0.0], free.tip + [0.0, -0.005, 0.01]
+    a, b = free.tip + np.array([0.0, 0.015, 0.0]), free.tip + np.array([0.0, -0.005, 0.01])
     springs = [Spring(tuple(a), 100.0), Spring(tuple(b), 54.0)]
     sol = solve_with_springs(model, START, springs)
     assert sol.converged
@@ -60,7 +68,8 @@ def test_several_springs_add_up(model, free):
 
 def test_weak_spring_gives_the_unloaded_solution(model, free):
     for k in (0.0, 1e-9):
-        sol = solve_with_springs(model, START, [Spring(tuple(free.tip + [0.0, 0.02, 0.0]), k)])
+        anchor = tuple(free.tip + np.array([0.0, 0.02, 0.0]))
+        sol = solve_with_springs(model, START, [Spring(anchor, k)])
         assert sol.converged
         np.testing.assert_allclose(sol.tip, free.tip, rtol=0, atol=1e-12)
         assert np.abs(sol.force).max() < 1e-10
@@ -82,7 +91,7 @@ def test_lateral_spring_on_a_straight_cantilever_matches_beam_theory():
 
 
 def test_warm_start_follows_the_spring_loaded_branch(model, free):
-    spring = Spring(tuple(free.tip + [0.0, 0.02, 0.0]), PAPER_K)
+    spring = Spring(tuple(free.tip + np.array([0.0, 0.02, 0.0])), PAPER_K)
     sol = solve_with_springs(model, START, [spring])
     q = START.copy()
     for _ in range(10):
@@ -91,7 +100,7 @@ def test_warm_start_follows_the_spring_loaded_branch(model, free):
         cold = solve_with_springs(model, q, [spring])
         assert warm.converged and not warm.snapped
         np.testing.assert_allclose(warm.tip, cold.tip, atol=1e-10)
-        assert warm.details["springs"]["iterations"] <= cold.details["springs"]["iterations"]
+        assert warm.details["springs"]["integrations"] <= cold.details["springs"]["integrations"]
         sol = warm
 
 
@@ -128,11 +137,29 @@ def test_bad_springs_are_refused_by_name(bad, what):
         springs_from_config([{"anchor_m": [0.0, 0.0, 0.1], "stiffness_n_per_m": 1.0}, bad])
 
 
-def test_a_spring_the_robot_cannot_hold_is_reported_not_raised(model, free):
-    # 1000 N/m pulling the tip 16 mm down: 16 N, far beyond the tubes
-    sol = solve_with_springs(model, START, [Spring(tuple(free.tip - [0.0, 0.0, 0.016]), 1e3)],
-                             recover=False)
-    assert not sol.converged and "spring" in sol.reason
+def test_a_spring_holds_the_robot_where_the_same_dead_load_would_not(model, free):
+    # 1000 N/m pulling the tip 16 mm down and in: the robot settles a few mm from the anchor
+    # under ~4 N, which as a dead load is past a fold (dead-load margin < 0); the spring's own
+    # stiffness keeps the equilibrium stable (spring-loaded margin > 0)
+    spring = Spring(tuple(free.tip - np.array([0.0, 0.0, 0.016])), 1e3)
+    sol = solve_with_springs(model, START, [spring])
+    assert sol.converged, sol.reason
+    np.testing.assert_allclose(sol.force, spring.force_on(sol.tip), atol=1e-9)
+    assert np.linalg.norm(sol.force) > 2.0
+    assert sol.details["springs"]["dead_load_margin"] < 0.0 < sol.margin
+
+
+def test_a_lost_branch_without_recovery_is_reported_not_raised():
+    m = Model(two_tube_robot(1.2 * math.pi**2 / 4))
+    spring = Spring(tuple(m.solve([0.0, 0.0, 0.0, 0.0]).tip), 2.0)
+    sol = solve_with_springs(m, [0.0, 0.0, 0.0, 0.0], [spring])
+    for a in np.linspace(0.0, 2.0 * math.pi, 241)[1:]:
+        new = solve_with_springs(m, [0.0, 0.0, 0.0, a], [spring], guess=sol.guess, recover=False)
+        if not new.converged:
+            assert "branch ends" in new.reason and math.pi < a < 2 * math.pi
+            return
+        sol = new
+    pytest.fail("the branch never ended")
 
 
 def test_ctr_fk_with_springs_prints_the_equilibrium_force(free):
@@ -141,8 +168,8 @@ def test_ctr_fk_with_springs_prints_the_equilibrium_force(free):
     import sys
 
     # (argparse takes "-4e-15" for an option: plain decimals, as a user types them)
-    a = np.round(free.tip + [0.0, 0.02, 0.0], 9)
-    b = np.round(free.tip + [-0.01, 0.0, 0.0], 9)
+    a = np.round(free.tip + np.array([0.0, 0.02, 0.0]), 9)
+    b = np.round(free.tip + np.array([-0.01, 0.0, 0.0]), 9)
     q = [f"{v:.9f}" for v in START]
     p = subprocess.run([sys.executable, "-m", "services.cli", "fk", "--q", *q,
                         "--spring", *(f"{v:.9f}" for v in a), "154", "--spring",

@@ -340,6 +340,21 @@ class Model:
             np.abs(out.Z - Z0).max(axis=1) <= self.max_jump)
         return tips, ok, out.Z
 
+    def residuals(self, Q, forces, Z, grid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Shooting residuals (B, n+2; 1/m) and tips (B, 3; m) of rows at given unknowns Z
+        (B, n+2) in the loaded formulation on ``grid``, one integration each, no Newton: the
+        pieces of a larger Newton system built on this model (the springs of docs/model.md
+        §3.8)."""
+        Q = np.ascontiguousarray(Q, dtype=float)
+        Fs = np.ascontiguousarray(forces, dtype=float)
+        Zs = np.ascontiguousarray(Z, dtype=float)
+        nb = Q.shape[0]
+        res = np.empty((nb, self.n + 2))
+        tips = np.empty((nb, 3))
+        _k.residuals_many(self._tubes, Q, Fs, Zs, self.step_m,
+                          np.ascontiguousarray(grid, dtype=np.int64), res, tips)
+        return res, tips
+
     def chord_guess(self, guess: Guess, grid: np.ndarray | None = None) -> Guess:
         """The guess with the exact residual Jacobian of the loaded (n+2-unknown)
         formulation, which :meth:`solve_tips` reuses for its chord steps. A guess that has it

@@ -627,6 +627,45 @@ def solve_many(tubes, Q, Fs, Z, step_m, steps_override, tol, max_iter, max_step,
                   steps_out[b], tip_R[b], B_out[b], info[b])
 
 
+@njit(cache=_CACHE, nogil=True)
+def residuals_many(tubes, Q, Fs, Z, step_m, steps_override, res_out, tip_out):
+    """One integration per row at the given unknowns, no Newton and no tangents: the residuals
+    (B, n + 2; loaded formulation) and the tip (B, 3; world frame, m). Q (B, 2n), Fs (B, 3),
+    Z (B, n + 2). For Newton on a larger system built on this one (springs: docs/model.md
+    §3.8), whose Jacobian is formed by differences of these rows."""
+    n = tubes.shape[0]
+    nz = n + 2
+    D = 4 * n + 19
+    TD = 2 * n + 6
+    y = np.empty(D)
+    Y = np.empty(D)
+    KS = np.empty((4, D))
+    T = np.empty((0, TD))
+    TY = np.empty((0, TD))
+    TK = np.empty((4, 0, TD))
+    bounds = np.empty(2 * n + 2)
+    steps = np.empty(2 * n + 1, dtype=np.int64)
+    present = np.zeros((2 * n + 1, n), dtype=np.bool_)
+    keff = np.zeros((2 * n + 1, n))
+    res = np.empty(nz)
+    B = np.empty((nz, nz))
+    ends = np.zeros(n, dtype=np.int64)
+    rs = np.empty(1)
+    rr = np.empty((1, 3))
+    rx = np.empty((1, 2 * n + 3))
+    RP = 2 * n + 6
+    for b in range(Q.shape[0]):
+        beta = Q[b, :n]
+        alpha = Q[b, n:]
+        nseg = segments(tubes, beta, step_m, steps_override, bounds, steps, present, keff)
+        integrate(tubes, alpha, beta, Fs[b], True, Z[b], nz, 0, nseg, bounds, steps, present,
+                  keff, False, rs, rr, rx, ends, res, B, y, Y, KS, T, TY, TK)
+        for j in range(nz):
+            res_out[b, j] = res[j]
+        for j in range(3):
+            tip_out[b, j] = y[RP + j]
+
+
 def tube_table(kb: np.ndarray, kt: np.ndarray, kappa: np.ndarray, length: np.ndarray,
                curved: np.ndarray) -> np.ndarray:
     """Pack tube parameters into the (n, 5) float table the kernels take."""

@@ -1,25 +1,12 @@
 """Linear springs at the tip, solved as part of the equilibrium (docs/model.md §3.8).
 
-A spring j pulls the tip ``p`` towards its anchor ``a_j`` with ``K_j (a_j - p)``. With a fixed
-force ``F0`` beside them, the tip force at equilibrium is
-
-    F = F0 + sum_j K_j (a_j - p(q, F))
-
-where ``p(q, F)`` is the model's tip under the dead load F. :func:`solve_with_springs` solves
-``G(F) = F - F0 - K (a_bar - p(q, F)) = 0`` (``K = sum K_j``, ``a_bar`` the stiffness-weighted
-anchor) by Newton on F with the Jacobian ``I + K C``, C = dp/dF the tip compliance (central
-differences, re-evaluated when an iterate does not halve the residual or the branch changes).
-``I + K C`` is never singular (C is symmetric positive definite on a stable branch), so the
-force does not lag one step behind the shape: the returned solution is the equilibrium of the
-robot with its springs, to ``tol_n`` (N).
-
-Every inner solve is an ordinary warm-started :meth:`Model.solve` at a fixed force, so branches,
-continuation and snapping work as for a fixed force. Stability: an equilibrium is accepted when
-it is stable under the dead load of its own force. A spring only adds stiffness (the second
-variation of the potential gains ``K |dp|^2``), so this is conservative: the spring-held robot
-is stable wherever the model says so, and the model may call a snap a little before the
-spring-held robot would snap. The margin of the spring-loaded system itself,
-``det(B) det(I + K C) / det(B_aligned)``, is reported in ``details["spring_margin"]``.
+A spring j pulls the tip ``x`` towards its anchor ``a_j`` with ``K_j (a_j - x)``. With a fixed
+force ``F0`` beside them, the tip force at equilibrium is ``F = F0 + sum_j K_j (a_j - x)``.
+:func:`solve_with_springs` solves the shooting unknowns and F together, by Newton on the
+whole system, and follows it from a known equilibrium (the guess's, or the robot without
+springs) in adaptive steps, so the force never lags behind the shape, branches are followed
+and snaps are detected as for a fixed force. The margin reported is the spring-loaded
+system's: a spring holds the robot where the same force as a dead load would not.
 """
 
 from __future__ import annotations
@@ -34,13 +21,16 @@ from ctr_common.model.mechanics import Guess, Model, Solution
 
 __all__ = ["Spring", "solve_with_springs", "spring_force", "springs_from_config"]
 
-#: force step of the compliance's central differences (N); the kinematics' default
-_DF = 2e-4
-#: how exactly an inner solve gives the tip (m): below K times this, the springs' residual is
-#: round-off of the tip, and the iteration stops even if it is above ``tol_n``
-_TIP_ACCURACY_M = 3e-12
-#: step halvings of the springs' damped Newton iteration
-_HALVINGS = 8
+_NO_GRID = np.empty(0, dtype=np.int64)
+#: relative forward-difference step of the combined Newton's Jacobian (unknowns in 1/m, N)
+_FD_STEP = 1e-7
+#: the springs' force residual at which the equilibrium is solved (N)
+_TOL_N = 5e-10
+#: Newton iterations per path step, and step halvings of its line search
+_NEWTON_ITER = 30
+_HALVINGS = 12
+#: the shortest step of the path following (a fraction of the way) before a snap is called
+_MIN_STEP = 1.0 / 64
 
 
 @dataclass(frozen=True)
@@ -110,113 +100,215 @@ def spring_force(springs: Sequence[Spring], tip) -> np.ndarray:
     return f
 
 
-def _compliance(model: Model, sol: Solution) -> np.ndarray | None:
-    """dp/dF (3, 3) m/N at a solution by central differences (None if a row fails)."""
-    Q = np.tile(sol.q, (6, 1))
-    F = np.tile(sol.force, (6, 1))
-    for j in range(3):
-        F[2 * j, j] += 0.5 * _DF
-        F[2 * j + 1, j] -= 0.5 * _DF
-    tips, ok, _ = model.solve_tips(Q, F, sol.guess, grid=sol.grid)
-    if not ok.all():
-        return None
-    return ((tips[0::2] - tips[1::2]) / _DF).T
-
-
 def solve_with_springs(model: Model, q, springs: Sequence[Spring],
                        guess: Guess | None = None, *, force=(0.0, 0.0, 0.0),
-                       tol_n: float = 5e-10, max_iter: int = 60,
                        recover: bool | None = None) -> Solution:
     """Equilibrium at joints q (m, rad) with ``springs`` at the tip and a fixed ``force`` (N)
     beside them. ``guess`` (a previous solution's) warm-starts it and defines the branch, as
     for :meth:`Model.solve`. The solution's ``force`` is the total tip force at equilibrium,
-    ``potential`` includes the springs' energy, and ``details["springs"]`` holds the springs'
-    own force (``force_n``), the Newton iterations on F and ``spring_margin``. Never raises for
-    a configuration the model cannot solve (``converged=False`` and why); ValueError for bad
+    ``margin`` the spring-loaded system's stability margin, ``potential`` includes the
+    springs' energy, and ``details["springs"]`` holds the springs' own force (``force_n``),
+    the dead-load margin at that force and the integrations spent. Never raises for a
+    configuration the model cannot solve (``converged=False`` and why); ValueError for bad
     arguments."""
     springs = springs_from_config(springs)
     f0 = model.check_force(force)
     qa = model.check_q(q)
+    rec = model.recover if recover is None else bool(recover)
     ks = sum(sp.stiffness_n_per_m for sp in springs)
     if ks == 0.0:  # no spring (or all of stiffness 0): the fixed-force solve
         return model.solve(qa, f0, guess, recover=recover)
     abar = sum(sp.stiffness_n_per_m * np.asarray(sp.anchor_m) for sp in springs) / ks
-
-    def residual(s: Solution) -> np.ndarray:
-        return s.force - f0 - ks * (abar - s.tip)
-
-    F = np.array(guess.force, dtype=float) if guess is not None else f0.copy()
-    sol = model.solve(qa, F, guess, recover=recover)
+    run = _Follow(model, f0, ks, abar)
+    if guess is not None:
+        # from the guess's equilibrium to q, the springs on all the way
+        start = model.solve(np.asarray(guess.q, float), np.asarray(guess.force, float), guess,
+                            newton_only=True)
+        if not start.converged:
+            return start
+        sol = run.follow(start, start.q, qa, 1.0, 1.0, rec)
+    else:
+        # cold: the robot under F0 alone at q, then the springs stiffened from 0 to K
+        start = model.solve(qa, f0, recover=recover)
+        if not start.converged:
+            return start
+        sol = run.follow(start, qa, qa, 0.0, 1.0, rec)
     if not sol.converged:
         return sol
-    snap = sol if sol.snapped else None
-    C = _compliance(model, sol)
-    fresh = True  # C was evaluated at sol
-    G = residual(sol)
-    solves = 1
-    while float(np.linalg.norm(G)) > tol_n:
-        if solves >= max_iter:
-            return _fail(model, qa, sol, f"the spring force did not converge in {max_iter} "
-                         f"solves (residual {np.linalg.norm(G):.3g} N)")
-        if C is None:
-            return _fail(model, qa, sol, "the tip compliance could not be evaluated for the "
-                         "springs' Newton step (too close to a fold?)")
-        dF = -np.linalg.solve(np.eye(3) + ks * C, G)
-        g = float(np.linalg.norm(G))
-        new, lam = None, 1.0
-        # damped Newton: halve the step until the residual falls, on the same branch
-        for _ in range(_HALVINGS):
-            trial = model.solve(qa, sol.force + lam * dF, sol.guess, recover=False)
-            solves += 1
-            if trial.converged and float(np.linalg.norm(residual(trial))) < g:
-                new = trial
+    return _finish(sol, springs, f0, run)
+
+
+class _Follow:
+    """Path following of the spring-loaded equilibrium, joints from q_a to q_b and the
+    springs' stiffness scale from s_a to s_b, in adaptive steps.
+
+    Each step solves the whole system at once: unknowns w = (z, F) (the shooting unknowns and
+    the tip force), residuals (shooting residuals, G = F - F0 - s K (a - x)), by Newton with a
+    forward-difference Jacobian of one-integration rows (:meth:`Model.residuals`). That
+    Jacobian stays regular where the springs hold the robot, also where the same force as a
+    dead load would not (there the fixed-force problem alone is singular). A step is accepted
+    when the spring-loaded margin stays positive and continuous (within a factor 4) and the
+    unknowns do not jump."""
+
+    def __init__(self, model: Model, f0: np.ndarray, ks: float, abar: np.ndarray):
+        self.model, self.f0, self.ks, self.abar = model, f0, ks, abar
+        self.nz = model.n + 2
+        self.integrations = 0
+        self.snap: Solution | None = None
+        self.margin = math.nan         # spring-loaded margin at the last accepted step
+        self._ref: tuple[tuple, float] | None = None
+
+    # ---------------------------------------------------------------- the system
+    def _eval(self, q: np.ndarray, s: float, W: np.ndarray) -> np.ndarray:
+        """Residuals (rows, nz + 3) of the rows W (rows, nz + 3) at (q, s)."""
+        nz = self.nz
+        Q = np.tile(q, (W.shape[0], 1))
+        res, tips = self.model.residuals(Q, W[:, nz:], W[:, :nz], _NO_GRID)
+        self.integrations += W.shape[0]
+        G = W[:, nz:] - self.f0 - s * self.ks * (self.abar - tips)
+        return np.hstack([res, G])
+
+    def _jacobian(self, q: np.ndarray, s: float, w: np.ndarray, r: np.ndarray) -> np.ndarray:
+        h = _FD_STEP * np.maximum(1.0, np.abs(w))
+        W = w + np.diag(h)
+        return ((self._eval(q, s, W) - r) / h[:, None]).T  # row k: the step along w_k
+
+    def _det_aligned(self, q: np.ndarray, s: float) -> float:
+        """det of the whole system's Jacobian at the aligned, unloaded robot of the same betas
+        with the same springs: the reference that makes the margin 1 there (docs/model.md
+        §3.8)."""
+        key = (tuple(q[: self.model.n].tolist()), s)
+        if self._ref is None or self._ref[0] != key:
+            n = self.model.n
+            qa = q.copy()
+            qa[n:] = q[n]
+            w = np.zeros(self.nz + 3)
+            r = self._eval(qa, s, w[None, :])[0]
+            self._ref = (key, float(np.linalg.det(self._jacobian(qa, s, w, r))))
+        return self._ref[1]
+
+    def newton(self, q: np.ndarray, s: float, w0: np.ndarray
+               ) -> tuple[np.ndarray, float] | None:
+        """(w, margin) of the equilibrium at (q, s) next to w0, or None."""
+        nz, tol_z = self.nz, 0.5 * self.model.tol
+        w = w0.copy()
+        r = self._eval(q, s, w[None, :])[0]
+        J = self._jacobian(q, s, w, r)
+        for _ in range(_NEWTON_ITER):
+            if np.abs(r[:nz]).max() < tol_z and np.linalg.norm(r[nz:]) < _TOL_N:
                 break
-            lam *= 0.5
-        if new is None and g <= ks * _TIP_ACCURACY_M:
-            break  # the force is as exact as the model's tip: nothing left to gain
-        if new is None and not fresh:  # the step came from an older compliance: renew it
-            C, fresh = _compliance(model, sol), True
-            continue
-        if new is None:
-            # no step along the branch lowers the residual: the branch ends (a snap) or the
-            # springs pull beyond what the model can hold
-            if not (model.recover if recover is None else recover):
-                return _fail(model, qa, sol, "the springs' equilibrium is not on this branch "
-                             "(it ends before the springs' force is reached)")
-            new = model.solve(qa, sol.force + lam * dF, sol.guess, recover=True)
-            solves += 1
-            if not new.converged:
-                return _fail(model, qa, new, f"at the springs' force "
-                             f"{(sol.force + lam * dF).tolist()} N: {new.reason}")
-            if not new.snapped:
-                return _fail(model, qa, new, "the springs' Newton step does not lower the "
-                             f"residual ({g:.3g} N)")
-            snap = snap or new
-        G_new = residual(new)
-        fresh = False
-        if new.snapped or float(np.linalg.norm(G_new)) > 0.1 * g:
-            C, fresh = _compliance(model, new), True
-        sol, G = new, G_new
-    it = solves - 1
-    fs = sol.force - f0
-    spring_margin = math.nan
-    Cm = C if C is not None else _compliance(model, sol)
-    if Cm is not None:
-        spring_margin = float(sol.margin * np.linalg.det(np.eye(3) + ks * Cm))
+            try:
+                dw = -np.linalg.solve(J, r)
+            except np.linalg.LinAlgError:
+                return None
+            if not np.all(np.isfinite(dw)):
+                return None
+            big = float(np.abs(dw[:nz]).max())
+            if big > self.model.max_step:
+                dw *= self.model.max_step / big
+            nrm, lam, ok = float(np.linalg.norm(r)), 1.0, False
+            for _ls in range(_HALVINGS):
+                wt = w + lam * dw
+                rt = self._eval(q, s, wt[None, :])[0]
+                if np.all(np.isfinite(rt)) and np.linalg.norm(rt) < (1.0 - 1e-4 * lam) * nrm:
+                    ok = True
+                    break
+                lam *= 0.5
+            if not ok:
+                return None
+            w, r_old, r = wt, r, rt
+            if np.linalg.norm(r) > 0.1 * np.linalg.norm(r_old):
+                J = self._jacobian(q, s, w, r)
+        else:
+            return None
+        if float(np.abs(w[:nz] - w0[:nz]).max()) > self.model.max_jump:
+            return None  # another branch
+        J = self._jacobian(q, s, w, r)
+        margin = float(np.linalg.det(J)) / self._det_aligned(q, s)
+        return w, margin
+
+    # ---------------------------------------------------------------- the path
+    def _solution(self, q: np.ndarray, w: np.ndarray) -> Solution | None:
+        nz = self.nz
+        g = Guess(z=w[:nz].copy(), q=q, force=w[nz:].copy(), tip=np.zeros(3))
+        sol = self.model.solve(q, w[nz:], g, newton_only=True)
+        self.integrations += 1
+        return sol if sol.converged else None
+
+    def follow(self, cur: Solution, qa: np.ndarray, qb: np.ndarray, sa: float, sb: float,
+               recover: bool) -> Solution:
+        nz = self.nz
+        w = np.concatenate([self.model_z(cur), cur.force])
+        t, dt = 0.0, 1.0
+        why = ""
+        q = qa
+        while t < 1.0:
+            dt = min(dt, 1.0 - t)
+            tn = 1.0 if dt >= 1.0 - t else t + dt
+            q, s = qa + tn * (qb - qa), sa + tn * (sb - sa)
+            got = self.newton(q, s, w)
+            if got is not None and got[1] > 0.0 and (
+                    not math.isfinite(self.margin)
+                    or 0.25 * self.margin <= got[1] <= 4.0 * self.margin):
+                w, self.margin = got
+                t = tn
+                dt = min(2.0 * dt, 1.0)
+                continue
+            dt *= 0.5
+            if dt >= _MIN_STEP:
+                continue
+            # even a short step loses the branch: the spring-held robot snaps here
+            before = self._solution(qa + t * (qb - qa), w)
+            tip_before = before.tip if before is not None else cur.tip
+            if not recover:
+                why = (f"the springs' equilibrium branch ends at {100 * t:.1f} % of the way "
+                       f"(a snap; last margin {self.margin:.3g})")
+                break
+            landed = self.model.solve(q, w[nz:], before.guess if before else cur.guess,
+                                      recover=True)
+            self.integrations += 1
+            if not landed.converged:
+                why = f"no equilibrium after the branch ended: {landed.reason}"
+                break
+            self.margin = math.nan  # a new branch: no continuity with the old margin
+            got = self.newton(q, s, np.concatenate([self.model_z(landed), landed.force]))
+            if got is None or not got[1] > 0.0:
+                why = "no stable spring equilibrium on the branch the robot snapped to"
+                break
+            self.snap = self.snap or replace(
+                landed, details={**landed.details, "tip_before": np.asarray(tip_before).tolist()})
+            w, self.margin = got
+            t, dt = tn, 1.0
+        else:
+            sol = self._solution(qb, w)
+            if sol is not None:
+                return sol
+            why = "the springs' equilibrium did not re-solve as a fixed-force equilibrium"
+        return self.model.unsolved(qb, w[nz:], why, cur.guess)
+
+    def model_z(self, sol: Solution) -> np.ndarray:
+        z = np.asarray(sol.guess.z, dtype=float)
+        if z.shape[0] == self.nz:
+            return z.copy()
+        out = np.zeros(self.nz)
+        out[: z.shape[0]] = z
+        return out
+
+
+def _finish(sol: Solution, springs, f0: np.ndarray, run: _Follow) -> Solution:
+    """The solution with the springs' energy, force, margin and snap added."""
     p = sol.tip
     potential = sol.energy - float(f0 @ p) + sum(
         0.5 * sp.stiffness_n_per_m * float(np.sum((np.asarray(sp.anchor_m) - p) ** 2))
         for sp in springs)
-    details = {**sol.details, "springs": {"force_n": fs.tolist(), "iterations": it,
-                                          "spring_margin": spring_margin}}
-    if snap is not None and not sol.snapped:
-        details.update({k: v for k, v in snap.details.items() if k in ("snap", "tip_before")})
-    before = (np.asarray(snap.details.get("tip_before", guess.tip if guess else p))
-              if snap is not None else None)
-    return replace(sol, potential=potential, details=details,
-                   snapped=snap is not None,
-                   tip_jump=float(np.linalg.norm(p - before)) if before is not None else 0.0)
-
-
-def _fail(model: Model, q: np.ndarray, sol: Solution, reason: str) -> Solution:
-    return model.unsolved(q, sol.force, reason, sol.guess)
+    details = {**sol.details, "springs": {"force_n": (sol.force - f0).tolist(),
+                                          "integrations": run.integrations,
+                                          "dead_load_margin": float(sol.margin)}}
+    sol = replace(sol, margin=run.margin, potential=potential, details=details,
+                  guess=replace(sol.guess, margin=run.margin))
+    snap = run.snap
+    if snap is None:
+        return sol
+    details.update({k: v for k, v in snap.details.items() if k in ("snap", "tip_before")})
+    before = np.asarray(snap.details["tip_before"])
+    return replace(sol, details=details, snapped=True, tip_jump=float(np.linalg.norm(p - before)))
