@@ -234,28 +234,72 @@ def _study(args: argparse.Namespace) -> int:
 def _experiment_args(p: argparse.ArgumentParser) -> None:
     from ctr_common.sim.study import ROWS
 
-    p.add_argument("which", choices=("snap",), help="snap: the Sec. VI snapping experiment")
+    p.add_argument("which", choices=("step", "track", "force", "snap"),
+                   help="step: 3D steps (Fig. 6); track: lines, sines, helices (Fig. 7); "
+                        "force: springs at the tip (Fig. 9); snap: the snapping experiment "
+                        "(Fig. 8)")
     p.add_argument("--run-dir", default=None, help="default: runs/<experiment>")
-    p.add_argument("--trials", type=int, default=3, help="plants (seeds) per row")
-    p.add_argument("--seed", type=int, default=1, help="first plant perturbation seed")
-    p.add_argument("--controller", nargs="+", choices=ROWS, default=list(ROWS),
-                   help="rows to run (default: every law, safe and literal)")
-    p.add_argument("--laps", type=float, default=2.0, help="laps of the circle (20 s each)")
+    p.add_argument("--trials", type=int, default=None,
+                   help="trials (track: per kind; snap: plants per row); default 10 (snap 3)")
+    p.add_argument("--seed", type=int, default=1, help="first seed (plants and draws)")
+    p.add_argument("--controller", nargs="+", default=None,
+                   help="step, track: the law (reshaping, jacobian, dls; default reshaping); "
+                        "force: the law compared with the Jacobian one (reshaping); snap: "
+                        f"rows among {', '.join(ROWS)} (default all)")
+    p.add_argument("--duration", type=float, default=None, metavar="S",
+                   help="step, track: seconds per trial (default 5, 10)")
+    p.add_argument("--levels", type=int, default=15, help="force: staircase levels (1 mm each)")
+    p.add_argument("--hold", type=float, default=5.0, metavar="S",
+                   help="force: seconds each level is held")
+    p.add_argument("--laps", type=float, default=2.0, help="snap: laps of the circle (20 s each)")
     p.add_argument("--no-record", action="store_true", help="skip the Rerun recordings")
     p.add_argument("--no-progress", action="store_true")
 
 
+def _one_law(values: list[str] | None, which: str) -> str:
+    laws = ("reshaping",) if which == "force" else ("reshaping", "jacobian", "dls")
+    if values is None:
+        return "reshaping"
+    if len(values) != 1 or values[0] not in laws:
+        raise ValueError(f"--controller for {which} takes one of {', '.join(laws)}, got "
+                         f"{' '.join(values)}")
+    return values[0]
+
+
 @command("experiment", "the paper's Sec. VI experiments in simulation", _experiment_args)
 def _experiment(args: argparse.Namespace) -> int:
-    from ctr_common.sim.experiments import run_snap_experiment, snap_markdown
-
-    if not (args.trials >= 1 and args.laps > 0):
-        raise ValueError("--trials must be >= 1 and --laps > 0")
     run_dir = run_folder(args.run_dir or f"runs/{args.which}")
-    res = run_snap_experiment(run_dir, trials=args.trials, seed=args.seed,
-                              rows=tuple(args.controller), laps=args.laps,
-                              record=not args.no_record, progress=not args.no_progress)
-    print(snap_markdown(res))
+    if args.trials is not None and args.trials < 1:
+        raise ValueError(f"--trials must be >= 1, got {args.trials}")
+    if args.which == "snap":
+        from ctr_common.sim.experiments import run_snap_experiment, snap_markdown
+        from ctr_common.sim.study import ROWS
+
+        rows = tuple(args.controller or ROWS)
+        bad = [r for r in rows if r not in ROWS]
+        if bad or not args.laps > 0:
+            raise ValueError(f"snap: --controller rows must be among {', '.join(ROWS)} and "
+                             f"--laps > 0 (got {' '.join(bad) or args.laps})")
+        res = run_snap_experiment(run_dir, trials=args.trials or 3, seed=args.seed, rows=rows,
+                                  laps=args.laps, record=not args.no_record,
+                                  progress=not args.no_progress)
+        print(snap_markdown(res))
+    else:
+        from ctr_common.sim.sec6 import markdown, run_experiment
+
+        kw: dict = {}
+        if args.which == "force":
+            if not (args.levels >= 1 and args.hold > 0):
+                raise ValueError("--levels must be >= 1 and --hold > 0")
+            kw = {"levels": args.levels, "hold_s": args.hold}
+        elif args.duration is not None:
+            if not args.duration > 0:
+                raise ValueError(f"--duration must be > 0, got {args.duration}")
+            kw = {"duration_s": args.duration}
+        res = run_experiment(args.which, run_dir, trials=args.trials or 10, seed=args.seed,
+                             controller=_one_law(args.controller, args.which),
+                             record=not args.no_record, progress=not args.no_progress, **kw)
+        print(markdown(res))
     print(f"written to {run_dir}")
     return 0
 

@@ -323,6 +323,18 @@ def test_lockstep_through_the_rendered_cameras(tmp_path, lockstep_runs):
     # rendered before the stop), none refused
     assert m is not None and int(m.group(1)) >= 80 and int(m.group(2)) == 0, tri
     assert (dirs[0] / "camera_0.json").exists() and (dirs[0] / "camera_1.json").exists()
+    # the merged recording opens with both camera images in its layout
+    from rerun.chunk import RrdReader
+
+    reader = RrdReader(dirs[0] / "run.rrd")
+    origins = set()
+    for bp in reader.blueprints():
+        for c in reader.stream(store=bp):
+            batch = c.to_record_batch()
+            for name in batch.schema.names:
+                if name.endswith(":origin") or name.endswith("space_origin"):
+                    origins.update(str(v) for v in batch.column(name).to_pylist()[0])
+    assert {"/cameras/0", "/cameras/1"} <= origins, origins
 
 
 def test_the_tip_check_stays_quiet_on_a_healthy_run(lockstep_runs):

@@ -211,12 +211,30 @@ def test_recording_id_and_blueprint_stored(good_rrd):
     (recording,) = reader.recordings()
     assert recording.recording_id == "test-run"
     assert recording.application_id == "ctr"
-    (blueprint,) = reader.blueprints()
-    chunks = list(reader.stream(store=blueprint))
+    # the default layout at the start, then the same framed on the path once it is known
+    stores = [list(reader.stream(store=bp)) for bp in reader.blueprints()]
+    assert len(stores) == 2
+    eyes = []
+    for chunks in stores:
+        eye = {}
+        for c in chunks:
+            batch = c.to_record_batch()
+            for name in batch.schema.names:
+                if name.startswith("EyeControls3D:"):
+                    eye[name.split(":")[1]] = np.array(batch.column(name).to_pylist()[0][0])
+        eyes.append(eye)
+    assert sum(bool(e) for e in eyes) == 1
+    chunks = stores[0] if eyes[0] else stores[1]
+    eye = eyes[0] or eyes[1]
     bp_entities = {str(c.entity_path) for c in chunks}
     assert "/viewport" in bp_entities
-    # 3D scene, tip error, isotropy, cost, margin, beta, alpha, loop step, text log
-    assert sum(p.startswith("/view/") and p.count("/") == 2 for p in bp_entities) == 9
+    # 3D scene, tip error, tip force, isotropy, cost, margin, beta, alpha, loop step, text log
+    assert sum(p.startswith("/view/") and p.count("/") == 2 for p in bp_entities) == 10
+    # the eye looks at the middle of the box around the base and the path, from outside it
+    pts = np.vstack([np.zeros((1, 3)), [_circle(k) for k in range(K + 1)]])
+    centre = 0.5 * (pts.min(axis=0) + pts.max(axis=0))
+    np.testing.assert_allclose(eye["look_target"], centre, atol=1e-6)
+    assert np.linalg.norm(eye["position"] - centre) > np.linalg.norm(pts.max(0) - pts.min(0))
     queries = []
     for c in chunks:
         batch = c.to_record_batch()

@@ -208,7 +208,9 @@ def main(service: str, run: Callable[[Context], int], argv: list[str] | None = N
                                        recording_id=args.recording_id or name,
                                        application_id="ctr",
                                        tube_radii_m=[t.outer_diameter_m / 2 for t in robot.tubes],
-                                       send_blueprint=(service == "controller"))
+                                       send_blueprint=(service == "controller"),
+                                       camera_ids=(deploy.cameras.ids if deploy.uses_cameras
+                                                   else ()))
                 ctx.recorder = recorder
             ctx.alive_key = alive_key
             try:

@@ -89,6 +89,7 @@ ENTITY: Mapping[str, str] = MappingProxyType(
         "margin": "plots/margin",  # stability (snap) margin (-)
         "joints": "plots/joints",  # plots/joints/beta_i (m), plots/joints/alpha_i (rad)
         "step_ms": "plots/step_ms",  # control loop step duration (ms)
+        "tip_force_n": "plots/tip_force_n",  # |F| at the tip, springs included (N)
         # text log: snaps, faults, limits, and skipped bad input
         "events": "log/events",
     }
@@ -115,6 +116,7 @@ _SCALAR_STYLE: Mapping[str, tuple[str, tuple[int, int, int]]] = MappingProxyType
         "cost": ("cost [-]", (150, 90, 200)),
         "margin": ("stability margin [-]", (40, 180, 60)),
         "step_ms": ("step [ms]", (120, 120, 120)),
+        "tip_force_n": ("tip force [N]", (200, 120, 40)),
     }
 )
 
@@ -141,14 +143,43 @@ def joint_entity(name: str) -> str:
     return f"{ENTITY['joints']}/{name}"
 
 
-def _default_blueprint(n_tubes: int) -> rrb.Blueprint:
-    """3D scene on the left; time series and the event log on the right."""
+def _frame(points_m: np.ndarray | None) -> rrb.EyeControls3D | None:
+    """A 3D eye that frames the robot and its path: looking at the middle of the box around
+    the entry point (the base, origin) and ``points_m`` (m, base frame), from a diagonal
+    above, far enough to see the whole box (None without points)."""
+    if points_m is None:
+        return None
+    pts = np.vstack([np.zeros((1, 3)), np.asarray(points_m, dtype=float).reshape(-1, 3)])
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    centre = 0.5 * (lo + hi)
+    size = max(float(np.linalg.norm(hi - lo)), 0.05)
+    direction = np.array([1.0, -1.4, 0.8])
+    direction /= np.linalg.norm(direction)
+    return rrb.EyeControls3D(kind=rrb.Eye3DKind.Orbital, position=centre + 1.6 * size * direction,
+                             look_target=centre, eye_up=(0.0, 0.0, 1.0))
+
+
+def _default_blueprint(n_tubes: int, *, camera_ids: Sequence[str] = (),
+                       frame_points_m: np.ndarray | None = None) -> rrb.Blueprint:
+    """3D scene on the left (framed on the robot and its path when ``frame_points_m`` is
+    given), the camera images with their detections under it (``camera_ids``), time series
+    and the event log on the right."""
     ids = range(1, n_tubes + 1)
     betas = [f"/{joint_entity(f'beta_{i}')}" for i in ids]
     alphas = [f"/{joint_entity(f'alpha_{i}')}" for i in ids]
-    scene = rrb.Spatial3DView(origin=f"/{ENTITY['world']}", name="Robot (m, base frame)")
+    scene = rrb.Spatial3DView(origin=f"/{ENTITY['world']}", name="Robot (m, base frame)",
+                              eye_controls=_frame(frame_points_m))
+    if camera_ids:
+        left = rrb.Vertical(scene, rrb.Horizontal(*[
+            rrb.Spatial2DView(origin=f"/cameras/{c}", name=f"Camera {c}") for c in camera_ids
+        ]), row_shares=[3, 1])
+    else:
+        left = scene
     series = rrb.Vertical(
-        rrb.TimeSeriesView(origin=f"/{ENTITY['tip_error_mm']}", name="Tip error (mm)"),
+        rrb.Horizontal(
+            rrb.TimeSeriesView(origin=f"/{ENTITY['tip_error_mm']}", name="Tip error (mm)"),
+            rrb.TimeSeriesView(origin=f"/{ENTITY['tip_force_n']}", name="Tip force (N)"),
+        ),
         rrb.Horizontal(
             rrb.TimeSeriesView(origin=f"/{ENTITY['isotropy']}", name="Isotropy index"),
             rrb.TimeSeriesView(origin=f"/{ENTITY['cost']}", name="Cost"),
@@ -168,7 +199,7 @@ def _default_blueprint(n_tubes: int) -> rrb.Blueprint:
         ),
     )
     return rrb.Blueprint(
-        rrb.Horizontal(scene, series, column_shares=[3, 2]),
+        rrb.Horizontal(left, series, column_shares=[3, 2]),
         collapse_panels=False,
     )
 
@@ -294,12 +325,15 @@ class RunRecorder:
         spawn_viewer: bool = False,
         viewer_url: str | None = None,
         send_blueprint: bool = True,
+        camera_ids: Sequence[str] = (),
     ) -> None:
         self.path = Path(path)
         self.recording_id = str(recording_id)
         self.application_id = str(application_id)
         self.tube_radii_m: tuple[float, ...] = tuple(float(r) for r in tube_radii_m)
         self._n_tubes_bp = len(self.tube_radii_m) or _N_TUBES_DEFAULT
+        self._camera_ids = tuple(str(c) for c in camera_ids)
+        self._send_blueprint = bool(send_blueprint)
         self._closed = False
 
         self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -313,7 +347,8 @@ class RunRecorder:
             sinks.append(rr.GrpcSink(_DEFAULT_GRPC_URL))
         if viewer_url is not None and not (spawn_viewer and viewer_url == _DEFAULT_GRPC_URL):
             sinks.append(rr.GrpcSink(viewer_url))
-        blueprint = _default_blueprint(self._n_tubes_bp) if send_blueprint else None
+        blueprint = (_default_blueprint(self._n_tubes_bp, camera_ids=self._camera_ids)
+                     if send_blueprint else None)
         self.rec.set_sinks(*sinks, default_blueprint=blueprint)
         self._log_styles()
 
@@ -350,7 +385,8 @@ class RunRecorder:
     # -- logging ---------------------------------------------------------------------------
 
     def log_static_path(self, points_m: np.ndarray) -> None:
-        """Log the desired trajectory, (M, 3) points in m in the base frame, as a static strip."""
+        """Log the desired trajectory, (M, 3) points in m in the base frame, as a static strip,
+    and (the recorder that sends the blueprint) frame the 3D view on it and the base."""
         self._check_open()
         pts = _as_polyline(points_m)
         if pts is None:
@@ -364,6 +400,9 @@ class RunRecorder:
                 static=True,
             ),
         )
+        if self._send_blueprint:  # now the scene's extent is known: frame it
+            self._safe("blueprint", lambda: self.rec.send_blueprint(_default_blueprint(
+                self._n_tubes_bp, camera_ids=self._camera_ids, frame_points_m=pts)))
 
     def log_camera_frame(self, camera_id: str, tick: int, image_bgr: np.ndarray,
                          marker_px: np.ndarray | None, scale: int = 4,

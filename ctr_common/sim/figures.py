@@ -282,3 +282,109 @@ def figure_joints(
     axa[0].legend(fontsize=7, loc="upper right")
     _tag(axa[0], "b")
     return _save(fig, path, dpi)
+
+
+# ------------------------------------------------------------------ Sec. VI experiments
+def figure_step(runs: Mapping[str, Run], path: str | Path, *,
+                figsize_in: tuple[float, float] = (13.0, 5.0), dpi: int = DEFAULT_DPI) -> Path:
+    """Fig. 6: (a) the first trial's tip coordinates (mm) against time with the desired step
+    dashed; (b) every trial's error |x_d - x| (mm) against time."""
+    data = _checked(runs, {"x_desired": (2, 3), "x_true": (2, 3)})
+    names = list(data)
+    fig = _new_figure(figsize_in, dpi)
+    axa, axb = fig.subplots(1, 2)
+    first = data[names[0]]
+    for j, (axis, color) in enumerate(zip("XYZ", ("tab:red", "tab:green", "tab:blue"),
+                                          strict=True)):
+        axa.plot(first["t"], 1e3 * first["x_true"][:, j], color=color, linewidth=1.8,
+                 label=f"{axis} actual")
+        axa.plot(first["t"], 1e3 * first["x_desired"][:, j], color=color, linestyle="--",
+                 linewidth=1.2, label=f"{axis} desired")
+    axa.set_xlabel("Time [sec]")
+    axa.set_ylabel("Tip position [mm]")
+    axa.grid(True, alpha=0.3)
+    axa.legend(fontsize=8, ncol=3)
+    _tag(axa, "a")
+    for name in names:
+        d = data[name]
+        axb.plot(d["t"], 1e3 * np.linalg.norm(d["x_desired"] - d["x_true"], axis=1),
+                 linewidth=1.2, label=name)
+    axb.set_yscale("log")
+    axb.set_xlabel("Time [sec]")
+    axb.set_ylabel("Error [mm]")
+    axb.grid(True, which="both", alpha=0.3)
+    axb.legend(fontsize=7, ncol=2)
+    _tag(axb, "b")
+    return _save(fig, path, dpi)
+
+
+def figure_track(runs: Mapping[str, Run], path: str | Path, *,
+                 figsize_in: tuple[float, float] = (15.0, 5.0), dpi: int = DEFAULT_DPI) -> Path:
+    """Fig. 7: one 3D panel per run (a line, a sine, a helix): desired trajectory thin and
+    black, actual tip thick (mm)."""
+    data = _checked(runs, {"x_desired": (2, 3), "x_true": (2, 3)})
+    fig = _new_figure(figsize_in, dpi)
+    for i, (name, d) in enumerate(data.items()):
+        ax = fig.add_subplot(1, len(data), i + 1, projection="3d")
+        xd, xt = 1e3 * d["x_desired"], 1e3 * d["x_true"]
+        ax.plot(xd[:, 0], xd[:, 1], xd[:, 2], color="black", linewidth=0.9, label="Desired")
+        ax.plot(xt[:, 0], xt[:, 1], xt[:, 2], color="tab:blue", linewidth=2.4, label="Actual")
+        ax.set_xlabel("X [mm]")
+        ax.set_ylabel("Y [mm]")
+        ax.set_zlabel("Z [mm]")
+        ax.set_title(name, fontsize=10)
+        ax.legend(fontsize=8, loc="upper left")
+        _tag(ax, "abcdefgh"[i])
+    return _save(fig, path, dpi)
+
+
+def figure_force(jacobian: Run, reshaping: Run, pull: np.ndarray, path: str | Path, *,
+                 capabilities: list[float] | None = None, labels: list[str] | None = None,
+                 figsize_in: tuple[float, float] = (15.0, 5.0), dpi: int = DEFAULT_DPI) -> Path:
+    """Fig. 9: (a) one trial's desired staircase and the tip of each controller in 3D (mm),
+    the spring's pull direction as a red dashed line; (b) the spring force (N) against time;
+    (c) the force capability of every trial, per controller."""
+    data = _checked({"jacobian": jacobian, "reshaping": reshaping},
+                    {"x_desired": (2, 3), "x_true": (2, 3), "force": (2, 3)})
+    styles = _styles(list(data))
+    fig = _new_figure(figsize_in, dpi)
+    gs = fig.add_gridspec(1, 3, width_ratios=[1.2, 1.0, 1.0])
+    ax3 = fig.add_subplot(gs[0, 0], projection="3d")
+    axf = fig.add_subplot(gs[0, 1])
+    axc = fig.add_subplot(gs[0, 2])
+    xd = 1e3 * data["jacobian"]["x_desired"]
+    ax3.plot(xd[:, 0], xd[:, 1], xd[:, 2], label="Desired", **_DESIRED_STYLE)
+    start = xd[0]
+    span = 1e3 * np.nanmax(np.linalg.norm(data["jacobian"]["x_desired"] - xd[0] / 1e3, axis=1))
+    tipa = start + max(span, 5.0) * np.asarray(pull, float)
+    ax3.plot([start[0], tipa[0]], [start[1], tipa[1]], [start[2], tipa[2]], color="red",
+             linestyle="--", linewidth=1.5, label="Spring pull")
+    for name, d in data.items():
+        color, ls = styles[name]
+        mm = 1e3 * d["x_true"]
+        ax3.plot(mm[:, 0], mm[:, 1], mm[:, 2], color=color, linestyle=ls, linewidth=1.8,
+                 label=controller_label(name))
+        axf.plot(d["t"], np.linalg.norm(d["force"], axis=1), color=color, linestyle=ls,
+                 linewidth=1.6, label=controller_label(name))
+    ax3.set_xlabel("X [mm]")
+    ax3.set_ylabel("Y [mm]")
+    ax3.set_zlabel("Z [mm]")
+    ax3.legend(fontsize=8, loc="upper left")
+    _tag(ax3, "a")
+    axf.set_xlabel("Time [sec]")
+    axf.set_ylabel("Spring force [N]")
+    axf.grid(True, alpha=0.3)
+    axf.legend(fontsize=8)
+    _tag(axf, "b")
+    if capabilities is not None and labels is not None:
+        for name in ("jacobian", *sorted(set(labels) - {"jacobian"})):
+            vals = [c for c, lab in zip(capabilities, labels, strict=True) if lab == name]
+            color, _ = styles.get(name, ("tab:blue", "-"))
+            axc.plot(range(1, len(vals) + 1), vals, "o-", color=color,
+                     label=controller_label(name))
+        axc.set_xlabel("Trial")
+        axc.set_ylabel("Force capability [N]")
+        axc.grid(True, alpha=0.3)
+        axc.legend(fontsize=8)
+    _tag(axc, "c")
+    return _save(fig, path, dpi)
