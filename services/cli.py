@@ -252,8 +252,18 @@ def _experiment_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--hold", type=float, default=5.0, metavar="S",
                    help="force: seconds each level is held")
     p.add_argument("--laps", type=float, default=2.0, help="snap: laps of the circle (20 s each)")
+    p.add_argument("--deploy", default=None, metavar="FILE",
+                   help="step, track, force: run each trial as a launch of this deploy file "
+                        "(sim: through the cameras; hil: through the serial emulator; a rig's "
+                        "file with --mode realtime: on the hardware); default: in this process")
+    p.add_argument("--mode", choices=("lockstep", "realtime"), default=None,
+                   help="with --deploy: the deploy's timing mode (default: the file's)")
     p.add_argument("--no-record", action="store_true", help="skip the Rerun recordings")
     p.add_argument("--no-progress", action="store_true")
+
+
+def _through(run, trials, robot, run_dir, **kw):
+    return run(trials, robot, run_dir, **kw)
 
 
 def _one_law(values: list[str] | None, which: str) -> str:
@@ -296,9 +306,21 @@ def _experiment(args: argparse.Namespace) -> int:
             if not args.duration > 0:
                 raise ValueError(f"--duration must be > 0, got {args.duration}")
             kw = {"duration_s": args.duration}
+        runner = None
+        if args.deploy is not None:
+            from functools import partial
+
+            from ctr_common.runtime.config import load_deploy
+            from services.launcher import run_trials_through
+
+            runner = partial(_through, partial(run_trials_through, load_deploy(args.deploy),
+                                               mode=args.mode))
+        elif args.mode is not None:
+            raise ValueError("--mode goes with --deploy")
         res = run_experiment(args.which, run_dir, trials=args.trials or 10, seed=args.seed,
                              controller=_one_law(args.controller, args.which),
-                             record=not args.no_record, progress=not args.no_progress, **kw)
+                             record=not args.no_record, progress=not args.no_progress,
+                             runner=runner, **kw)
         print(markdown(res))
     print(f"written to {run_dir}")
     return 0

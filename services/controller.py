@@ -32,7 +32,6 @@ from ctr_common.runtime.messages import (
 )
 from ctr_common.runtime.service import Context, main
 from ctr_common.runtime.states import ControllerState, DriverState
-from ctr_common.sim.study import study_circle
 
 
 def run(ctx: Context) -> int:
@@ -45,10 +44,11 @@ def run(ctx: Context) -> int:
         law=cfg.law, period_s=period,
         gains=ControlGains(K=cfg.K, upsilon=cfg.upsilon, dls_lambda=cfg.dls_lambda),
         max_speed_beta_m_s=cfg.max_speed_beta_m_s,
-        max_speed_alpha_rad_s=cfg.max_speed_alpha_rad_s, min_margin=cfg.min_margin),
+        max_speed_alpha_rad_s=cfg.max_speed_alpha_rad_s, min_margin=cfg.min_margin,
+        force_direction=tuple(cfg.force_direction) if cfg.force_direction else None,
+        nu=cfg.nu, stiffness_n_per_m=cfg.stiffness_n_per_m),
         row_solver=pool)
-    traj = study_circle(ctx.robot, q0=ctx.q0, radius_m=ctx.deploy.trajectory.radius_m,
-                        period_s=ctx.deploy.trajectory.period_s)
+    traj = ctx.deploy.desired_trajectory(ctx.robot, ctx.q0)
     tips = ctx.inbox(ctx.keys.measured_cp, TipMeasurement)
     unavailable = ctx.inbox(ctx.keys.tip_unavailable, TipUnavailable)
     joints = ctx.inbox(ctx.keys.measured_js, JointState)

@@ -80,6 +80,7 @@ class Launcher:
         self.interrupted = False
         self.lost_workers: list[str] = []
         self.warnings: list[str] = []
+        self.log: dict | None = None  # the run log, once the run has ended
 
     # ------------------------------------------------------------------ processes
     def _plan(self) -> list[tuple[str, str]]:
@@ -429,6 +430,7 @@ class Launcher:
                "warnings": self.warnings}
         (self.run_dir / "results.json").write_text(json.dumps(res, indent=2, default=str))
         save_run_log(log, self.run_dir / "run_log.npz")
+        self.log = log
         return rc, res
 
 
@@ -457,3 +459,86 @@ def merge_run_recordings(run_dir: Path) -> Path | None:
     from ctr_common.runtime.recordings import merge_recordings
 
     return merge_recordings(parts, run_dir / "run.rrd")
+
+
+# ------------------------------------------------------------------ experiments on the system
+def trial_deploy(base: DeployConfig, scenario, mode: str | None = None) -> DeployConfig:
+    """``base`` with one experiment trial's settings (a :class:`ctr_common.sim.closed_loop.
+    Scenario`): its duration and period, law and gains, force task, trajectory, plant seed,
+    perturbation, sensor noise and springs; ``mode`` (lockstep | realtime) if given. Paths are
+    made absolute so that the file can be written anywhere."""
+    from ctr_common.control.trajectories import trajectory_to_dict
+
+    cfg = scenario.controller
+    g = cfg.gains
+    traj = trajectory_to_dict(scenario.trajectory)
+    kind = traj.pop("type")
+    design = base.robot.design
+    if design.endswith(".toml") and not Path(design).is_absolute() and not \
+            base.source.startswith("<"):
+        design = str((Path(base.source).parent / design).resolve())
+    tls = base.tls_folder
+    robot = replace(base.robot, design=design)
+    if scenario.q0 is not None:
+        n = len(scenario.q0) // 2
+        robot = replace(robot, start_beta_m=tuple(scenario.q0[:n]),
+                        start_alpha_rad=tuple(scenario.q0[n:]))
+    spec = replace(
+        base,
+        run=replace(base.run, duration_s=scenario.duration_s, control_period_s=cfg.period_s,
+                    mode=mode or base.run.mode),
+        bus=replace(base.bus, tls_dir=str(tls) if tls else ""),
+        robot=robot,
+        controller=replace(base.controller, law=cfg.law, K=float(g.K[0, 0]),
+                           upsilon=g.upsilon, dls_lambda=g.dls_lambda,
+                           max_speed_beta_m_s=cfg.max_speed_beta_m_s,
+                           max_speed_alpha_rad_s=cfg.max_speed_alpha_rad_s,
+                           min_margin=cfg.min_margin,
+                           force_direction=tuple(cfg.force_direction or ()), nu=cfg.nu,
+                           stiffness_n_per_m=cfg.stiffness_n_per_m),
+        trajectory=replace(base.trajectory, type=kind, params=traj),
+        plant=replace(base.plant, seed=scenario.plant_seed,
+                      perturbation=scenario.perturbation, noise_std_m=scenario.noise_std_m,
+                      sensor_seed=scenario.sensor_seed, springs=tuple(scenario.springs)),
+    )
+    return replace(spec, source="<trial>")
+
+
+def run_trials_through(deploy: DeployConfig, trials, robot, run_dir: Path, *,
+                       mode: str | None = None, progress: bool = True,
+                       application_id: str = "", record: bool = True) -> dict[str, dict]:
+    """Run each trial as a launch of ``deploy`` (its services, bus, cameras and driver) in
+    ``<run_dir>/<trial>/``; returns the run logs by trial name, as the in-process runner
+    does. A trial that does not complete is kept with what it ran (its log says why)."""
+    logs: dict[str, dict] = {}
+    for i, trial in enumerate(trials):
+        folder = run_dir / trial.name
+        folder.mkdir(parents=True, exist_ok=True)
+        spec = trial_deploy(deploy, trial.scenario, mode)
+        if not record:
+            spec = replace(spec, run=replace(spec.run, recording=False))
+        path = folder / "trial.toml"
+        path.write_text(spec.to_toml())
+        launcher = Launcher(parse_trial(path), folder, str(path), status_line=False)
+        rc, res = launcher.run(spec.run.duration_s)
+        if spec.run.recording:
+            try:
+                merge_run_recordings(folder)
+            except (RuntimeError, ImportError) as exc:
+                print(f"{trial.name}: could not merge the recordings: {exc}", file=sys.stderr)
+        log = launcher.log or {}
+        if rc and not log.get("stopped"):
+            log["stopped"] = res.get("message") or f"launch exit {rc}"
+        logs[trial.name] = log
+        if progress:
+            s = res["controllers"][spec.controller.law]
+            print(f"{application_id} trial {i + 1}/{len(trials)} {trial.name}: exit {rc}, "
+                  f"{s.get('steps', 0)} steps, RMSE {s.get('rmse_mm', float('nan')):.3f} mm",
+                  file=sys.stderr, flush=True)
+    return logs
+
+
+def parse_trial(path: Path) -> DeployConfig:
+    from ctr_common.runtime.config import load_deploy
+
+    return load_deploy(path)

@@ -77,15 +77,13 @@ def test_experiment_writes_its_results_figures_and_recordings(tmp_path: Path, wh
             f, x = arrays[f"{t['name']}/force"], arrays[f"{t['name']}/x_true"]
             # the spring acts in the loop: the plant's force is K (anchor - tip) at every step
             np.testing.assert_allclose(f, 154.0 * (anchor - x), rtol=0, atol=1e-9)
-            # the capability is the force at the end of the last level held (0.5 mm)
+            # the capability is the largest force at the end of a level held (0.5 mm)
             k_ends = [round(i * 1.0 / 0.05) - 1 for i in (1, 2)]
             e = np.linalg.norm(arrays[f"{t['name']}/x_desired"] - x, axis=1)
-            cap = 0.0
-            for k in k_ends:
-                if e[k] > 0.5e-3:
-                    break
-                cap = float(np.linalg.norm(f[k]))
-            assert t["capability_n"] == pytest.approx(cap, rel=1e-12)
+            held = [float(np.linalg.norm(f[k])) for k in k_ends if e[k] <= 0.5e-3]
+            assert t["capability_n"] == pytest.approx(max(held, default=0.0), rel=1e-12)
+            # the staircase stretches the spring: more force at each level
+            assert 0.0 < t["level_force_n"][0] < t["level_force_n"][1]
         jac, res_ = (t["capability_n"] for t in res["trials"])
         expected = 100.0 * (res_ / jac - 1.0) if jac > 0 else float("inf")
         assert res["summary"]["improvement_pct"] == pytest.approx(expected)
@@ -124,3 +122,33 @@ def test_bad_experiment_arguments_are_one_line_and_exit_2(tmp_path: Path):
         p = _ctr("experiment", *args, "--run-dir", str(tmp_path / "x"))
         assert p.returncode == 2, (args, p.stderr)
         assert len(p.stderr.strip().splitlines()) == 1, p.stderr
+
+
+@pytest.mark.parametrize("which, args, kw", [
+    ("step", ["--trials", "1", "--duration", "1.0"], {"trials": 1, "duration_s": 1.0}),
+    ("force", ["--trials", "1", "--levels", "1", "--hold", "1.0"],
+     {"trials": 1, "levels": 1, "hold_s": 1.0}),
+])
+def test_a_trial_through_the_system_is_the_in_process_trial(tmp_path: Path, which, args, kw):
+    """--deploy runs each trial as a launch of the deploy file (here: every service its own
+    process on a Zenoh bus, the plant's ideal sensor): the same trial, bit for bit, springs
+    and force task included."""
+    from tests.test_system import _deploy, _no_process_left
+
+    deploy, _ = _deploy(tmp_path)
+    p = _ctr("experiment", which, "--run-dir", str(tmp_path / "sys"), "--deploy", str(deploy),
+             *args)
+    assert p.returncode == 0, p.stdout + p.stderr
+    ref = run_experiment(which, tmp_path / "ref", record=False, figures=False, progress=False,
+                         **kw)
+    res = json.loads((tmp_path / "sys" / "results.json").read_text())
+    sys_, inp = np.load(tmp_path / "sys" / "runs.npz"), np.load(tmp_path / "ref" / "runs.npz")
+    for t in res["trials"]:
+        for key in ("x_true", "x_desired", "x_measured", "q", "force"):
+            np.testing.assert_array_equal(sys_[f"{t['name']}/{key}"], inp[f"{t['name']}/{key}"],
+                                          err_msg=f"{t['name']}/{key}")
+        folder = tmp_path / "sys" / t["name"]
+        assert (folder / "run.rrd").exists() and (folder / "trial.toml").exists()
+        _no_process_left(folder)
+    for key in SUMMARY_KEYS[which]:
+        assert res["summary"][key] == ref["summary"][key]

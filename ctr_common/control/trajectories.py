@@ -25,6 +25,7 @@ __all__ = [
     "Step",
     "Trajectory",
     "trajectory_from_dict",
+    "trajectory_to_dict",
 ]
 
 # ------------------------------------------------------------------------------- trajectories
@@ -285,3 +286,19 @@ def trajectory_from_dict(d: Mapping[str, Any]) -> Trajectory:
         return cls(**given)
     except (TypeError, ValueError) as exc:
         raise ValueError(f"trajectory {kind!r}: {exc}") from exc
+
+
+def trajectory_to_dict(traj: Trajectory) -> dict[str, Any]:
+    """The table :func:`trajectory_from_dict` builds ``traj`` from (plain lists and floats, so
+    that it can go into a deploy file): ``{"type": <name>, <field>: <value>, ...}``."""
+    names = {cls: name for name, cls in TRAJECTORIES.items()}
+    kind = names.get(type(traj))
+    if kind is None:
+        raise ValueError(f"{type(traj).__name__} is not a registered trajectory type")
+    out: dict[str, Any] = {"type": kind}
+    for f in fields(traj):
+        if not f.init:
+            continue
+        v = getattr(traj, f.name)
+        out[f.name] = np.asarray(v).tolist() if isinstance(v, np.ndarray) else float(v)
+    return out

@@ -68,6 +68,8 @@ def _key(default: Any, doc: str, *, lo: float | None = None, hi: float | None = 
             "length": length, "item": item}
     if isinstance(default, list | tuple):
         return field(default_factory=lambda d=tuple(default): d, metadata=meta)
+    if isinstance(default, dict):
+        return field(default_factory=lambda d=default: dict(d), metadata=meta)
     return field(default=default, metadata=meta)
 
 
@@ -212,14 +214,25 @@ class ControllerConfig:
                                   hi=60.0, lo_open=True)
     max_workers: int = _key(0, "most model workers a step is spread over (0: all live)",
                             lo=0, hi=256)
+    force_direction: tuple[float, ...] = _key((), "force task of eq. 13 along this world "
+                                              "direction (empty: the isotropic ellipsoid)",
+                                              item=float, lo=-1e6, hi=1e6)
+    nu: float = _key(0.15, "minor axis of the force task's ellipsoid (eq. 13)", lo=0.0,
+                     hi=1.0, lo_open=True)
+    stiffness_n_per_m: float = _key(0.0015, "Lambda = s I of eq. 10 (N/m)", lo=0.0, hi=1e6,
+                                    lo_open=True)
 
 
 @dataclass(frozen=True)
 class TrajectoryConfig:
     """``[trajectory]``: the desired tip path."""
 
-    type: str = _key("study_circle", "study_circle: the circle of the Sec. V study",
-                     choices=("study_circle",))
+    type: str = _key("study_circle", "study_circle: the circle of the Sec. V study; circle, "
+                     "line, sinusoid, helix, step, path: the trajectory of that kind given by "
+                     "params", choices=("study_circle", "circle", "line", "sinusoid", "helix",
+                                        "step", "path"))
+    params: dict = _key({}, "the trajectory's fields for a type other than study_circle "  # noqa: RUF009 (a default_factory)
+                        "(an inline table: vectors in m, times in s, angles in rad)")
     radius_m: float = _key(0.02, "circle radius (m)", lo=0.0, hi=0.2, lo_open=True)
     period_s: float = _key(18.0, "one lap of the circle (s; the study's STUDY_LAP_S); a shorter "
                            "run is this circle cut "
@@ -338,6 +351,22 @@ class DeployConfig:
                 p = Path(self.source).parent / p
             return Robot.from_toml(p)
         return Robot.builtin(design)
+
+    def desired_trajectory(self, robot=None, q0=None):
+        """The desired tip trajectory (:class:`ctr_common.control.trajectories.Trajectory`,
+        world frame, m): for ``study_circle`` the study's circle through the nominal tip at
+        ``q0`` of ``robot`` (default: the deploy's design and start), else the one
+        ``[trajectory] params`` give. ValueError naming a bad field."""
+        from ctr_common.control.trajectories import trajectory_from_dict
+
+        tr = self.trajectory
+        if tr.type != "study_circle":
+            return trajectory_from_dict({"type": tr.type, **tr.params})
+        from ctr_common.sim.study import study_circle
+
+        robot = robot or self.robot_design()
+        return study_circle(robot, q0=self.start_q() if q0 is None else q0,
+                            radius_m=tr.radius_m, period_s=tr.period_s)
 
     def start_q(self) -> np.ndarray:
         """Where the run starts, ``[beta (m), alpha (rad)]``: ``[robot] start_*`` if given,
@@ -492,6 +521,9 @@ def _check_table(obj: Any, table: str, source: str) -> None:
                 _fail(source, table, key, v, f"must be one of {', '.join(m['choices'])}")
         elif t in ("int", "float"):
             _check_number(v, int if t == "int" else float, m, source, table, key, v)
+        elif t == "dict":
+            if not isinstance(v, dict):
+                _fail(source, table, key, v, "must be a table")
         elif t == "tuple":
             if not isinstance(v, tuple):
                 _fail(source, table, key, v, "must be a list")
@@ -559,6 +591,19 @@ def _check_across(cfg: DeployConfig) -> None:
               "and tls_host (ctr keys generate)")
     if not cfg.bus.listen:
         _fail(src, "bus", "listen", [], "must give the launcher's router at least one endpoint")
+    tr = cfg.trajectory
+    if tr.type == "study_circle" and tr.params:
+        _fail(src, "trajectory", "params", tr.params, "is for the other types; the study "
+              "circle takes radius_m and period_s")
+    if tr.type != "study_circle":
+        try:
+            cfg.desired_trajectory()
+        except ValueError as exc:
+            raise DeployError(f"{src}: [trajectory] params: {exc}") from None
+    fd = cfg.controller.force_direction
+    if fd and (len(fd) != 3 or not any(fd)):
+        _fail(src, "controller", "force_direction", list(fd), "must be empty or a non-zero "
+              "3-vector")
     r = cfg.robot
     if len(r.start_beta_m) != len(r.start_alpha_rad):
         _fail(src, "robot", "start_alpha_rad", list(r.start_alpha_rad),
@@ -600,6 +645,8 @@ def _toml_value(v: Any) -> str:
         return repr(v)
     if isinstance(v, tuple | list):
         return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{" + ", ".join(f"{k} = {_toml_value(x)}" for k, x in v.items()) + "}"
     if isinstance(v, Spring):
         return "{" + ", ".join(f"{k} = {_toml_value(x)}" for k, x in v.to_dict().items()) + "}"
     return str(v)

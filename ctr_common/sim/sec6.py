@@ -33,9 +33,10 @@ largest error.
 (0.154 N/mm) is attached with its anchor at the start tip, so it is slack at the start; its
 pull direction ``a`` is a seeded random unit vector. The desired tip climbs a staircase away
 from the anchor, ``x0 - i d a`` for ``i = 1..levels`` (d = 1 mm), each level held ``hold_s``.
-The *force capability* of a trial is the spring force at the end of the last level the
-robot holds, a level being held when the tracking error at its end is <= 0.5 mm and every
-level before it was held (0 if the first is not). The same trial is run with the plain
+The *force capability* of a trial is the largest spring force at the end of a level the robot
+holds, a level being held when the tracking error at the end of its hold is <= 0.5 mm (0 if
+none is); the stricter capability *in a row* counts only the levels held one after the other
+from the first. The same trial is run with the plain
 Jacobian law (eq. 6) and with manipulability reshaping for the force task of eq. 13
 (nu = 0.15, Lambda = 0.0015 I, the force direction = the spring's pull ``a``); the
 improvement is ``100 (mean capability reshaping / mean capability Jacobian - 1)`` %.
@@ -251,7 +252,9 @@ def step_metrics(log: dict, trial: Trial) -> dict:
 
 
 def force_capability(log: dict, levels: int, hold_s: float, period_s: float) -> dict:
-    """Capability (N) and per level: the error (mm) and spring force (N) at its end."""
+    """Per level, the error (mm) and spring force (N) at its end; the capability (N): the
+    largest spring force at the end of a level held (error <= 0.5 mm there), and the stricter
+    one of the levels held in a row from the first (``capability_in_a_row_n``)."""
     errs, forces = [], []
     n = log["steps_done"]
     for i in range(1, levels + 1):
@@ -260,14 +263,17 @@ def force_capability(log: dict, levels: int, hold_s: float, period_s: float) -> 
             break
         errs.append(1e3 * float(log["error_m"][k]))
         forces.append(float(np.linalg.norm(log["force"][k])))
-    held, cap = 0, 0.0
-    for e, f in zip(errs, forces, strict=True):
-        if not e <= 1e3 * HOLD_TOL_M:
+    held = [e <= 1e3 * HOLD_TOL_M for e in errs]
+    cap = max((f for f, h in zip(forces, held, strict=True) if h), default=0.0)
+    row, cap_row = 0, 0.0
+    for f, h in zip(forces, held, strict=True):
+        if not h:
             break
-        held, cap = held + 1, f
-    return {"capability_n": cap, "levels_held": held, "level_error_mm": errs,
-            "level_force_n": forces, "max_force_n": float(np.nanmax(
-                np.linalg.norm(log["force"][:n], axis=1))) if n else 0.0,
+        row, cap_row = row + 1, f
+    return {"capability_n": cap, "capability_in_a_row_n": cap_row, "levels_held": sum(held),
+            "levels_held_in_a_row": row, "level_error_mm": errs, "level_force_n": forces,
+            "max_force_n": float(np.nanmax(np.linalg.norm(log["force"][:n], axis=1)))
+            if n else 0.0,
             "completed": not log["stopped"], "stopped": log["stopped"],
             "snaps": len(log["snap_events"])}
 
@@ -276,9 +282,12 @@ def force_capability(log: dict, levels: int, hold_s: float, period_s: float) -> 
 def run_experiment(which: str, run_dir: str | Path, *, robot: Robot | None = None,
                    trials: int = 10, seed: int = 1, controller: str = "reshaping",
                    record: bool = True, figures: bool = True, progress: bool = True,
-                   **kw) -> dict:
+                   runner=None, **kw) -> dict:
     """Run ``step``, ``track`` or ``force`` into ``run_dir``; returns what results.json holds.
-    ``kw``: ``duration_s`` (step, track), ``levels`` and ``hold_s`` (force)."""
+    ``kw``: ``duration_s`` (step, track), ``levels`` and ``hold_s`` (force). ``runner``: how
+    the trials run, ``(trials, robot, run_dir, application_id=, record=, progress=) -> logs
+    by name``; default :func:`run_trials` in this process (``ctr experiment --deploy`` passes
+    one that launches the system of a deploy file per trial)."""
     from ctr_common.sim import figures as figs
 
     if which not in EXPERIMENTS:
@@ -297,8 +306,9 @@ def run_experiment(which: str, run_dir: str | Path, *, robot: Robot | None = Non
         jobs = track_trials(robot, trials, seed, controller, period, **kw)
     else:
         jobs = force_trials(robot, trials, seed, controller, period, **kw)
-    logs = run_trials(jobs, robot, run_dir, application_id=f"ctr-experiment-{which}",
-                      record=record, progress=progress)
+    logs = (runner or run_trials)(jobs, robot, run_dir,
+                                  application_id=f"ctr-experiment-{which}", record=record,
+                                  progress=progress)
     per_trial = []
     for job in jobs:
         log = logs[job.name]
@@ -378,15 +388,25 @@ def _summary(which: str, jobs: list[Trial], logs: dict, per_trial: list[dict],
         return {**common, "rmse_mm": _pooled_rmse_mm(every), "max_error_mm": _max_mm(every),
                 "max_error_kind": worst, "kinds": kinds,
                 "trials_per_kind": len(per_trial) // len(TRACK_KINDS)}
-    jac = np.array([e["capability_n"] for e in per_trial if e["controller"] == "jacobian"])
-    res = np.array([e["capability_n"] for e in per_trial if e["controller"] != "jacobian"])
-    improvement = (100.0 * (res.mean() / jac.mean() - 1.0) if jac.mean() > 0 else math.inf)
-    return {**common, "improvement_pct": float(improvement),
+    def pick(key: str, jacobian: bool) -> np.ndarray:
+        return np.array([e[key] for e in per_trial if (e["controller"] == "jacobian")
+                         == jacobian])
+
+    def gain(a: np.ndarray, b: np.ndarray) -> float:
+        return float(100.0 * (b.mean() / a.mean() - 1.0)) if a.mean() > 0 else math.inf
+
+    jac, res = pick("capability_n", True), pick("capability_n", False)
+    jac_row, res_row = pick("capability_in_a_row_n", True), pick("capability_in_a_row_n", False)
+    return {**common, "improvement_pct": gain(jac, res),
+            "improvement_in_a_row_pct": gain(jac_row, res_row),
+            "capability_in_a_row_n_mean": {"jacobian": float(jac_row.mean()),
+                                           controller: float(res_row.mean())},
             "capability_n_mean": {"jacobian": float(jac.mean()), controller: float(res.mean())},
             "capability_n": {"jacobian": jac.tolist(), controller: res.tolist()},
             "trials_improved": int(np.sum(res > jac)), "trials_worse": int(np.sum(res < jac)),
-            "definition": "spring force (N) at the end of the last staircase level held "
-                          "(error <= 0.5 mm at its end, every earlier level held)"}
+            "definition": "the largest spring force (N) at the end of a staircase level "
+                          "held (tracking error <= 0.5 mm at the end of its hold); in a row: "
+                          "only the levels held one after the other from the first"}
 
 
 def markdown(results: dict) -> str:
@@ -434,12 +454,15 @@ def markdown(results: dict) -> str:
                 f"| mean capability, Jacobian / {c} (N) | "
                 f"{s['capability_n_mean']['jacobian']:.3f} / {s['capability_n_mean'][c]:.3f} "
                 "| - |",
+                f"| improvement, levels held in a row (%) | "
+                f"{s['improvement_in_a_row_pct']:.1f} | - |",
                 f"| trials improved / worse | {s['trials_improved']} / {s['trials_worse']} "
                 "| - |", f"| trials | {s['trials']} | {p['trials']} |"]
         trial_head = ["", f"Capability: {s['definition']}.", "",
-                      "| trial | controller | capability (N) | levels held | largest force (N) "
-                      "| snaps |", "|---|---|---|---|---|---|"]
+                      "| trial | controller | capability (N) | in a row (N) | levels held (in a "
+                      "row) | largest force (N) | snaps |", "|---|---|---|---|---|---|---|"]
         trial_rows = [f"| {e['name']} | {e['controller']} | {e['capability_n']:.3f} | "
-                      f"{e['levels_held']} | {e['max_force_n']:.3f} | {e['snaps']} |"
+                      f"{e['capability_in_a_row_n']:.3f} | {e['levels_held']} "
+                      f"({e['levels_held_in_a_row']}) | {e['max_force_n']:.3f} | {e['snaps']} |"
                       for e in results["trials"]]
     return "\n".join(head + rows + trial_head + trial_rows + [""])
