@@ -14,6 +14,7 @@ import pytest
 
 from ctr_common.control.trajectories import Step
 from ctr_common.model.mechanics import Model
+from ctr_common.runtime.telemetry import read_text_log
 from ctr_common.sim.sec6 import run_experiment
 from ctr_common.sim.trials import reachable
 from tests.builders import KHADEM
@@ -44,8 +45,12 @@ def test_experiment_writes_its_results_figures_and_recordings(tmp_path: Path, wh
     figure = {"step": "fig6_step.png", "track": "fig7_tracking.png", "force": "fig9_force.png"}
     assert (run / figure[which]).stat().st_size > 10_000
     names = [t["name"] for t in res["trials"]]
-    for name in names:
-        assert (run / f"{name}.rrd").stat().st_size > 1000
+    first = {"step": "final_error_mm", "track": "rmse_mm", "force": "capability_n"}[which]
+    for t in res["trials"]:
+        # each trial's recording ends with its metrics in the event log
+        texts = [text for _tick, _level, text in read_text_log(run / f"{t['name']}.rrd")]
+        value = t[first] if first in t else t["run"][first]
+        assert f"{t['name']}: " in texts[-1] and f"{first} {value:.4g}" in texts[-1], texts
     arrays = np.load(run / "runs.npz")
     if which == "step":
         # the mean final error is the mean over trials of |x_d - x| at each trial's last step

@@ -306,17 +306,25 @@ def run_experiment(which: str, run_dir: str | Path, *, robot: Robot | None = Non
         jobs = track_trials(robot, trials, seed, controller, period, **kw)
     else:
         jobs = force_trials(robot, trials, seed, controller, period, **kw)
-    logs = (runner or run_trials)(jobs, robot, run_dir,
-                                  application_id=f"ctr-experiment-{which}", record=record,
-                                  progress=progress)
+    def metrics(job: Trial, log: dict) -> dict:
+        if which == "step":
+            return step_metrics(log, job)
+        if which == "force":
+            return force_capability(log, job.info["levels"], job.info["hold_s"], period)
+        return {k: v for k, v in summarize(log).items() if k in ("rmse_mm", "max_error_mm")}
+
+    if runner is None:
+        logs = run_trials(jobs, robot, run_dir, application_id=f"ctr-experiment-{which}",
+                          record=record, progress=progress, metrics=metrics)
+    else:
+        logs = runner(jobs, robot, run_dir, application_id=f"ctr-experiment-{which}",
+                      record=record, progress=progress)
     per_trial = []
     for job in jobs:
         log = logs[job.name]
         entry = {"name": job.name, **job.info, "run": summarize(log)}
-        if which == "step":
-            entry.update(step_metrics(log, job))
-        elif which == "force":
-            entry.update(force_capability(log, job.info["levels"], job.info["hold_s"], period))
+        if which != "track":
+            entry.update(metrics(job, log))
         per_trial.append(entry)
     summary = _summary(which, jobs, logs, per_trial, controller)
     results = {"experiment": which, "summary": summary, "paper": PAPER_SEC6[which],

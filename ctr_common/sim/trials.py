@@ -80,10 +80,11 @@ def reachable(model: Model, q0, trajectory: Trajectory, duration_s: float, *,
 
 def run_trials(trials: Sequence[Trial], robot: Robot, run_dir: Path | None, *,
                application_id: str, record: bool = True, progress: bool = True,
-               on_done: Callable[[Trial, dict], None] | None = None) -> dict[str, dict]:
+               metrics: Callable[[Trial, dict], dict] | None = None) -> dict[str, dict]:
     """Run the trials one after the other; returns their run logs by name. With ``record``
-    each writes ``<run_dir>/<name>.rrd``; with ``progress`` one bar on stderr counts the
-    steps of the whole batch."""
+    each writes ``<run_dir>/<name>.rrd``, ending with the trial's ``metrics`` (a dict of
+    numbers from its trial and log) in the recording's event log; with ``progress`` one bar
+    on stderr counts the steps of the whole batch."""
     from ctr_common.runtime.telemetry import RunRecorder
 
     total = sum(t.scenario.steps for t in trials)
@@ -107,13 +108,18 @@ def run_trials(trials: Sequence[Trial], robot: Robot, run_dir: Path | None, *,
 
         try:
             log = run_closed_loop(trial.scenario, robot, recorder=recorder, progress=show)
+            if recorder is not None and metrics is not None:
+                found = metrics(trial, log)
+                text = ", ".join(f"{k} {v:.4g}" for k, v in found.items()
+                                 if isinstance(v, int | float) and not isinstance(v, bool))
+                last = max(log["steps_done"] - 1, 0)
+                recorder.log_step(last, last * trial.scenario.controller.period_s,
+                                  events=[("INFO", f"{trial.name}: {text}")])
         finally:
             if recorder is not None:
                 recorder.close()
         done[0] += trial.scenario.steps
         logs[trial.name] = log
-        if on_done is not None:
-            on_done(trial, log)
     if bar is not None and total and shown[0] < total:  # a trial stopped early: close the bar
         bar(total, total, {})
     return logs
