@@ -590,12 +590,24 @@ def _calibrate_args(p: argparse.ArgumentParser) -> None:
                    help="grid spacing in m (half the distance of circles in one row)")
     q.add_argument("--every", type=int, default=15, help="use every N-th video frame")
     q.add_argument("--min-views", type=int, default=8, help="fewest frames with the grid")
+    m = sub.add_parser("model", help="fit each tube's E and G to measured backbone shapes")
+    m.add_argument("shapes", metavar="SHAPES.json", help="ctr-shapes/1 file")
+    m.add_argument("--out", required=True, metavar="FITTED.toml", help="fitted robot design")
+    m.add_argument("--report", default=None, metavar="REPORT.json")
+    m.add_argument("--robot", default=None, metavar="BASE",
+                   help="design to start from (default: the file's 'robot')")
+    m.add_argument("--loss", choices=("linear", "soft_l1", "huber", "cauchy"),
+                   default="linear", help="robust loss (scale 1 mm)")
+    m.add_argument("--skip-bad", action="store_true",
+                   help="leave out bad samples with a warning instead of stopping")
 
 
 @command("calibrate", "camera calibration from asymmetric circle-grid images or a video",
          _calibrate_args)
 def _calibrate(args: argparse.Namespace) -> int:
     """0 on success, 2 on bad input."""
+    if args.what == "model":
+        return _calibrate_model(args)
     from ctr_common.vision.calibrate import (
         CalibrationError,
         CircleGrid,
@@ -618,6 +630,54 @@ def _calibrate(args: argparse.Namespace) -> int:
     print(f"focal     fx {res.K[0, 0]:.1f} px, fy {res.K[1, 1]:.1f} px; "
           f"centre ({res.K[0, 2]:.1f}, {res.K[1, 2]:.1f}) px")
     print(f"wrote     {path} (pose: identity; extrinsics come from the start-up grid)")
+    return 0
+
+
+def _calibrate_model(args: argparse.Namespace) -> int:
+    from ctr_common.model.calibration import (
+        check_samples,
+        fit_moduli,
+        load_shapes,
+        robot_to_toml,
+    )
+
+    ref, samples, warnings = load_shapes(args.shapes, skip_bad=args.skip_bad)
+    base_ref = args.robot or ref
+    if base_ref.endswith(".toml"):
+        p = Path(base_ref)
+        base = Robot.from_toml(p if p.is_absolute() or args.robot else
+                               Path(args.shapes).parent / p)
+    else:
+        base = Robot.builtin(base_ref)
+    samples, more = check_samples(base, samples, skip_bad=args.skip_bad)
+    warnings += more
+    for w in warnings:
+        print(f"ctr calibrate model: {w}", file=sys.stderr)
+    fitted, report = fit_moduli(base, samples, loss=args.loss)
+    report["warnings"] = warnings
+    Path(args.out).write_text(robot_to_toml(fitted, comment=(
+        f"E and G fitted by ctr calibrate model to {len(samples)} shapes of {args.shapes}; "
+        f"geometry of {base.name}")))
+    Robot.from_toml(args.out)  # what was written loads
+    if args.report:
+        Path(args.report).write_text(json.dumps(report, indent=2))
+    for p in report["parameters"]:
+        name = f"tube {p['tube']} {p['parameter'].split('_')[0]}"
+        if p["identifiable"]:
+            lo, hi = p["interval_95"]
+            print(f"{name:<14} {p['value']:.4e} Pa  (95 %: {lo:.4e} .. {hi:.4e}; x{p['factor']:.4f}"
+                  " of the start)")
+        else:
+            print(f"{name:<14} not determined by these shapes (held at {p['held_at']:.4e} Pa)")
+    b, a = report["before"], report["after"]
+    print(f"tip error      max {b['max_tip_error_mm']:.2f} -> {a['max_tip_error_mm']:.2f} mm "
+          f"(paper 17.4 mm); per length {b['mean_error_per_length_pct']:.2f} -> "
+          f"{a['mean_error_per_length_pct']:.2f} % (paper 9 %)")
+    print(f"residual RMS   {report['residual_rms_mm']:.3f} mm over {len(samples)} samples "
+          f"({report['loaded_samples']} loaded), {report['wall_s']:.1f} s")
+    for note in report["notes"]:
+        print(f"note: {note}")
+    print(f"wrote {args.out}" + (f" and {args.report}" if args.report else ""))
     return 0
 
 

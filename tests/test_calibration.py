@@ -1,0 +1,134 @@
+"""`ctr calibrate model`: moduli recovered from noisy synthetic shapes of a robot with known,
+different moduli; the scale flagged when no sample is loaded; bad files named."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ctr_common.model.calibration import SHAPES_FORMAT, ShapeFileError, load_shapes
+from ctr_common.model.mechanics import Model
+from ctr_common.model.robot import Robot
+from tests.builders import KHADEM
+
+TRUE = KHADEM.perturbed(7, 0.10)  # the "real" tubes: E and G off by up to 10 %
+
+
+def _random_q(rng, robot: Robot) -> np.ndarray:
+    L = robot.lengths
+    while True:
+        b1 = rng.uniform(-0.29, -0.20)
+        b2 = rng.uniform(b1 + 0.01, min(b1 + L[0] - L[1], -0.02))
+        b3 = rng.uniform(b2 + 0.01, min(b2 + L[1] - L[2], -0.001))
+        if b1 + L[0] >= b2 + L[1] >= b3 + L[2]:
+            return np.array([b1, b2, b3, *rng.uniform(-math.pi, math.pi, 3)])
+
+
+def _shapes(count: int, loaded_every: int | None, seed: int = 3, noise_m: float = 3e-4) -> dict:
+    """ctr-shapes/1 of TRUE: points at random arc lengths (the tip always), 0.3 mm noise."""
+    rng = np.random.default_rng(seed)
+    model = Model(TRUE, step_m=5e-4)
+    samples = []
+    while len(samples) < count:
+        q = _random_q(rng, TRUE)
+        loaded = loaded_every is not None and len(samples) % loaded_every == 0
+        f = rng.normal(size=3) * 0.15 if loaded else np.zeros(3)
+        sol = model.solve(q, f)
+        if not sol.converged:
+            continue
+        idx = np.sort(rng.choice(len(sol.backbone), size=30, replace=False))
+        idx[-1] = len(sol.backbone) - 1
+        pts = sol.backbone[idx] + rng.normal(0.0, noise_m, (30, 3))
+        samples.append({"q": q.tolist(), "force_n": f.tolist(), "backbone_m": pts.tolist()})
+    return {"format": SHAPES_FORMAT, "robot": "khadem2019", "samples": samples}
+
+
+def _ctr(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "services.cli", *args], capture_output=True,
+                          text=True, timeout=300)
+
+
+def _truth() -> list[float]:
+    return [t.young_modulus_pa for t in TRUE.tubes] + [t.shear_modulus_pa for t in TRUE.tubes]
+
+
+def test_fit_recovers_every_modulus_from_noisy_loaded_and_unloaded_shapes(tmp_path: Path):
+    shapes = tmp_path / "shapes.json"
+    shapes.write_text(json.dumps(_shapes(25, loaded_every=5)))
+    out, report = tmp_path / "fitted.toml", tmp_path / "report.json"
+    p = _ctr("calibrate", "model", str(shapes), "--out", str(out), "--report", str(report))
+    assert p.returncode == 0, p.stderr
+    fitted = Robot.from_toml(out)
+    rep = json.loads(report.read_text())
+    got = [t.young_modulus_pa for t in fitted.tubes] + [t.shear_modulus_pa for t in fitted.tubes]
+    start = [t.young_modulus_pa for t in KHADEM.tubes] + [t.shear_modulus_pa for t in KHADEM.tubes]
+    for j, (g, true, s0, par) in enumerate(zip(got, _truth(), start, rep["parameters"],
+                                                strict=True)):
+        assert par["identifiable"], par
+        assert g == pytest.approx(true, rel=0.03), (j, g / true)
+        assert abs(g / true - 1) < 0.5 * abs(s0 / true - 1) + 0.005  # it moved towards the truth
+        lo, hi = par["interval_95"]
+        assert lo < par["value"] < hi and hi / lo < 1.2
+    # the geometry is the design's
+    assert [t.precurvature_per_m for t in fitted.tubes] == [t.precurvature_per_m
+                                                            for t in KHADEM.tubes]
+    assert rep["after"]["max_tip_error_mm"] < rep["before"]["max_tip_error_mm"]
+    # the residual is the noise: 0.3 mm per axis, seen across the curve (two axes)
+    assert rep["residual_rms_mm"] == pytest.approx(0.3 * math.sqrt(2), rel=0.15)
+    assert len(rep["sample_errors"]) == 25 and rep["paper"]["max_tip_error_mm"] == 17.4
+
+
+def test_unloaded_shapes_leave_the_scale_undetermined():
+    from ctr_common.model.calibration import fit_moduli
+
+    _, samples, _ = load_shapes(_shapes(12, loaded_every=None))
+    _, rep = fit_moduli(KHADEM, samples)
+    assert not any(p["identifiable"] for p in rep["parameters"])
+    assert all(p["value"] is None and p["interval_95"] is None for p in rep["parameters"])
+    assert any("scale" in note for note in rep["notes"])
+    (direction,) = rep["undetermined_directions"]
+    # scaling every E and G together: the unloaded shape does not change
+    np.testing.assert_allclose(np.abs(direction), 1 / math.sqrt(6), atol=0.01)
+
+
+@pytest.mark.parametrize("mutate, what", [
+    (lambda d: d.update(format="shapes/0"), "'format' must be 'ctr-shapes/1'"),
+    (lambda d: d["samples"][2].update(backbone_m=[[0, 0, 0], [0, 0, 0.01]]),
+     r"samples\[2\]\.backbone_m must hold at least 3 points"),
+    (lambda d: d["samples"][1]["backbone_m"][4].__setitem__(0, float("nan")),
+     r"samples\[1\]\.backbone_m has non-finite values"),
+    (lambda d: d["samples"][0].update(force_n=[0, 1]), r"samples\[0\]\.force_n must be 3"),
+    (lambda d: d["samples"][3].pop("q"), r"samples\[3\]: needs 'q'"),
+])
+def test_malformed_shapes_name_the_sample_and_field(tmp_path: Path, mutate, what):
+    data = _shapes(4, loaded_every=None)
+    mutate(data)
+    path = tmp_path / "bad.json"
+    path.write_text(json.dumps(data))
+    with pytest.raises(ShapeFileError, match=what):
+        load_shapes(path)
+    p = _ctr("calibrate", "model", str(path), "--out", str(tmp_path / "x.toml"))
+    assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1, p.stderr
+    assert not (tmp_path / "x.toml").exists()
+
+
+def test_skip_bad_leaves_a_sample_out_with_a_warning(tmp_path: Path):
+    data = _shapes(6, loaded_every=3)
+    data["samples"][4]["backbone_m"] = [[0, 0, 0]]
+    data["samples"][5]["q"] = [0.01, -0.2, -0.1, 0, 0, 0]  # tube 1's base past the entry
+    path = tmp_path / "shapes.json"
+    path.write_text(json.dumps(data))
+    p = _ctr("calibrate", "model", str(path), "--out", str(tmp_path / "f.toml"))
+    assert p.returncode == 2 and "samples[4].backbone_m" in p.stderr
+    p = _ctr("calibrate", "model", str(path), "--out", str(tmp_path / "f.toml"), "--skip-bad",
+             "--report", str(tmp_path / "r.json"))
+    assert p.returncode == 0, p.stderr
+    assert "skipped" in p.stderr and "samples[4].backbone_m" in p.stderr
+    assert "samples[5]" in p.stderr and "beta_1" in p.stderr
+    assert json.loads((tmp_path / "r.json").read_text())["samples"] == 4
