@@ -590,6 +590,18 @@ def _calibrate_args(p: argparse.ArgumentParser) -> None:
                    help="grid spacing in m (half the distance of circles in one row)")
     q.add_argument("--every", type=int, default=15, help="use every N-th video frame")
     q.add_argument("--min-views", type=int, default=8, help="fewest frames with the grid")
+    c = sub.add_parser("collect", help="backbone shapes of the deploy's simulated rig, for "
+                                       "'ctr calibrate model'")
+    c.add_argument("--deploy", default=None, metavar="FILE",
+                   help="deploy file (default: the built-in sim): its design, [plant] and "
+                        "[cameras]")
+    c.add_argument("--configs", type=int, default=25, help="configurations (default 25)")
+    c.add_argument("--seed", type=int, default=1, help="seed of the configurations")
+    c.add_argument("--load", nargs=3, type=float, default=(0.0, 0.0, 0.0),
+                   metavar=("FX", "FY", "FZ"), help="known tip load of the loaded samples (N)")
+    c.add_argument("--loaded-every", type=int, default=0, metavar="K",
+                   help="every K-th sample carries --load (0: none)")
+    c.add_argument("--out", required=True, metavar="SHAPES.json")
     m = sub.add_parser("model", help="fit each tube's E and G to measured backbone shapes")
     m.add_argument("shapes", metavar="SHAPES.json", help="ctr-shapes/1 file")
     m.add_argument("--out", required=True, metavar="FITTED.toml", help="fitted robot design")
@@ -597,7 +609,8 @@ def _calibrate_args(p: argparse.ArgumentParser) -> None:
     m.add_argument("--robot", default=None, metavar="BASE",
                    help="design to start from (default: the file's 'robot')")
     m.add_argument("--loss", choices=("linear", "soft_l1", "huber", "cauchy"),
-                   default="linear", help="robust loss (scale 1 mm)")
+                   default="soft_l1", help="robust loss, scale 1 mm (default soft_l1: camera "
+                   "backbones have outliers; linear: plain least squares)")
     m.add_argument("--skip-bad", action="store_true",
                    help="leave out bad samples with a warning instead of stopping")
 
@@ -608,6 +621,8 @@ def _calibrate(args: argparse.Namespace) -> int:
     """0 on success, 2 on bad input."""
     if args.what == "model":
         return _calibrate_model(args)
+    if args.what == "collect":
+        return _calibrate_collect(args)
     from ctr_common.vision.calibrate import (
         CalibrationError,
         CircleGrid,
@@ -631,6 +646,29 @@ def _calibrate(args: argparse.Namespace) -> int:
           f"centre ({res.K[0, 2]:.1f}, {res.K[1, 2]:.1f}) px")
     print(f"wrote     {path} (pose: identity; extrinsics come from the start-up grid)")
     return 0
+
+
+def _calibrate_collect(args: argparse.Namespace) -> int:
+    from ctr_common.runtime.config import load_deploy
+    from ctr_common.sim.shape_collection import collect_shapes
+
+    deploy = load_deploy(args.deploy)
+
+    def show(k: int, total: int, what: str) -> None:
+        print(f"\rconfiguration {k}/{total}: {what}   ", end="", file=sys.stderr, flush=True)
+
+    doc = collect_shapes(deploy, args.configs, seed=args.seed, loaded_every=args.loaded_every,
+                         load_n=args.load, progress=show)
+    print(file=sys.stderr)
+    for why in doc["skipped"]:
+        print(f"ctr calibrate collect: skipped {why}", file=sys.stderr)
+    if deploy.robot.design.endswith(".toml") and not Path(deploy.robot.design).is_absolute():
+        doc["robot"] = str((Path(deploy.source).parent / deploy.robot.design).resolve())
+    Path(args.out).write_text(json.dumps(doc))
+    loaded = sum(any(s["force_n"]) for s in doc["samples"])
+    print(f"wrote {args.out}: {len(doc['samples'])} shapes ({loaded} loaded), "
+          f"{len(doc['skipped'])} configurations skipped")
+    return 0 if doc["samples"] else 1
 
 
 def _calibrate_model(args: argparse.Namespace) -> int:

@@ -132,3 +132,29 @@ def test_skip_bad_leaves_a_sample_out_with_a_warning(tmp_path: Path):
     assert "skipped" in p.stderr and "samples[4].backbone_m" in p.stderr
     assert "samples[5]" in p.stderr and "beta_1" in p.stderr
     assert json.loads((tmp_path / "r.json").read_text())["samples"] == 4
+
+
+def test_collect_then_fit_recovers_the_plant_moduli(tmp_path: Path):
+    """The simulated rig: the deploy's perturbed plant posed at seeded configurations, both
+    rendered cameras (calibrated from the grid), the backbone found in the frames; the fit
+    of those shapes moves every modulus towards the plant's."""
+    shapes, fitted = tmp_path / "shapes.json", tmp_path / "fitted.toml"
+    p = _ctr("calibrate", "collect", "--configs", "12", "--load", "0", "-0.15", "0",
+             "--loaded-every", "3", "--out", str(shapes))
+    assert p.returncode == 0, p.stderr
+    doc = json.loads(shapes.read_text())
+    assert doc["format"] == SHAPES_FORMAT and len(doc["samples"]) >= 6
+    assert sum(any(s["force_n"]) for s in doc["samples"]) >= 2
+    p = _ctr("calibrate", "model", str(shapes), "--out", str(fitted))
+    assert p.returncode == 0, p.stderr
+    plant = KHADEM.perturbed(1, 0.10)  # deploy/sim.toml: [plant] seed 1, perturbation 0.1
+    got = Robot.from_toml(fitted)
+    errs, starts = [], []
+    for t_fit, t_plant, t_start in zip(got.tubes, plant.tubes, KHADEM.tubes, strict=True):
+        for key in ("young_modulus_pa", "shear_modulus_pa"):
+            errs.append(abs(getattr(t_fit, key) / getattr(t_plant, key) - 1))
+            starts.append(abs(getattr(t_start, key) / getattr(t_plant, key) - 1))
+    # within a few % each (measured: at most 4.4 %), and much closer than the design's values
+    # on the whole (measured: 1.8 % against 5.0 % on average)
+    assert max(errs) < 0.06, errs
+    assert np.mean(errs) < 0.5 * np.mean(starts), (errs, starts)

@@ -10,7 +10,7 @@ known tip load (zero for most samples). The design gives the geometry, its modul
 The fit: parameters ``theta = (ln e_1..n, ln g_1..n)``, the factors on the design's E and G;
 residuals, for every measured point, the vector to the closest point of the model's backbone
 (a polyline of its integration nodes, 1 mm apart), by ``scipy.optimize.least_squares``
-(trust region, forward differences, optional robust loss). Each sample is solved cold once
+(trust region, forward differences, robust loss ``soft_l1`` by default). Each sample is solved cold once
 (continuation from the aligned configuration) and warm from its last solution afterwards.
 
 Identifiability. An unloaded shape depends only on ratios of the stiffnesses: scaling every E
@@ -222,7 +222,7 @@ def _errors(samples: list[ShapeSample], sols: list[Solution]) -> list[dict]:
     return out
 
 
-def fit_moduli(base: Robot, samples: list[ShapeSample], *, loss: str = "linear",
+def fit_moduli(base: Robot, samples: list[ShapeSample], *, loss: str = "soft_l1",
                f_scale_m: float = 1e-3, max_nfev: int = 60) -> tuple[Robot, dict]:
     """Fit E and G of every tube of ``base`` to the samples; returns the fitted design and the
     report (docs/model.md §8). ValueError if a sample does not fit the design or the model
