@@ -299,26 +299,31 @@ def _experiment(args: argparse.Namespace) -> int:
 
         kw: dict = {}
         if args.which == "force":
-            if not (args.levels >= 1 and args.hold > 0):
-                raise ValueError("--levels must be >= 1 and --hold > 0")
+            if not (args.levels >= 1 and args.hold >= 0.1):
+                raise ValueError("--levels must be >= 1 and --hold at least two control "
+                                 "periods (0.1 s)")
             kw = {"levels": args.levels, "hold_s": args.hold}
         elif args.duration is not None:
             if not args.duration > 0:
                 raise ValueError(f"--duration must be > 0, got {args.duration}")
             kw = {"duration_s": args.duration}
-        runner = None
+        runner, robot = None, None
         if args.deploy is not None:
+            from dataclasses import replace as dc_replace
             from functools import partial
 
-            from ctr_common.runtime.config import load_deploy
+            from ctr_common.runtime.config import check_against_robot, load_deploy
             from services.launcher import run_trials_through
 
-            runner = partial(_through, partial(run_trials_through, load_deploy(args.deploy),
-                                               mode=args.mode))
+            deploy = load_deploy(args.deploy)
+            design, q0 = check_against_robot(deploy)
+            # the trials start where the deploy's robot starts
+            robot = dc_replace(design, start_q=tuple(float(v) for v in q0))
+            runner = partial(_through, partial(run_trials_through, deploy, mode=args.mode))
         elif args.mode is not None:
             raise ValueError("--mode goes with --deploy")
-        res = run_experiment(args.which, run_dir, trials=args.trials or 10, seed=args.seed,
-                             controller=_one_law(args.controller, args.which),
+        res = run_experiment(args.which, run_dir, robot=robot, trials=args.trials or 10,
+                             seed=args.seed, controller=_one_law(args.controller, args.which),
                              record=not args.no_record, progress=not args.no_progress,
                              runner=runner, **kw)
         print(markdown(res))
@@ -701,10 +706,11 @@ def _calibrate_model(args: argparse.Namespace) -> int:
         Path(args.report).write_text(json.dumps(report, indent=2))
     for p in report["parameters"]:
         name = f"tube {p['tube']} {p['parameter'].split('_')[0]}"
-        if p["identifiable"]:
+        if p["value"] is not None:
             lo, hi = p["interval_95"]
+            poor = "" if p["identifiable"] else "  POORLY DETERMINED"
             print(f"{name:<14} {p['value']:.4e} Pa  (95 %: {lo:.4e} .. {hi:.4e}; x{p['factor']:.4f}"
-                  " of the start)")
+                  f" of the start){poor}")
         else:
             print(f"{name:<14} not determined by these shapes (held at {p['held_at']:.4e} Pa)")
     b, a = report["before"], report["after"]

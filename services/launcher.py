@@ -25,6 +25,7 @@ import uuid
 from dataclasses import dataclass, replace
 from pathlib import Path
 
+import numpy as np
 import zenoh
 
 from ctr_common.runtime.bus import BusConfig, Sender, live_names, open_session, service_bus
@@ -467,10 +468,19 @@ def trial_deploy(base: DeployConfig, scenario, mode: str | None = None) -> Deplo
     Scenario`): its duration and period, law and gains, force task, trajectory, plant seed,
     perturbation, sensor noise and springs; ``mode`` (lockstep | realtime) if given. Paths are
     made absolute so that the file can be written anywhere."""
+    from ctr_common.control.steering import SteeringConfig
     from ctr_common.control.trajectories import trajectory_to_dict
 
     cfg = scenario.controller
     g = cfg.gains
+    # what a deploy file cannot say is refused, not dropped
+    plain = SteeringConfig()
+    for name in ("safe", "k_c", "mu_scale", "penalise_tip_order", "steps", "outer"):
+        if getattr(cfg, name) != getattr(plain, name):
+            raise ValueError(f"a trial with controller {name} = {getattr(cfg, name)!r} cannot "
+                             "run through a deploy file (it has no such key)")
+    if not np.allclose(g.K, g.K[0, 0] * np.eye(g.K.shape[0])):
+        raise ValueError("a trial with a non-isotropic gain K cannot run through a deploy file")
     traj = trajectory_to_dict(scenario.trajectory)
     kind = traj.pop("type")
     design = base.robot.design
@@ -521,14 +531,17 @@ def run_trials_through(deploy: DeployConfig, trials, robot, run_dir: Path, *,
         path.write_text(spec.to_toml())
         launcher = Launcher(parse_trial(path), folder, str(path), status_line=False)
         rc, res = launcher.run(spec.run.duration_s)
+        if launcher.interrupted or rc == 130:  # Ctrl-C / SIGTERM ends the experiment
+            raise KeyboardInterrupt(f"stopped during trial {trial.name}")
         if spec.run.recording:
             try:
                 merge_run_recordings(folder)
             except (RuntimeError, ImportError) as exc:
                 print(f"{trial.name}: could not merge the recordings: {exc}", file=sys.stderr)
         log = launcher.log or {}
-        if rc and not log.get("stopped"):
-            log["stopped"] = res.get("message") or f"launch exit {rc}"
+        # a run that did every step is complete, even if degraded (deadline misses: exit 3)
+        if res.get("steps_run", 0) < res.get("steps_planned", 0) or rc in (1, 2):
+            log["stopped"] = log.get("stopped") or res.get("message") or f"launch exit {rc}"
         logs[trial.name] = log
         if progress:
             s = res["controllers"][spec.controller.law]

@@ -100,7 +100,7 @@ def test_warm_start_follows_the_spring_loaded_branch(model, free):
         cold = solve_with_springs(model, q, [spring])
         assert warm.converged and not warm.snapped
         np.testing.assert_allclose(warm.tip, cold.tip, atol=1e-10)
-        assert warm.details["springs"]["integrations"] <= cold.details["springs"]["integrations"]
+        assert warm.margin == pytest.approx(cold.margin, rel=1e-6) and warm.margin > 0
         sol = warm
 
 

@@ -83,6 +83,13 @@ class SteeringConfig:
             raise ValueError(f"stiffness_n_per_m must be > 0, got {self.stiffness_n_per_m}")
         if not (0.0 <= self.min_margin < 1.0):
             raise ValueError(f"min_margin must be in [0, 1), got {self.min_margin}")
+        if not (0.0 < self.nu < 1.0):
+            raise ValueError(f"nu must satisfy 0 < nu < 1 (eq. 13), got {self.nu}")
+        if self.force_direction is not None:
+            a = np.asarray(self.force_direction, dtype=float)
+            if a.shape != (3,) or not np.all(np.isfinite(a)) or not np.any(a):
+                raise ValueError(f"force_direction must be a finite, non-zero 3-vector, got "
+                                 f"{self.force_direction!r}")
 
 
 @dataclass

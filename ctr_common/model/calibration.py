@@ -10,16 +10,22 @@ known tip load (zero for most samples). The design gives the geometry, its modul
 The fit: parameters ``theta = (ln e_1..n, ln g_1..n)``, the factors on the design's E and G;
 residuals, for every measured point, the vector to the closest point of the model's backbone
 (a polyline of its integration nodes, 1 mm apart), by ``scipy.optimize.least_squares``
-(trust region, forward differences, robust loss ``soft_l1`` by default). Each sample is solved cold once
-(continuation from the aligned configuration) and warm from its last solution afterwards.
+(trust region, forward differences, robust loss ``soft_l1`` by default). Each sample is
+solved cold once (continuation from the aligned configuration) and warm from its last
+solution afterwards, without snap recovery: a trial step on which a sample loses its branch
+gets large residuals, so the trust region refuses it.
 
 Identifiability. An unloaded shape depends only on ratios of the stiffnesses: scaling every E
 and G by one factor leaves it unchanged, so the overall scale needs loaded samples. The fit
 reports the singular values of its Jacobian; a direction the data do not determine (relative
-singular value below 1e-4, or a 95 % interval wider than a factor 2) is held at the design's
-value by a weak prior (1e-7 m per unit of ln) and every parameter taking part in it is reported
-``identifiable: false`` with no value and no interval. 95 % intervals come from the Jacobian at
-the solution: ``cov = s^2 (J^T J)^-1``, s^2 the residual variance.
+singular value below 1e-4) is held at the design's value by a weak prior (1e-7 m per unit of
+ln), and every parameter taking part in it is reported ``identifiable: false`` with no value
+and no interval (``held_at``: what the design file carries). A parameter whose 95 % interval
+is wider than a factor 2 is fitted but reported ``identifiable: false`` (poorly determined),
+with its value and interval. Intervals: ``cov = s^2 (J^T J)^+`` over the determined
+directions, J the loss-weighted Jacobian at the solution and ``s^2`` the loss-weighted
+residual sum over ``2 points - 2n`` degrees of freedom (a point-to-curve residual has no
+component along the curve).
 """
 
 from __future__ import annotations
@@ -47,6 +53,22 @@ _PRIOR_M = 1e-7        # weak prior: metres of residual per unit of ln(factor)
 _WEAK_SV = 1e-4        # relative singular value below which a direction is not determined
                        # (the forward differences of the fit are good to ~1e-6)
 _WEAK_FACTOR = 2.0     # a 95 % interval wider than x/÷ this is not a determination
+_LOST_M = 0.05         # residual (m) of every point of a sample whose solve fails in a trial step
+
+
+def _loss_weight(loss: str, r: np.ndarray, f_scale: float) -> np.ndarray:
+    """rho'(z) of scipy's losses at z = (r / f_scale)^2, per residual: the weight that makes
+    the residual variance consistent with the loss-weighted Jacobian."""
+    z = (r / f_scale) ** 2
+    if loss == "soft_l1":
+        return 1.0 / np.sqrt(1.0 + z)
+    if loss == "huber":
+        return np.where(z <= 1.0, 1.0, 1.0 / np.sqrt(np.maximum(z, 1.0)))
+    if loss == "cauchy":
+        return 1.0 / (1.0 + z)
+    if loss == "arctan":
+        return 1.0 / (1.0 + z**2)
+    return np.ones_like(r)
 
 
 class ShapeFileError(ValueError):
@@ -190,22 +212,29 @@ class _Evaluator:
         return self.base.with_moduli(np.exp(theta[:n]), np.exp(theta[n:]),
                                      name=f"{self.base.name}-fitted")
 
-    def solve(self, theta: np.ndarray) -> list[Solution]:
-        model = Model(self.robot(theta), step_m=1e-3)
-        sols = []
+    def solve(self, theta: np.ndarray, *, strict: bool = True) -> list[Solution | None]:
+        """Every sample's equilibrium; warm solves do not recover from a lost branch (the
+        branch is the one the first, cold solve found). A failure raises with ``strict``,
+        else gives None for that sample."""
+        model = Model(self.robot(theta), step_m=1e-3, recover=False)
+        sols: list[Solution | None] = []
         for i, s in enumerate(self.samples):
             sol = model.solve(s.q, s.force_n, guess=self.guesses[i])
             if not sol.converged:
-                raise ValueError(f"samples[{s.index}]: the model does not solve at q = "
-                                 f"{s.q.tolist()}: {sol.reason}")
+                if strict:
+                    raise ValueError(f"samples[{s.index}]: the model does not solve at q = "
+                                     f"{s.q.tolist()}: {sol.reason}")
+                sols.append(None)
+                continue
             self.guesses[i] = sol.guess
             sols.append(sol)
         self.calls += 1
         return sols
 
     def residuals(self, theta: np.ndarray) -> np.ndarray:
-        sols = self.solve(theta)
-        parts = [shape_residuals(s.points_m, sol.backbone).ravel()
+        sols = self.solve(theta, strict=False)
+        parts = [shape_residuals(s.points_m, sol.backbone).ravel() if sol is not None
+                 else np.full(s.points_m.size, _LOST_M)
                  for s, sol in zip(self.samples, sols, strict=True)]
         return np.concatenate([*parts, _PRIOR_M * theta])
 
@@ -242,10 +271,11 @@ def fit_moduli(base: Robot, samples: list[ShapeSample], *, loss: str = "soft_l1"
     after_sols = ev.solve(theta)
     after = _errors(samples, after_sols)
     m = sum(s.points_m.size for s in samples)
-    J = res.jac[:m]
+    J = res.jac[:m]  # loss-weighted (scipy scales it by the loss' derivative)
     r = res.fun[:m]
-    dof = max(m - 2 * n, 1)
-    s2 = float(r @ r) / dof
+    w = _loss_weight(loss, r, f_scale_m)
+    dof = max(2 * (m // 3) - 2 * n, 1)  # no residual component along the curve
+    s2 = float(np.sum(w * r * r)) / dof
     _, sv, Vt = np.linalg.svd(J, full_matrices=False)
     rel = sv / sv[0] if sv[0] > 0 else np.zeros_like(sv)
     inv = np.where(rel > _WEAK_SV, 1.0 / np.maximum(sv, 1e-300) ** 2, 0.0)
@@ -253,25 +283,29 @@ def fit_moduli(base: Robot, samples: list[ShapeSample], *, loss: str = "soft_l1"
     sigma = np.sqrt(np.maximum(np.diag(cov), 0.0))
     half = 1.96 * sigma
     weak_dirs = [Vt[k] for k in range(len(sv)) if rel[k] <= _WEAK_SV]
-    undetermined = np.zeros(2 * n, dtype=bool)
+    held = np.zeros(2 * n, dtype=bool)
     for v in weak_dirs:
-        undetermined |= np.abs(v) > 0.2
-    undetermined |= half > math.log(_WEAK_FACTOR)
+        held |= np.abs(v) > 0.2
+    poor = ~held & (half > math.log(_WEAK_FACTOR))
     params = []
     for j in range(2 * n):
         tube = base.tubes[j % n]
         kind = "young_modulus_pa" if j < n else "shear_modulus_pa"
         start = getattr(tube, kind)
         entry: dict[str, Any] = {"tube": j % n + 1, "parameter": kind, "start": start,
-                                 "identifiable": not bool(undetermined[j])}
-        if undetermined[j]:
+                                 "identifiable": not bool(held[j] or poor[j])}
+        if held[j]:
             entry.update({"value": None, "interval_95": None,
-                          "held_at": start * math.exp(theta[j])})
+                          "held_at": start * math.exp(theta[j]),
+                          "why": "in a direction the shapes do not determine"})
         else:
             entry.update({"value": start * math.exp(theta[j]),
                           "interval_95": [start * math.exp(theta[j] - half[j]),
                                           start * math.exp(theta[j] + half[j])],
                           "factor": math.exp(theta[j])})
+            if poor[j]:
+                entry["why"] = f"poorly determined: its 95 % interval is wider than a factor " \
+                               f"{_WEAK_FACTOR:g}"
         params.append(entry)
     loaded = sum(bool(np.any(s.force_n)) for s in samples)
     notes = []
@@ -279,9 +313,15 @@ def fit_moduli(base: Robot, samples: list[ShapeSample], *, loss: str = "soft_l1"
         notes.append("no loaded sample: an unloaded shape depends only on stiffness ratios, "
                      "so the common scale of all moduli is not determined (held at the "
                      "design's); add samples with a known tip load")
-    elif undetermined.any():
-        notes.append("the data do not determine the parameters marked identifiable: false; "
-                     "they are held at the design's values")
+    elif held.any():
+        notes.append("the shapes do not determine some directions of the moduli: the "
+                     "parameters in them are held at the design's values (held_at)")
+    if poor.any():
+        notes.append("some parameters are poorly determined (95 % interval wider than a "
+                     f"factor {_WEAK_FACTOR:g}): fitted, but do not rely on them")
+    if res.status == 0:
+        notes.append(f"the fit stopped at its budget of {max_nfev} evaluations before "
+                     "converging")
 
     def summary(errs: list[dict]) -> dict:
         return {"max_tip_error_mm": max(e["tip_error_mm"] for e in errs),

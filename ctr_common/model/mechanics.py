@@ -349,6 +349,10 @@ class Model:
         Fs = np.ascontiguousarray(forces, dtype=float)
         Zs = np.ascontiguousarray(Z, dtype=float)
         nb = Q.shape[0]
+        if (Q.ndim != 2 or Q.shape[1] != 2 * self.n or Fs.shape != (nb, 3)
+                or Zs.shape != (nb, self.n + 2)):
+            raise ValueError(f"Q must be (B, {2 * self.n}), forces (B, 3) and Z "
+                             f"(B, {self.n + 2}); got {Q.shape}, {Fs.shape}, {Zs.shape}")
         res = np.empty((nb, self.n + 2))
         tips = np.empty((nb, 3))
         _k.residuals_many(self._tubes, Q, Fs, Zs, self.step_m,

@@ -117,7 +117,12 @@ def solve_with_springs(model: Model, q, springs: Sequence[Spring],
     rec = model.recover if recover is None else bool(recover)
     ks = sum(sp.stiffness_n_per_m for sp in springs)
     if ks == 0.0:  # no spring (or all of stiffness 0): the fixed-force solve
-        return model.solve(qa, f0, guess, recover=recover)
+        sol = model.solve(qa, f0, guess, recover=recover)
+        if not sol.converged:
+            return sol
+        return replace(sol, details={**sol.details, "springs": {
+            "force_n": [0.0, 0.0, 0.0], "integrations": 0,
+            "dead_load_margin": float(sol.margin)}})
     abar = sum(sp.stiffness_n_per_m * np.asarray(sp.anchor_m) for sp in springs) / ks
     run = _Follow(model, f0, ks, abar)
     if guess is not None:
@@ -156,7 +161,8 @@ class _Follow:
         self.integrations = 0
         self.snap: Solution | None = None
         self.margin = math.nan         # spring-loaded margin at the last accepted step
-        self._ref: tuple[tuple, float] | None = None
+        self._J: np.ndarray | None = None      # whole-system Jacobian there
+        self._J_new: np.ndarray | None = None  # the last Newton's, until accepted
 
     # ---------------------------------------------------------------- the system
     def _eval(self, q: np.ndarray, s: float, W: np.ndarray) -> np.ndarray:
@@ -177,15 +183,20 @@ class _Follow:
         """det of the whole system's Jacobian at the aligned, unloaded robot of the same betas
         with the same springs: the reference that makes the margin 1 there (docs/model.md
         §3.8)."""
-        key = (tuple(q[: self.model.n].tolist()), s)
-        if self._ref is None or self._ref[0] != key:
+        # kept on the model across calls (the plant solves the same springs every step)
+        cache = self.model.__dict__.setdefault("_spring_refs", {})
+        key = (tuple(q[: self.model.n].tolist()), s, self.ks, tuple(self.abar.tolist()),
+               tuple(self.f0.tolist()))
+        if key not in cache:
             n = self.model.n
             qa = q.copy()
             qa[n:] = q[n]
             w = np.zeros(self.nz + 3)
             r = self._eval(qa, s, w[None, :])[0]
-            self._ref = (key, float(np.linalg.det(self._jacobian(qa, s, w, r))))
-        return self._ref[1]
+            if len(cache) > 256:
+                cache.clear()
+            cache[key] = float(np.linalg.det(self._jacobian(qa, s, w, r)))
+        return cache[key]
 
     def newton(self, q: np.ndarray, s: float, w0: np.ndarray
                ) -> tuple[np.ndarray, float] | None:
@@ -193,16 +204,23 @@ class _Follow:
         nz, tol_z = self.nz, 0.5 * self.model.tol
         w = w0.copy()
         r = self._eval(q, s, w[None, :])[0]
-        J = self._jacobian(q, s, w, r)
+        # start from the Jacobian of the last equilibrium (a chord step: renewed below when it
+        # does not cut the residual tenfold)
+        J = self._J if self._J is not None else self._jacobian(q, s, w, r)
+        fresh = self._J is None
+        moved = False
         for _ in range(_NEWTON_ITER):
             if np.abs(r[:nz]).max() < tol_z and np.linalg.norm(r[nz:]) < _TOL_N:
                 break
             try:
                 dw = -np.linalg.solve(J, r)
             except np.linalg.LinAlgError:
-                return None
+                dw = np.full_like(w, np.nan)
             if not np.all(np.isfinite(dw)):
-                return None
+                if fresh:
+                    return None
+                J, fresh = self._jacobian(q, s, w, r), True
+                continue
             big = float(np.abs(dw[:nz]).max())
             if big > self.model.max_step:
                 dw *= self.model.max_step / big
@@ -215,16 +233,23 @@ class _Follow:
                     break
                 lam *= 0.5
             if not ok:
-                return None
+                if fresh:
+                    return None
+                J, fresh = self._jacobian(q, s, w, r), True
+                continue
             w, r_old, r = wt, r, rt
+            moved = True
+            fresh = False
             if np.linalg.norm(r) > 0.1 * np.linalg.norm(r_old):
-                J = self._jacobian(q, s, w, r)
+                J, fresh = self._jacobian(q, s, w, r), True
         else:
             return None
         if float(np.abs(w[:nz] - w0[:nz]).max()) > self.model.max_jump:
             return None  # another branch
-        J = self._jacobian(q, s, w, r)
+        if moved or not fresh:  # the margin is that of the equilibrium reached
+            J = self._jacobian(q, s, w, r)
         margin = float(np.linalg.det(J)) / self._det_aligned(q, s)
+        self._J_new = J
         return w, margin
 
     # ---------------------------------------------------------------- the path
@@ -239,6 +264,13 @@ class _Follow:
                recover: bool) -> Solution:
         nz = self.nz
         w = np.concatenate([self.model_z(cur), cur.force])
+        if sa == sb:
+            # a warm path starts at a spring equilibrium: its margin is the reference of the
+            # first step's continuity check
+            got = self.newton(qa, sa, w)
+            if got is not None and got[1] > 0.0:
+                w, self.margin = got
+                self._J = self._J_new
         t, dt = 0.0, 1.0
         why = ""
         q = qa
@@ -251,6 +283,7 @@ class _Follow:
                     not math.isfinite(self.margin)
                     or 0.25 * self.margin <= got[1] <= 4.0 * self.margin):
                 w, self.margin = got
+                self._J = self._J_new
                 t = tn
                 dt = min(2.0 * dt, 1.0)
                 continue
@@ -271,13 +304,18 @@ class _Follow:
                 why = f"no equilibrium after the branch ended: {landed.reason}"
                 break
             self.margin = math.nan  # a new branch: no continuity with the old margin
+            self._J = None
             got = self.newton(q, s, np.concatenate([self.model_z(landed), landed.force]))
             if got is None or not got[1] > 0.0:
                 why = "no stable spring equilibrium on the branch the robot snapped to"
                 break
-            self.snap = self.snap or replace(
-                landed, details={**landed.details, "tip_before": np.asarray(tip_before).tolist()})
             w, self.margin = got
+            self._J = self._J_new
+            if self.snap is None:
+                after = self._solution(q, w)
+                self.snap = replace(landed, details={
+                    **landed.details, "tip_before": np.asarray(tip_before).tolist(),
+                    "tip_after": (after.tip if after is not None else landed.tip).tolist()})
             t, dt = tn, 1.0
         else:
             sol = self._solution(qb, w)
@@ -309,6 +347,9 @@ def _finish(sol: Solution, springs, f0: np.ndarray, run: _Follow) -> Solution:
     snap = run.snap
     if snap is None:
         return sol
-    details.update({k: v for k, v in snap.details.items() if k in ("snap", "tip_before")})
-    before = np.asarray(snap.details["tip_before"])
-    return replace(sol, details=details, snapped=True, tip_jump=float(np.linalg.norm(p - before)))
+    details.update({k: v for k, v in snap.details.items()
+                    if k in ("snap", "tip_before", "tip_after")})
+    before, after = np.asarray(snap.details["tip_before"]), np.asarray(snap.details["tip_after"])
+    # the jump of the snap itself: from the last stable tip to where the robot landed
+    return replace(sol, details=details, snapped=True,
+                   tip_jump=float(np.linalg.norm(after - before)))

@@ -217,8 +217,8 @@ class ControllerConfig:
     force_direction: tuple[float, ...] = _key((), "force task of eq. 13 along this world "
                                               "direction (empty: the isotropic ellipsoid)",
                                               item=float, lo=-1e6, hi=1e6)
-    nu: float = _key(0.15, "minor axis of the force task's ellipsoid (eq. 13)", lo=0.0,
-                     hi=1.0, lo_open=True)
+    nu: float = _key(0.15, "minor axis of the force task's ellipsoid (eq. 13; below 1)",
+                     lo=0.0, hi=0.999, lo_open=True)
     stiffness_n_per_m: float = _key(0.0015, "Lambda = s I of eq. 10 (N/m)", lo=0.0, hi=1e6,
                                     lo_open=True)
 

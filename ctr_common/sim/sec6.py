@@ -108,11 +108,12 @@ def start_tip(robot: Robot, plant_seed: int, perturbation: float = 0.10) -> np.n
 
 
 def _draw(rng: np.random.Generator, make, model: Model, q0, duration_s: float,
-          what: str, tries: int = 200):
-    """The first drawn trajectory the nominal model reaches (ValueError after ``tries``)."""
+          what: str, tries: int = 200, dt_s: float = 0.25):
+    """The first drawn trajectory the nominal model reaches, checked every ``dt_s``
+    (ValueError after ``tries``)."""
     for _ in range(tries):
         traj, info = make(rng)
-        if reachable(model, q0, traj, duration_s):
+        if reachable(model, q0, traj, duration_s, dt_s=dt_s):
             return traj, info
     raise ValueError(f"no reachable {what} found in {tries} draws")
 
@@ -205,13 +206,28 @@ def force_staircase(x0: np.ndarray, pull: np.ndarray, levels: int, hold_s: float
 def force_trials(robot: Robot, trials: int, seed: int, law: str, period_s: float = 0.05,
                  levels: int = 15, hold_s: float = 5.0) -> list[Trial]:
     """Each trial twice: the plain Jacobian law, and ``law`` (reshaping) with the force task
-    along the spring's pull."""
+    along the spring's pull. A pull direction is kept only when the nominal model reaches the
+    whole staircase unloaded inside eq. 17, so that what stops the robot is the spring."""
+    if law == "jacobian":
+        raise ValueError("the force experiment compares a law with the Jacobian law: give "
+                         "another law (reshaping)")
+    steps_per_level = hold_s / period_s
+    if not (steps_per_level >= 2 and abs(steps_per_level - round(steps_per_level)) < 1e-9):
+        raise ValueError(f"hold_s must be a whole number of control periods, at least 2 "
+                         f"({2 * period_s:g} s), got {hold_s}")
+    model = Model(robot)
+    q0 = np.array(robot.start_q)
     rng = np.random.default_rng([seed, 9])
     out = []
     for i in range(trials):
         x0 = start_tip(robot, seed + i)
-        pull = _unit(rng)
-        traj = force_staircase(x0, pull, levels, hold_s, period_s=period_s)
+
+        def make(r, x0=x0):
+            pull = _unit(r)
+            return force_staircase(x0, pull, levels, hold_s, period_s=period_s), pull
+
+        traj, pull = _draw(rng, make, model, q0, levels * hold_s, "force staircase",
+                           dt_s=hold_s)
         spring = Spring(tuple(x0.tolist()), FORCE_SPRING_N_PER_M)
         info = {"pull": pull.tolist(), "anchor_mm": (1e3 * x0).tolist(),
                 "stiffness_n_per_m": FORCE_SPRING_N_PER_M, "levels": levels,
@@ -231,6 +247,11 @@ def force_trials(robot: Robot, trials: int, seed: int, law: str, period_s: float
 # ------------------------------------------------------------------------------ the metrics
 def step_metrics(log: dict, trial: Trial) -> dict:
     n = log["steps_done"]
+    if n == 0:
+        nan = math.nan
+        return {"final_error_mm": nan, "settling_time_s": nan, "overshoot_pct": nan,
+                "step_mm": trial.info["step_mm"], "completed": False,
+                "stopped": log.get("stopped") or "no step ran", "snaps": 0}
     t, x = log["t"][:n], log["x_true"][:n]
     target = np.array(trial.info["target_mm"]) * 1e-3
     x0 = x[0]
@@ -333,7 +354,10 @@ def run_experiment(which: str, run_dir: str | Path, *, robot: Robot | None = Non
                             "controller": controller, "seed": seed, "trials": trials,
                             "period_s": period, "K": 5.0, "upsilon": 0.05,
                             "perturbation": 0.10, **{k: v for k, v in kw.items()}}}
-    if figures:
+    (run_dir / "results.json").write_text(json.dumps(results, indent=2, default=_jsonable))
+    (run_dir / "results.md").write_text(markdown(results))
+    save_logs(run_dir / "runs.npz", logs)
+    if figures and all(logs[j.name]["steps_done"] for j in jobs):
         if which == "step":
             figs.figure_step({j.name: logs[j.name] for j in jobs}, run_dir / "fig6_step.png")
         elif which == "track":
@@ -344,9 +368,6 @@ def run_experiment(which: str, run_dir: str | Path, *, robot: Robot | None = Non
                               np.array(jobs[0].info["pull"]), run_dir / "fig9_force.png",
                               capabilities=[e["capability_n"] for e in per_trial],
                               labels=[e["controller"] for e in per_trial])
-    (run_dir / "results.json").write_text(json.dumps(results, indent=2, default=_jsonable))
-    (run_dir / "results.md").write_text(markdown(results))
-    save_logs(run_dir / "runs.npz", logs)
     return results
 
 
@@ -379,11 +400,14 @@ def _summary(which: str, jobs: list[Trial], logs: dict, per_trial: list[dict],
               "completed": all(not lg["stopped"] for lg in every),
               "controller": controller}
     if which == "step":
-        fe = np.array([e["final_error_mm"] for e in per_trial])
-        st = np.array([e["settling_time_s"] for e in per_trial])
-        ov = np.array([e["overshoot_pct"] for e in per_trial])
+        # the trials that ran to their end (a stopped one has no final error)
+        done = [e for e in per_trial if e["completed"]]
+        fe = np.array([e["final_error_mm"] for e in done] or [math.nan])
+        st = np.array([e["settling_time_s"] for e in done] or [math.nan])
+        ov = np.array([e["overshoot_pct"] for e in done] or [math.nan])
         return {**common, "mean_error_mm": float(fe.mean()), "max_final_error_mm":
                 float(fe.max()), "settled_trials": int(np.isfinite(st).sum()),
+                "completed_trials": len(done),
                 "settling_time_s_median": float(np.nanmedian(st)) if np.isfinite(st).any()
                 else math.nan, "overshoot_pct_mean": float(ov.mean()),
                 "overshoot_pct_max": float(ov.max())}
@@ -400,8 +424,9 @@ def _summary(which: str, jobs: list[Trial], logs: dict, per_trial: list[dict],
         return np.array([e[key] for e in per_trial if (e["controller"] == "jacobian")
                          == jacobian])
 
-    def gain(a: np.ndarray, b: np.ndarray) -> float:
-        return float(100.0 * (b.mean() / a.mean() - 1.0)) if a.mean() > 0 else math.inf
+    def gain(a: np.ndarray, b: np.ndarray) -> float | None:
+        # None: the Jacobian law held nothing, so no ratio is defined
+        return float(100.0 * (b.mean() / a.mean() - 1.0)) if a.mean() > 0 else None
 
     jac, res = pick("capability_n", True), pick("capability_n", False)
     jac_row, res_row = pick("capability_in_a_row_n", True), pick("capability_in_a_row_n", False)
@@ -457,13 +482,16 @@ def markdown(results: dict) -> str:
                       f"{e['run']['limit_clamps']} |" for e in results["trials"]]
     else:
         c = sc["controller"]
-        rows = [f"| force capability improvement (%) | {s['improvement_pct']:.1f} | "
+        def pct(v):
+            return "undefined (the Jacobian law held nothing)" if v is None else f"{v:.1f}"
+
+        rows = [f"| force capability improvement (%) | {pct(s['improvement_pct'])} | "
                 f"{p['improvement_pct']} |",
                 f"| mean capability, Jacobian / {c} (N) | "
                 f"{s['capability_n_mean']['jacobian']:.3f} / {s['capability_n_mean'][c]:.3f} "
                 "| - |",
                 f"| improvement, levels held in a row (%) | "
-                f"{s['improvement_in_a_row_pct']:.1f} | - |",
+                f"{pct(s['improvement_in_a_row_pct'])} | - |",
                 f"| trials improved / worse | {s['trials_improved']} / {s['trials_worse']} "
                 "| - |", f"| trials | {s['trials']} | {p['trials']} |"]
         trial_head = ["", f"Capability: {s['definition']}.", "",

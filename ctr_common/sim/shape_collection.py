@@ -11,7 +11,11 @@ cameras of ``[cameras]`` render the robot and an empty scene (sensor noise and s
 (:func:`ctr_common.vision.backbone.backbone_from_images`) with the cameras as their start-up
 grid calibration finds them; a sample whose backbone does not end at the tip marker (seen
 by both cameras, within 1 mm) is skipped. Every ``loaded_every``-th sample carries a known
-tip load (a hanging weight). The result is a ``ctr-shapes/1`` document.
+tip load (a hanging weight; with ``[plant] springs`` the sample's ``force_n`` is the whole
+tip force, springs included, as a dead load for the fit). A loaded sample holds its load from
+the aligned configuration on, while the fit's cold solve ramps the load with the rotation:
+the two paths usually end on the same branch, which the fit's residual would show if they did
+not. The result is a ``ctr-shapes/1`` document.
 """
 
 from __future__ import annotations
@@ -32,8 +36,8 @@ __all__ = ["collect_shapes", "spread_configurations"]
 
 def spread_configurations(robot: Robot, count: int, seed: int, *,
                           clearance_m: float = 0.005) -> np.ndarray:
-    """``count`` joint configurations (count, 2n), seeded: betas uniform inside eq. 17 (with
-    ``clearance_m`` to every bound) and the tip order, each alpha uniform in (-pi, pi]."""
+    """``count`` joint configurations (count, 2n), seeded: betas uniform inside eq. 17 and
+    the tip order (with ``clearance_m`` to every bound), each alpha uniform in (-pi, pi]."""
     rng = np.random.default_rng([seed, 11])
     n, L = robot.n, robot.lengths
     lim = robot.limits
@@ -44,7 +48,8 @@ def spread_configurations(robot: Robot, count: int, seed: int, *,
         ok = True
         for i in range(1, n):
             lo = beta[i - 1] + lim.eps_m + clearance_m
-            hi = min(beta[i - 1] + L[i - 1] - L[i], -(n - 1 - i) * lim.eps_m - clearance_m)
+            hi = min(beta[i - 1] + L[i - 1] - L[i] - clearance_m,
+                     -(n - 1 - i) * lim.eps_m - clearance_m)
             if hi <= lo:
                 ok = False
                 break
