@@ -248,7 +248,7 @@ def _experiment_args(p: argparse.ArgumentParser) -> None:
                         f"rows among {', '.join(ROWS)} (default all)")
     p.add_argument("--duration", type=float, default=None, metavar="S",
                    help="step, track: seconds per trial (default 5, 10)")
-    p.add_argument("--levels", type=int, default=15, help="force: staircase levels (1 mm each)")
+    p.add_argument("--levels", type=int, default=12, help="force: staircase levels (1 mm each)")
     p.add_argument("--hold", type=float, default=5.0, metavar="S",
                    help="force: seconds each level is held")
     p.add_argument("--laps", type=float, default=2.0, help="snap: laps of the circle (20 s each)")

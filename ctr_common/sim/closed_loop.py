@@ -52,8 +52,11 @@ class Scenario:
 
 
 def run_closed_loop(scenario: Scenario, robot: Robot | None = None, *, recorder=None,
-                    progress: Callable[[int, int, dict], None] | None = None) -> dict:
+                    progress: Callable[[int, int, dict], None] | None = None,
+                    record_every: int = 1) -> dict:
     """Run the scenario; returns the run log (arrays over the K control steps, SI units).
+    With a ``recorder``, every ``record_every``-th step is recorded whole (shape, ellipsoid,
+    scalars, joints), and the steps between only their events.
 
     The log has the schema of :func:`ctr_common.runtime.run_log.new_run_log` (``q``: the
     joints at the start of each period), plus ``true_robot`` (the plant's perturbed design).
@@ -122,7 +125,9 @@ def run_closed_loop(scenario: Scenario, robot: Robot | None = None, *, recorder=
         for r in rep.stability:
             events.append(("WARN", f"stability: {r}"))
         log["events"].extend((t, lvl, msg) for lvl, msg in events)
-        if recorder is not None:
+        if recorder is not None and k % record_every and events:
+            recorder.log_step(k, t, events=events)
+        elif recorder is not None and not k % record_every:
             recorder.log_step(
                 k, t, tip_true=state.tip, tip_measured=x_meas, tip_desired=xd,
                 backbones=state.backbones, mu=rep.mu,

@@ -32,7 +32,8 @@ largest error.
 **force** (Fig. 9; paper: +55 % force capability with reshaping). A spring of 154 N/m
 (0.154 N/mm) is attached with its anchor at the start tip, so it is slack at the start; its
 pull direction ``a`` is a seeded random unit vector. The desired tip climbs a staircase away
-from the anchor, ``x0 - i d a`` for ``i = 1..levels`` (d = 1 mm), each level held ``hold_s``.
+from the anchor, ``x0 - i d a`` for ``i = 1..levels`` (d = 1 mm, 12 levels), each level held
+``hold_s`` (5 s).
 The *force capability* of a trial is the largest spring force at the end of a level the robot
 holds, a level being held when the tracking error at the end of its hold is <= 0.5 mm (0 if
 none is); the stricter capability *in a row* counts only the levels held one after the other
@@ -204,7 +205,7 @@ def force_staircase(x0: np.ndarray, pull: np.ndarray, levels: int, hold_s: float
 
 
 def force_trials(robot: Robot, trials: int, seed: int, law: str, period_s: float = 0.05,
-                 levels: int = 15, hold_s: float = 5.0) -> list[Trial]:
+                 levels: int = 12, hold_s: float = 5.0) -> list[Trial]:
     """Each trial twice: the plain Jacobian law, and ``law`` (reshaping) with the force task
     along the spring's pull. A pull direction is kept only when the nominal model reaches the
     whole staircase unloaded inside eq. 17, so that what stops the robot is the spring."""

@@ -80,9 +80,12 @@ def reachable(model: Model, q0, trajectory: Trajectory, duration_s: float, *,
 
 def run_trials(trials: Sequence[Trial], robot: Robot, run_dir: Path | None, *,
                application_id: str, record: bool = True, progress: bool = True,
-               metrics: Callable[[Trial, dict], dict] | None = None) -> dict[str, dict]:
+               metrics: Callable[[Trial, dict], dict] | None = None,
+               record_every: int = 2) -> dict[str, dict]:
     """Run the trials one after the other; returns their run logs by name. With ``record``
-    each writes ``<run_dir>/<name>.rrd``, ending with the trial's ``metrics`` (a dict of
+    each writes ``<run_dir>/<name>.rrd`` (every ``record_every``-th step whole: at 2, the
+    recording costs a reshaping trial ~20 % instead of ~45 %), ending with the trial's
+    ``metrics`` (a dict of
     numbers from its trial and log) in the recording's event log; with ``progress`` one bar
     on stderr counts the steps of the whole batch."""
     from ctr_common.runtime.telemetry import RunRecorder
@@ -107,7 +110,8 @@ def run_trials(trials: Sequence[Trial], robot: Robot, run_dir: Path | None, *,
                 bar(shown[0], total, info)
 
         try:
-            log = run_closed_loop(trial.scenario, robot, recorder=recorder, progress=show)
+            log = run_closed_loop(trial.scenario, robot, recorder=recorder, progress=show,
+                                  record_every=record_every)
             if recorder is not None and metrics is not None:
                 found = metrics(trial, log)
                 text = ", ".join(f"{k} {v:.4g}" for k, v in found.items()
