@@ -60,6 +60,7 @@ from ctr_common.model.robot import Robot
 from ctr_common.model.springs import Spring
 from ctr_common.runtime.run_log import summarize
 from ctr_common.sim.closed_loop import Scenario
+from ctr_common.sim.study import json_default
 from ctr_common.sim.trials import Trial, reachable, run_trials, save_logs
 
 __all__ = ["EXPERIMENTS", "PAPER_SEC6", "markdown", "run_experiment"]
@@ -355,7 +356,7 @@ def run_experiment(which: str, run_dir: str | Path, *, robot: Robot | None = Non
                             "controller": controller, "seed": seed, "trials": trials,
                             "period_s": period, "K": 5.0, "upsilon": 0.05,
                             "perturbation": 0.10, **{k: v for k, v in kw.items()}}}
-    (run_dir / "results.json").write_text(json.dumps(results, indent=2, default=_jsonable))
+    (run_dir / "results.json").write_text(json.dumps(results, indent=2, default=json_default))
     (run_dir / "results.md").write_text(markdown(results))
     save_logs(run_dir / "runs.npz", logs)
     if figures and all(logs[j.name]["steps_done"] for j in jobs):
@@ -370,14 +371,6 @@ def run_experiment(which: str, run_dir: str | Path, *, robot: Robot | None = Non
                               capabilities=[e["capability_n"] for e in per_trial],
                               labels=[e["controller"] for e in per_trial])
     return results
-
-
-def _jsonable(o):
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    return str(o)
 
 
 def _pooled_rmse_mm(logs: list[dict]) -> float:

@@ -134,13 +134,14 @@ def run_study(run_dir: str | Path, *, robot: Robot | None = None, duration_s: fl
             if shown:
                 figs.figure_tracking(shown, run_dir / f"fig3_tracking{suffix}.png")
                 figs.figure_joints(shown, run_dir / f"fig4_joints{suffix}.png")
-    (run_dir / "results.json").write_text(json.dumps(results, indent=2, default=_jsonable))
+    (run_dir / "results.json").write_text(json.dumps(results, indent=2, default=json_default))
     (run_dir / "results.md").write_text(results_markdown(results))
     _save_logs(run_dir / "runs.npz", runs)
     return results
 
 
-def _jsonable(o):
+def json_default(o):
+    """``json.dumps(default=)`` for numpy scalars and arrays (anything else as text)."""
     if isinstance(o, np.generic):
         return o.item()
     if isinstance(o, np.ndarray):
