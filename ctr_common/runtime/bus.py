@@ -167,6 +167,10 @@ class SenderGuard:
         return ""
 
 
+#: payloads a newest-only inbox keeps for its decoder (the newest valid one among them wins)
+NEWEST_KEPT = 4
+
+
 @dataclass
 class Inbox:
     """A typed subscriber: decodes and validates every sample, keeps the latest good one.
@@ -175,9 +179,11 @@ class Inbox:
     ``accept``) are counted and reported through ``on_reject(reason)``; the subscriber keeps
     running. ``wait(pred, timeout)`` blocks until a message satisfying ``pred`` has arrived.
 
-    With ``newest_only``, Zenoh's delivery thread only keeps the newest payload, and a thread
-    of the inbox decodes and checks it: a flood of samples costs their copies, not their
-    decoding, and the newest one is acted on next whatever arrived before it.
+    With ``newest_only``, Zenoh's delivery thread only keeps the newest payloads (the last
+    ``NEWEST_KEPT``), and a thread of the inbox decodes and checks them newest first, acting on
+    the first valid one: a flood of samples costs their copies, not their decoding, the newest
+    valid one is acted on next whatever arrived before it, and a bad payload that arrives just
+    after a valid one does not make it lost.
     """
 
     session: zenoh.Session
@@ -198,7 +204,7 @@ class Inbox:
     latency_s: deque = field(default_factory=lambda: deque(maxlen=5000))
 
     def __post_init__(self) -> None:
-        self._raw: bytes | None = None
+        self._raw: deque[bytes] = deque(maxlen=NEWEST_KEPT)
         self._raw_cond = threading.Condition()
         self._closed = False
         self._thread: threading.Thread | None = None
@@ -213,25 +219,32 @@ class Inbox:
     def _keep_newest(self, sample: zenoh.Sample) -> None:
         raw = sample.payload.to_bytes()
         with self._raw_cond:
-            if self._raw is not None:
-                self.dropped += 1
-            self._raw = raw
+            if len(self._raw) == self._raw.maxlen:
+                self.dropped += 1  # the oldest kept one is overtaken undecoded
+            self._raw.append(raw)
             self._raw_cond.notify()
 
     def _drain(self) -> None:
         while True:
             with self._raw_cond:
-                while self._raw is None and not self._closed:
+                while not self._raw and not self._closed:
                     self._raw_cond.wait()
                 if self._closed:
                     return
-                raw, self._raw = self._raw, None
-            self._on_payload(raw)
+                pending = list(self._raw)
+                self._raw.clear()
+            # newest first; the first valid one is acted on, the older ones are overtaken
+            for i, raw in enumerate(reversed(pending)):
+                if self._on_payload(raw):
+                    with self._raw_cond:
+                        self.dropped += len(pending) - 1 - i
+                    break
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         self._on_payload(sample.payload.to_bytes())
 
-    def _on_payload(self, raw: bytes) -> None:
+    def _on_payload(self, raw: bytes) -> bool:
+        """Decode, check and keep one payload; whether it was accepted."""
         try:
             msg = decode(raw, self.kind)
             why = self.guard.check(msg) if self.guard is not None else ""
@@ -245,7 +258,7 @@ class Inbox:
             with self._cond:
                 self.rejected += 1
             self.on_reject(f"{self.key}: rejected: {why}")
-            return
+            return False
         with self._cond:
             self.latest = msg
             self.received_at = time.monotonic()
@@ -255,6 +268,7 @@ class Inbox:
             self._cond.notify_all()
         if self.on_message is not None:
             self.on_message(msg)
+        return True
 
     def wait(self, pred: Callable[[Message], bool], timeout_s: float) -> Message | None:
         deadline = time.monotonic() + timeout_s
