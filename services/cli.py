@@ -262,10 +262,6 @@ def _experiment_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-progress", action="store_true")
 
 
-def _through(run, trials, robot, run_dir, **kw):
-    return run(trials, robot, run_dir, **kw)
-
-
 def _one_law(values: list[str] | None, which: str) -> str:
     laws = ("reshaping",) if which == "force" else ("reshaping", "jacobian", "dls")
     if values is None:
@@ -319,7 +315,7 @@ def _experiment(args: argparse.Namespace) -> int:
             design, q0 = check_against_robot(deploy)
             # the trials start where the deploy's robot starts
             robot = dc_replace(design, start_q=tuple(float(v) for v in q0))
-            runner = partial(_through, partial(run_trials_through, deploy, mode=args.mode))
+            runner = partial(run_trials_through, deploy, mode=args.mode)
         elif args.mode is not None:
             raise ValueError("--mode goes with --deploy")
         res = run_experiment(args.which, run_dir, robot=robot, trials=args.trials or 10,

@@ -29,7 +29,7 @@ import numpy as np
 import zenoh
 
 from ctr_common.runtime.bus import BusConfig, Sender, live_names, open_session, service_bus
-from ctr_common.runtime.config import SERVICES, DeployConfig, check_against_robot
+from ctr_common.runtime.config import SERVICES, DeployConfig, check_against_robot, load_deploy
 from ctr_common.runtime.keys import Keys
 from ctr_common.runtime.messages import Message, RunControl
 from ctr_common.runtime.run_log import RunCollector, save_run_log, summarize
@@ -529,7 +529,8 @@ def run_trials_through(deploy: DeployConfig, trials, robot, run_dir: Path, *,
             spec = replace(spec, run=replace(spec.run, recording=False))
         path = folder / "trial.toml"
         path.write_text(spec.to_toml())
-        launcher = Launcher(parse_trial(path), folder, str(path), status_line=False)
+        # what the services will read is what the launcher checks
+        launcher = Launcher(load_deploy(path), folder, str(path), status_line=False)
         rc, res = launcher.run(spec.run.duration_s)
         if launcher.interrupted or rc == 130:  # Ctrl-C / SIGTERM ends the experiment
             raise KeyboardInterrupt(f"stopped during trial {trial.name}")
@@ -550,8 +551,3 @@ def run_trials_through(deploy: DeployConfig, trials, robot, run_dir: Path, *,
                   file=sys.stderr, flush=True)
     return logs
 
-
-def parse_trial(path: Path) -> DeployConfig:
-    from ctr_common.runtime.config import load_deploy
-
-    return load_deploy(path)
