@@ -1,4 +1,5 @@
-"""Jacobian and compliance by central differences, against independent differences and beams."""
+"""Jacobian and compliance (analytic by default, and the central-difference reference) against
+independent differences and beams."""
 
 from __future__ import annotations
 
@@ -53,10 +54,10 @@ def test_jacobian_matches_independent_differences_of_solve(model, force):
 def test_step_size_convergence_study(model):
     """Central differences are flat over two decades of step size (chosen steps in the middle)."""
     sol = model.solve(Q)
-    ref_J, ref_C, _ = jacobian_and_compliance(model, Q, sol=sol)
+    ref_J, ref_C, _ = jacobian_and_compliance(model, Q, sol=sol, method="differences")
     for scale in (0.1, 10.0):
         st = Steps(2e-5 * scale, 2e-4 * scale, 2e-4 * scale)
-        J, C, _ = jacobian_and_compliance(model, Q, sol=sol, steps=st)
+        J, C, _ = jacobian_and_compliance(model, Q, sol=sol, steps=st, method="differences")
         assert np.abs(J - ref_J).max() < 1e-6 * np.abs(ref_J).max()
         assert np.abs(C - ref_C).max() < 1e-6 * np.abs(ref_C).max()
 
@@ -88,7 +89,7 @@ def test_gradient_stencil_rows_and_assembly(model):
     tips, ok, _ = model.solve_tips(Qr, Fr, sol.guess, grid=sol.grid)
     assert ok.all()
     J, C, Jp, Cp, Jm, Cm = gs.assemble(tips)
-    J0, C0, _ = jacobian_and_compliance(model, Q, sol=sol)
+    J0, C0, _ = jacobian_and_compliance(model, Q, sol=sol, method="differences")
     np.testing.assert_allclose(J, J0, atol=1e-9)
     np.testing.assert_allclose(C, C0, atol=1e-9)
     np.testing.assert_allclose(0.5 * (Cp + Cm).mean(axis=0), C0, atol=1e-3 * np.abs(C0).max())

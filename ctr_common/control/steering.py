@@ -26,6 +26,7 @@ from ctr_common.control.limits import LimitEvent, LimitKind, enforce_limits, mod
 from ctr_common.model.kinematics import (
     DEFAULT_OUTER,
     DEFAULT_STEPS,
+    METHODS,
     KinematicsError,
     RowSolver,
     Steps,
@@ -56,6 +57,8 @@ class SteeringConfig:
     whose configuration the nominal model predicts below this margin (and below the margin
     now) is shortened to 1/2, 1/4, 1/8 of its step, or held, so the robot stops short of a
     fold instead of snapping (0 turns it off; ignored by the literal laws).
+    ``kinematics``: how J, C and the derivative of mu are computed, "analytic" (the shooting
+    sensitivities, docs/model.md §4.2) or "differences" (central differences, the reference).
     """
 
     law: str = "reshaping"
@@ -73,10 +76,14 @@ class SteeringConfig:
     max_speed_alpha_rad_s: float = 1.5
     safe: bool = True
     min_margin: float = 0.3
+    kinematics: str = "analytic"
 
     def __post_init__(self) -> None:
         if self.law not in LAWS:
             raise ValueError(f"unknown control law {self.law!r}; choose one of {sorted(LAWS)}")
+        if self.kinematics not in METHODS:
+            raise ValueError(f"unknown kinematics {self.kinematics!r}; choose one of "
+                             f"{list(METHODS)}")
         if not (self.period_s > 0):
             raise ValueError(f"period_s must be > 0, got {self.period_s}")
         if not (self.stiffness_n_per_m > 0):
@@ -150,10 +157,11 @@ class Steering:
         try:
             if not with_gradient:
                 J, C, _ = jacobian_and_compliance(self.model, sol.q, sol.force, sol=sol,
-                                                  steps=cfg.steps, rows=self.rows)
+                                                  method=cfg.kinematics, steps=cfg.steps,
+                                                  rows=self.rows)
                 return J, C, None
-            J, C, *around = jacobians_around(self.model, sol, steps=cfg.steps,
-                                             outer=cfg.outer, rows=self.rows)
+            J, C, *around = jacobians_around(self.model, sol, method=cfg.kinematics,
+                                             steps=cfg.steps, outer=cfg.outer, rows=self.rows)
             return J, C, tuple(around)
         except KinematicsError as exc:
             raise ControlStop(str(exc)) from exc

@@ -1,10 +1,18 @@
-"""Jacobian (eq. 4) and compliance (eq. 11) of the tip by central differences of the model.
+"""Jacobian (eq. 4) and compliance (eq. 11) of the tip, analytic or by central differences.
 
-Every perturbed configuration is fully re-solved (docs/model.md §4: holding the shooting unknowns
-fixed gives wrong columns), warm-started from the nominal equilibrium on the same integration
-grid, and all of them go to the solver as one batch (:meth:`Model.solve_tips`), so the same rows
-can be spread over worker processes. Units: J is m/m for the beta columns and m/rad for the
-alpha columns, C is m/N; both in the world frame.
+Two methods give the same J and C (docs/model.md §4):
+
+* ``"analytic"`` (the default): the implicit-function derivative of the shooting problem, from
+  the tangent equations integrated alongside one solve (:meth:`Model.sensitivities`); one
+  integration per configuration, exact for the discrete scheme;
+* ``"differences"``: central differences of the model, kept as the reference. Every perturbed
+  configuration is fully re-solved (holding the shooting unknowns fixed gives wrong columns),
+  warm-started from the nominal equilibrium on the same integration grid, as one batch
+  (:meth:`Model.solve_tips`).
+
+Either batch goes through a :class:`RowSolver` (the model here, or a pool of worker processes).
+Units: J is m/m for the beta columns and m/rad for the alpha columns, C is m/N; both in the
+world frame.
 
 The step sizes come from a convergence study (kept as
 ``tests/test_kinematics.py::test_step_size_convergence_study``): J and C change by less than
@@ -14,14 +22,15 @@ defaults sit in the flat middle: 2e-5 m (beta), 2e-4 rad (alpha), 2e-4 N (force)
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Literal, Protocol
 
 import numpy as np
 
 from ctr_common.model.mechanics import Guess, Model, Solution
 
 __all__ = [
+    "METHODS",
     "GradientStencil",
     "KinematicsError",
     "RowSolver",
@@ -139,10 +148,33 @@ class GradientStencil:
         return J, C, Jp, Cp, Jm, Cm
 
 
-# (Q, F, guess, grid, starts) -> (tips (B, 3), ok (B,), unknowns (B, n+2)); the default is
-# Model.solve_tips in this process, a service spreads the rows over worker processes
-RowSolver = Callable[[np.ndarray, np.ndarray, Guess, np.ndarray, "np.ndarray | None"],
-                     tuple[np.ndarray, np.ndarray, np.ndarray]]
+Method = Literal["analytic", "differences"]
+METHODS: tuple[str, ...] = ("analytic", "differences")
+
+
+class RowSolver(Protocol):
+    """Solves batches of configurations near one equilibrium: :class:`Model` itself (in this
+    process), or a service's pool of model workers. Both methods take (Q (B, 2n), F (B, 3),
+    guess, grid=, starts=) as :meth:`Model.solve_tips` does."""
+
+    def solve_tips(self, Q: np.ndarray, forces: np.ndarray, guess: Guess, *,
+                   grid: np.ndarray | None = None, starts: np.ndarray | None = None
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """-> tips (B, 3) m, ok (B,), unknowns (B, n+2)."""
+        ...
+
+    def solve_sensitivities(self, Q: np.ndarray, forces: np.ndarray, guess: Guess, *,
+                            grid: np.ndarray | None = None, starts: np.ndarray | None = None
+                            ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray,
+                                       np.ndarray]:
+        """-> tips (B, 3) m, J (B, 3, 2n), C (B, 3, 3) m/N, ok (B,), unknowns (B, n+2)."""
+        ...
+
+
+def _method(method: str) -> str:
+    if method not in METHODS:
+        raise ValueError(f"unknown kinematics method {method!r}; choose one of {list(METHODS)}")
+    return method
 
 
 def _center(model: Model, q, force, sol: Solution | None) -> Solution:
@@ -161,63 +193,82 @@ def _solved(ok: np.ndarray, what: str) -> None:
                               "nominal branch (too close to a fold?)")
 
 
-def _local(model: Model) -> RowSolver:
-    return lambda Q, F, guess, grid, starts: model.solve_tips(Q, F, guess, grid=grid,
-                                                               starts=starts)
-
-
-def jacobian_and_compliance(model: Model, q, force=None, *, sol: Solution | None = None,
-                            steps: Steps = DEFAULT_STEPS, rows: RowSolver | None = None
+def jacobian_and_compliance(model: Model, q, force=None, *, method: Method = "analytic",
+                            sol: Solution | None = None, steps: Steps = DEFAULT_STEPS,
+                            rows: RowSolver | None = None
                             ) -> tuple[np.ndarray, np.ndarray, Solution]:
-    """J (3, 2n) and C (3, 3) at (q, force) from one batch of 4n + 6 solves.
+    """J (3, 2n) and C (3, 3) at (q, force): one sensitivity integration (``"analytic"``) or
+    one batch of 4n + 6 solves (``"differences"``, full steps ``steps``).
 
     ``sol`` is the equilibrium at (q, force) if the caller has it (it defines the branch);
-    otherwise it is solved. ``rows`` solves the batch (default: here). Raises
-    :class:`KinematicsError` if a perturbed row fails.
+    otherwise it is solved. ``rows`` solves the batch (default: the model, here). Raises
+    :class:`KinematicsError` if a row fails.
     """
+    method = _method(method)
     f = np.zeros(3) if force is None else model.check_force(force)
     qa = model.check_q(q)
     center = _center(model, qa, f, sol)
-    rows = rows or _local(model)
+    rows = rows or model
+    guess = model.chord_guess(center.guess, center.grid)
+    if method == "analytic":
+        _, J, C, ok, _ = rows.solve_sensitivities(qa[None, :], f[None, :], guess,
+                                                  grid=center.grid)
+        _solved(ok, "J and C")
+        return J[0], C[0], center
     st = Stencil(qa, f, steps)
     Q, F = st.rows()
-    tips, ok, _ = rows(Q, F, model.chord_guess(center.guess, center.grid), center.grid, None)
+    tips, ok, _ = rows.solve_tips(Q, F, guess, grid=center.grid)
     _solved(ok, "J and C")
     J, C = st.assemble(tips)
     return J, C, center
 
 
-def jacobians_around(model: Model, sol: Solution, *, steps: Steps = DEFAULT_STEPS,
-                     outer: Steps = DEFAULT_OUTER, rows: RowSolver | None = None):
-    """J and C at sol.q and at q +- H_k/2 e_k (the exact derivative of mu needs them).
+def jacobians_around(model: Model, sol: Solution, *, method: Method = "analytic",
+                     steps: Steps = DEFAULT_STEPS, outer: Steps = DEFAULT_OUTER,
+                     rows: RowSolver | None = None):
+    """J and C at sol.q and at the 4n centres q +- H_k/2 e_k (the derivative of mu needs them).
 
-    Two batches: the 4n centres, then their 4n stencils plus the nominal one (234 rows for
-    three tubes), each row started from its centre's unknowns. The guess is upgraded once
-    (:meth:`Model.chord_guess`) so that no solver recomputes its Jacobian. Returns
-    (J, C, J_plus, C_plus, J_minus, C_minus, q_plus, q_minus, dq) with dq = H/2.
+    ``"analytic"``: one batch of 1 + 4n rows (13 for three tubes), each solved and its J and C
+    integrated. ``"differences"``: two batches, the 4n centres, then their 4n stencils plus the
+    nominal one (234 rows for three tubes), each row started from its centre's unknowns. The
+    guess is upgraded once (:meth:`Model.chord_guess`) so that no solver recomputes its
+    Jacobian. Returns (J, C, J_plus, C_plus, J_minus, C_minus, q_plus, q_minus, dq) with
+    dq = H/2.
     """
-    rows = rows or _local(model)
+    method = _method(method)
+    rows = rows or model
     q, f = sol.q, sol.force
+    m = q.shape[0]
     guess = model.chord_guess(sol.guess, sol.grid)
     gs = GradientStencil(q, f, steps, outer)
     qp, qm = gs.centers()
+    dq = 0.5 * outer.joint(m // 2)
+    if method == "analytic":
+        Q = np.vstack([q[None, :], qp, qm])
+        _, Js, Cs, ok, _ = rows.solve_sensitivities(Q, np.tile(f, (Q.shape[0], 1)), guess,
+                                                    grid=sol.grid)
+        _solved(ok, "the gradient's centres")
+        return (Js[0], Cs[0], Js[1:1 + m], Cs[1:1 + m], Js[1 + m:], Cs[1 + m:], qp, qm, dq)
     centers = np.vstack([qp, qm])
-    _, okc, Zc = rows(centers, np.tile(f, (centers.shape[0], 1)), guess, sol.grid, None)
+    _, okc, Zc = rows.solve_tips(centers, np.tile(f, (centers.shape[0], 1)), guess,
+                                 grid=sol.grid)
     _solved(okc, "the gradient's centres")
     Q, F = gs.rows()
-    per = 2 * q.shape[0] + 6
+    per = 2 * m + 6
     starts = np.vstack([np.tile(guess.z, (per, 1))] + [np.tile(z, (per, 1)) for z in Zc])
-    tips, ok, _ = rows(Q, F, guess, sol.grid, starts)
+    tips, ok, _ = rows.solve_tips(Q, F, guess, grid=sol.grid, starts=starts)
     _solved(ok, "the gradient's stencils")
     J, C, Jp, Cp, Jm, Cm = gs.assemble(tips)
-    return J, C, Jp, Cp, Jm, Cm, qp, qm, 0.5 * outer.joint(q.shape[0] // 2)
+    return J, C, Jp, Cp, Jm, Cm, qp, qm, dq
 
 
 def jacobian(model: Model, q, force=None, **kw) -> np.ndarray:
-    """Tip Jacobian dx/dq (3, 2n): m/m (beta), m/rad (alpha), world frame."""
+    """Tip Jacobian dx/dq (3, 2n): m/m (beta), m/rad (alpha), world frame. Keywords as
+    :func:`jacobian_and_compliance` (``method="analytic" | "differences"``)."""
     return jacobian_and_compliance(model, q, force, **kw)[0]
 
 
 def compliance(model: Model, q, force=None, **kw) -> np.ndarray:
-    """Tip compliance dx/dF (3, 3), m/N, world frame."""
+    """Tip compliance dx/dF (3, 3), m/N, world frame. Keywords as
+    :func:`jacobian_and_compliance`."""
     return jacobian_and_compliance(model, q, force, **kw)[1]

@@ -37,7 +37,7 @@ import numpy as np
 from ctr_common.model import shooting as _k
 from ctr_common.model.robot import Robot
 
-__all__ = ["BatchSolution", "Guess", "Model", "Solution"]
+__all__ = ["BatchSolution", "Guess", "Model", "Sensitivities", "Solution"]
 
 _NO_GRID = np.empty(0, dtype=np.int64)
 _NO_B = np.empty((0, 0))
@@ -123,6 +123,16 @@ class Solution:
             "snapped": bool(self.snapped),
             "tip_jump_mm": float(self.tip_jump) * 1e3,
         }
+
+
+class Sensitivities(NamedTuple):
+    """Tips of solved rows with their exact first derivatives (world frame)."""
+
+    tips: np.ndarray   # (B, 3) m
+    J: np.ndarray      # (B, 3, 2n) dx/dq: m/m (beta), m/rad (alpha)
+    C: np.ndarray      # (B, 3, 3) dx/dF, m/N
+    ok: np.ndarray     # (B,) the row's residual is converged and its B regular
+    det_B: np.ndarray  # (B,) det of the residual Jacobian (the margin's numerator)
 
 
 class BatchSolution(Sequence):
@@ -339,6 +349,49 @@ class Model:
         ok = (out.info[:, _k.I_STATUS] == _k.CONVERGED) & (
             np.abs(out.Z - Z0).max(axis=1) <= self.max_jump)
         return tips, ok, out.Z
+
+    def sensitivities(self, Q, forces, Z, grid: np.ndarray) -> Sensitivities:
+        """Tips and their exact sensitivities at rows already solved, one integration each.
+
+        Q (B, 2n) m/rad, forces (B, 3) N, Z (B, n+2) each row's converged unknowns in the
+        loaded formulation (``solve_tips`` returns them), on ``grid`` (the grid they were
+        solved on; empty: each row's own). J = dx/dq and C = dx/dF are the implicit-function derivatives of the
+        shooting problem (docs/model.md §4.2), world frame. A row is ``ok`` when its residual
+        is below 100x the Newton tolerance and its residual Jacobian is regular.
+        """
+        Q = np.ascontiguousarray(Q, dtype=float)
+        Fs = np.ascontiguousarray(forces, dtype=float)
+        Zs = np.ascontiguousarray(Z, dtype=float)
+        nb, n = Q.shape[0], self.n
+        if (Q.ndim != 2 or Q.shape[1] != 2 * n or Fs.shape != (nb, 3)
+                or Zs.shape != (nb, n + 2)):
+            raise ValueError(f"Q must be (B, {2 * n}), forces (B, 3) and Z (B, {n + 2}); got "
+                             f"{Q.shape}, {Fs.shape}, {Zs.shape}")
+        tips = np.empty((nb, 3))
+        J = np.empty((nb, 3, 2 * n))
+        C = np.empty((nb, 3, 3))
+        det = np.empty(nb)
+        info = np.empty((nb, 2))
+        _k.sensitivities_many(self._tubes, Q, Fs, Zs, self.step_m,
+                              np.ascontiguousarray(grid, dtype=np.int64), tips, J, C, det, info)
+        ok = ((info[:, 1] == 1.0) & (info[:, 0] <= 100.0 * self.tol)
+              & np.isfinite(J).all(axis=(1, 2)) & np.isfinite(C).all(axis=(1, 2)))
+        return Sensitivities(tips, J, C, ok, det)
+
+    def solve_sensitivities(self, Q, forces, guess: Guess, *, grid: np.ndarray | None = None,
+                            starts: np.ndarray | None = None
+                            ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray,
+                                       np.ndarray]:
+        """:meth:`solve_tips`, then :meth:`sensitivities` at every solved row.
+
+        The rows must lie within a small step of ``guess`` (same branch; see ``solve_tips``).
+        Returns tips (B, 3) m, J (B, 3, 2n), C (B, 3, 3) m/N, ok (B,) and the unknowns
+        (B, n+2). Without ``grid`` every row is integrated on its own grid.
+        """
+        tips, ok, Z = self.solve_tips(Q, forces, guess, grid=grid, starts=starts)
+        sens = self.sensitivities(Q, forces, np.where(np.isfinite(Z), Z, 0.0),
+                                  _NO_GRID if grid is None else grid)
+        return tips, sens.J, sens.C, ok & sens.ok, Z
 
     def residuals(self, Q, forces, Z, grid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Shooting residuals (B, n+2; 1/m) and tips (B, 3; m) of rows at given unknowns Z

@@ -55,6 +55,7 @@ N_INFO = 11
 MIN_SEGMENT_M = 1e-9
 
 _CACHE = True
+NO_DH = np.empty((0, 0))  # integrate() without parameter rows
 
 
 def max_points(tip_m: float, step_m: float, n: int) -> int:
@@ -116,11 +117,19 @@ def segments(tubes, beta, step_m, steps_override, bounds, steps, present, keff):
 
 @njit(cache=_CACHE, nogil=True, error_model="numpy")
 def integrate(tubes, alpha, beta, F, loaded, z, nres, nz, nseg, bounds, steps, present, keff,
-              record, rec_s, rec_r, rec_x, ends, res, B, y, Y, KS, T, TY, TK):
+              record, rec_s, rec_r, rec_x, ends, res, B, y, Y, KS, T, TY, TK, npar, DH):
     """Integrate one configuration from s = 0 to the tip; fills res (nres,) and B.
 
     ``nres`` is the number of unknowns (n, or n + 2 when loaded); ``nz`` the number of tangent
     rows integrated: nres for Newton (B filled), 0 for a chord step (residuals only).
+
+    ``npar`` > 0 (only with nz == nres, loaded) adds the 2n + 3 parameter directions
+    [beta_1..n, alpha_1..n, F_x, F_y, F_z] as tangent rows nz.. of T, and ``DH`` (nz + npar,
+    nseg) holds each row's derivative of every segment's RK4 step h: a beta moves segment
+    bounds, so it changes h, and the tangent of the discrete scheme picks up dh times the stage
+    slopes (docs/model.md §4.2). With T of width 2n + 18 the tangent rows also carry r and R,
+    so that the tip's sensitivity is integrated too; width 2n + 6 (Newton) carries psi, uz, mb,
+    fb only.
 
     With ``record`` the grid nodes are written to rec_s (m), rec_r (world position, m) and rec_x
     (psi, uz, mb per node) and ends[i] is the node of tube i's tip (0 for a tube that does not
@@ -136,7 +145,10 @@ def integrate(tubes, alpha, beta, F, loaded, z, nres, nz, nseg, bounds, steps, p
     for i in range(n):
         Ksc += tubes[i, KB]
     D = 4 * n + 19
-    TD = 2 * n + 6
+    TD = T.shape[1]      # 2n + 6, or 2n + 18 with the r and R rows
+    full = TD > 2 * n + 6
+    nt = nz + npar
+    has_dh = npar > 0
     MB = 2 * n
     FB = MB + 3
     RP = FB + 3
@@ -145,7 +157,7 @@ def integrate(tubes, alpha, beta, F, loaded, z, nres, nz, nseg, bounds, steps, p
     CS = EN + 1
     for j in range(D):
         y[j] = 0.0
-    for k in range(nz):
+    for k in range(nt):
         for j in range(TD):
             T[k, j] = 0.0
     for i in range(n):
@@ -177,6 +189,30 @@ def integrate(tubes, alpha, beta, F, loaded, z, nres, nz, nseg, bounds, steps, p
         if nz > 0:
             T[0, FB] = y[FB + 1] * (-beta[0])
             T[0, FB + 1] = -y[FB] * (-beta[0])
+    if npar > 0:
+        # parameter seeds: psi_i(0) = alpha_i - beta_i uz_i(0), fb(0) = Rz(psi_1)^T F
+        for i in range(n):
+            T[nz + i, i] = -z[i]
+            T[nz + n + i, i] = 1.0
+        T[nz, FB] = y[FB + 1] * (-z[0])
+        T[nz, FB + 1] = -y[FB] * (-z[0])
+        T[nz + n, FB] = y[FB + 1]
+        T[nz + n, FB + 1] = -y[FB]
+        kf = nz + 2 * n
+        T[kf, FB] = c
+        T[kf, FB + 1] = -s
+        T[kf + 1, FB] = s
+        T[kf + 1, FB + 1] = c
+        T[kf + 2, FB + 2] = 1.0
+    if full:
+        # R(0) = Rz(psi_1(0)): dR(0) = dRz/dpsi_1 * dpsi_1(0) for every row that moves psi_1
+        for k in range(nt):
+            d1 = T[k, 0]
+            if d1 != 0.0:
+                T[k, RO] = -s * d1
+                T[k, RO + 1] = -c * d1
+                T[k, RO + 3] = c * d1
+                T[k, RO + 4] = -s * d1
     # energy stored behind the entry point: torsion of the straight transmission and the
     # curved parts held straight by the guide
     e0 = 0.0
@@ -234,16 +270,23 @@ def integrate(tubes, alpha, beta, F, loaded, z, nres, nz, nseg, bounds, steps, p
                 if stage == 0:
                     for j in range(D):
                         Y[j] = y[j]
-                    for k in range(nz):
+                    for k in range(nt):
                         for j in range(TD):
                             TY[k, j] = T[k, j]
                 else:
                     a = h if stage == 3 else 0.5 * h
                     for j in range(D):
                         Y[j] = y[j] + a * KS[stage - 1, j]
-                    for k in range(nz):
+                    for k in range(nt):
                         for j in range(TD):
                             TY[k, j] = T[k, j] + a * TK[stage - 1, k, j]
+                    if has_dh:
+                        ca = 1.0 if stage == 3 else 0.5
+                        for k in range(nt):
+                            dhk = ca * DH[k, g]
+                            if dhk != 0.0:
+                                for j in range(TD):
+                                    TY[k, j] += dhk * KS[stage - 1, j]
                 # ---- right-hand side at Y (see module docstring) ----
                 c1 = Y[CS]
                 s1 = Y[CS + 1]
@@ -310,7 +353,7 @@ def integrate(tubes, alpha, beta, F, loaded, z, nres, nz, nseg, bounds, steps, p
                     KS[stage, RO + 3 * r_ + 2] = r0 * uy - r1 * ux
                 KS[stage, EN] = e
                 # ---- tangent (variational) equations ----
-                for k in range(nz):
+                for k in range(nt):
                     dux = 0.0
                     duy = 0.0
                     d0 = TY[k, 0]
@@ -350,13 +393,34 @@ def integrate(tubes, alpha, beta, F, loaded, z, nres, nz, nseg, bounds, steps, p
                     else:
                         for j in range(6):
                             TK[stage, k, MB + j] = 0.0
+                    if full:
+                        # r' = R e3 and R' = R [u]x, linearised
+                        TK[stage, k, RP] = TY[k, RO + 2]
+                        TK[stage, k, RP + 1] = TY[k, RO + 5]
+                        TK[stage, k, RP + 2] = TY[k, RO + 8]
+                        for r_ in range(3):
+                            r0 = Y[RO + 3 * r_]
+                            r1 = Y[RO + 3 * r_ + 1]
+                            r2 = Y[RO + 3 * r_ + 2]
+                            t0 = TY[k, RO + 3 * r_]
+                            t1 = TY[k, RO + 3 * r_ + 1]
+                            t2 = TY[k, RO + 3 * r_ + 2]
+                            TK[stage, k, RO + 3 * r_] = t1 * uz - t2 * uy + r1 * duz - r2 * duy
+                            TK[stage, k, RO + 3 * r_ + 1] = t2 * ux - t0 * uz + r2 * dux - r0 * duz
+                            TK[stage, k, RO + 3 * r_ + 2] = t0 * uy - t1 * ux + r0 * duy - r1 * dux
             h6 = h / 6.0
             for j in range(D):
                 y[j] += h6 * (KS[0, j] + 2.0 * KS[1, j] + 2.0 * KS[2, j] + KS[3, j])
-            for k in range(nz):
+            for k in range(nt):
                 for j in range(TD):
                     T[k, j] += h6 * (TK[0, k, j] + 2.0 * TK[1, k, j] + 2.0 * TK[2, k, j]
                                      + TK[3, k, j])
+                if has_dh:
+                    dh6 = DH[k, g] / 6.0
+                    if dh6 != 0.0:
+                        for j in range(TD):
+                            T[k, j] += dh6 * (KS[0, j] + 2.0 * KS[1, j] + 2.0 * KS[2, j]
+                                              + KS[3, j])
             if record and npts < rec_s.shape[0]:
                 rec_s[npts] = bounds[g] + (st + 1) * h
                 for j in range(3):
@@ -452,7 +516,7 @@ def _newton(tubes, alpha, beta, F, loaded, z, nz, ntan, Bfix, nseg, bounds, step
     negres = np.empty(nz)
     J = B if ntan == nz else Bfix
     npts = integrate(tubes, alpha, beta, F, loaded, z, nz, ntan, nseg, bounds, steps, present,
-                     keff, True, rec_s, rec_r, rec_x, ends, res, B, y, Y, KS, T, TY, TK)
+                     keff, True, rec_s, rec_r, rec_x, ends, res, B, y, Y, KS, T, TY, TK, 0, NO_DH)
     nrm = 0.0
     for j in range(nz):
         nrm += res[j] * res[j]
@@ -495,7 +559,7 @@ def _newton(tubes, alpha, beta, F, loaded, z, nz, ntan, Bfix, nseg, bounds, step
                 zt[j] = z[j] + t * dz[j]
             npts = integrate(tubes, alpha, beta, F, loaded, zt, nz, ntan, nseg, bounds, steps,
                              present, keff, True, rec_s, rec_r, rec_x, ends, res, B,
-                             y, Y, KS, T, TY, TK)
+                             y, Y, KS, T, TY, TK, 0, NO_DH)
             nt = 0.0
             for j in range(nz):
                 nt += res[j] * res[j]
@@ -597,7 +661,7 @@ def solve_one(tubes, q, F, z, step_m, steps_override, tol, max_iter, max_step, f
             # chord converged: one more integration for the exact B at the solution
             integrate(tubes, alpha, beta, F, loaded, z, nz, nz, nseg, bounds, steps, present,
                       keff, False, rec_s, rec_r, rec_x, ends, res, B, Y.copy(), Y, KS, T, TY,
-                      TK)
+                      TK, 0, NO_DH)
             for a in range(nz):
                 for b in range(nz):
                     B_out[a, b] = B[a, b]
@@ -612,7 +676,8 @@ def solve_one(tubes, q, F, z, step_m, steps_override, tol, max_iter, max_step, f
         resref = np.empty(nz)
         y2 = np.empty(D)
         integrate(tubes, alpha_ref, beta, F0, loaded, z0, nz, nz, nseg, bounds, steps, present,
-                  keff, False, rec_s, rec_r, rec_x, ends, resref, Bref, y2, Y, KS, T, TY, TK)
+                  keff, False, rec_s, rec_r, rec_x, ends, resref, Bref, y2, Y, KS, T, TY, TK, 0,
+                  NO_DH)
         info[I_DETREF] = _det(Bref, M)
     return npts
 
@@ -659,11 +724,119 @@ def residuals_many(tubes, Q, Fs, Z, step_m, steps_override, res_out, tip_out):
         alpha = Q[b, n:]
         nseg = segments(tubes, beta, step_m, steps_override, bounds, steps, present, keff)
         integrate(tubes, alpha, beta, Fs[b], True, Z[b], nz, 0, nseg, bounds, steps, present,
-                  keff, False, rs, rr, rx, ends, res, B, y, Y, KS, T, TY, TK)
+                  keff, False, rs, rr, rx, ends, res, B, y, Y, KS, T, TY, TK, 0, NO_DH)
         for j in range(nz):
             res_out[b, j] = res[j]
         for j in range(3):
             tip_out[b, j] = y[RP + j]
+
+
+@njit(cache=_CACHE, nogil=True)
+def bound_owners(tubes, beta, bounds, nseg, owner):
+    """owner[k] = the tube whose base moves segment bound k with it (-1: a fixed bound).
+
+    A bound is the entry point (fixed), a tube's tip ``beta_i + L_i`` or the start of its curved
+    part ``beta_i + L_i - Lc_i``; both move one for one with beta_i. Where two tubes' points
+    coincide the first one found is taken (the tip is not differentiable there)."""
+    n = tubes.shape[0]
+    owner[0] = -1
+    for k in range(1, nseg + 1):
+        v = bounds[k]
+        owner[k] = -1
+        for i in range(n):
+            tip = beta[i] + tubes[i, LEN]
+            if abs(v - tip) <= 2.0 * MIN_SEGMENT_M or (
+                    tubes[i, LCURVED] > 0.0
+                    and abs(v - (tip - tubes[i, LCURVED])) <= 2.0 * MIN_SEGMENT_M):
+                owner[k] = i
+                break
+
+
+@njit(cache=_CACHE, nogil=True)
+def sensitivities_many(tubes, Q, Fs, Z, step_m, steps_override, tips, J, C, det_B, info):
+    """Tip sensitivities of solved configurations, one integration each (docs/model.md §4.2).
+
+    Q (B, 2n) m/rad, Fs (B, 3) N, Z (B, n + 2) the *converged* unknowns of each row in the
+    loaded formulation, on the grid ``steps_override``. With the unknowns z, the parameters
+    p = [beta, alpha, F] and the shooting residual r(z, p) = 0, the tip's total derivative is
+    dx/dp = dx/dp|_z - dx/dz (dr/dz)^-1 dr/dp; every factor comes from the tangent rows of one
+    integration, exact for the discrete scheme. Fills tips (B, 3) m, J (B, 3, 2n) m/m | m/rad,
+    C (B, 3, 3) m/N, det_B (B,) det(dr/dz) (its sign carries the branch's stability) and
+    info (B, 2): the largest residual (1/m) and 1.0 where the row is usable (finite, B regular).
+    """
+    n = tubes.shape[0]
+    nz = n + 2
+    npar = 2 * n + 3
+    nt = nz + npar
+    D = 4 * n + 19
+    TD = 2 * n + 18
+    RP = 2 * n + 6
+    y = np.empty(D)
+    Y = np.empty(D)
+    KS = np.empty((4, D))
+    T = np.empty((nt, TD))
+    TY = np.empty((nt, TD))
+    TK = np.empty((4, nt, TD))
+    bounds = np.empty(2 * n + 2)
+    steps = np.empty(2 * n + 1, dtype=np.int64)
+    present = np.zeros((2 * n + 1, n), dtype=np.bool_)
+    keff = np.zeros((2 * n + 1, n))
+    owner = np.empty(2 * n + 2, dtype=np.int64)
+    res = np.empty(nz)
+    B = np.empty((nz, nz))
+    ends = np.zeros(n, dtype=np.int64)
+    rs = np.empty(1)
+    rr = np.empty((1, 3))
+    rx = np.empty((1, 2 * n + 3))
+    M = np.empty((nz, nz + 1))
+    rhs = np.empty(nz)
+    w = np.empty(nz)
+    Ksc = 0.0
+    for i in range(n):
+        Ksc += tubes[i, KB]
+    for b in range(Q.shape[0]):
+        beta = Q[b, :n]
+        alpha = Q[b, n:]
+        nseg = segments(tubes, beta, step_m, steps_override, bounds, steps, present, keff)
+        bound_owners(tubes, beta, bounds, nseg, owner)
+        DH = np.zeros((nt, nseg))
+        for g in range(nseg):
+            lo = owner[g]
+            hi = owner[g + 1]
+            if hi >= 0:
+                DH[nz + hi, g] += 1.0 / steps[g]
+            if lo >= 0:
+                DH[nz + lo, g] -= 1.0 / steps[g]
+        integrate(tubes, alpha, beta, Fs[b], True, Z[b], nz, nz, nseg, bounds, steps, present,
+                  keff, False, rs, rr, rx, ends, res, B, y, Y, KS, T, TY, TK, npar, DH)
+        worst = 0.0
+        for j in range(nz):
+            worst = max(worst, abs(res[j]))
+        info[b, 0] = worst
+        for j in range(3):
+            tips[b, j] = y[RP + j]
+        det = 1.0
+        usable = math.isfinite(worst)
+        for p in range(npar):
+            k = nz + p
+            for i in range(n):
+                rhs[i] = T[k, n + i]
+            rhs[n] = T[k, 2 * n] / Ksc
+            rhs[n + 1] = T[k, 2 * n + 1] / Ksc
+            det = lu_solve(B, rhs, w, M)
+            if det == 0.0 or not math.isfinite(det):
+                usable = False
+                break
+            for a in range(3):
+                acc = T[k, RP + a]
+                for j in range(nz):
+                    acc -= T[j, RP + a] * w[j]
+                if p < 2 * n:
+                    J[b, a, p] = acc
+                else:
+                    C[b, a, p - 2 * n] = acc
+        det_B[b] = det
+        info[b, 1] = 1.0 if usable else 0.0
 
 
 def tube_table(kb: np.ndarray, kt: np.ndarray, kappa: np.ndarray, length: np.ndarray,

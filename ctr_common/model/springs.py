@@ -17,9 +17,11 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from ctr_common.model.kinematics import jacobian_and_compliance
 from ctr_common.model.mechanics import Guess, Model, Solution
 
-__all__ = ["Spring", "solve_with_springs", "spring_force", "springs_from_config"]
+__all__ = ["Spring", "solve_with_springs", "spring_force", "spring_kinematics",
+           "springs_from_config"]
 
 _NO_GRID = np.empty(0, dtype=np.int64)
 #: relative forward-difference step of the combined Newton's Jacobian (unknowns in 1/m, N)
@@ -98,6 +100,25 @@ def spring_force(springs: Sequence[Spring], tip) -> np.ndarray:
     for sp in springs:
         f += sp.force_on(tip)
     return f
+
+
+def spring_kinematics(model: Model, sol: Solution, springs: Sequence[Spring], *,
+                      method: str = "analytic") -> tuple[np.ndarray, np.ndarray]:
+    """J (3, 2n) and C (3, 3) of a spring-held tip, at a solution of :func:`solve_with_springs`.
+
+    The tip force follows the tip, ``dF = -K dx`` with ``K = sum_j K_j``, so the fixed-force
+    J and C at the equilibrium's total force (``method`` as in
+    :func:`ctr_common.model.kinematics.jacobian_and_compliance`) become
+    ``(I + C K)^-1 J`` and ``(I + C K)^-1 C``: the tip's motion per joint motion with the springs
+    attached, and per extra force applied beside them (docs/model.md §4.2). World frame.
+    """
+    springs = springs_from_config(springs)
+    if not sol.converged:
+        raise ValueError(f"no spring kinematics at an unsolved configuration: {sol.reason}")
+    J, C, _ = jacobian_and_compliance(model, sol.q, sol.force, sol=sol, method=method)
+    ks = sum(sp.stiffness_n_per_m for sp in springs)
+    A = np.eye(3) + ks * C
+    return np.linalg.solve(A, J), np.linalg.solve(A, C)
 
 
 def solve_with_springs(model: Model, q, springs: Sequence[Spring],
