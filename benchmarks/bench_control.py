@@ -1,11 +1,15 @@
-"""Speed of one control step (issue target: reshaping step <= 10 ms median on one core).
+"""Speed of one control step (issue 12 target: reshaping step <= 2.5 ms median on one core,
+at least 3x faster than the differences path measured in the same run).
 
     python benchmarks/bench_control.py [--steps N]
 
 Runs each law along the study's circle on the perturbed plant (as `ctr study` does) and prints
-the median compute time per step with its breakdown: nominal solve, kinematics (the batch of
-perturbed solves: 18 rows for J and C, 234 with the exact UME gradient), manipulability
-(mu, cost, d mu/d q, gradient) and the law (pseudo-inverse, limits).
+the median compute time per step with its breakdown: nominal solve, kinematics (J and C, and
+for reshaping J and C around q for the derivative of mu), manipulability (mu, cost, d mu/d q,
+gradient), the law (pseudo-inverse, limits) and the stability filter (one model solve).
+Reshaping runs three ways: analytic J and C with the gradient along J's null space (the
+default: 7 sensitivity rows), analytic along every joint (13 rows), and the central-difference
+reference along every joint (252 solves).
 """
 
 from __future__ import annotations
@@ -28,7 +32,15 @@ def main() -> None:
     args = ap.parse_args()
     robot = Robot.default()
     out = {}
-    for law in ("reshaping", "jacobian", "dls"):
+    cases = {
+        "reshaping": SteeringConfig(law="reshaping"),
+        "reshaping/joints": SteeringConfig(law="reshaping", gradient="joints"),
+        "reshaping/differences": SteeringConfig(law="reshaping", gradient="joints",
+                                                kinematics="differences"),
+        "jacobian": SteeringConfig(law="jacobian"),
+        "dls": SteeringConfig(law="dls"),
+    }
+    for law, config in cases.items():
         timings: list[dict] = []
         orig = Steering.step
 
@@ -40,7 +52,7 @@ def main() -> None:
         Steering.step = timed  # collect the per-step breakdown of a real run
         try:
             sc = Scenario(trajectory=study_circle(robot), duration_s=args.steps * 0.05,
-                          controller=SteeringConfig(law=law))
+                          controller=config)
             run_closed_loop(sc, robot)
         finally:
             Steering.step = orig
@@ -51,10 +63,13 @@ def main() -> None:
         print(json.dumps(out, indent=2))
         return
     for law, r in out.items():
-        print(f"{law:<10} total {r['total']:6.2f} ms (p99 {r['total_p99']:6.2f})  = model "
+        print(f"{law:<22} total {r['total']:6.2f} ms (p99 {r['total_p99']:6.2f})  = model "
               f"{r['model']:.2f} + kinematics {r['kinematics']:.2f} + manipulability "
-              f"{r['manipulability']:.2f} + law {r['law']:.2f}")
-    print("target: reshaping total <= 10 ms median (paper: 50 ms period with BFGS)")
+              f"{r['manipulability']:.2f} + law {r['law']:.2f} + stability "
+              f"{r['stability']:.2f}")
+    ratio = out["reshaping/differences"]["total"] / out["reshaping"]["total"]
+    print(f"reshaping: differences / default = {ratio:.2f}x; target: default <= 2.5 ms median "
+          "and >= 3x faster")
 
 
 if __name__ == "__main__":

@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 
 from ctr_common.model.kinematics import (
-    GradientStencil,
     Steps,
     compliance,
     jacobian,
     jacobian_and_compliance,
+    jacobians_around,
 )
 from ctr_common.model.mechanics import Model
 from tests.builders import KHADEM, robot_from_tubes, tube_dict
@@ -81,18 +81,16 @@ def test_straight_robot_compliance_is_the_cantilever():
     assert np.abs(C[0, 1]) < 1e-6 * lateral
 
 
-def test_gradient_stencil_rows_and_assembly(model):
-    gs = GradientStencil(Q, np.zeros(3))
-    Qr, Fr = gs.rows()
-    assert Qr.shape == (13 * 18, 6) and Fr.shape == (13 * 18, 3)
+def test_jacobians_around_by_differences(model):
+    """The 13 configurations of the mu derivative by differences (234 solves): the nominal
+    one equals the single stencil, and J and C at q +- H/2 e_k, centred, approximate J and C
+    at q to first order in H."""
     sol = model.solve(Q)
-    tips, ok, _ = model.solve_tips(Qr, Fr, sol.guess, grid=sol.grid)
-    assert ok.all()
-    J, C, Jp, Cp, Jm, Cm = gs.assemble(tips)
+    J, C, Jp, Cp, Jm, Cm, qp, qm, dq = jacobians_around(model, sol, method="differences")
     J0, C0, _ = jacobian_and_compliance(model, Q, sol=sol, method="differences")
     np.testing.assert_allclose(J, J0, atol=1e-9)
     np.testing.assert_allclose(C, C0, atol=1e-9)
     np.testing.assert_allclose(0.5 * (Cp + Cm).mean(axis=0), C0, atol=1e-3 * np.abs(C0).max())
-    # J at q +- H/2 e_k, centred, approximates J at q to first order in H
     np.testing.assert_allclose(0.5 * (Jp + Jm).mean(axis=0), J0, atol=1e-3 * np.abs(J0).max())
     assert Jp.shape == (6, 3, 6) and Cm.shape == (6, 3, 3)
+    np.testing.assert_allclose(qp - qm, 2 * np.diag(dq))

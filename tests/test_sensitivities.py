@@ -152,18 +152,29 @@ def test_gradient_centres_match_differences(model):
 
 
 def test_cost_gradient_within_one_percent_of_differences(model):
-    """The reshaping step's cost gradient, both ways, at 10 configurations: within 1 % (the
-    issue's bound), and the commands agree."""
-    worst = 0.0
+    """The default reshaping step (analytic J and C, mu differentiated along J's null space)
+    against the reference (central differences along every joint, 252 solves), at 10
+    configurations: the null-space projection of the gradient, which is what eq. 7 uses, within
+    1 %; the analytic whole gradient too; and the commands agree to 10 um (urad)."""
+    worst = worst_joints = 0.0
     for q in configurations(model, 10, seed=9):
         tip = model.solve(q).tip
         xd = tip + np.array([1e-3, -5e-4, 2e-4])
-        reps = [Steering(model, SteeringConfig(kinematics=k)).step(q, tip, xd, np.zeros(3))
-                for k in ("analytic", "differences")]
-        ga, gd = reps[0].cost_grad, reps[1].cost_grad
-        worst = max(worst, float(np.linalg.norm(ga - gd) / np.linalg.norm(gd)))
-        np.testing.assert_allclose(reps[0].q_cmd, reps[1].q_cmd, rtol=0, atol=1e-6)
+
+        def step(q=q, tip=tip, xd=xd, **kw):
+            return Steering(model, SteeringConfig(**kw)).step(q, tip, xd, np.zeros(3))
+
+        ref = step(kinematics="differences", gradient="joints")
+        fast = step()
+        joints = step(gradient="joints")
+        P = np.eye(6) - np.linalg.pinv(ref.J) @ ref.J
+        g_ref = P @ ref.cost_grad
+        worst = max(worst, float(np.linalg.norm(fast.cost_grad - g_ref) / np.linalg.norm(g_ref)))
+        worst_joints = max(worst_joints, float(np.linalg.norm(joints.cost_grad - ref.cost_grad)
+                                               / np.linalg.norm(ref.cost_grad)))
+        np.testing.assert_allclose(fast.q_cmd, ref.q_cmd, rtol=0, atol=1e-5)
     assert worst < 1e-2, worst
+    assert worst_joints < 1e-4, worst_joints
 
 
 def test_unknown_method_is_named(model):
@@ -196,7 +207,7 @@ def test_invariants_hold_to_round_off(model):
     rng = np.random.default_rng(2)
     for q in configurations(model, 10, seed=21):
         f = rng.normal(0.0, 0.1, 3)
-        Ja, Ca, _ = jacobian_and_compliance(model, q, f)
+        _, Ca, _ = jacobian_and_compliance(model, q, f)
         assert np.abs(Ca - Ca.T).max() < 1e-6 * np.abs(Ca).max()
         J0, _, sol = jacobian_and_compliance(model, q)
         rigid = np.cross([0.0, 0.0, 1.0], sol.tip)

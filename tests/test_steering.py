@@ -64,10 +64,13 @@ def test_nullspace_term_does_not_move_the_tip_to_first_order(model):
 
 
 def test_cost_gradient_matches_differences_of_the_cost(model):
+    """The whole gradient (gradient="joints") against differences of the cost; the default
+    (along J's null space) is its projection on that null space, which is all eq. 7 uses."""
     q = np.array([-0.2858, -0.2025, -0.0945, 1.57, 2.07, 1.17])
-    st = Steering(model, SteeringConfig(law="reshaping"))
+    st = Steering(model, SteeringConfig(law="reshaping", gradient="joints"))
     x = model.solve(q).tip
     rep = st.step(q, x, x, np.zeros(3))
+    projected = Steering(model, SteeringConfig(law="reshaping")).step(q, x, x, np.zeros(3))
     lim = KHADEM.translation_bounds
     mu_d = st.mu_desired
     floor = 1e-6 * np.trace(mu_d) / 3 * np.eye(3)
@@ -81,6 +84,10 @@ def test_cost_gradient_matches_differences_of_the_cost(model):
     fd = np.array([(cost(q + h[k] * e) - cost(q - h[k] * e)) / (2 * h[k])
                    for k, e in enumerate(np.eye(6))])
     np.testing.assert_allclose(rep.cost_grad, fd, rtol=1e-2, atol=1e-2 * np.abs(fd).max())
+    P = np.eye(6) - np.linalg.pinv(rep.J) @ rep.J
+    np.testing.assert_allclose(projected.cost_grad, P @ fd, rtol=0,
+                               atol=1e-2 * np.abs(P @ fd).max())
+    np.testing.assert_allclose(projected.q_cmd, rep.q_cmd, rtol=0, atol=1e-6)
 
 
 def test_nan_measurement_stops_without_commanding(model):

@@ -20,7 +20,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-import scipy.linalg
 
 from ctr_common.model.robot import JointLimits
 
@@ -31,6 +30,7 @@ __all__ = [
     "central_configurations",
     "constrained_jacobian",
     "cost",
+    "cost_and_gradient",
     "cost_gradient",
     "default_scale",
     "desired_force",
@@ -40,6 +40,7 @@ __all__ = [
     "isotropy_ume",
     "joint_penalty",
     "logdet_spd",
+    "null_directions",
     "ume",
     "ume_axes",
     "ume_derivative",
@@ -102,23 +103,50 @@ def _n_tubes(q: np.ndarray) -> int:
     return q.size // 2
 
 
-def _cho(A: np.ndarray, name: str) -> tuple[np.ndarray, bool]:
-    """Cholesky factor of a symmetric positive definite 3x3 (or any square) matrix, checked."""
+def _cho(A: np.ndarray, names: str | tuple[str, ...]) -> np.ndarray:
+    """Lower Cholesky factors of a symmetric positive definite matrix or of a stack (k, m, m)
+    of them, checked; ``names`` names the matrix (or each of the stack) in the error. One
+    numpy call factorises the whole stack: on 3x3 matrices the call costs more than the
+    arithmetic, so a control step factorises its matrices together."""
     A = np.asarray(A, dtype=float)
-    if A.ndim != 2 or A.shape[0] != A.shape[1]:
-        raise ValueError(f"{name} must be a square matrix, got shape {A.shape}")
-    if not np.all(np.isfinite(A)):
-        raise ValueError(f"{name} is not finite (contains NaN or inf): {A.tolist()}")
-    scale = float(np.max(np.abs(A)))
-    if float(np.max(np.abs(A - A.T))) > _SYM_RTOL * scale:
-        raise ValueError(f"{name} is not symmetric (|A - A^T| = {np.max(np.abs(A - A.T)):.3g})")
+    if A.ndim not in (2, 3) or A.shape[-1] != A.shape[-2]:
+        raise ValueError(f"{names} must be a square matrix, got shape {A.shape}")
+    stack = A if A.ndim == 3 else A[None]
+    label = (names,) if isinstance(names, str) else tuple(names)
+
+    def fail(k: int, why: str):
+        return ValueError(f"{label[k] if k < len(label) else label[0]} {why}")
+
+    finite = np.isfinite(stack).all(axis=(1, 2))
+    if not finite.all():
+        k = int(np.argmin(finite))
+        raise fail(k, f"is not finite (contains NaN or inf): {stack[k].tolist()}")
+    At = np.swapaxes(stack, 1, 2)
+    asym = np.abs(stack - At).max(axis=(1, 2))
+    bad = asym > _SYM_RTOL * np.abs(stack).max(axis=(1, 2))
+    if bad.any():
+        k = int(np.argmax(bad))
+        raise fail(k, f"is not symmetric (|A - A^T| = {asym[k]:.3g})")
+    S = 0.5 * (stack + At)
     try:
-        return scipy.linalg.cho_factor(0.5 * (A + A.T), lower=True, check_finite=False)
+        L = np.linalg.cholesky(S)
     except np.linalg.LinAlgError as exc:
-        eig = np.linalg.eigvalsh(0.5 * (A + A.T))
-        raise ValueError(
-            f"{name} is not positive definite (eigenvalues {eig.tolist()})"
-        ) from exc
+        eig = np.linalg.eigvalsh(S)
+        k = int(np.argmin(eig[:, 0]))
+        raise fail(k, f"is not positive definite (eigenvalues {eig[k].tolist()})") from exc
+    return L if A.ndim == 3 else L[0]
+
+
+def _logdets(L: np.ndarray) -> np.ndarray:
+    """log det of each matrix whose Cholesky factor is in the stack L (k, m, m)."""
+    return 2.0 * np.log(np.diagonal(L, axis1=1, axis2=2)).sum(axis=1)
+
+
+def _inverses(L: np.ndarray) -> np.ndarray:
+    """The inverses (symmetrised) of the matrices whose Cholesky factors are the stack L."""
+    Li = np.linalg.inv(L)
+    inv = np.swapaxes(Li, 1, 2) @ Li
+    return 0.5 * (inv + np.swapaxes(inv, 1, 2))
 
 
 # ------------------------------------------------------------------------------- penalty, Jc
@@ -270,8 +298,17 @@ def logdet_spd(A: np.ndarray) -> float:
     Raises ValueError naming the problem if A is not square, not finite, not symmetric (relative
     tolerance 1e-8) or not positive definite.
     """
-    c, _ = _cho(A, "matrix")
-    return float(2.0 * np.sum(np.log(np.diag(c))))
+    return float(_logdets(_cho(np.asarray(A, dtype=float)[None], "matrix"))[0])
+
+
+_COST_NAMES = ("(mu + mu_d)/2", "mu", "mu_d")
+
+
+def _cost_factors(mu: np.ndarray, mu_d: np.ndarray) -> tuple[float, np.ndarray]:
+    """The cost and the Cholesky factors of ((mu + mu_d)/2, mu, mu_d), from one call."""
+    L = _cho(np.stack([0.5 * (mu + mu_d), mu, mu_d]), _COST_NAMES)
+    ld = _logdets(L)
+    return float(ld[0] - 0.5 * (ld[1] + ld[2])), L
 
 
 def cost(mu: np.ndarray, mu_d: np.ndarray) -> float:
@@ -283,32 +320,30 @@ def cost(mu: np.ndarray, mu_d: np.ndarray) -> float:
     """
     mu = _array("mu", mu, (3, 3))
     mu_d = _array("mu_d", mu_d, (3, 3))
-    ld_mean = _logdet(0.5 * (mu + mu_d), "(mu + mu_d)/2")
-    return ld_mean - 0.5 * (_logdet(mu, "mu") + _logdet(mu_d, "mu_d"))
+    return _cost_factors(mu, mu_d)[0]
 
 
-def _logdet(A: np.ndarray, name: str) -> float:
-    c, _ = _cho(A, name)
-    return float(2.0 * np.sum(np.log(np.diag(c))))
-
-
-def _spd_inverse(A: np.ndarray, name: str) -> np.ndarray:
-    factor = _cho(A, name)
-    inv = scipy.linalg.cho_solve(factor, np.eye(A.shape[0]), check_finite=False)
-    return 0.5 * (inv + inv.T)
+def cost_and_gradient(mu: np.ndarray, mu_d: np.ndarray, dmu_dq: np.ndarray
+                      ) -> tuple[float, np.ndarray]:
+    """:func:`cost` and :func:`cost_gradient` from one set of factorisations (a control step
+    needs both)."""
+    mu = _array("mu", mu, (3, 3))
+    mu_d = _array("mu_d", mu_d, (3, 3))
+    dmu_dq = _array("dmu_dq", dmu_dq, (None, 3, 3))
+    c, L = _cost_factors(mu, mu_d)
+    inv = _inverses(L[:2])  # ((mu + mu_d)/2)^-1 = 2 (mu + mu_d)^-1, and mu^-1
+    G = 0.5 * inv[0] - 0.5 * inv[1]
+    return c, np.einsum("ij,kji->k", G, dmu_dq)
 
 
 def cost_gradient(mu: np.ndarray, mu_d: np.ndarray, dmu_dq: np.ndarray) -> np.ndarray:
     """Gradient of :func:`cost` with respect to q, shape (m,).
 
     ``d cost / d q_k = tr(((mu + mu_d)^-1 - 1/2 mu^-1) dmu/dq_k)`` (eq. 12-13); ``dmu_dq`` has
-    shape (m, 3, 3), entry k being ``d mu / d q_k``. Units: 1/m for beta, 1/rad for alpha.
+    shape (m, 3, 3), entry k being ``d mu / d q_k`` (or the derivative along a direction k).
+    Units: 1/m for beta, 1/rad for alpha.
     """
-    mu = _array("mu", mu, (3, 3))
-    mu_d = _array("mu_d", mu_d, (3, 3))
-    dmu_dq = _array("dmu_dq", dmu_dq, (None, 3, 3))
-    G = _spd_inverse(mu + mu_d, "mu + mu_d") - 0.5 * _spd_inverse(mu, "mu")
-    return np.einsum("ij,kji->k", G, dmu_dq)
+    return cost_and_gradient(mu, mu_d, dmu_dq)[1]
 
 
 def ume_derivative(
@@ -322,19 +357,22 @@ def ume_derivative(
     limits: JointLimits,
     Lam: float | np.ndarray = PAPER_LAMBDA,
     k_c: float = DEFAULT_K_C,
+    directions: np.ndarray | None = None,
 ) -> np.ndarray:
-    """Central-difference derivative ``d mu / d q_k``, shape (m, 3, 3).
+    """Central-difference derivative of mu along m directions ``d_k``, shape (m, 3, 3).
 
-    Row k of ``q_plus`` / ``q_minus`` (shape (m, 2n)) is ``q +- dq_k e_k`` (see
-    :func:`central_configurations`); ``J_plus[k]``, ``C_plus[k]`` (shapes (m, 3, 2n), (m, 3, 3))
-    are the Jacobian and compliance evaluated there, likewise for minus. At each perturbed
-    configuration the constrained Jacobian is recomputed, so the derivative includes the
-    penalty's dependence on q (including through the neighbour-dependent bounds of eq. 17)::
+    Row k of ``q_plus`` / ``q_minus`` (shape (m, 2n)) is ``q +- dq_k d_k``, with ``d_k`` row k
+    of ``directions`` (m, 2n), or the joint axis ``e_k`` by default (see
+    :func:`central_configurations`); ``J_plus[k]``, ``C_plus[k]`` (shapes (m, 3, 2n),
+    (m, 3, 3)) are the Jacobian and compliance evaluated there, likewise for minus. At each
+    perturbed configuration the constrained Jacobian is recomputed, so the derivative includes
+    the penalty's dependence on q (including through the neighbour-dependent bounds of
+    eq. 17)::
 
-        dmu/dq_k = (mu(q + dq_k e_k) - mu(q - dq_k e_k)) / (2 dq_k)
+        D_k mu = (mu(q + dq_k d_k) - mu(q - dq_k d_k)) / (2 dq_k)     (= d mu / d q_k for e_k)
 
-    ``dq`` is a scalar or shape (m,), in m for beta and rad for alpha; a row pair that is not
-    ``2 dq_k e_k`` apart raises ValueError.
+    ``dq`` is a scalar or shape (m,), in m for beta and rad for alpha (along e_k); a row pair
+    that is not ``2 dq_k d_k`` apart raises ValueError.
     """
     q_plus = _array("q_plus", q_plus, (None, None))
     m, nq = q_plus.shape
@@ -348,22 +386,35 @@ def ume_derivative(
         raise ValueError(f"dq must be > 0, got {dq.tolist()}")
     if m > nq:
         raise ValueError(f"{m} perturbed configurations for {nq} joints")
-    expected = 2.0 * np.eye(m, nq) * dq[:, None]
+    axes = np.eye(m, nq) if directions is None else _array("directions", directions, (m, nq))
+    expected = 2.0 * axes * dq[:, None]
     diff = q_plus - q_minus
     tol = 1e-9 * np.maximum(1.0, np.abs(q_plus) + np.abs(q_minus)) + 1e-6 * np.abs(expected)
     if np.any(np.abs(diff - expected) > tol):
         k = int(np.argwhere(np.abs(diff - expected) > tol)[0, 0])
         raise ValueError(
-            f"q_plus[{k}] - q_minus[{k}] = {diff[k].tolist()} is not 2 dq_{k} e_{k} "
+            f"q_plus[{k}] - q_minus[{k}] = {diff[k].tolist()} is not 2 dq_{k} d_{k} "
             f"(dq_{k} = {dq[k]:g})"
         )
     k_c = _check_k_c(k_c)
     Lm = _lambda_matrix(Lam)
     # mu at every perturbed configuration at once: the same kernels as constrained_jacobian
     # and ume, over the stacks
-    mu_p = _gram(_factor(_constrained(J_plus, q_plus, k_c, limits), C_plus, Lm))
-    mu_m = _gram(_factor(_constrained(J_minus, q_minus, k_c, limits), C_minus, Lm))
-    return (mu_p - mu_m) / (2.0 * dq)[:, None, None]
+    Js = np.concatenate([J_plus, J_minus])
+    mus = _gram(_factor(_constrained(Js, np.concatenate([q_plus, q_minus]), k_c, limits),
+                        np.concatenate([C_plus, C_minus]), Lm))
+    return (mus[:m] - mus[m:]) / (2.0 * dq)[:, None, None]
+
+
+def null_directions(J: np.ndarray, rtol: float = 1e-10) -> np.ndarray:
+    """Orthonormal basis of the null space of J (3 x 2n), as rows (2n - rank, 2n): the joint
+    motions that do not move the tip to first order, in the Euclidean metric on q that the
+    pseudo-inverse of eqs. 6-7 uses. Singular values below ``rtol`` times the largest count
+    as zero."""
+    J = _array("J", J, (3, None))
+    _, s, Vt = np.linalg.svd(J, full_matrices=True)
+    rank = int(np.sum(s > rtol * s[0])) if s[0] > 0 else 0
+    return Vt[rank:]
 
 
 # ------------------------------------------------------------------------------- desired mu
@@ -406,4 +457,4 @@ def default_scale(mu: np.ndarray) -> float:
     controller to change the shape of the UME, not its volume.
     """
     mu = _array("mu", mu, (3, 3))
-    return float(math.exp(_logdet(mu, "mu") / 3.0))
+    return float(math.exp(logdet_spd(mu) / 3.0))

@@ -1,12 +1,12 @@
 """One control step of the paper's controllers, from a measured tip to a joint command.
 
 ``Steering.step`` does what the controller of Fig. 2 does every period T: solve the nominal
-model at the current joints, get J and C by central differences (and, for manipulability
-reshaping, J and C at q +- H_k/2 e_k for the exact derivative of mu), evaluate the unified
-manipulability ellipsoid and the log-det cost, apply the chosen law (eq. 6, 7-8 or 16),
-integrate over one period and make the command safe (eq. 17, tip order). The batch of perturbed
-solves goes through a ``RowSolver`` so that a service can spread it over worker processes;
-the default solves it in this process.
+model at the current joints, get J and C (analytic by default; docs/model.md §4), and, for
+manipulability reshaping, J and C around q for the derivative of mu (along the null space of J
+by default), evaluate the unified manipulability ellipsoid and the log-det cost, apply the
+chosen law (eq. 6, 7-8 or 16), integrate over one period and make the command safe (eq. 17, tip
+order). The batches of solves go through a ``RowSolver`` so that a service can spread them over
+worker processes; the default solves them in this process.
 
 Frames and units: world frame, m, rad, N, s. ``q = [beta_1..n, alpha_1..n]``.
 """
@@ -31,11 +31,14 @@ from ctr_common.model.kinematics import (
     RowSolver,
     Steps,
     jacobian_and_compliance,
-    jacobians_around,
+    jacobians_at,
 )
 from ctr_common.model.mechanics import Model, Solution
 
-__all__ = ["RowSolver", "Steering", "SteeringConfig", "StepReport"]
+__all__ = ["GRADIENTS", "RowSolver", "Steering", "SteeringConfig", "StepReport"]
+
+#: the derivatives of the cost a reshaping step computes (SteeringConfig.gradient)
+GRADIENTS: tuple[str, ...] = ("null_space", "joints")
 
 @dataclass(frozen=True)
 class SteeringConfig:
@@ -59,6 +62,12 @@ class SteeringConfig:
     fold instead of snapping (0 turns it off; ignored by the literal laws).
     ``kinematics``: how J, C and the derivative of mu are computed, "analytic" (the shooting
     sensitivities, docs/model.md §4.2) or "differences" (central differences, the reference).
+    ``gradient``: which derivatives of the cost the reshaping law gets. Eq. 7 uses the gradient
+    only through its projection on the null space of J, so "null_space" (the default)
+    differentiates mu along an orthonormal basis of that null space (2n - 3 directions: J and C
+    at 2 (2n - 3) configurations) and gives that projection exactly (to the differences);
+    "joints" differentiates along every joint (4n configurations) and gives the whole
+    gradient. The commands agree (docs/model.md §5).
     """
 
     law: str = "reshaping"
@@ -77,10 +86,14 @@ class SteeringConfig:
     safe: bool = True
     min_margin: float = 0.3
     kinematics: str = "analytic"
+    gradient: str = "null_space"
 
     def __post_init__(self) -> None:
         if self.law not in LAWS:
             raise ValueError(f"unknown control law {self.law!r}; choose one of {sorted(LAWS)}")
+        if self.gradient not in GRADIENTS:
+            raise ValueError(f"unknown gradient {self.gradient!r}; choose one of "
+                             f"{list(GRADIENTS)}")
         if self.kinematics not in METHODS:
             raise ValueError(f"unknown kinematics {self.kinematics!r}; choose one of "
                              f"{list(METHODS)}")
@@ -116,7 +129,7 @@ class StepReport:
     isotropy_mm: float         # the same with lengths in mm (mm per mm | rad)
     isotropy_ume: float        # of C^T Jc, the UME's axes (eq. 10)
     margin: float              # nominal model's stability margin at q_now
-    cost_grad: np.ndarray | None
+    cost_grad: np.ndarray | None  # d cost/d q (1/m | 1/rad), or its null-space projection
     clamped: list[LimitEvent]  # joint-limit / tip-order clamps of the command (eq. 17)
     speed_limited: list[LimitEvent]  # how the velocity was scaled to the speed limits
     stability: list[LimitEvent]  # the step shortened or held for the stability margin
@@ -152,17 +165,29 @@ class Steering:
         return sol
 
     def kinematics(self, sol: Solution, with_gradient: bool):
-        """J, C at q (and J, C at q +- H/2 e_k when ``with_gradient``), via the row solver."""
+        """J, C at q; with ``with_gradient`` also J and C at q +- dq_k d_k along the gradient's
+        directions d_k (``SteeringConfig.gradient``), via the row solver. Returns (J, C, None)
+        or (J, C, (J_plus, C_plus, J_minus, C_minus, q_plus, q_minus, dq, directions))."""
         cfg = self.config
         try:
+            J, C, _ = jacobian_and_compliance(self.model, sol.q, sol.force, sol=sol,
+                                              method=cfg.kinematics, steps=cfg.steps,
+                                              rows=self.rows)
             if not with_gradient:
-                J, C, _ = jacobian_and_compliance(self.model, sol.q, sol.force, sol=sol,
-                                                  method=cfg.kinematics, steps=cfg.steps,
-                                                  rows=self.rows)
                 return J, C, None
-            J, C, *around = jacobians_around(self.model, sol, method=cfg.kinematics,
-                                             steps=cfg.steps, outer=cfg.outer, rows=self.rows)
-            return J, C, tuple(around)
+            m = sol.q.shape[0]
+            if cfg.gradient == "joints":
+                D = np.eye(m)
+                dq = 0.5 * cfg.outer.joint(m // 2)
+            else:  # unit directions mixing m and rad: the rotations' step for all
+                D = um.null_directions(J)
+                dq = np.full(D.shape[0], 0.5 * cfg.outer.alpha_rad)
+            qp = sol.q[None, :] + dq[:, None] * D
+            qm = sol.q[None, :] - dq[:, None] * D
+            Js, Cs = jacobians_at(self.model, sol, np.vstack([qp, qm]), method=cfg.kinematics,
+                                  steps=cfg.steps, rows=self.rows)
+            k = D.shape[0]
+            return J, C, (Js[:k], Cs[:k], Js[k:], Cs[k:], qp, qm, dq, D)
         except KinematicsError as exc:
             raise ControlStop(str(exc)) from exc
 
@@ -283,13 +308,15 @@ class Steering:
         floor = 1e-6 * float(np.trace(mu_d)) / 3.0 * np.eye(3)
         mu_r = mu + floor
         try:
-            cost = um.cost(mu_r, mu_d)
             grad = None
-            if grad_in is not None:
-                Jp, Cp, Jm, Cm, qp, qm, dq = grad_in
+            if grad_in is None:
+                cost = um.cost(mu_r, mu_d)
+            else:
+                Jp, Cp, Jm, Cm, qp, qm, dq, D = grad_in
                 dmu = um.ume_derivative(Jp, Cp, Jm, Cm, qp, qm, dq, limits,
-                                        cfg.stiffness_n_per_m, cfg.k_c)
-                grad = um.cost_gradient(mu_r, mu_d, dmu)
+                                        cfg.stiffness_n_per_m, cfg.k_c, directions=D)
+                cost, g = um.cost_and_gradient(mu_r, mu_d, dmu)
+                grad = D.T @ g
         except ValueError as exc:
             raise ControlStop(f"manipulability cost undefined: {exc}") from exc
         t3 = time.perf_counter()

@@ -31,7 +31,6 @@ from ctr_common.model.mechanics import Guess, Model, Solution
 
 __all__ = [
     "METHODS",
-    "GradientStencil",
     "KinematicsError",
     "RowSolver",
     "Stencil",
@@ -40,6 +39,7 @@ __all__ = [
     "jacobian",
     "jacobian_and_compliance",
     "jacobians_around",
+    "jacobians_at",
 ]
 
 
@@ -103,49 +103,6 @@ class Stencil:
 
 
 DEFAULT_OUTER = Steps(beta_m=1e-4, alpha_rad=1e-3, force_n=0.0)
-
-
-@dataclass(frozen=True)
-class GradientStencil:
-    """All rows of one reshaping control step: J and C at q, and at q +- H_k/2 e_k.
-
-    The exact derivative of mu (docs/model.md §5) needs J and C at the 4n configurations
-    ``q +- H_k / 2 e_k`` (H = ``outer``): 1 + 4n stencils of 4n + 6 rows each, 234 rows for three
-    tubes, solved as one batch (or split across workers) and assembled here.
-    """
-
-    q: np.ndarray
-    force: np.ndarray
-    steps: Steps = DEFAULT_STEPS
-    outer: Steps = DEFAULT_OUTER
-
-    def centers(self) -> tuple[np.ndarray, np.ndarray]:
-        """q_plus, q_minus (2n, 2n): row k is q +- H_k/2 e_k."""
-        h = 0.5 * self.outer.joint(self.q.shape[0] // 2)
-        step = np.diag(h)
-        return self.q[None, :] + step, self.q[None, :] - step
-
-    def stencils(self) -> list[Stencil]:
-        qp, qm = self.centers()
-        return [Stencil(self.q, self.force, self.steps)] + [
-            Stencil(c, self.force, self.steps) for c in (*qp, *qm)]
-
-    def rows(self) -> tuple[np.ndarray, np.ndarray]:
-        parts = [st.rows() for st in self.stencils()]
-        return np.vstack([p[0] for p in parts]), np.vstack([p[1] for p in parts])
-
-    def assemble(self, tips: np.ndarray):
-        """(J, C, J_plus, C_plus, J_minus, C_minus): J (3, 2n), J_plus (2n, 3, 2n), ..."""
-        sts = self.stencils()
-        r = sts[0].n_rows
-        pieces = [st.assemble(tips[i * r:(i + 1) * r]) for i, st in enumerate(sts)]
-        m = self.q.shape[0]
-        J, C = pieces[0]
-        Jp = np.array([p[0] for p in pieces[1:1 + m]])
-        Cp = np.array([p[1] for p in pieces[1:1 + m]])
-        Jm = np.array([p[0] for p in pieces[1 + m:]])
-        Cm = np.array([p[1] for p in pieces[1 + m:]])
-        return J, C, Jp, Cp, Jm, Cm
 
 
 Method = Literal["analytic", "differences"]
@@ -223,43 +180,55 @@ def jacobian_and_compliance(model: Model, q, force=None, *, method: Method = "an
     return J, C, center
 
 
-def jacobians_around(model: Model, sol: Solution, *, method: Method = "analytic",
-                     steps: Steps = DEFAULT_STEPS, outer: Steps = DEFAULT_OUTER,
-                     rows: RowSolver | None = None):
-    """J and C at sol.q and at the 4n centres q +- H_k/2 e_k (the derivative of mu needs them).
+def jacobians_at(model: Model, sol: Solution, Q, *, method: Method = "analytic",
+                 steps: Steps = DEFAULT_STEPS, rows: RowSolver | None = None
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """J (B, 3, 2n) and C (B, 3, 3) at configurations Q (B, 2n) near the equilibrium ``sol``
+    (on its branch, at its force).
 
-    ``"analytic"``: one batch of 1 + 4n rows (13 for three tubes), each solved and its J and C
-    integrated. ``"differences"``: two batches, the 4n centres, then their 4n stencils plus the
-    nominal one (234 rows for three tubes), each row started from its centre's unknowns. The
-    guess is upgraded once (:meth:`Model.chord_guess`) so that no solver recomputes its
-    Jacobian. Returns (J, C, J_plus, C_plus, J_minus, C_minus, q_plus, q_minus, dq) with
-    dq = H/2.
+    ``"analytic"``: one batch of B rows, each solved and its J and C integrated.
+    ``"differences"``: two batches, the B configurations (their unknowns), then their 4n + 6
+    row stencils, each row started from its configuration's unknowns. The guess is upgraded
+    once (:meth:`Model.chord_guess`) so that no solver recomputes its Jacobian.
     """
     method = _method(method)
     rows = rows or model
-    q, f = sol.q, sol.force
-    m = q.shape[0]
+    Q = np.atleast_2d(np.asarray(Q, dtype=float))
+    F = np.tile(sol.force, (Q.shape[0], 1))
     guess = model.chord_guess(sol.guess, sol.grid)
-    gs = GradientStencil(q, f, steps, outer)
-    qp, qm = gs.centers()
-    dq = 0.5 * outer.joint(m // 2)
     if method == "analytic":
-        Q = np.vstack([q[None, :], qp, qm])
-        _, Js, Cs, ok, _ = rows.solve_sensitivities(Q, np.tile(f, (Q.shape[0], 1)), guess,
-                                                    grid=sol.grid)
-        _solved(ok, "the gradient's centres")
-        return (Js[0], Cs[0], Js[1:1 + m], Cs[1:1 + m], Js[1 + m:], Cs[1 + m:], qp, qm, dq)
-    centers = np.vstack([qp, qm])
-    _, okc, Zc = rows.solve_tips(centers, np.tile(f, (centers.shape[0], 1)), guess,
-                                 grid=sol.grid)
-    _solved(okc, "the gradient's centres")
-    Q, F = gs.rows()
-    per = 2 * m + 6
-    starts = np.vstack([np.tile(guess.z, (per, 1))] + [np.tile(z, (per, 1)) for z in Zc])
-    tips, ok, _ = rows.solve_tips(Q, F, guess, grid=sol.grid, starts=starts)
-    _solved(ok, "the gradient's stencils")
-    J, C, Jp, Cp, Jm, Cm = gs.assemble(tips)
-    return J, C, Jp, Cp, Jm, Cm, qp, qm, dq
+        _, J, C, ok, _ = rows.solve_sensitivities(Q, F, guess, grid=sol.grid)
+        _solved(ok, "J and C")
+        return J, C
+    _, okc, Zc = rows.solve_tips(Q, F, guess, grid=sol.grid)
+    _solved(okc, "the configurations of J and C")
+    sts = [Stencil(qc, sol.force, steps) for qc in Q]
+    parts = [st.rows() for st in sts]
+    per = sts[0].n_rows
+    tips, ok, _ = rows.solve_tips(np.vstack([p[0] for p in parts]),
+                                  np.vstack([p[1] for p in parts]), guess, grid=sol.grid,
+                                  starts=np.repeat(Zc, per, axis=0))
+    _solved(ok, "the stencils of J and C")
+    pieces = [st.assemble(tips[i * per:(i + 1) * per]) for i, st in enumerate(sts)]
+    return np.array([p[0] for p in pieces]), np.array([p[1] for p in pieces])
+
+
+def jacobians_around(model: Model, sol: Solution, *, method: Method = "analytic",
+                     steps: Steps = DEFAULT_STEPS, outer: Steps = DEFAULT_OUTER,
+                     rows: RowSolver | None = None):
+    """J and C at sol.q and at the 4n configurations q +- H_k/2 e_k (H = ``outer``), for the
+    derivative of mu along every joint (docs/model.md §5): one :func:`jacobians_at` batch of
+    1 + 4n configurations (13 for three tubes; 234 solves with ``"differences"``). Returns
+    (J, C, J_plus, C_plus, J_minus, C_minus, q_plus, q_minus, dq) with dq = H/2.
+    """
+    q = sol.q
+    m = q.shape[0]
+    dq = 0.5 * outer.joint(m // 2)
+    qp = q[None, :] + np.diag(dq)
+    qm = q[None, :] - np.diag(dq)
+    Js, Cs = jacobians_at(model, sol, np.vstack([q[None, :], qp, qm]), method=method,
+                          steps=steps, rows=rows)
+    return Js[0], Cs[0], Js[1:1 + m], Cs[1:1 + m], Js[1 + m:], Cs[1 + m:], qp, qm, dq
 
 
 def jacobian(model: Model, q, force=None, **kw) -> np.ndarray:

@@ -132,7 +132,7 @@ class Sensitivities(NamedTuple):
     J: np.ndarray      # (B, 3, 2n) dx/dq: m/m (beta), m/rad (alpha)
     C: np.ndarray      # (B, 3, 3) dx/dF, m/N
     ok: np.ndarray     # (B,) the row's residual is converged and its B regular
-    det_B: np.ndarray  # (B,) det of the residual Jacobian (the margin's numerator)
+    det_b: np.ndarray  # (B,) det of the residual Jacobian (the margin's numerator)
 
 
 class BatchSolution(Sequence):
@@ -189,6 +189,7 @@ class Model:
         self._kt = r.kt
         self._kappa = r.kappa
         self._lc = r.curved_lengths
+        self._chord_memo: tuple[Guess, np.ndarray, Guess] | None = None
 
     # ------------------------------------------------------------------ validation
     def check_q(self, q) -> np.ndarray:
@@ -324,26 +325,9 @@ class Model:
         Returns tips (B, 3) m, ok (B,) (converged, on the same branch) and the unknowns
         (B, n+2), which can start the rows of a next, nearby batch.
         """
-        Q = np.ascontiguousarray(Q, dtype=float)
-        Fs = np.ascontiguousarray(forces, dtype=float)
+        Q, Fs, Z0, g, Bc = self._row_batch(Q, forces, guess, grid, starts)
         nb = Q.shape[0]
-        if Q.ndim != 2 or Q.shape[1] != 2 * self.n or Fs.shape != (nb, 3):
-            raise ValueError(f"Q must be (B, {2 * self.n}) and forces (B, 3); got {Q.shape}, "
-                             f"{Fs.shape}")
-        if not (np.isfinite(Q).all() and np.isfinite(Fs).all()):
-            raise ValueError("Q and forces must be finite")
-        g = _NO_GRID if grid is None else np.ascontiguousarray(grid, dtype=np.int64)
-        guess = self.chord_guess(guess, grid)
-        z0 = self._z_from(guess)
-        Bc = guess.B if guess.B is not None else _NO_B
-        if starts is None:
-            Z0 = np.tile(z0, (nb, 1))
-        else:
-            Z0 = np.array(starts, dtype=float)
-            if Z0.shape != (nb, self.n + 2) or not np.isfinite(Z0).all():
-                raise ValueError(f"starts must be finite, shape ({nb}, {self.n + 2})")
-        out = self._run(Q, Fs, Z0.copy(), g, loaded_form=True,
-                        chord=np.ascontiguousarray(Bc), margin=False)
+        out = self._run(Q, Fs, Z0.copy(), g, loaded_form=True, chord=Bc, margin=False)
         last = out.info[:, _k.I_NPTS].astype(np.int64) - 1
         tips = out.r[np.arange(nb), last]
         ok = (out.info[:, _k.I_STATUS] == _k.CONVERGED) & (
@@ -355,9 +339,10 @@ class Model:
 
         Q (B, 2n) m/rad, forces (B, 3) N, Z (B, n+2) each row's converged unknowns in the
         loaded formulation (``solve_tips`` returns them), on ``grid`` (the grid they were
-        solved on; empty: each row's own). J = dx/dq and C = dx/dF are the implicit-function derivatives of the
-        shooting problem (docs/model.md §4.2), world frame. A row is ``ok`` when its residual
-        is below 100x the Newton tolerance and its residual Jacobian is regular.
+        solved on; empty: each row's own). J = dx/dq and C = dx/dF are the implicit-function
+        derivatives of the shooting problem (docs/model.md §4.2), world frame. A row is ``ok``
+        when its residual is below 100x the Newton tolerance and its residual Jacobian is
+        regular.
         """
         Q = np.ascontiguousarray(Q, dtype=float)
         Fs = np.ascontiguousarray(forces, dtype=float)
@@ -367,31 +352,42 @@ class Model:
                 or Zs.shape != (nb, n + 2)):
             raise ValueError(f"Q must be (B, {2 * n}), forces (B, 3) and Z (B, {n + 2}); got "
                              f"{Q.shape}, {Fs.shape}, {Zs.shape}")
-        tips = np.empty((nb, 3))
-        J = np.empty((nb, 3, 2 * n))
-        C = np.empty((nb, 3, 3))
-        det = np.empty(nb)
-        info = np.empty((nb, 2))
+        tips, J, C, info = self._sens_buffers(nb)
         _k.sensitivities_many(self._tubes, Q, Fs, Zs, self.step_m,
-                              np.ascontiguousarray(grid, dtype=np.int64), tips, J, C, det, info)
-        ok = ((info[:, 1] == 1.0) & (info[:, 0] <= 100.0 * self.tol)
-              & np.isfinite(J).all(axis=(1, 2)) & np.isfinite(C).all(axis=(1, 2)))
-        return Sensitivities(tips, J, C, ok, det)
+                              np.ascontiguousarray(grid, dtype=np.int64), tips, J, C, info)
+        return Sensitivities(tips, J, C, self._sens_ok(J, C, info), info[:, 2].copy())
 
     def solve_sensitivities(self, Q, forces, guess: Guess, *, grid: np.ndarray | None = None,
                             starts: np.ndarray | None = None
                             ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray,
                                        np.ndarray]:
-        """:meth:`solve_tips`, then :meth:`sensitivities` at every solved row.
+        """Rows solved as :meth:`solve_tips` solves them, each with its J and C
+        (:meth:`sensitivities`), in one compiled call that records no backbone.
 
         The rows must lie within a small step of ``guess`` (same branch; see ``solve_tips``).
         Returns tips (B, 3) m, J (B, 3, 2n), C (B, 3, 3) m/N, ok (B,) and the unknowns
         (B, n+2). Without ``grid`` every row is integrated on its own grid.
         """
-        tips, ok, Z = self.solve_tips(Q, forces, guess, grid=grid, starts=starts)
-        sens = self.sensitivities(Q, forces, np.where(np.isfinite(Z), Z, 0.0),
-                                  _NO_GRID if grid is None else grid)
-        return tips, sens.J, sens.C, ok & sens.ok, Z
+        Q, Fs, Z0, g, Bc = self._row_batch(Q, forces, guess, grid, starts)
+        nb = Q.shape[0]
+        tips, J, C, info = self._sens_buffers(nb)
+        Z = Z0.copy()
+        status = np.empty(nb, dtype=np.int64)
+        _k.solve_sensitivities_many(self._tubes, Q, Fs, Z, self.step_m, g, self.tol,
+                                    self.max_iter, self.max_step, Bc, tips, J, C, info, status)
+        self._calls += nb
+        ok = ((status == _k.CONVERGED) & (np.abs(Z - Z0).max(axis=1) <= self.max_jump)
+              & self._sens_ok(J, C, info))
+        return tips, J, C, ok, Z
+
+    def _sens_buffers(self, nb: int):
+        n = self.n
+        return (np.full((nb, 3), np.nan), np.full((nb, 3, 2 * n), np.nan),
+                np.full((nb, 3, 3), np.nan), np.full((nb, 3), np.nan))
+
+    def _sens_ok(self, J: np.ndarray, C: np.ndarray, info: np.ndarray) -> np.ndarray:
+        return ((info[:, 1] == 1.0) & (info[:, 0] <= 100.0 * self.tol)
+                & np.isfinite(J).all(axis=(1, 2)) & np.isfinite(C).all(axis=(1, 2)))
 
     def residuals(self, Q, forces, Z, grid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Shooting residuals (B, n+2; 1/m) and tips (B, 3; m) of rows at given unknowns Z
@@ -412,14 +408,46 @@ class Model:
                           np.ascontiguousarray(grid, dtype=np.int64), res, tips)
         return res, tips
 
+    def _row_batch(self, Q, forces, guess: Guess, grid, starts):
+        """Checked inputs of a batch of rows near ``guess``: Q, forces, the rows' starting
+        unknowns, the grid and the chord matrix (the guess's loaded B, or none)."""
+        Q = np.ascontiguousarray(Q, dtype=float)
+        Fs = np.ascontiguousarray(forces, dtype=float)
+        nb = Q.shape[0]
+        if Q.ndim != 2 or Q.shape[1] != 2 * self.n or Fs.shape != (nb, 3):
+            raise ValueError(f"Q must be (B, {2 * self.n}) and forces (B, 3); got {Q.shape}, "
+                             f"{Fs.shape}")
+        if not (np.isfinite(Q).all() and np.isfinite(Fs).all()):
+            raise ValueError("Q and forces must be finite")
+        g = _NO_GRID if grid is None else np.ascontiguousarray(grid, dtype=np.int64)
+        guess = self.chord_guess(guess, grid)
+        z0 = self._z_from(guess)
+        Bc = np.ascontiguousarray(guess.B) if guess.B is not None else _NO_B
+        if starts is None:
+            Z0 = np.tile(z0, (nb, 1))
+        else:
+            Z0 = np.array(starts, dtype=float)
+            if Z0.shape != (nb, self.n + 2) or not np.isfinite(Z0).all():
+                raise ValueError(f"starts must be finite, shape ({nb}, {self.n + 2})")
+        return Q, Fs, Z0, g, Bc
+
     def chord_guess(self, guess: Guess, grid: np.ndarray | None = None) -> Guess:
         """The guess with the exact residual Jacobian of the loaded (n+2-unknown)
         formulation, which :meth:`solve_tips` reuses for its chord steps. A guess that has it
         is returned as it is; otherwise one integration at the guess computes it (Newton
-        converges at iteration 0). Upgrade a guess once before sending several batches."""
+        converges at iteration 0). The latest upgrade is remembered, so that the batches of
+        one control step share it."""
         if guess.B is not None and guess.B.shape == (self.n + 2, self.n + 2):
             return guess
         g = _NO_GRID if grid is None else np.ascontiguousarray(grid, dtype=np.int64)
+        memo = self._chord_memo
+        if memo is not None and memo[0] is guess and np.array_equal(memo[1], g):
+            return memo[2]
+        up = self._chord_upgrade(guess, g)
+        self._chord_memo = (guess, g.copy(), up)
+        return up
+
+    def _chord_upgrade(self, guess: Guess, g: np.ndarray) -> Guess:
         z0 = self._z_from(guess)
         gq = np.asarray(guess.q, dtype=float)[None, :]
         gf = np.asarray(guess.force, dtype=float)[None, :]
@@ -452,8 +480,9 @@ class Model:
         return _Out(Z, *bufs)
 
     def _run_one(self, q: np.ndarray, f: np.ndarray, z: np.ndarray, grid: np.ndarray,
-                 max_iter: int | None = None) -> _Out:
-        return self._run(q[None, :], f[None, :], z[None, :].copy(), grid, max_iter)
+                 max_iter: int | None = None, chord: np.ndarray = _NO_B) -> _Out:
+        return self._run(q[None, :], f[None, :], z[None, :].copy(), grid, max_iter,
+                         chord=chord)
 
     def _z_from(self, guess: Guess) -> np.ndarray:
         gz = np.asarray(guess.z, dtype=float).reshape(-1)
@@ -642,7 +671,10 @@ class Model:
                     grid: np.ndarray, skip_direct: bool = False) -> Solution:
         z0 = self._z_from(guess)
         if not skip_direct:
-            out = self._run_one(q, f, z0, grid)
+            # chord steps on the guess's residual Jacobian first (used only where its size fits
+            # this solve's formulation); full Newton if they do not converge
+            chord = np.ascontiguousarray(guess.B) if guess.B is not None else _NO_B
+            out = self._run_one(q, f, z0, grid, chord=chord)
             if self._ok(out, 0, z0, guess.margin):
                 return self._make(out, 0, q, f)
         gq = np.asarray(guess.q, dtype=float)

@@ -146,7 +146,7 @@ def integrate(tubes, alpha, beta, F, loaded, z, nres, nz, nseg, bounds, steps, p
         Ksc += tubes[i, KB]
     D = 4 * n + 19
     TD = T.shape[1]      # 2n + 6, or 2n + 18 with the r and R rows
-    full = TD > 2 * n + 6
+    full = 2 * n + 6 < TD
     nt = nz + npar
     has_dh = npar > 0
     MB = 2 * n
@@ -753,16 +753,16 @@ def bound_owners(tubes, beta, bounds, nseg, owner):
 
 
 @njit(cache=_CACHE, nogil=True)
-def sensitivities_many(tubes, Q, Fs, Z, step_m, steps_override, tips, J, C, det_B, info):
-    """Tip sensitivities of solved configurations, one integration each (docs/model.md §4.2).
+def sensitivity_one(tubes, q, F, z, step_m, steps_override, tip, J, C, info):
+    """Tip sensitivities of one solved configuration, one integration (docs/model.md §4.2).
 
-    Q (B, 2n) m/rad, Fs (B, 3) N, Z (B, n + 2) the *converged* unknowns of each row in the
-    loaded formulation, on the grid ``steps_override``. With the unknowns z, the parameters
-    p = [beta, alpha, F] and the shooting residual r(z, p) = 0, the tip's total derivative is
+    q (2n,) m/rad, F (3,) N, z (n + 2,) the *converged* unknowns in the loaded formulation, on
+    the grid ``steps_override``. With the unknowns z, the parameters p = [beta, alpha, F] and
+    the shooting residual r(z, p) = 0, the tip's total derivative is
     dx/dp = dx/dp|_z - dx/dz (dr/dz)^-1 dr/dp; every factor comes from the tangent rows of one
-    integration, exact for the discrete scheme. Fills tips (B, 3) m, J (B, 3, 2n) m/m | m/rad,
-    C (B, 3, 3) m/N, det_B (B,) det(dr/dz) (its sign carries the branch's stability) and
-    info (B, 2): the largest residual (1/m) and 1.0 where the row is usable (finite, B regular).
+    integration, exact for the discrete scheme. Fills tip (3,) m, J (3, 2n) m/m | m/rad,
+    C (3, 3) m/N and info (3,): the largest residual (1/m), 1.0 where the row is usable
+    (finite, dr/dz regular), and det(dr/dz).
     """
     n = tubes.shape[0]
     nz = n + 2
@@ -771,6 +771,8 @@ def sensitivities_many(tubes, Q, Fs, Z, step_m, steps_override, tips, J, C, det_
     D = 4 * n + 19
     TD = 2 * n + 18
     RP = 2 * n + 6
+    beta = q[:n]
+    alpha = q[n:]
     y = np.empty(D)
     Y = np.empty(D)
     KS = np.empty((4, D))
@@ -794,49 +796,81 @@ def sensitivities_many(tubes, Q, Fs, Z, step_m, steps_override, tips, J, C, det_
     Ksc = 0.0
     for i in range(n):
         Ksc += tubes[i, KB]
+    nseg = segments(tubes, beta, step_m, steps_override, bounds, steps, present, keff)
+    bound_owners(tubes, beta, bounds, nseg, owner)
+    # a segment's RK4 step h = (b_{g+1} - b_g) / steps_g moves with the tubes owning its bounds
+    DH = np.zeros((nt, nseg))
+    for g in range(nseg):
+        if owner[g + 1] >= 0:
+            DH[nz + owner[g + 1], g] += 1.0 / steps[g]
+        if owner[g] >= 0:
+            DH[nz + owner[g], g] -= 1.0 / steps[g]
+    integrate(tubes, alpha, beta, F, True, z, nz, nz, nseg, bounds, steps, present, keff,
+              False, rs, rr, rx, ends, res, B, y, Y, KS, T, TY, TK, npar, DH)
+    worst = 0.0
+    for j in range(nz):
+        worst = max(worst, abs(res[j]))
+    info[0] = worst
+    for j in range(3):
+        tip[j] = y[RP + j]
+    det = 1.0
+    usable = math.isfinite(worst)
+    for p in range(npar):
+        k = nz + p
+        for i in range(n):
+            rhs[i] = T[k, n + i]
+        rhs[n] = T[k, 2 * n] / Ksc
+        rhs[n + 1] = T[k, 2 * n + 1] / Ksc
+        det = lu_solve(B, rhs, w, M)
+        if det == 0.0 or not math.isfinite(det):
+            usable = False
+            break
+        for a in range(3):
+            acc = T[k, RP + a]
+            for j in range(nz):
+                acc -= T[j, RP + a] * w[j]
+            if p < 2 * n:
+                J[a, p] = acc
+            else:
+                C[a, p - 2 * n] = acc
+    info[1] = 1.0 if usable else 0.0
+    info[2] = det
+
+
+@njit(cache=_CACHE, nogil=True)
+def sensitivities_many(tubes, Q, Fs, Z, step_m, steps_override, tips, J, C, info):
+    """sensitivity_one over a batch: Q (B, 2n), Fs (B, 3), Z (B, n + 2) converged unknowns;
+    fills tips (B, 3), J (B, 3, 2n), C (B, 3, 3), info (B, 3)."""
     for b in range(Q.shape[0]):
-        beta = Q[b, :n]
-        alpha = Q[b, n:]
-        nseg = segments(tubes, beta, step_m, steps_override, bounds, steps, present, keff)
-        bound_owners(tubes, beta, bounds, nseg, owner)
-        DH = np.zeros((nt, nseg))
-        for g in range(nseg):
-            lo = owner[g]
-            hi = owner[g + 1]
-            if hi >= 0:
-                DH[nz + hi, g] += 1.0 / steps[g]
-            if lo >= 0:
-                DH[nz + lo, g] -= 1.0 / steps[g]
-        integrate(tubes, alpha, beta, Fs[b], True, Z[b], nz, nz, nseg, bounds, steps, present,
-                  keff, False, rs, rr, rx, ends, res, B, y, Y, KS, T, TY, TK, npar, DH)
-        worst = 0.0
-        for j in range(nz):
-            worst = max(worst, abs(res[j]))
-        info[b, 0] = worst
-        for j in range(3):
-            tips[b, j] = y[RP + j]
-        det = 1.0
-        usable = math.isfinite(worst)
-        for p in range(npar):
-            k = nz + p
-            for i in range(n):
-                rhs[i] = T[k, n + i]
-            rhs[n] = T[k, 2 * n] / Ksc
-            rhs[n + 1] = T[k, 2 * n + 1] / Ksc
-            det = lu_solve(B, rhs, w, M)
-            if det == 0.0 or not math.isfinite(det):
-                usable = False
-                break
-            for a in range(3):
-                acc = T[k, RP + a]
-                for j in range(nz):
-                    acc -= T[j, RP + a] * w[j]
-                if p < 2 * n:
-                    J[b, a, p] = acc
-                else:
-                    C[b, a, p - 2 * n] = acc
-        det_B[b] = det
-        info[b, 1] = 1.0 if usable else 0.0
+        sensitivity_one(tubes, Q[b], Fs[b], Z[b], step_m, steps_override, tips[b], J[b], C[b],
+                        info[b])
+
+
+@njit(cache=_CACHE, nogil=True)
+def solve_sensitivities_many(tubes, Q, Fs, Z, step_m, steps_override, tol, max_iter, max_step,
+                             Bchord, tips, J, C, info, status):
+    """Per row: Newton in the loaded formulation from Z[b] (chord steps on ``Bchord`` first,
+    as :func:`solve_one`; Z updated in place), nothing recorded, then
+    :func:`sensitivity_one` at the solution. status (B,) holds solve_one's status code."""
+    n = tubes.shape[0]
+    rs = np.empty(1)
+    rr = np.empty((1, 3))
+    rx = np.empty((1, 2 * n + 3))
+    steps_out = np.empty(2 * n + 1, dtype=np.int64)
+    tip_R = np.empty((3, 3))
+    B_out = np.empty((n + 2, n + 2))
+    sinfo = np.empty(N_INFO)
+    for b in range(Q.shape[0]):
+        solve_one(tubes, Q[b], Fs[b], Z[b], step_m, steps_override, tol, max_iter, max_step,
+                  True, Bchord, False, rs, rr, rx, steps_out, tip_R, B_out, sinfo)
+        status[b] = int(sinfo[I_STATUS])
+        if status[b] == CONVERGED:
+            sensitivity_one(tubes, Q[b], Fs[b], Z[b], step_m, steps_override, tips[b], J[b],
+                            C[b], info[b])
+        else:
+            info[b, 0] = math.nan
+            info[b, 1] = 0.0
+            info[b, 2] = math.nan
 
 
 def tube_table(kb: np.ndarray, kt: np.ndarray, kappa: np.ndarray, length: np.ndarray,
