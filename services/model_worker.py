@@ -17,19 +17,28 @@ from ctr_common.runtime.service import Context, main
 
 
 def solve(model: Model, req: SolveRequest, worker: str) -> SolveReply:
+    """Solve a request's rows: their tips (``want = "tips"``), or their tips with J and C
+    (``"sensitivities"``). A request the model refuses gives rows flagged not ok."""
     t0 = time.perf_counter()
     n = model.n
+    b = req.Q.shape[0]
     B = req.B if req.B.size else None
     guess = Guess(z=req.z, q=req.guess_q, force=req.guess_force, tip=np.zeros(3), B=B)
     starts = req.starts if req.starts.size else None
     grid = req.grid if req.grid.size else None
+    J, C = np.zeros((0, 3, 2 * n)), np.zeros((0, 3, 3))
     try:
-        tips, ok, Z = model.solve_tips(req.Q, req.F, guess, grid=grid, starts=starts)
+        if req.want == "sensitivities":
+            tips, J, C, ok, Z = model.solve_sensitivities(req.Q, req.F, guess, grid=grid,
+                                                          starts=starts)
+        else:
+            tips, ok, Z = model.solve_tips(req.Q, req.F, guess, grid=grid, starts=starts)
     except ValueError:
-        b = req.Q.shape[0]
         tips, ok, Z = np.full((b, 3), np.nan), np.zeros(b, bool), np.full((b, n + 2), np.nan)
-    return SolveReply(tips=tips, ok=ok, Z=Z, request_id=req.request_id, worker=worker,
-                      compute_ms=1e3 * (time.perf_counter() - t0))
+        if req.want == "sensitivities":
+            J, C = np.full((b, 3, 2 * n), np.nan), np.full((b, 3, 3), np.nan)
+    return SolveReply(tips=tips, ok=ok, Z=Z, J=J, C=C, request_id=req.request_id,
+                      worker=worker, compute_ms=1e3 * (time.perf_counter() - t0))
 
 
 def run(ctx: Context) -> int:

@@ -27,6 +27,9 @@ SAMPLES = [
                    grid=np.arange(5), starts=np.ones((13, 5)), request_id="r"),
     m.SolveReply(tips=np.zeros((4, 3)), ok=np.array([True, False, True, True]),
                  Z=np.zeros((4, 5)), worker="w0", compute_ms=1.5),
+    m.SolveRequest(Q=np.zeros((6, 6)), F=np.zeros((6, 3)), want="sensitivities"),
+    m.SolveReply(tips=np.zeros((2, 3)), ok=np.array([True, False]), Z=np.zeros((2, 5)),
+                 J=np.ones((2, 3, 6)), C=np.stack([np.eye(3), np.full((3, 3), np.nan)])),
 ]
 
 
@@ -94,6 +97,15 @@ def test_wrong_type_for_the_key_and_invalid_values():
         m.encode(m.DriverStatus(state="ON"))
     with pytest.raises(m.MessageError, match="F must be"):
         m.encode(m.SolveRequest(Q=np.zeros((3, 6)), F=np.zeros((2, 3))))
+    with pytest.raises(m.MessageError, match="want 'jacobian' is not one of"):
+        m.encode(m.SolveRequest(want="jacobian"))
+    with pytest.raises(m.MessageError, match=r"J must be \(2, 3, 2n\)"):
+        m.encode(m.SolveReply(tips=np.zeros((2, 3)), ok=np.ones(2, bool), Z=np.zeros((2, 5)),
+                              J=np.zeros((1, 3, 6)), C=np.zeros((2, 3, 3))))
+    # a row flagged ok whose J is not finite is refused (a worker with a broken model)
+    with pytest.raises(m.MessageError, match="flagged ok carry non-finite"):
+        m.encode(m.SolveReply(tips=np.zeros((1, 3)), ok=np.ones(1, bool), Z=np.zeros((1, 5)),
+                              J=np.full((1, 3, 6), np.nan), C=np.zeros((1, 3, 3))))
 
 
 def test_binary_arrays_beat_json_for_a_solve_batch():

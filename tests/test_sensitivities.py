@@ -12,6 +12,7 @@ from ctr_common.model.kinematics import (
     KinematicsError,
     jacobian_and_compliance,
     jacobians_around,
+    jacobians_at,
 )
 from ctr_common.model.mechanics import Model
 from ctr_common.model.springs import Spring, solve_with_springs, spring_kinematics
@@ -185,7 +186,8 @@ def test_unknown_method_is_named(model):
 
 
 def test_unconverged_rows_are_refused(model):
-    """A row the solver reports as not converged raises, instead of giving a J."""
+    """A row the solver reports as not converged raises, instead of giving a J; so does a
+    solution whose residual Jacobian is singular."""
     sol = model.solve(START)
 
     class Failing:
@@ -196,7 +198,9 @@ def test_unconverged_rows_are_refused(model):
             return (*out[:3], ok, out[4])
 
     with pytest.raises(KinematicsError, match="did not converge"):
-        jacobian_and_compliance(model, START, sol=sol, rows=Failing())
+        jacobians_at(model, sol, START[None, :] + 1e-5, rows=Failing())
+    with pytest.raises(ValueError, match="unsolved configuration"):
+        model.solution_sensitivities(model.unsolved(START, np.zeros(3), "test"))
 
 
 def test_invariants_hold_to_round_off(model):

@@ -87,7 +87,7 @@ def test_cost_gradient_matches_differences_of_the_cost(model):
     P = np.eye(6) - np.linalg.pinv(rep.J) @ rep.J
     np.testing.assert_allclose(projected.cost_grad, P @ fd, rtol=0,
                                atol=1e-2 * np.abs(P @ fd).max())
-    np.testing.assert_allclose(projected.q_cmd, rep.q_cmd, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(projected.q_cmd, rep.q_cmd, rtol=0, atol=1e-5)
 
 
 def test_nan_measurement_stops_without_commanding(model):

@@ -110,7 +110,9 @@ def finite_array(name: str, a: Any, shape: tuple[int, ...], what: str = "") -> n
         raise ValueError(f"{name} is not a numeric array: {a!r}") from exc
     if arr.shape != shape:
         raise ValueError(f"{name} must have shape {shape}, got {arr.shape}")
-    if not np.all(np.isfinite(arr)):
+    # one reduction on the good path (a sum is finite iff every entry is, barring overflow,
+    # which the exact check below then names as it is)
+    if not math.isfinite(arr.sum()) and not np.isfinite(arr).all():
         idx = tuple(int(i) for i in np.argwhere(~np.isfinite(arr))[0])
         label = f"{name} ({what})" if what else name
         raise ControlStop(f"non-finite {label}: {name}[{', '.join(map(str, idx))}] = {arr[idx]}")

@@ -20,6 +20,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from numba import njit
 
 from ctr_common.model.robot import JointLimits
 
@@ -73,7 +74,9 @@ def _array(name: str, a: object, shape: tuple[int | None, ...]) -> np.ndarray:
     ):
         want_txt = "x".join("m" if s is None else str(s) for s in shape) or "scalar"
         raise ValueError(f"{name} must have shape {want_txt}, got {arr.shape}")
-    if not np.all(np.isfinite(arr)):
+    # one reduction on the good path (a sum is finite iff every entry is, barring overflow,
+    # which the exact check then names as it is)
+    if not math.isfinite(arr.sum()) and not np.isfinite(arr).all():
         bad = np.argwhere(~np.isfinite(arr))
         raise ValueError(f"{name} is not finite at index {tuple(int(i) for i in bad[0])}")
     return arr
@@ -142,13 +145,6 @@ def _logdets(L: np.ndarray) -> np.ndarray:
     return 2.0 * np.log(np.diagonal(L, axis1=1, axis2=2)).sum(axis=1)
 
 
-def _inverses(L: np.ndarray) -> np.ndarray:
-    """The inverses (symmetrised) of the matrices whose Cholesky factors are the stack L."""
-    Li = np.linalg.inv(L)
-    inv = np.swapaxes(Li, 1, 2) @ Li
-    return 0.5 * (inv + np.swapaxes(inv, 1, 2))
-
-
 # ------------------------------------------------------------------------------- penalty, Jc
 def joint_penalty(
     q: np.ndarray, k_c: float = DEFAULT_K_C, *, limits: JointLimits
@@ -170,18 +166,65 @@ def joint_penalty(
 
 def _penalties(q: np.ndarray, k_c: float, limits: JointLimits) -> np.ndarray:
     """:func:`joint_penalty` of each configuration in a stack ``q`` (..., 2n), unchecked."""
+    q = np.asarray(q, dtype=float)
     n = q.shape[-1] // 2
     beta = q[..., :n]
     lo, hi = limits.bounds(beta)
-    width = hi - lo
-    ok = width > 0.0
-    safe_width = np.where(ok, width, 1.0)
-    with np.errstate(over="ignore", invalid="ignore"):
-        g = np.where(ok, 4.0 * (beta - lo) * (hi - beta) / safe_width**2, 0.0)
-    # Outside the limits the product is negative (P = 0); at mid-range g = 1 (P = 1).
-    g = np.clip(np.nan_to_num(g, nan=0.0), 0.0, 1.0)
-    p_beta = -np.expm1(-k_c * g) / -np.expm1(-k_c)
-    return np.concatenate([np.clip(p_beta, 0.0, 1.0), np.ones_like(beta)], axis=-1)
+    flat = q.reshape(-1, 2 * n)
+    P = np.empty_like(flat)
+    _penalty_kernel(flat[:, :n], lo.reshape(-1, n), hi.reshape(-1, n), float(k_c), P)
+    return P.reshape(q.shape)
+
+
+@njit(cache=True, nogil=True)
+def _penalty_kernel(beta, lo, hi, k_c, P):
+    """P (B, 2n) of eq. 15 from the betas and their bounds (B, n); P = 1 for the rotations.
+    Outside the limits the product is negative (P = 0); at mid-range g = 1 (P = 1); an empty
+    or undefined range gives 0."""
+    n = beta.shape[1]
+    den = -math.expm1(-k_c)
+    for b in range(beta.shape[0]):
+        for i in range(n):
+            width = hi[b, i] - lo[b, i]
+            g = 0.0
+            if width > 0.0:
+                g = 4.0 * (beta[b, i] - lo[b, i]) * (hi[b, i] - beta[b, i]) / (width * width)
+            if not g > 0.0:  # negative, or NaN
+                g = 0.0
+            elif g > 1.0:
+                g = 1.0
+            p = -math.expm1(-k_c * g) / den
+            P[b, i] = min(max(p, 0.0), 1.0)
+            P[b, n + i] = 1.0
+
+
+@njit(cache=True, nogil=True)
+def _ume_kernel(J, C, P, Lm, mu):
+    """mu (B, 3, 3) = M M^T, symmetrised, with M = C^T Lm^T (J diag(P)): eq. 10 over a stack
+    J (B, 3, m), C (B, 3, 3), penalties P (B, m)."""
+    m = J.shape[2]
+    A = np.empty((3, 3))
+    M = np.empty((3, m))
+    for b in range(J.shape[0]):
+        for r in range(3):
+            for c in range(3):
+                acc = 0.0
+                for k in range(3):
+                    acc += C[b, k, r] * Lm[c, k]
+                A[r, c] = acc
+        for r in range(3):
+            for j in range(m):
+                acc = 0.0
+                for k in range(3):
+                    acc += A[r, k] * J[b, k, j]
+                M[r, j] = acc * P[b, j]
+        for r in range(3):
+            for c in range(r, 3):
+                acc = 0.0
+                for j in range(m):
+                    acc += M[r, j] * M[c, j]
+                mu[b, r, c] = acc
+                mu[b, c, r] = acc
 
 
 def constrained_jacobian(
@@ -318,22 +361,102 @@ def cost(mu: np.ndarray, mu_d: np.ndarray) -> float:
     factorisations. Dimensionless, >= 0, zero iff ``mu == mu_d``, symmetric in its arguments and
     invariant under ``mu -> A mu A^T`` applied to both (A invertible).
     """
-    mu = _array("mu", mu, (3, 3))
-    mu_d = _array("mu_d", mu_d, (3, 3))
-    return _cost_factors(mu, mu_d)[0]
+    return cost_and_gradient(mu, mu_d, np.zeros((0, 3, 3)))[0]
 
 
 def cost_and_gradient(mu: np.ndarray, mu_d: np.ndarray, dmu_dq: np.ndarray
                       ) -> tuple[float, np.ndarray]:
     """:func:`cost` and :func:`cost_gradient` from one set of factorisations (a control step
-    needs both)."""
+    needs both), in one compiled call; a matrix that is not symmetric positive definite is
+    named by the checked path (ValueError)."""
     mu = _array("mu", mu, (3, 3))
     mu_d = _array("mu_d", mu_d, (3, 3))
-    dmu_dq = _array("dmu_dq", dmu_dq, (None, 3, 3))
-    c, L = _cost_factors(mu, mu_d)
-    inv = _inverses(L[:2])  # ((mu + mu_d)/2)^-1 = 2 (mu + mu_d)^-1, and mu^-1
-    G = 0.5 * inv[0] - 0.5 * inv[1]
-    return c, np.einsum("ij,kji->k", G, dmu_dq)
+    dmu_dq = np.ascontiguousarray(_array("dmu_dq", dmu_dq, (None, 3, 3)))
+    grad = np.empty(dmu_dq.shape[0])
+    out = np.empty(1)
+    if not _cost_grad_kernel(np.ascontiguousarray(mu), np.ascontiguousarray(mu_d), dmu_dq,
+                             _SYM_RTOL, out, grad):
+        _cost_factors(mu, mu_d)  # raises, naming the matrix and why
+        raise ValueError("the reshaping cost is undefined at mu = " + str(mu.tolist()))
+    return float(out[0]), grad
+
+
+@njit(cache=True, nogil=True)
+def _chol3(A, L):
+    """Lower Cholesky factor of the symmetric part of a 3x3 A; False if not positive definite
+    (or not finite)."""
+    for i in range(3):
+        for j in range(i + 1):
+            acc = 0.5 * (A[i, j] + A[j, i])
+            for k in range(j):
+                acc -= L[i, k] * L[j, k]
+            if i == j:
+                if not acc > 0.0:
+                    return False
+                L[i, i] = math.sqrt(acc)
+            else:
+                L[i, j] = acc / L[j, j]
+        for j in range(i + 1, 3):
+            L[i, j] = 0.0
+    return True
+
+
+@njit(cache=True, nogil=True)
+def _spd_inv3(L, out):
+    """out = (L L^T)^-1 from its lower Cholesky factor L (3x3)."""
+    Li = np.zeros((3, 3))
+    for i in range(3):
+        Li[i, i] = 1.0 / L[i, i]
+        for j in range(i):
+            acc = 0.0
+            for k in range(j, i):
+                acc -= L[i, k] * Li[k, j]
+            Li[i, j] = acc / L[i, i]
+    for r in range(3):
+        for c in range(3):
+            acc = 0.0
+            for k in range(3):
+                acc += Li[k, r] * Li[k, c]
+            out[r, c] = acc
+
+
+@njit(cache=True, nogil=True)
+def _cost_grad_kernel(mu, mu_d, dmu, sym_rtol, out, grad):
+    """cost (eq. 12) into out[0] and its derivatives tr(G dmu_k), G = (mu + mu_d)^-1 -
+    1/2 mu^-1, into grad; False (nothing computed) if mu or mu_d is not symmetric (relative
+    ``sym_rtol``) or a factorisation fails."""
+    for A in (mu, mu_d):
+        scale = 0.0
+        asym = 0.0
+        for i in range(3):
+            for j in range(3):
+                scale = max(scale, abs(A[i, j]))
+                asym = max(asym, abs(A[i, j] - A[j, i]))
+        if asym > sym_rtol * scale:
+            return False
+    mean = 0.5 * (mu + mu_d)
+    Lm = np.empty((3, 3))
+    Lu = np.empty((3, 3))
+    Ld = np.empty((3, 3))
+    if not (_chol3(mean, Lm) and _chol3(mu, Lu) and _chol3(mu_d, Ld)):
+        return False
+    ld = 0.0
+    for i in range(3):
+        ld += 2.0 * math.log(Lm[i, i]) - (math.log(Lu[i, i]) + math.log(Ld[i, i]))
+    out[0] = ld
+    inv_mean = np.empty((3, 3))
+    inv_mu = np.empty((3, 3))
+    _spd_inv3(Lm, inv_mean)
+    _spd_inv3(Lu, inv_mu)
+    for k in range(dmu.shape[0]):
+        acc = 0.0
+        for i in range(3):
+            for j in range(3):
+                # (mu + mu_d)^-1 = 1/2 ((mu + mu_d)/2)^-1; G symmetric: tr(G D) = sum G_ij D_ji
+                acc += (0.5 * (inv_mean[i, j] + inv_mean[j, i]) * 0.5
+                        - 0.25 * (inv_mu[i, j] + inv_mu[j, i])) * dmu[k, j, i]
+        grad[k] = acc
+    return True
 
 
 def cost_gradient(mu: np.ndarray, mu_d: np.ndarray, dmu_dq: np.ndarray) -> np.ndarray:
@@ -400,9 +523,10 @@ def ume_derivative(
     Lm = _lambda_matrix(Lam)
     # mu at every perturbed configuration at once: the same kernels as constrained_jacobian
     # and ume, over the stacks
-    Js = np.concatenate([J_plus, J_minus])
-    mus = _gram(_factor(_constrained(Js, np.concatenate([q_plus, q_minus]), k_c, limits),
-                        np.concatenate([C_plus, C_minus]), Lm))
+    P = _penalties(np.concatenate([q_plus, q_minus]), k_c, limits)
+    mus = np.empty((2 * m, 3, 3))
+    _ume_kernel(np.ascontiguousarray(np.concatenate([J_plus, J_minus])),
+                np.ascontiguousarray(np.concatenate([C_plus, C_minus])), P, Lm, mus)
     return (mus[:m] - mus[m:]) / (2.0 * dq)[:, None, None]
 
 

@@ -32,6 +32,7 @@ from ctr_common.model.kinematics import (
     Steps,
     jacobian_and_compliance,
     jacobians_at,
+    solution_sensitivities,
 )
 from ctr_common.model.mechanics import Model, Solution
 
@@ -39,6 +40,10 @@ __all__ = ["GRADIENTS", "RowSolver", "Steering", "SteeringConfig", "StepReport"]
 
 #: the derivatives of the cost a reshaping step computes (SteeringConfig.gradient)
 GRADIENTS: tuple[str, ...] = ("null_space", "joints")
+#: forward-difference step along a unit null-space direction (m and rad mixed). J and C are
+#: exact (analytic), so the error is the truncation h/2 |d2 mu|: measured 0.13 % worst of the
+#: gradient at 2e-5 against 0.7 % at 1e-4 and 3 % at 5e-4 (8 configurations)
+NULL_SPACE_STEP = 2e-5
 
 @dataclass(frozen=True)
 class SteeringConfig:
@@ -64,10 +69,10 @@ class SteeringConfig:
     sensitivities, docs/model.md §4.2) or "differences" (central differences, the reference).
     ``gradient``: which derivatives of the cost the reshaping law gets. Eq. 7 uses the gradient
     only through its projection on the null space of J, so "null_space" (the default)
-    differentiates mu along an orthonormal basis of that null space (2n - 3 directions: J and C
-    at 2 (2n - 3) configurations) and gives that projection exactly (to the differences);
-    "joints" differentiates along every joint (4n configurations) and gives the whole
-    gradient. The commands agree (docs/model.md §5).
+    differentiates mu forward along an orthonormal basis of that null space (2n - 3
+    directions: J and C at 2n - 3 more configurations) and gives that projection;
+    "joints" differentiates centrally along every joint (4n configurations) and gives the
+    whole gradient. The commands agree (docs/model.md §5).
     """
 
     law: str = "reshaping"
@@ -170,24 +175,35 @@ class Steering:
         or (J, C, (J_plus, C_plus, J_minus, C_minus, q_plus, q_minus, dq, directions))."""
         cfg = self.config
         try:
-            J, C, _ = jacobian_and_compliance(self.model, sol.q, sol.force, sol=sol,
-                                              method=cfg.kinematics, steps=cfg.steps,
-                                              rows=self.rows)
+            sens = None
+            if cfg.kinematics == "analytic":  # J and C of the nominal solution itself
+                sens = solution_sensitivities(self.model, sol)
+                J, C = sens.J[0], sens.C[0]
+            else:
+                J, C, _ = jacobian_and_compliance(self.model, sol.q, sol.force, sol=sol,
+                                                  method=cfg.kinematics, steps=cfg.steps,
+                                                  rows=self.rows)
             if not with_gradient:
                 return J, C, None
             m = sol.q.shape[0]
-            if cfg.gradient == "joints":
+            kw = {"method": cfg.kinematics, "steps": cfg.steps, "rows": self.rows,
+                  "sens": sens}
+            if cfg.gradient == "joints":  # central differences along every joint
                 D = np.eye(m)
                 dq = 0.5 * cfg.outer.joint(m // 2)
-            else:  # unit directions mixing m and rad: the rotations' step for all
-                D = um.null_directions(J)
-                dq = np.full(D.shape[0], 0.5 * cfg.outer.alpha_rad)
-            qp = sol.q[None, :] + dq[:, None] * D
-            qm = sol.q[None, :] - dq[:, None] * D
-            Js, Cs = jacobians_at(self.model, sol, np.vstack([qp, qm]), method=cfg.kinematics,
-                                  steps=cfg.steps, rows=self.rows)
+                qp = sol.q[None, :] + dq[:, None] * D
+                qm = sol.q[None, :] - dq[:, None] * D
+                Js, Cs = jacobians_at(self.model, sol, np.vstack([qp, qm]), **kw)
+                return J, C, (Js[:m], Cs[:m], Js[m:], Cs[m:], qp, qm, dq, D)
+            # forward differences along the null space of J, from q itself (unit directions
+            # mixing m and rad; docs/model.md §5)
+            D = um.null_directions(J)
             k = D.shape[0]
-            return J, C, (Js[:k], Cs[:k], Js[k:], Cs[k:], qp, qm, dq, D)
+            qp = sol.q[None, :] + NULL_SPACE_STEP * D
+            Jp, Cp = jacobians_at(self.model, sol, qp, **kw)
+            return J, C, (Jp, Cp, np.broadcast_to(J, Jp.shape), np.broadcast_to(C, Cp.shape),
+                          qp, np.broadcast_to(sol.q, qp.shape), np.full(k, 0.5 * NULL_SPACE_STEP),
+                          D)
         except KinematicsError as exc:
             raise ControlStop(str(exc)) from exc
 

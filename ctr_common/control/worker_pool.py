@@ -1,12 +1,12 @@
-"""A control step's perturbed solves spread over the model workers on the bus.
+"""A control step's batches of solves spread over the model workers on the bus.
 
-:class:`WorkerPool` is a row solver (:data:`ctr_common.model.kinematics.RowSolver`): the
-controller's :class:`~ctr_common.control.steering.Steering` hands it the batch of perturbed
-configurations of one step, and it sends each live model worker (found by its liveliness
-token ``alive/model_worker/<name>``) a share as a ``model/<name>/solve`` query. A share whose
-worker dies or times out is re-sent to another worker, and solved here as a last resort; a
-batch too small to be worth a round trip is solved here at once. docs/architecture.md,
-"Model workers".
+:class:`WorkerPool` is a row solver (:class:`ctr_common.model.kinematics.RowSolver`): the
+controller's :class:`~ctr_common.control.steering.Steering` hands it the batches of one step
+(rows to solve for their tips, or for their tips with J and C), and it sends each live model
+worker (found by its liveliness token ``alive/model_worker/<name>``) a share as a
+``model/<name>/solve`` query. A share whose worker dies or times out is re-sent to another
+worker, and solved here as a last resort; a batch too small to be worth a round trip is
+solved here at once. docs/architecture.md, "Model workers".
 """
 
 from __future__ import annotations
@@ -26,7 +26,11 @@ from ctr_common.runtime.bus import live_names
 from ctr_common.runtime.keys import Keys
 from ctr_common.runtime.messages import MessageError, SolveReply, SolveRequest, decode, encode
 
-__all__ = ["WorkerPool"]
+__all__ = ["ROW_COST", "WorkerPool"]
+
+#: what one row costs a solver, in rows solved for their tip (about 15 us each on this
+#: machine): a row with its sensitivities is one more integration with 14 tangent rows
+ROW_COST: dict[str, int] = {"tips": 1, "sensitivities": 8}
 
 
 class WorkerPool:
@@ -43,7 +47,8 @@ class WorkerPool:
         self.lock = threading.Lock()
         self.resent = 0
         self.local = 0
-        self.min_rows_remote = 32  # below this a round trip costs more than the solves
+        # below this many tip rows' worth of work a round trip costs more than the solves
+        self.min_rows_remote = 32
         # (to worker, compute, back) ms of the latest shares
         self.trace: deque[tuple[float, float, float]] = deque(maxlen=10000)
         self.own_share = (os.cpu_count() or 1) > len(self.alive) + 2
@@ -71,7 +76,9 @@ class WorkerPool:
                                     consolidation=zenoh.ConsolidationMode.NONE)
 
     @staticmethod
-    def _collect(handler, expect_rows: int, rid: str) -> SolveReply | None:
+    def _collect(handler, expect_rows: int, rid: str, sens: bool) -> SolveReply | None:
+        """The first valid reply to request ``rid`` with the rows (and, for ``sens``, their
+        sensitivities) asked for; None if none comes in time."""
         for reply in handler:
             if reply.ok is None:
                 continue
@@ -79,20 +86,50 @@ class WorkerPool:
                 rep = decode(reply.ok.payload.to_bytes(), SolveReply)
             except MessageError:
                 continue
-            if rep.request_id == rid and rep.tips.shape[0] == expect_rows:
+            if (rep.request_id == rid and rep.tips.shape[0] == expect_rows
+                    and (not sens or rep.J.shape[0] == expect_rows)):
                 return rep
         return None
 
-    def __call__(self, Q, F, guess: Guess, grid, starts):
+    def solve_tips(self, Q, F, guess: Guess, *, grid=None, starts=None):
+        """Tips of the rows (as :meth:`Model.solve_tips`), spread over the workers."""
+        tips, _, _, ok, Z = self._spread("tips", Q, F, guess, grid, starts)
+        return tips, ok, Z
+
+    def solve_sensitivities(self, Q, F, guess: Guess, *, grid=None, starts=None):
+        """Tips, J and C of the rows (as :meth:`Model.solve_sensitivities`), spread over the
+        workers."""
+        return self._spread("sensitivities", Q, F, guess, grid, starts)
+
+    def _local(self, want: str, Q, F, guess: Guess, grid, starts):
+        """(tips, J, C, ok, Z) of rows solved in this process (J, C None for tips)."""
+        if want == "sensitivities":
+            return self.model.solve_sensitivities(Q, F, guess, grid=grid, starts=starts)
+        tips, ok, Z = self.model.solve_tips(Q, F, guess, grid=grid, starts=starts)
+        return tips, None, None, ok, Z
+
+    def _spread(self, want: str, Q, F, guess: Guess, grid, starts):
         """Solve the rows: small batches here; large ones in shares, one for this process
-        (computed while the workers compute theirs) and one per live worker."""
+        (computed while the workers compute theirs) and one per live worker. Returns
+        (tips, J, C, ok, Z), J and C None for tips."""
         n_rows = Q.shape[0]
         names = self.workers()
+        if not names or n_rows * ROW_COST[want] < self.min_rows_remote:
+            return self._local(want, Q, F, guess, grid, starts)
+        m = self.model.n
+        sens = want == "sensitivities"
         tips = np.full((n_rows, 3), np.nan)
         ok = np.zeros(n_rows, dtype=bool)
-        Z = np.full((n_rows, self.model.n + 2), np.nan)
-        if not names or n_rows < self.min_rows_remote:
-            return self.model.solve_tips(Q, F, guess, grid=grid, starts=starts)
+        Z = np.full((n_rows, m + 2), np.nan)
+        J = np.full((n_rows, 3, 2 * m), np.nan) if sens else None
+        C = np.full((n_rows, 3, 3), np.nan) if sens else None
+
+        def put(rows, part) -> None:
+            tips[rows], ok[rows], Z[rows] = part[0], part[3], part[4]
+            if sens:
+                J[rows], C[rows] = part[1], part[2]
+
+        guess = self.model.chord_guess(guess, grid)  # once here, not in every worker
         B = guess.B if guess.B is not None else np.zeros((0, 0))
         # with spare cores the controller takes a share too (on two cores it only adds
         # contention: measured 91 % of 50 ms deadlines with, 97.5 % without)
@@ -109,37 +146,35 @@ class WorkerPool:
                                guess_force=guess.force, B=B,
                                grid=np.asarray(grid if grid is not None else [], dtype=np.int64),
                                starts=starts[rows] if starts is not None else np.zeros((0, 0)),
-                               request_id=rid)
+                               request_id=rid, want=want)
             pending.append((worker, rows, req, self._send(worker, req)))
         if mine.size:
-            t, o, z = self.model.solve_tips(Q[mine], F[mine], guess, grid=grid,
-                                            starts=None if starts is None else starts[mine])
-            tips[mine], ok[mine], Z[mine] = t, o, z
+            put(mine, self._local(want, Q[mine], F[mine], guess, grid,
+                                  None if starts is None else starts[mine]))
         for worker, rows, req, handler in pending:
-            rep = self._collect(handler, rows.size, req.request_id)
+            rep = self._collect(handler, rows.size, req.request_id, sens)
             if rep is not None:
                 now = time.time()
                 self.trace.append((1e3 * (rep.stamp - rep.compute_ms / 1e3 - req.stamp),
                                    rep.compute_ms, 1e3 * (now - rep.stamp)))
             if rep is None:
-                rep = self._resend(worker, rows, req)
+                rep = self._resend(worker, rows, req, sens)
             if rep is None:
                 self.local += 1
-                t, o, z = self.model.solve_tips(Q[rows], F[rows], guess, grid=grid,
-                                                starts=None if starts is None else starts[rows])
-                tips[rows], ok[rows], Z[rows] = t, o, z
+                put(rows, self._local(want, Q[rows], F[rows], guess, grid,
+                                      None if starts is None else starts[rows]))
                 continue
-            tips[rows], ok[rows], Z[rows] = rep.tips, rep.ok, rep.Z
-        return tips, ok, Z
+            put(rows, (rep.tips, rep.J, rep.C, rep.ok, rep.Z))
+        return tips, J, C, ok, Z
 
-    def _resend(self, failed: str, rows, req: SolveRequest) -> SolveReply | None:
+    def _resend(self, failed: str, rows, req: SolveRequest, sens: bool) -> SolveReply | None:
         self.log.warning("model worker %s did not answer its %d rows: re-sending",
                              failed, rows.size)
         with self.lock:
             self.alive.discard(failed)
         for other in self.workers():
             self.resent += 1
-            rep = self._collect(self._send(other, req), rows.size, req.request_id)
+            rep = self._collect(self._send(other, req), rows.size, req.request_id, sens)
             if rep is not None:
                 return rep
         return None

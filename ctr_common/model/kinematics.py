@@ -22,12 +22,13 @@ defaults sit in the flat middle: 2e-5 m (beta), 2e-4 rad (alpha), 2e-4 N (force)
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Literal, Protocol
 
 import numpy as np
 
-from ctr_common.model.mechanics import Guess, Model, Solution
+
+from ctr_common.model.mechanics import Guess, Model, Sensitivities, Solution
 
 __all__ = [
     "METHODS",
@@ -40,6 +41,7 @@ __all__ = [
     "jacobian_and_compliance",
     "jacobians_around",
     "jacobians_at",
+    "solution_sensitivities",
 ]
 
 
@@ -154,24 +156,22 @@ def jacobian_and_compliance(model: Model, q, force=None, *, method: Method = "an
                             sol: Solution | None = None, steps: Steps = DEFAULT_STEPS,
                             rows: RowSolver | None = None
                             ) -> tuple[np.ndarray, np.ndarray, Solution]:
-    """J (3, 2n) and C (3, 3) at (q, force): one sensitivity integration (``"analytic"``) or
-    one batch of 4n + 6 solves (``"differences"``, full steps ``steps``).
+    """J (3, 2n) and C (3, 3) at (q, force): one sensitivity integration at the solution
+    (``"analytic"``, in this process) or one batch of 4n + 6 solves (``"differences"``, full
+    steps ``steps``, through ``rows``: default the model, here).
 
     ``sol`` is the equilibrium at (q, force) if the caller has it (it defines the branch);
-    otherwise it is solved. ``rows`` solves the batch (default: the model, here). Raises
-    :class:`KinematicsError` if a row fails.
+    otherwise it is solved. Raises :class:`KinematicsError` if a row fails.
     """
     method = _method(method)
     f = np.zeros(3) if force is None else model.check_force(force)
     qa = model.check_q(q)
     center = _center(model, qa, f, sol)
+    if method == "analytic":
+        sens = solution_sensitivities(model, center)
+        return sens.J[0], sens.C[0], center
     rows = rows or model
     guess = model.chord_guess(center.guess, center.grid)
-    if method == "analytic":
-        _, J, C, ok, _ = rows.solve_sensitivities(qa[None, :], f[None, :], guess,
-                                                  grid=center.grid)
-        _solved(ok, "J and C")
-        return J[0], C[0], center
     st = Stencil(qa, f, steps)
     Q, F = st.rows()
     tips, ok, _ = rows.solve_tips(Q, F, guess, grid=center.grid)
@@ -180,13 +180,24 @@ def jacobian_and_compliance(model: Model, q, force=None, *, method: Method = "an
     return J, C, center
 
 
+def solution_sensitivities(model: Model, sol: Solution) -> Sensitivities:
+    """The analytic sensitivities of a solution (:meth:`Model.solution_sensitivities`), or
+    :class:`KinematicsError` if they are not usable there (a singular residual Jacobian)."""
+    sens = model.solution_sensitivities(sol)
+    _solved(sens.ok, "J and C")
+    return sens
+
+
 def jacobians_at(model: Model, sol: Solution, Q, *, method: Method = "analytic",
-                 steps: Steps = DEFAULT_STEPS, rows: RowSolver | None = None
-                 ) -> tuple[np.ndarray, np.ndarray]:
+                 steps: Steps = DEFAULT_STEPS, rows: RowSolver | None = None,
+                 sens: Sensitivities | None = None) -> tuple[np.ndarray, np.ndarray]:
     """J (B, 3, 2n) and C (B, 3, 3) at configurations Q (B, 2n) near the equilibrium ``sol``
     (on its branch, at its force).
 
-    ``"analytic"``: one batch of B rows, each solved and its J and C integrated.
+    ``"analytic"``: one batch of B rows, each solved and its J and C integrated. With ``sens``
+    (``sol``'s own sensitivities) the rows' chord steps use its residual Jacobian and each row
+    starts from the unknowns predicted to first order, ``z + dz/dq (q_row - q)``, so that no
+    integration is spent upgrading the guess and a row converges in about one chord step.
     ``"differences"``: two batches, the B configurations (their unknowns), then their 4n + 6
     row stencils, each row started from its configuration's unknowns. The guess is upgraded
     once (:meth:`Model.chord_guess`) so that no solver recomputes its Jacobian.
@@ -195,11 +206,18 @@ def jacobians_at(model: Model, sol: Solution, Q, *, method: Method = "analytic",
     rows = rows or model
     Q = np.atleast_2d(np.asarray(Q, dtype=float))
     F = np.tile(sol.force, (Q.shape[0], 1))
-    guess = model.chord_guess(sol.guess, sol.grid)
     if method == "analytic":
-        _, J, C, ok, _ = rows.solve_sensitivities(Q, F, guess, grid=sol.grid)
+        starts = None
+        if sens is not None:
+            m = sol.q.shape[0]
+            guess = replace(sol.guess, B=sens.B[0], z=model.loaded_unknowns(sol.guess))
+            starts = guess.z[None, :] + (Q - sol.q[None, :]) @ sens.dz[0][:, :m].T
+        else:
+            guess = model.chord_guess(sol.guess, sol.grid)
+        _, J, C, ok, _ = rows.solve_sensitivities(Q, F, guess, grid=sol.grid, starts=starts)
         _solved(ok, "J and C")
         return J, C
+    guess = model.chord_guess(sol.guess, sol.grid)
     _, okc, Zc = rows.solve_tips(Q, F, guess, grid=sol.grid)
     _solved(okc, "the configurations of J and C")
     sts = [Stencil(qc, sol.force, steps) for qc in Q]
@@ -226,6 +244,10 @@ def jacobians_around(model: Model, sol: Solution, *, method: Method = "analytic"
     dq = 0.5 * outer.joint(m // 2)
     qp = q[None, :] + np.diag(dq)
     qm = q[None, :] - np.diag(dq)
+    if _method(method) == "analytic":
+        sens = solution_sensitivities(model, sol)
+        Js, Cs = jacobians_at(model, sol, np.vstack([qp, qm]), rows=rows, sens=sens)
+        return sens.J[0], sens.C[0], Js[:m], Cs[:m], Js[m:], Cs[m:], qp, qm, dq
     Js, Cs = jacobians_at(model, sol, np.vstack([q[None, :], qp, qm]), method=method,
                           steps=steps, rows=rows)
     return Js[0], Cs[0], Js[1:1 + m], Cs[1:1 + m], Js[1 + m:], Cs[1 + m:], qp, qm, dq

@@ -133,6 +133,8 @@ class Sensitivities(NamedTuple):
     C: np.ndarray      # (B, 3, 3) dx/dF, m/N
     ok: np.ndarray     # (B,) the row's residual is converged and its B regular
     det_b: np.ndarray  # (B,) det of the residual Jacobian (the margin's numerator)
+    B: np.ndarray      # (B, n+2, n+2) residual Jacobian dr/dz (loaded form; chord steps)
+    dz: np.ndarray     # (B, n+2, 2n+3) dz/d[beta, alpha, F]: how the unknowns move
 
 
 class BatchSolution(Sequence):
@@ -352,10 +354,19 @@ class Model:
                 or Zs.shape != (nb, n + 2)):
             raise ValueError(f"Q must be (B, {2 * n}), forces (B, 3) and Z (B, {n + 2}); got "
                              f"{Q.shape}, {Fs.shape}, {Zs.shape}")
-        tips, J, C, info = self._sens_buffers(nb)
+        tips, J, C, Bo, dz, info = self._sens_buffers(nb)
         _k.sensitivities_many(self._tubes, Q, Fs, Zs, self.step_m,
-                              np.ascontiguousarray(grid, dtype=np.int64), tips, J, C, info)
-        return Sensitivities(tips, J, C, self._sens_ok(J, C, info), info[:, 2].copy())
+                              np.ascontiguousarray(grid, dtype=np.int64), tips, J, C, Bo, dz,
+                              info)
+        return Sensitivities(tips, J, C, self._sens_ok(J, C, info), info[:, 2].copy(), Bo, dz)
+
+    def solution_sensitivities(self, sol: Solution) -> Sensitivities:
+        """:meth:`sensitivities` of a converged solution (one row, its own unknowns and grid,
+        no solve): its J, C, residual Jacobian and dz/dp."""
+        if not sol.converged or sol.guess is None:
+            raise ValueError(f"no sensitivities at an unsolved configuration: {sol.reason}")
+        return self.sensitivities(sol.q[None, :], sol.force[None, :],
+                                  self._z_from(sol.guess)[None, :], sol.grid)
 
     def solve_sensitivities(self, Q, forces, guess: Guess, *, grid: np.ndarray | None = None,
                             starts: np.ndarray | None = None
@@ -370,11 +381,12 @@ class Model:
         """
         Q, Fs, Z0, g, Bc = self._row_batch(Q, forces, guess, grid, starts)
         nb = Q.shape[0]
-        tips, J, C, info = self._sens_buffers(nb)
+        tips, J, C, Bo, dz, info = self._sens_buffers(nb)
         Z = Z0.copy()
         status = np.empty(nb, dtype=np.int64)
         _k.solve_sensitivities_many(self._tubes, Q, Fs, Z, self.step_m, g, self.tol,
-                                    self.max_iter, self.max_step, Bc, tips, J, C, info, status)
+                                    self.max_iter, self.max_step, Bc, tips, J, C, Bo, dz, info,
+                                    status)
         self._calls += nb
         ok = ((status == _k.CONVERGED) & (np.abs(Z - Z0).max(axis=1) <= self.max_jump)
               & self._sens_ok(J, C, info))
@@ -383,7 +395,8 @@ class Model:
     def _sens_buffers(self, nb: int):
         n = self.n
         return (np.full((nb, 3), np.nan), np.full((nb, 3, 2 * n), np.nan),
-                np.full((nb, 3, 3), np.nan), np.full((nb, 3), np.nan))
+                np.full((nb, 3, 3), np.nan), np.full((nb, n + 2, n + 2), np.nan),
+                np.full((nb, n + 2, 2 * n + 3), np.nan), np.full((nb, 3), np.nan))
 
     def _sens_ok(self, J: np.ndarray, C: np.ndarray, info: np.ndarray) -> np.ndarray:
         return ((info[:, 1] == 1.0) & (info[:, 0] <= 100.0 * self.tol)
@@ -480,9 +493,13 @@ class Model:
         return _Out(Z, *bufs)
 
     def _run_one(self, q: np.ndarray, f: np.ndarray, z: np.ndarray, grid: np.ndarray,
-                 max_iter: int | None = None, chord: np.ndarray = _NO_B) -> _Out:
-        return self._run(q[None, :], f[None, :], z[None, :].copy(), grid, max_iter,
-                         chord=chord)
+                 max_iter: int | None = None) -> _Out:
+        return self._run(q[None, :], f[None, :], z[None, :].copy(), grid, max_iter)
+
+    def loaded_unknowns(self, guess: Guess) -> np.ndarray:
+        """The guess's unknowns in the loaded (n+2) formulation (1/m; an unloaded guess's
+        n torsions with a zero tip moment)."""
+        return self._z_from(guess)
 
     def _z_from(self, guess: Guess) -> np.ndarray:
         gz = np.asarray(guess.z, dtype=float).reshape(-1)
@@ -671,10 +688,7 @@ class Model:
                     grid: np.ndarray, skip_direct: bool = False) -> Solution:
         z0 = self._z_from(guess)
         if not skip_direct:
-            # chord steps on the guess's residual Jacobian first (used only where its size fits
-            # this solve's formulation); full Newton if they do not converge
-            chord = np.ascontiguousarray(guess.B) if guess.B is not None else _NO_B
-            out = self._run_one(q, f, z0, grid, chord=chord)
+            out = self._run_one(q, f, z0, grid)
             if self._ok(out, 0, z0, guess.margin):
                 return self._make(out, 0, q, f)
         gq = np.asarray(guess.q, dtype=float)

@@ -753,7 +753,7 @@ def bound_owners(tubes, beta, bounds, nseg, owner):
 
 
 @njit(cache=_CACHE, nogil=True)
-def sensitivity_one(tubes, q, F, z, step_m, steps_override, tip, J, C, info):
+def sensitivity_one(tubes, q, F, z, step_m, steps_override, tip, J, C, Bo, dz, info):
     """Tip sensitivities of one solved configuration, one integration (docs/model.md §4.2).
 
     q (2n,) m/rad, F (3,) N, z (n + 2,) the *converged* unknowns in the loaded formulation, on
@@ -761,8 +761,9 @@ def sensitivity_one(tubes, q, F, z, step_m, steps_override, tip, J, C, info):
     the shooting residual r(z, p) = 0, the tip's total derivative is
     dx/dp = dx/dp|_z - dx/dz (dr/dz)^-1 dr/dp; every factor comes from the tangent rows of one
     integration, exact for the discrete scheme. Fills tip (3,) m, J (3, 2n) m/m | m/rad,
-    C (3, 3) m/N and info (3,): the largest residual (1/m), 1.0 where the row is usable
-    (finite, dr/dz regular), and det(dr/dz).
+    C (3, 3) m/N, Bo (n + 2, n + 2) = dr/dz, dz (n + 2, 2n + 3) = dz/dp (how the unknowns
+    move with the parameters: a start for nearby rows) and info (3,): the largest residual
+    (1/m), 1.0 where the row is usable (finite, dr/dz regular), and det(dr/dz).
     """
     n = tubes.shape[0]
     nz = n + 2
@@ -813,6 +814,9 @@ def sensitivity_one(tubes, q, F, z, step_m, steps_override, tip, J, C, info):
     info[0] = worst
     for j in range(3):
         tip[j] = y[RP + j]
+    for a in range(nz):
+        for b in range(nz):
+            Bo[a, b] = B[a, b]
     det = 1.0
     usable = math.isfinite(worst)
     for p in range(npar):
@@ -825,6 +829,8 @@ def sensitivity_one(tubes, q, F, z, step_m, steps_override, tip, J, C, info):
         if det == 0.0 or not math.isfinite(det):
             usable = False
             break
+        for j in range(nz):
+            dz[j, p] = -w[j]
         for a in range(3):
             acc = T[k, RP + a]
             for j in range(nz):
@@ -838,17 +844,18 @@ def sensitivity_one(tubes, q, F, z, step_m, steps_override, tip, J, C, info):
 
 
 @njit(cache=_CACHE, nogil=True)
-def sensitivities_many(tubes, Q, Fs, Z, step_m, steps_override, tips, J, C, info):
+def sensitivities_many(tubes, Q, Fs, Z, step_m, steps_override, tips, J, C, Bo, dz, info):
     """sensitivity_one over a batch: Q (B, 2n), Fs (B, 3), Z (B, n + 2) converged unknowns;
-    fills tips (B, 3), J (B, 3, 2n), C (B, 3, 3), info (B, 3)."""
+    fills tips (B, 3), J (B, 3, 2n), C (B, 3, 3), Bo (B, n + 2, n + 2), dz (B, n + 2, 2n + 3),
+    info (B, 3)."""
     for b in range(Q.shape[0]):
         sensitivity_one(tubes, Q[b], Fs[b], Z[b], step_m, steps_override, tips[b], J[b], C[b],
-                        info[b])
+                        Bo[b], dz[b], info[b])
 
 
 @njit(cache=_CACHE, nogil=True)
 def solve_sensitivities_many(tubes, Q, Fs, Z, step_m, steps_override, tol, max_iter, max_step,
-                             Bchord, tips, J, C, info, status):
+                             Bchord, tips, J, C, Bo, dz, info, status):
     """Per row: Newton in the loaded formulation from Z[b] (chord steps on ``Bchord`` first,
     as :func:`solve_one`; Z updated in place), nothing recorded, then
     :func:`sensitivity_one` at the solution. status (B,) holds solve_one's status code."""
@@ -866,7 +873,7 @@ def solve_sensitivities_many(tubes, Q, Fs, Z, step_m, steps_override, tol, max_i
         status[b] = int(sinfo[I_STATUS])
         if status[b] == CONVERGED:
             sensitivity_one(tubes, Q[b], Fs[b], Z[b], step_m, steps_override, tips[b], J[b],
-                            C[b], info[b])
+                            C[b], Bo[b], dz[b], info[b])
         else:
             info[b, 0] = math.nan
             info[b, 1] = 0.0

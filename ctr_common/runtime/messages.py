@@ -469,12 +469,19 @@ class DriverReset(Message):
     by: str = ""
 
 
+#: what a SolveRequest asks of a worker
+SOLVE_WANTS: tuple[str, ...] = ("tips", "sensitivities")
+
+
 @register
 @dataclass
 class SolveRequest(Message):
-    """``model/<worker>/solve`` query: tips of the rows Q (B, 2n), F (B, 3) near a guess."""
+    """``model/<worker>/solve`` query: the rows Q (B, 2n), F (B, 3) near a guess, solved for
+    their tips (``want = "tips"``: central differences) or for their tips, J and C
+    (``"sensitivities"``: docs/model.md §4.2)."""
 
     SCHEMA: ClassVar[str] = "ctr.solve_request"
+    VERSION: ClassVar[int] = 2  # 2: want
     ARRAYS: ClassVar[dict] = {"Q": ("f8", 2), "F": ("f8", 2), "z": ("f8", 1),
                               "guess_q": ("f8", 1), "guess_force": ("f8", 1),
                               "B": ("f8", 2), "grid": ("i8", 1), "starts": ("f8", 2)}
@@ -487,8 +494,12 @@ class SolveRequest(Message):
     grid: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     starts: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
     request_id: str = ""
+    want: str = "tips"
 
     def validate(self) -> None:
+        if self.want not in SOLVE_WANTS:
+            raise MessageError(f"{self.SCHEMA}: want {self.want!r} is not one of "
+                               f"{list(SOLVE_WANTS)}")
         b = self.Q.shape[0]
         if self.F.shape != (b, 3):
             raise MessageError(f"{self.SCHEMA}: F must be ({b}, 3), got {self.F.shape}")
@@ -499,14 +510,19 @@ class SolveRequest(Message):
 @register
 @dataclass
 class SolveReply(Message):
-    """Reply to a SolveRequest: tips (B, 3) m, ok (B,), unknowns (B, n+2)."""
+    """Reply to a SolveRequest: tips (B, 3) m, ok (B,), unknowns (B, n+2), and for
+    ``want = "sensitivities"`` J (B, 3, 2n) and C (B, 3, 3) m/N (empty otherwise)."""
 
     SCHEMA: ClassVar[str] = "ctr.solve_reply"
+    VERSION: ClassVar[int] = 2  # 2: J, C
     FINITE: ClassVar[bool] = False  # a failed row carries NaN, flagged by ok
-    ARRAYS: ClassVar[dict] = {"tips": ("f8", 2), "ok": ("b1", 1), "Z": ("f8", 2)}
+    ARRAYS: ClassVar[dict] = {"tips": ("f8", 2), "ok": ("b1", 1), "Z": ("f8", 2),
+                              "J": ("f8", 3), "C": ("f8", 3)}
     tips: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     ok: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
     Z: np.ndarray = field(default_factory=lambda: np.zeros((0, 5)))
+    J: np.ndarray = field(default_factory=lambda: np.zeros((0, 3, 6)))
+    C: np.ndarray = field(default_factory=lambda: np.zeros((0, 3, 3)))
     request_id: str = ""
     worker: str = ""
     compute_ms: float = 0.0
@@ -515,7 +531,13 @@ class SolveReply(Message):
         b = self.tips.shape[0]
         if self.ok.shape != (b,) or self.Z.shape[0] != b:
             raise MessageError(f"{self.SCHEMA}: tips, ok and Z must have the same rows")
-        bad = self.ok & ~(np.isfinite(self.tips).all(axis=1) & np.isfinite(self.Z).all(axis=1))
+        finite = np.isfinite(self.tips).all(axis=1) & np.isfinite(self.Z).all(axis=1)
+        if self.J.shape[0] or self.C.shape[0]:
+            if self.J.shape[:2] != (b, 3) or self.C.shape != (b, 3, 3):
+                raise MessageError(f"{self.SCHEMA}: J must be ({b}, 3, 2n) and C ({b}, 3, 3), "
+                                   f"got {self.J.shape} and {self.C.shape}")
+            finite &= np.isfinite(self.J).all(axis=(1, 2)) & np.isfinite(self.C).all(axis=(1, 2))
+        bad = self.ok & ~finite
         if bad.any():
             raise MessageError(f"{self.SCHEMA}: {int(bad.sum())} row(s) flagged ok carry "
                                "non-finite values")
