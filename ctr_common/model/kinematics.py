@@ -27,7 +27,6 @@ from typing import Literal, Protocol
 
 import numpy as np
 
-
 from ctr_common.model.mechanics import Guess, Model, Sensitivities, Solution
 
 __all__ = [
