@@ -1,7 +1,8 @@
-"""The multiprocess system in realtime (issue targets: >= 99 % of 50 ms deadlines met; the
-rate reached at T = 10 ms; measurement -> command messaging latency p99 <= 5 ms).
+"""The multiprocess system in realtime (issue 12 targets: reshaping at T = 10 ms with >= 99 %
+of deadlines met over 3 runs of 20 s, loop messaging latency p99 <= 3 ms, RMSE no worse than at
+T = 50 ms; T = 5 ms and 4 ms reported).
 
-    python benchmarks/bench_system.py [--runs 3] [--quick]
+    python benchmarks/bench_system.py [--runs 3] [--quick] [--cases a,b,...]
 
 Runs `ctr launch` (recording off, the plant's ideal sensor) with the probes of
 platform_stalls.py watching the machine, and reports every figure twice: on the wall clock,
@@ -29,16 +30,23 @@ from ctr_common.runtime.config import load_deploy
 
 
 def launch(period: float, duration: float, workers: int, tmp: Path, tag: str,
-           law: str = "reshaping", bus: str = "peer", priority: int = 10) -> dict:
+           law: str = "reshaping", bus: str | None = None, priority: int = 10,
+           min_remote_rows: int | None = None) -> dict:
     cfg = load_deploy("sim")
+    bus = bus or cfg.bus.mode  # the shipped default (client mode, secured)
     # the plant's ideal sensor: the control path alone (the rendered cameras are measured apart)
     start = tuple(s for s in cfg.services.start if s not in ("camera", "triangulation")
                   and (workers or s != "model_worker"))
     cfg = replace(cfg, bus=replace(cfg.bus, mode=bus),
                   run=replace(cfg.run, realtime_priority=priority, recording=False,
                               control_period_s=period),
-                  controller=replace(cfg.controller, law=law),
-                  services=replace(cfg.services, start=start, model_workers=workers))
+                  controller=replace(cfg.controller, law=law, min_remote_rows=(
+                      min_remote_rows or cfg.controller.min_remote_rows)),
+                  services=replace(cfg.services, start=start, model_workers=workers),
+                  # the plant measures at least once a period, the driver twice a period
+                  plant=replace(cfg.plant, rate_hz=max(cfg.plant.rate_hz, 1.0 / period)),
+                  motor_driver=replace(cfg.motor_driver, loop_period_s=min(
+                      cfg.motor_driver.loop_period_s, 0.5 * period)))
     text = cfg.to_toml()
     deploy = tmp / f"{tag}.toml"
     deploy.write_text(text)
@@ -83,6 +91,18 @@ def launch(period: float, duration: float, workers: int, tmp: Path, tag: str,
             "driver_faults": res["driver_faults"]}
 
 
+#: name -> (law, control period T (s), duration (s), model workers, min_remote_rows (None:
+#: the deploy's; 1 spreads every batch over the workers))
+CASES = {
+    "reshaping-10ms": ("reshaping", 0.01, 20.0, 0, None),
+    "reshaping-10ms-spread": ("reshaping", 0.01, 20.0, 2, 1),
+    "reshaping-50ms": ("reshaping", 0.05, 20.0, 0, None),
+    "reshaping-5ms": ("reshaping", 0.005, 20.0, 0, None),
+    "reshaping-4ms": ("reshaping", 0.004, 20.0, 0, None),
+    "jacobian-10ms": ("jacobian", 0.01, 20.0, 0, None),
+}
+
+
 def _med(rows: list[dict], key: str, i: int | None = None) -> float:
     return float(np.median([r[key] if i is None else r[key][i] for r in rows]))
 
@@ -94,17 +114,22 @@ def _each(rows: list[dict], key: str) -> str:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=3)
-    ap.add_argument("--quick", action="store_true", help="only T = 50 ms with workers")
+    ap.add_argument("--quick", action="store_true", help="only the first case")
+    ap.add_argument("--cases", default="", help="comma-separated case names (default: all): "
+                    + ", ".join(CASES))
     args = ap.parse_args()
+    names = [c for c in args.cases.split(",") if c] or list(CASES)
+    unknown = [c for c in names if c not in CASES]
+    if unknown:
+        ap.error(f"unknown case(s) {unknown}; choose from {list(CASES)}")
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
-        for law, period, duration, workers in (
-                ("reshaping", 0.05, 20.0, 2), ("reshaping", 0.05, 20.0, 0),
-                ("reshaping", 0.01, 20.0, 2), ("reshaping", 0.01, 20.0, 0),
-                ("jacobian", 0.01, 20.0, 2))[: 1 if args.quick else None]:
-            rows = [launch(period, duration, workers, tmp, f"{law}-p{period}-w{workers}-{i}",
-                           law) for i in range(args.runs)]
-            print(f"{law} T = {1e3 * period:.0f} ms, {workers} workers, {args.runs} runs of "
+        for name in names[: 1 if args.quick else None]:
+            law, period, duration, workers, spread = CASES[name]
+            rows = [launch(period, duration, workers, tmp, f"{name}-{i}", law,
+                           min_remote_rows=spread) for i in range(args.runs)]
+            print(f"{name}: {law} T = {1e3 * period:.0f} ms, {workers} workers"
+                  f"{' (every batch spread)' if spread == 1 else ''}, {args.runs} runs of "
                   f"{duration:.0f} s (medians; each run in brackets):")
             print(f"  deadlines met {_med(rows, 'met'):.1f} % on the wall clock "
                   f"[{_each(rows, 'met')}], {_med(rows, 'met_net'):.1f} % not counting machine "

@@ -39,14 +39,15 @@ def run(ctx: Context) -> int:
     duration = ctx.deploy.run.duration_s
     model = Model(ctx.robot)
     pool = WorkerPool(ctx.session, ctx.keys, model, ctx.log, cfg.query_timeout_s,
-                      cfg.max_workers)
+                      cfg.max_workers, min_remote_rows=cfg.min_remote_rows)
     steering = Steering(model, SteeringConfig(
         law=cfg.law, period_s=period,
         gains=ControlGains(K=cfg.K, upsilon=cfg.upsilon, dls_lambda=cfg.dls_lambda),
         max_speed_beta_m_s=cfg.max_speed_beta_m_s,
         max_speed_alpha_rad_s=cfg.max_speed_alpha_rad_s, min_margin=cfg.min_margin,
         force_direction=tuple(cfg.force_direction) if cfg.force_direction else None,
-        nu=cfg.nu, stiffness_n_per_m=cfg.stiffness_n_per_m),
+        nu=cfg.nu, stiffness_n_per_m=cfg.stiffness_n_per_m, kinematics=cfg.kinematics,
+        gradient=cfg.gradient),
         row_solver=pool)
     traj = ctx.deploy.desired_trajectory(ctx.robot, ctx.q0)
     tips = ctx.inbox(ctx.keys.measured_cp, TipMeasurement)

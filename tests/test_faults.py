@@ -20,7 +20,10 @@ from tests.test_system import _deploy, _finish, _launch, _no_process_left
 
 def _nan_reply(req: SolveRequest, name: str) -> bytes:
     b = req.Q.shape[0]
+    sens = req.want == "sensitivities"  # answered in kind: J and C beside the tips
     good = encode(SolveReply(tips=np.zeros((b, 3)), ok=np.ones(b, bool), Z=np.zeros((b, 5)),
+                             J=np.zeros((b if sens else 0, 3, 6)),
+                             C=np.zeros((b if sens else 0, 3, 3)),
                              request_id=req.request_id, worker=name, seq=1,
                              stamp=time.time()))
     # every row flagged ok, every tip NaN: what a worker with a broken model would send
@@ -29,7 +32,8 @@ def _nan_reply(req: SolveRequest, name: str) -> bytes:
 
 def test_a_worker_answering_nan_is_ignored_and_its_share_moves(tmp_path):
     deploy, port = _deploy(tmp_path, duration_s=6.0, services__model_workers=1,
-                           services__remote_workers=("worker-liar",))
+                           services__remote_workers=("worker-liar",),
+                           controller__min_remote_rows=1)  # every batch goes to the workers
     run_dir = tmp_path / "nan-worker"
     proc = _launch(deploy, run_dir)
     secrets_dir = run_dir / "secrets"

@@ -97,11 +97,13 @@ def _wait_for(pred, timeout: float, what: str) -> None:
 
 @pytest.fixture(scope="module")
 def lockstep_runs(tmp_path_factory):
-    """Two lockstep runs of the same deploy file (1.5 s, 30 control steps)."""
+    """Two lockstep runs (1.5 s, 30 control steps): the shipped settings, where every batch
+    of a step is small enough to solve in the controller, and the same run with every batch
+    spread over the two model workers (``min_remote_rows = 1``)."""
     tmp = tmp_path_factory.mktemp("lockstep")
     dirs = []
     for i in range(2):
-        deploy, _ = _deploy(tmp, duration_s=1.5)
+        deploy, _ = _deploy(tmp, duration_s=1.5, controller__min_remote_rows=1 if i else 32)
         run_dir = tmp / f"run{i}"
         rc, out, err = _finish(_launch(deploy, run_dir))
         assert rc == 0, out + err
@@ -111,7 +113,11 @@ def lockstep_runs(tmp_path_factory):
 
 
 def test_lockstep_equals_single_process_and_repeats_bit_for_bit(lockstep_runs):
+    """The run spread over the workers repeats the local one bit for bit (each row is solved
+    on its own, wherever), and both equal the single-process run to 1e-9."""
     a, b = (np.load(d / "run_log.npz") for d in lockstep_runs)
+    ctl = (lockstep_runs[1] / "logs" / "controller.log").read_text()
+    assert "worker shares" in ctl and "no shares sent" not in ctl, ctl[-2000:]
     for key in ("x_true", "x_measured", "q", "isotropy", "cost", "error_m"):
         assert np.array_equal(a[key], b[key]), key
     sc = Scenario(trajectory=study_circle(KHADEM, period_s=18.0), duration_s=1.5,
@@ -184,8 +190,9 @@ def test_realtime_controller_without_a_sensor_faults_naming_it(tmp_path):
 
 
 def test_killed_model_worker_work_moves_to_the_others(tmp_path):
-    # 200 lockstep steps (a few seconds: ~10 ms each); the worker dies early in the run
-    deploy, _ = _deploy(tmp_path, duration_s=10.0)
+    # 200 lockstep steps (a few seconds); the worker dies early in the run; every batch of a
+    # step is spread over the workers
+    deploy, _ = _deploy(tmp_path, duration_s=10.0, controller__min_remote_rows=1)
     run_dir = tmp_path / "kill-worker"
     proc = _launch(deploy, run_dir)
     log = run_dir / "logs" / "controller.log"

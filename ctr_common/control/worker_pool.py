@@ -37,7 +37,7 @@ class WorkerPool:
     """Row solver over the live model workers (found by their liveliness tokens)."""
 
     def __init__(self, session: zenoh.Session, keys: Keys, model: Model, log: logging.Logger,
-                 timeout_s: float, max_workers: int = 0):
+                 timeout_s: float, max_workers: int = 0, min_remote_rows: int = 32):
         self.session, self.keys, self.log = session, keys, log
         self.model = model
         self.timeout_s = timeout_s
@@ -48,7 +48,7 @@ class WorkerPool:
         self.resent = 0
         self.local = 0
         # below this many tip rows' worth of work a round trip costs more than the solves
-        self.min_rows_remote = 32
+        self.min_rows_remote = min_remote_rows
         # (to worker, compute, back) ms of the latest shares
         self.trace: deque[tuple[float, float, float]] = deque(maxlen=10000)
         self.own_share = (os.cpu_count() or 1) > len(self.alive) + 2

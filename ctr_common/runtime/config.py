@@ -214,6 +214,16 @@ class ControllerConfig:
                                   hi=60.0, lo_open=True)
     max_workers: int = _key(0, "most model workers a step is spread over (0: all live)",
                             lo=0, hi=256)
+    min_remote_rows: int = _key(32, "a batch is spread over the workers from this much work "
+                                "on, in rows solved for their tip (a row with J and C counts "
+                                "8); smaller batches are solved in the controller", lo=1,
+                                hi=100000)
+    kinematics: str = _key("analytic", "J and C: analytic (the shooting sensitivities) or "
+                           "differences (central differences, the reference)",
+                           choices=("analytic", "differences"))
+    gradient: str = _key("null_space", "the reshaping cost's derivatives: along the null space "
+                         "of J (what eq. 7 uses) or along every joint",
+                         choices=("null_space", "joints"))
     force_direction: tuple[float, ...] = _key((), "force task of eq. 13 along this world "
                                               "direction (empty: the isotropic ellipsoid)",
                                               item=float, lo=-1e6, hi=1e6)
