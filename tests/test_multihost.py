@@ -72,7 +72,8 @@ def test_a_worker_on_another_host_serves_the_run_and_strangers_are_refused(tmp_p
                                                                           two_hosts):
     robot_ns, worker_ns = two_hosts
     deploy, port = _deploy(tmp_path, duration_s=15.0, services__model_workers=1,
-                           services__remote_workers=("worker-box1",))
+                           services__remote_workers=("worker-box1",),
+                           controller__min_remote_rows=1)  # every batch to the workers
     certs, foreign = tmp_path / "certs", tmp_path / "foreign-certs"
     for folder, hosts in ((certs, ["robot-pc=" + ROBOT_IP, "box1=" + WORKER_IP]),
                           (foreign, ["box1=" + WORKER_IP])):

@@ -97,7 +97,8 @@ def test_a_remote_worker_joins_with_the_runs_secrets_and_not_without(tmp_path):
     import sys
 
     deploy, port = _deploy(tmp_path, duration_s=20.0, services__model_workers=1,
-                           services__remote_workers=("worker-box1",))
+                           services__remote_workers=("worker-box1",),
+                           controller__min_remote_rows=1)  # every batch to the workers
     run_dir = tmp_path / "remote"
     proc = _launch(deploy, run_dir)
     _started(run_dir)
