@@ -25,13 +25,35 @@ from ctr_common.sim.closed_loop import Scenario, run_closed_loop
 from ctr_common.sim.study import study_circle
 
 
+def run_case(robot: Robot, config: SteeringConfig, steps: int) -> list[dict]:
+    """The per-step timings of one closed-loop run along the study's circle."""
+    timings: list[dict] = []
+    orig = Steering.step
+
+    def timed(self, *a, _orig=orig, **kw):
+        rep = _orig(self, *a, **kw)
+        timings.append(rep.timings_ms)
+        return rep
+
+    Steering.step = timed  # collect the per-step breakdown of a real run
+    try:
+        sc = Scenario(trajectory=study_circle(robot), duration_s=steps * 0.05,
+                      controller=config)
+        run_closed_loop(sc, robot)
+    finally:
+        Steering.step = orig
+    return timings[10:]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--steps", type=int, default=200)
+    ap.add_argument("--steps", type=int, default=100, help="steps per case and round")
+    ap.add_argument("--rounds", type=int, default=3,
+                    help="the cases run in turn this many times (this VM's speed drifts over "
+                         "tens of seconds; interleaving keeps the ratios honest)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     robot = Robot.default()
-    out = {}
     cases = {
         "reshaping": SteeringConfig(law="reshaping"),
         "reshaping/joints": SteeringConfig(law="reshaping", gradient="joints"),
@@ -40,36 +62,33 @@ def main() -> None:
         "jacobian": SteeringConfig(law="jacobian"),
         "dls": SteeringConfig(law="dls"),
     }
-    for law, config in cases.items():
-        timings: list[dict] = []
-        orig = Steering.step
-
-        def timed(self, *a, _orig=orig, timings=timings, **kw):
-            rep = _orig(self, *a, **kw)
-            timings.append(rep.timings_ms)
-            return rep
-
-        Steering.step = timed  # collect the per-step breakdown of a real run
-        try:
-            sc = Scenario(trajectory=study_circle(robot), duration_s=args.steps * 0.05,
-                          controller=config)
-            run_closed_loop(sc, robot)
-        finally:
-            Steering.step = orig
-        keys = timings[0].keys()
-        out[law] = {k: float(np.median([t[k] for t in timings[10:]])) for k in keys}
-        out[law]["total_p99"] = float(np.percentile([t["total"] for t in timings[10:]], 99))
+    run_case(robot, cases["reshaping"], 20)  # warm-up: the first run of a process is slower
+    timings: dict[str, list[dict]] = {name: [] for name in cases}
+    ratios = []
+    for _ in range(args.rounds):
+        for name, config in cases.items():
+            timings[name] += run_case(robot, config, args.steps)
+        last = {name: np.median([t["total"] for t in timings[name][-(args.steps - 10):]])
+                for name in ("reshaping", "reshaping/differences")}
+        ratios.append(last["reshaping/differences"] / last["reshaping"])
+    out = {}
+    for name, ts in timings.items():
+        out[name] = {k: float(np.median([t[k] for t in ts])) for k in ts[0]}
+        out[name]["total_p99"] = float(np.percentile([t["total"] for t in ts], 99))
+    out["ratio_differences_over_default"] = [float(r) for r in ratios]
     if args.json:
         print(json.dumps(out, indent=2))
         return
     for law, r in out.items():
+        if law.startswith("ratio"):
+            continue
         print(f"{law:<22} total {r['total']:6.2f} ms (p99 {r['total_p99']:6.2f})  = model "
               f"{r['model']:.2f} + kinematics {r['kinematics']:.2f} + manipulability "
               f"{r['manipulability']:.2f} + law {r['law']:.2f} + stability "
               f"{r['stability']:.2f}")
-    ratio = out["reshaping/differences"]["total"] / out["reshaping"]["total"]
-    print(f"reshaping: differences / default = {ratio:.2f}x; target: default <= 2.5 ms median "
-          "and >= 3x faster")
+    print("reshaping: differences / default per round = "
+          + ", ".join(f"{r:.2f}x" for r in ratios)
+          + "; target: default <= 2.5 ms median and >= 3x faster")
 
 
 if __name__ == "__main__":

@@ -34,10 +34,11 @@ def launch(period: float, duration: float, workers: int, tmp: Path, tag: str,
            min_remote_rows: int | None = None) -> dict:
     cfg = load_deploy("sim")
     bus = bus or cfg.bus.mode  # the shipped default (client mode, secured)
+    security = "none" if bus == "peer" else cfg.bus.security  # peers only on an open bus
     # the plant's ideal sensor: the control path alone (the rendered cameras are measured apart)
     start = tuple(s for s in cfg.services.start if s not in ("camera", "triangulation")
                   and (workers or s != "model_worker"))
-    cfg = replace(cfg, bus=replace(cfg.bus, mode=bus),
+    cfg = replace(cfg, bus=replace(cfg.bus, mode=bus, security=security),
                   run=replace(cfg.run, realtime_priority=priority, recording=False,
                               control_period_s=period),
                   controller=replace(cfg.controller, law=law, min_remote_rows=(
@@ -54,9 +55,12 @@ def launch(period: float, duration: float, workers: int, tmp: Path, tag: str,
     probe_dir = tmp / f"{tag}-stalls"
     probes = ps.start(probe_dir)
     try:
-        subprocess.run([sys.executable, "-m", "services.cli", "launch", str(deploy),
-                        "--mode", "realtime", "--duration", str(duration), "--run-dir",
-                        str(run_dir), "--quiet"], check=True, capture_output=True, timeout=600)
+        p = subprocess.run([sys.executable, "-m", "services.cli", "launch", str(deploy),
+                            "--mode", "realtime", "--duration", str(duration), "--run-dir",
+                            str(run_dir), "--quiet"], capture_output=True, text=True,
+                           timeout=600)
+        if p.returncode not in (0, 3):  # 3: degraded (more deadline misses than allowed)
+            raise RuntimeError(f"{tag}: ctr launch exited {p.returncode}: {p.stderr[-2000:]}")
     finally:
         ps.stop(probes)
     res = json.loads((run_dir / "results.json").read_text())
@@ -92,14 +96,16 @@ def launch(period: float, duration: float, workers: int, tmp: Path, tag: str,
 
 
 #: name -> (law, control period T (s), duration (s), model workers, min_remote_rows (None:
-#: the deploy's; 1 spreads every batch over the workers))
+#: the deploy's; 1 spreads every batch over the workers), bus mode (None: the deploy's,
+#: client and secured; "peer" runs on an open bus))
 CASES = {
-    "reshaping-10ms": ("reshaping", 0.01, 20.0, 0, None),
-    "reshaping-10ms-spread": ("reshaping", 0.01, 20.0, 2, 1),
-    "reshaping-50ms": ("reshaping", 0.05, 20.0, 0, None),
-    "reshaping-5ms": ("reshaping", 0.005, 20.0, 0, None),
-    "reshaping-4ms": ("reshaping", 0.004, 20.0, 0, None),
-    "jacobian-10ms": ("jacobian", 0.01, 20.0, 0, None),
+    "reshaping-10ms": ("reshaping", 0.01, 20.0, 0, None, None),
+    "reshaping-10ms-peer": ("reshaping", 0.01, 20.0, 0, None, "peer"),
+    "reshaping-10ms-spread": ("reshaping", 0.01, 20.0, 2, 1, None),
+    "reshaping-50ms": ("reshaping", 0.05, 20.0, 0, None, None),
+    "reshaping-5ms": ("reshaping", 0.005, 20.0, 0, None, None),
+    "reshaping-4ms": ("reshaping", 0.004, 20.0, 0, None, None),
+    "jacobian-10ms": ("jacobian", 0.01, 20.0, 0, None, None),
 }
 
 
@@ -125,8 +131,8 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
         for name in names[: 1 if args.quick else None]:
-            law, period, duration, workers, spread = CASES[name]
-            rows = [launch(period, duration, workers, tmp, f"{name}-{i}", law,
+            law, period, duration, workers, spread, bus = CASES[name]
+            rows = [launch(period, duration, workers, tmp, f"{name}-{i}", law, bus=bus,
                            min_remote_rows=spread) for i in range(args.runs)]
             print(f"{name}: {law} T = {1e3 * period:.0f} ms, {workers} workers"
                   f"{' (every batch spread)' if spread == 1 else ''}, {args.runs} runs of "

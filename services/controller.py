@@ -66,6 +66,7 @@ def run(ctx: Context) -> int:
         return cmd
 
     K = round(duration / period)
+    steering.prime(ctx.q0)  # the first step starts warm, with every kernel loaded
     if not ctx.wait_for_start():
         return 0
     ctx.log.info("running %s for %d steps (%d model workers)", cfg.law, K, len(pool.workers()))

@@ -169,6 +169,26 @@ class Steering:
         self._sol = sol
         return sol
 
+    def prime(self, q0) -> bool:
+        """Run one step at q0 towards q0's own tip and forget it, before the first real step:
+        that step then starts warm (its solve is a Newton step from q0's equilibrium, not a
+        continuation from the aligned configuration) with every compiled kernel loaded.
+        Measured: the first realtime step took 163 ms unprimed (16 ticks of a 10 ms loop),
+        55 ms with only the model primed, 6.5 ms primed. The desired ellipsoid is still sized
+        by the first real step. Returns False (and primes nothing) where that step would
+        stop: the first real step then reports why."""
+        q0 = np.asarray(q0, dtype=float)
+        try:
+            tip = self.nominal(q0).tip
+            self.step(q0, tip, tip, np.zeros(3))
+        except (ControlStop, ValueError):
+            self._sol = None
+            return False
+        finally:
+            self.mu_desired = None
+            self._timings.clear()
+        return True
+
     def kinematics(self, sol: Solution, with_gradient: bool):
         """J, C at q; with ``with_gradient`` also J and C at q +- dq_k d_k along the gradient's
         directions d_k (``SteeringConfig.gradient``), via the row solver. Returns (J, C, None)

@@ -69,6 +69,7 @@ def run_closed_loop(scenario: Scenario, robot: Robot | None = None, *, recorder=
     if scenario.q0 is None and robot.start_q is None:
         raise ValueError(f"robot {robot.name!r} has no [start]; give the scenario a q0")
     q0 = np.array(robot.start_q if scenario.q0 is None else scenario.q0, dtype=float)
+    steering.prime(q0)  # as the controller service does: the runs stay equal bit for bit
     plant = SimulatedPlant(robot, q0, seed=scenario.plant_seed,
                            perturbation=scenario.perturbation, springs=scenario.springs)
     sensor = TipSensor(scenario.noise_std_m, scenario.sensor_seed)
