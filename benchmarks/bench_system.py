@@ -18,6 +18,7 @@ import json
 import subprocess
 import sys
 import tempfile
+import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -59,7 +60,7 @@ def launch(period: float, duration: float, workers: int, tmp: Path, tag: str,
                             "--mode", "realtime", "--duration", str(duration), "--run-dir",
                             str(run_dir), "--quiet"], capture_output=True, text=True,
                            timeout=600)
-        if p.returncode not in (0, 3):  # 3: degraded (more deadline misses than allowed)
+        if p.returncode not in (0, 1, 3):  # 1: a FAULT; 3: more deadline misses than allowed
             raise RuntimeError(f"{tag}: ctr launch exited {p.returncode}: {p.stderr[-2000:]}")
     finally:
         ps.stop(probes)
@@ -92,7 +93,8 @@ def launch(period: float, duration: float, workers: int, tmp: Path, tag: str,
             "latency_net_ms": (float(np.median(lat_net)), float(np.percentile(lat_net, 99))),
             "rate_hz": res["controllers"][law]["achieved_rate_hz"],
             "rmse_mm": res["controllers"][law]["rmse_mm"],
-            "driver_faults": res["driver_faults"]}
+            "driver_faults": res["driver_faults"], "exit": p.returncode,
+            "message": res.get("message", "")}
 
 
 #: name -> (law, control period T (s), duration (s), model workers, min_remote_rows (None:
@@ -107,6 +109,21 @@ CASES = {
     "reshaping-4ms": ("reshaping", 0.004, 20.0, 0, None, None),
     "jacobian-10ms": ("jacobian", 0.01, 20.0, 0, None, None),
 }
+
+
+def machine_speed_us() -> float:
+    """Median warm solve (us) on this machine now: a yardstick for the figures, since this
+    VM's speed drifts by 2x over minutes (106 us on a fast hour, 210 us on a slow one)."""
+    from ctr_common.model.mechanics import Model
+    model = Model()
+    q = np.array(model.robot.start_q, dtype=float)
+    sol = model.solve(q)
+    ts = []
+    for k in range(400):
+        t0 = time.perf_counter()
+        model.solve(q + 1e-6 * (k % 7), guess=sol.guess)
+        ts.append(time.perf_counter() - t0)
+    return 1e6 * float(np.median(ts))
 
 
 def _med(rows: list[dict], key: str, i: int | None = None) -> float:
@@ -132,11 +149,16 @@ def main() -> None:
         tmp = Path(d)
         for name in names[: 1 if args.quick else None]:
             law, period, duration, workers, spread, bus = CASES[name]
+            speed = machine_speed_us()
             rows = [launch(period, duration, workers, tmp, f"{name}-{i}", law, bus=bus,
                            min_remote_rows=spread) for i in range(args.runs)]
             print(f"{name}: {law} T = {1e3 * period:.0f} ms, {workers} workers"
                   f"{' (every batch spread)' if spread == 1 else ''}, {args.runs} runs of "
-                  f"{duration:.0f} s (medians; each run in brackets):")
+                  f"{duration:.0f} s (medians; each run in brackets); machine: a warm solve "
+                  f"takes {speed:.0f} us now:")
+            for r in rows:
+                if r["exit"] != 0:
+                    print(f"  a run exited {r['exit']}: {r['message'][:300]}")
             print(f"  deadlines met {_med(rows, 'met'):.1f} % on the wall clock "
                   f"[{_each(rows, 'met')}], {_med(rows, 'met_net'):.1f} % not counting machine "
                   f"stops [{_each(rows, 'met_net')}]; the machine stopped "

@@ -16,6 +16,9 @@ from ctr_common.model.kinematics import (
 )
 from ctr_common.model.mechanics import Model
 from ctr_common.model.springs import Spring, solve_with_springs, spring_kinematics
+from ctr_common.runtime.run_log import summarize
+from ctr_common.sim.closed_loop import Scenario, run_closed_loop
+from ctr_common.sim.study import study_circle
 from tests.builders import KHADEM, robot_from_tubes, tube_dict
 
 START = np.array(KHADEM.start_q, dtype=float)
@@ -217,3 +220,19 @@ def test_invariants_hold_to_round_off(model):
         rigid = np.cross([0.0, 0.0, 1.0], sol.tip)
         np.testing.assert_allclose(J0[:, 3:].sum(axis=1), rigid, rtol=0,
                                    atol=1e-9 * np.abs(rigid).max())
+
+
+def test_default_reshaping_tracks_the_study_circle_like_the_reference():
+    """A whole run, not single steps: the study's circle reaches the joint limits, where the
+    floored cost is stiff (a forward-difference gradient went wrong there, 5.0 mm RMSE). The
+    default step (analytic, along the null space) tracks as the 252-solve reference does."""
+    def run(**kw):
+        sc = Scenario(trajectory=study_circle(KHADEM), duration_s=18.0,
+                      controller=SteeringConfig(**kw))
+        return summarize(run_closed_loop(sc, KHADEM))
+
+    fast = run()
+    ref = run(kinematics="differences", gradient="joints")
+    assert ref["rmse_mm"] < 1.2  # the reference itself tracks (standing still: ~28 mm)
+    assert abs(fast["rmse_mm"] - ref["rmse_mm"]) < 0.05, (fast["rmse_mm"], ref["rmse_mm"])
+    assert abs(fast["max_error_mm"] - ref["max_error_mm"]) < 0.5

@@ -40,9 +40,11 @@ __all__ = ["GRADIENTS", "RowSolver", "Steering", "SteeringConfig", "StepReport"]
 
 #: the derivatives of the cost a reshaping step computes (SteeringConfig.gradient)
 GRADIENTS: tuple[str, ...] = ("null_space", "joints")
-#: forward-difference step along a unit null-space direction (m and rad mixed). J and C are
-#: exact (analytic), so the error is the truncation h/2 |d2 mu|: measured 0.13 % worst of the
-#: gradient at 2e-5 against 0.7 % at 1e-4 and 3 % at 5e-4 (8 configurations)
+#: half-step of the central differences along a unit null-space direction (m and rad mixed).
+#: J and C are exact (analytic), so a small step costs no accuracy. Forward differences (half
+#: the rows) were tried and dropped: near the joint limits the cost is so stiff (gradients up
+#: to 1e6) that their truncation error reached 44 %, and the study circle's RMSE went from
+#: 0.94 to 5.0 mm
 NULL_SPACE_STEP = 2e-5
 
 @dataclass(frozen=True)
@@ -69,8 +71,8 @@ class SteeringConfig:
     sensitivities, docs/model.md §4.2) or "differences" (central differences, the reference).
     ``gradient``: which derivatives of the cost the reshaping law gets. Eq. 7 uses the gradient
     only through its projection on the null space of J, so "null_space" (the default)
-    differentiates mu forward along an orthonormal basis of that null space (2n - 3
-    directions: J and C at 2n - 3 more configurations) and gives that projection;
+    differentiates mu centrally along an orthonormal basis of that null space (2n - 3
+    directions: J and C at 2 (2n - 3) more configurations) and gives that projection;
     "joints" differentiates centrally along every joint (4n configurations) and gives the
     whole gradient. The commands agree (docs/model.md §5).
     """
@@ -215,15 +217,15 @@ class Steering:
                 qm = sol.q[None, :] - dq[:, None] * D
                 Js, Cs = jacobians_at(self.model, sol, np.vstack([qp, qm]), **kw)
                 return J, C, (Js[:m], Cs[:m], Js[m:], Cs[m:], qp, qm, dq, D)
-            # forward differences along the null space of J, from q itself (unit directions
-            # mixing m and rad; docs/model.md §5)
+            # central differences along the null space of J (unit directions mixing m and
+            # rad; docs/model.md §5)
             D = um.null_directions(J)
             k = D.shape[0]
             qp = sol.q[None, :] + NULL_SPACE_STEP * D
-            Jp, Cp = jacobians_at(self.model, sol, qp, **kw)
-            return J, C, (Jp, Cp, np.broadcast_to(J, Jp.shape), np.broadcast_to(C, Cp.shape),
-                          qp, np.broadcast_to(sol.q, qp.shape), np.full(k, 0.5 * NULL_SPACE_STEP),
-                          D)
+            qm = sol.q[None, :] - NULL_SPACE_STEP * D
+            Js, Cs = jacobians_at(self.model, sol, np.vstack([qp, qm]), **kw)
+            return J, C, (Js[:k], Cs[:k], Js[k:], Cs[k:], qp, qm,
+                          np.full(k, NULL_SPACE_STEP), D)
         except KinematicsError as exc:
             raise ControlStop(str(exc)) from exc
 
