@@ -452,6 +452,18 @@ def integrate(tubes, alpha, beta, F, loaded, z, nres, nz, nseg, bounds, steps, p
 
 
 @njit(cache=_CACHE, nogil=True)
+def _scratch(n, rows, width):
+    """Work arrays of one integration: state y, stage input Y, stage slopes KS (4, D), tangent
+    rows T, TY (rows, width) and their slopes TK (4, rows, width), and the segment arrays
+    (bounds, steps, present, keff) that :func:`segments` fills."""
+    D = 4 * n + 19
+    return (np.empty(D), np.empty(D), np.empty((4, D)), np.empty((rows, width)),
+            np.empty((rows, width)), np.empty((4, rows, width)), np.empty(2 * n + 2),
+            np.empty(2 * n + 1, dtype=np.int64), np.zeros((2 * n + 1, n), dtype=np.bool_),
+            np.zeros((2 * n + 1, n)))
+
+
+@njit(cache=_CACHE, nogil=True)
 def lu_solve(A, b, x, M):
     """Solve the m x m system A x = b by Gaussian elimination with partial pivoting.
 
@@ -600,16 +612,7 @@ def solve_one(tubes, q, F, z, step_m, steps_override, tol, max_iter, max_step, f
     nz = n + 2 if loaded else n
     D = 4 * n + 19
     TD = 2 * n + 6
-    y = np.empty(D)
-    Y = np.empty(D)
-    KS = np.empty((4, D))
-    T = np.empty((nz, TD))
-    TY = np.empty((nz, TD))
-    TK = np.empty((4, nz, TD))
-    bounds = np.empty(2 * n + 2)
-    steps = np.empty(2 * n + 1, dtype=np.int64)
-    present = np.zeros((2 * n + 1, n), dtype=np.bool_)
-    keff = np.zeros((2 * n + 1, n))
+    y, Y, KS, T, TY, TK, bounds, steps, present, keff = _scratch(n, nz, TD)
     nseg = segments(tubes, beta, step_m, steps_override, bounds, steps, present, keff)
     info[I_NSEG] = nseg
     for g in range(nseg):
@@ -700,18 +703,8 @@ def residuals_many(tubes, Q, Fs, Z, step_m, steps_override, res_out, tip_out):
     §3.8), whose Jacobian is formed by differences of these rows."""
     n = tubes.shape[0]
     nz = n + 2
-    D = 4 * n + 19
     TD = 2 * n + 6
-    y = np.empty(D)
-    Y = np.empty(D)
-    KS = np.empty((4, D))
-    T = np.empty((0, TD))
-    TY = np.empty((0, TD))
-    TK = np.empty((4, 0, TD))
-    bounds = np.empty(2 * n + 2)
-    steps = np.empty(2 * n + 1, dtype=np.int64)
-    present = np.zeros((2 * n + 1, n), dtype=np.bool_)
-    keff = np.zeros((2 * n + 1, n))
+    y, Y, KS, T, TY, TK, bounds, steps, present, keff = _scratch(n, 0, TD)
     res = np.empty(nz)
     B = np.empty((nz, nz))
     ends = np.zeros(n, dtype=np.int64)
@@ -769,21 +762,11 @@ def sensitivity_one(tubes, q, F, z, step_m, steps_override, tip, J, C, Bo, dz, i
     nz = n + 2
     npar = 2 * n + 3
     nt = nz + npar
-    D = 4 * n + 19
     TD = 2 * n + 18
     RP = 2 * n + 6
     beta = q[:n]
     alpha = q[n:]
-    y = np.empty(D)
-    Y = np.empty(D)
-    KS = np.empty((4, D))
-    T = np.empty((nt, TD))
-    TY = np.empty((nt, TD))
-    TK = np.empty((4, nt, TD))
-    bounds = np.empty(2 * n + 2)
-    steps = np.empty(2 * n + 1, dtype=np.int64)
-    present = np.zeros((2 * n + 1, n), dtype=np.bool_)
-    keff = np.zeros((2 * n + 1, n))
+    y, Y, KS, T, TY, TK, bounds, steps, present, keff = _scratch(n, nt, TD)
     owner = np.empty(2 * n + 2, dtype=np.int64)
     res = np.empty(nz)
     B = np.empty((nz, nz))
