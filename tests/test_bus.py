@@ -51,6 +51,40 @@ def test_inbox_keeps_good_messages_and_reports_bad_ones(pair):
     inbox.close()
 
 
+@pytest.mark.parametrize("burst", [3, 40])
+def test_newest_only_inbox_acts_on_a_valid_command_before_any_burst_of_garbage(pair, burst):
+    """A valid command, then a burst of bad payloads (longer than the inbox keeps, 40): the
+    command is acted on, once, whatever came after it (seen in CI: 5 garbage payloads on the
+    command key pushed a lockstep command out, and the run waited for it)."""
+    from ctr_common.runtime.bus import NEWEST_KEPT
+
+    router, client = pair
+    key = Keys("t").servo_jp
+    acted: list[JointCommand] = []
+    gate = __import__("threading").Event()
+
+    def slow(msg):  # the inbox's thread is busy while the burst arrives
+        acted.append(msg)
+        gate.wait(2.0)
+
+    inbox = Inbox(router, key, JointCommand, on_message=slow, newest_only=True)
+    time.sleep(0.2)
+    client.put(key, encode(JointCommand(q=np.zeros(6), tick=1)))
+    time.sleep(0.2)  # tick 1 is being acted on (slowly)
+    client.put(key, encode(JointCommand(q=np.ones(6), tick=2)))
+    for i in range(burst):
+        client.put(key, b"junk" * (i + 1))
+    time.sleep(0.5)
+    gate.set()
+    deadline = time.monotonic() + 3.0
+    while len(acted) < 2 and time.monotonic() < deadline:
+        time.sleep(0.02)
+    assert [m.tick for m in acted] == [1, 2]
+    assert inbox.rejected == burst
+    assert burst <= NEWEST_KEPT or inbox.dropped >= burst - NEWEST_KEPT
+    inbox.close()
+
+
 def test_request_collects_replies_and_times_out(pair):
     router, client = pair
     key = "t/q"

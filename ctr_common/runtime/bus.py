@@ -181,9 +181,10 @@ class Inbox:
 
     With ``newest_only``, Zenoh's delivery thread only keeps the newest payloads (the last
     ``NEWEST_KEPT``), and a thread of the inbox decodes and checks them newest first, acting on
-    the first valid one: a flood of samples costs their copies, not their decoding, the newest
-    valid one is acted on next whatever arrived before it, and a bad payload that arrives just
-    after a valid one does not make it lost.
+    the first valid one (``on_message`` runs for it alone: a burst never becomes a backlog).
+    A payload pushed out of the kept ones before that thread saw it is checked as it leaves,
+    and kept aside if valid, so that no burst of bad payloads after a valid one, however long,
+    makes it lost: the newest valid payload is always the one acted on next.
     """
 
     session: zenoh.Session
@@ -204,7 +205,10 @@ class Inbox:
     latency_s: deque = field(default_factory=lambda: deque(maxlen=5000))
 
     def __post_init__(self) -> None:
-        self._raw: deque[bytes] = deque(maxlen=NEWEST_KEPT)
+        self._raw: deque[tuple[int, bytes]] = deque()  # (arrival number, payload)
+        self._arrived = 0        # payloads arrived (newest_only)
+        self._acted = -1         # arrival number of the newest payload acted on
+        self._aside: tuple[int, Message] | None = None  # newest valid one pushed out
         self._raw_cond = threading.Condition()
         self._closed = False
         self._thread: threading.Thread | None = None
@@ -218,33 +222,69 @@ class Inbox:
 
     def _keep_newest(self, sample: zenoh.Sample) -> None:
         raw = sample.payload.to_bytes()
+        out = None
         with self._raw_cond:
-            if len(self._raw) == self._raw.maxlen:
-                self.dropped += 1  # the oldest kept one is overtaken undecoded
-            self._raw.append(raw)
+            self._raw.append((self._arrived, raw))
+            self._arrived += 1
+            if len(self._raw) > NEWEST_KEPT:
+                out = self._raw.popleft()  # overtaken before the inbox's thread saw it
             self._raw_cond.notify()
+        if out is None:
+            return
+        msg = self._checked(out[1])  # as it leaves: a valid one is kept aside, not lost
+        with self._raw_cond:
+            if msg is None:
+                self.dropped += 1
+            elif out[0] > self._acted and (self._aside is None or out[0] > self._aside[0]):
+                if self._aside is not None:
+                    self.dropped += 1
+                self._aside = (out[0], msg)
+            else:
+                self.dropped += 1
 
     def _drain(self) -> None:
         while True:
             with self._raw_cond:
-                while not self._raw and not self._closed:
+                while not self._raw and self._aside is None and not self._closed:
                     self._raw_cond.wait()
                 if self._closed:
                     return
                 pending = list(self._raw)
                 self._raw.clear()
+                aside, self._aside = self._aside, None
             # newest first; the first valid one is acted on, the older ones are overtaken
-            for i, raw in enumerate(reversed(pending)):
-                if self._on_payload(raw):
-                    with self._raw_cond:
-                        self.dropped += len(pending) - 1 - i
+            for i, (number, raw) in enumerate(reversed(pending)):
+                msg = self._checked(raw)
+                if msg is not None:
+                    self._act(number, msg, overtaken=len(pending) - 1 - i + (aside is not None))
                     break
+            else:
+                if aside is not None:
+                    self._act(aside[0], aside[1], overtaken=0)
+
+    def _act(self, number: int, msg: Message, overtaken: int) -> None:
+        with self._raw_cond:
+            if number <= self._acted:  # a newer one was acted on meanwhile
+                self.dropped += 1
+                return
+            self._acted = number
+            self.dropped += overtaken
+        self._keep(msg)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         self._on_payload(sample.payload.to_bytes())
 
     def _on_payload(self, raw: bytes) -> bool:
         """Decode, check and keep one payload; whether it was accepted."""
+        msg = self._checked(raw)
+        if msg is None:
+            return False
+        self._keep(msg)
+        return True
+
+    def _checked(self, raw: bytes) -> Message | None:
+        """The payload decoded and checked (guard, accept), or None with the rejection
+        counted and reported."""
         try:
             msg = decode(raw, self.kind)
             why = self.guard.check(msg) if self.guard is not None else ""
@@ -258,7 +298,11 @@ class Inbox:
             with self._cond:
                 self.rejected += 1
             self.on_reject(f"{self.key}: rejected: {why}")
-            return False
+            return None
+        return msg
+
+    def _keep(self, msg: Message) -> None:
+        """Make ``msg`` the latest and hand it to ``on_message``."""
         with self._cond:
             self.latest = msg
             self.received_at = time.monotonic()
@@ -268,7 +312,6 @@ class Inbox:
             self._cond.notify_all()
         if self.on_message is not None:
             self.on_message(msg)
-        return True
 
     def wait(self, pred: Callable[[Message], bool], timeout_s: float) -> Message | None:
         deadline = time.monotonic() + timeout_s
