@@ -144,23 +144,22 @@ class Launcher:
         return Child(name, service, proc, log_path)
 
     def _realtime_priorities(self) -> None:
-        """In realtime runs, put the control path (controller, driver, workers, and this
-        process, whose router every message crosses in client mode) under the SCHED_FIFO
-        policy at ``[run] realtime_priority`` so that the plant simulation and everything
-        else on the machine cannot delay a control period; skipped (with a warning) where
-        the OS does not allow it."""
+        """In realtime runs, put the control path (controller, driver, workers) under the
+        SCHED_FIFO policy at ``[run] realtime_priority`` so that the plant simulation and
+        everything else on the machine cannot delay a control period; skipped (with a
+        warning) where the OS does not allow it. (The launcher's own router threads were
+        tried at FIFO too: no measurable change in latency, so they are left as they are.)"""
         prio = self.deploy.run.realtime_priority
         if self.deploy.mode != "realtime" or prio <= 0 or not hasattr(os, "sched_setscheduler"):
             return
-        path = [("launcher", os.getpid())] + [
-            (c.name, c.proc.pid) for c in self.children
-            if c.service not in ("plant", "camera", "triangulation")]
-        for name, pid in path:
+        for c in self.children:
+            if c.service in ("plant", "camera", "triangulation"):
+                continue
             try:  # every thread of the process: Zenoh's delivery threads too
-                for tid in os.listdir(f"/proc/{pid}/task"):
+                for tid in os.listdir(f"/proc/{c.proc.pid}/task"):
                     os.sched_setscheduler(int(tid), os.SCHED_FIFO, os.sched_param(prio))
             except (PermissionError, OSError) as exc:
-                msg = f"could not give {name} realtime priority {prio}: {exc}"
+                msg = f"could not give {c.name} realtime priority {prio}: {exc}"
                 self.warnings.append(msg)
                 sys.stderr.write(f"ctr launch: {msg}\n")
                 return
