@@ -132,7 +132,6 @@ class Sensitivities(NamedTuple):
     J: np.ndarray      # (B, 3, 2n) dx/dq: m/m (beta), m/rad (alpha)
     C: np.ndarray      # (B, 3, 3) dx/dF, m/N
     ok: np.ndarray     # (B,) the row's residual is converged and its B regular
-    det_b: np.ndarray  # (B,) det of the residual Jacobian (the margin's numerator)
     B: np.ndarray      # (B, n+2, n+2) residual Jacobian dr/dz (loaded form; chord steps)
     dz: np.ndarray     # (B, n+2, 2n+3) dz/d[beta, alpha, F]: how the unknowns move
 
@@ -358,7 +357,7 @@ class Model:
         _k.sensitivities_many(self._tubes, Q, Fs, Zs, self.step_m,
                               np.ascontiguousarray(grid, dtype=np.int64), tips, J, C, Bo, dz,
                               info)
-        return Sensitivities(tips, J, C, self._sens_ok(J, C, info), info[:, 2].copy(), Bo, dz)
+        return Sensitivities(tips, J, C, self._sens_ok(J, C, info), Bo, dz)
 
     def solution_sensitivities(self, sol: Solution) -> Sensitivities:
         """:meth:`sensitivities` of a converged solution (one row, its own unknowns and grid,
