@@ -135,3 +135,32 @@ def test_bus_config_is_checked():
     z = BusConfig(mode="client", connect=("tcp/127.0.0.1:7448",), multicast=True).zenoh_config()
     assert json.loads(z.get_json("mode")) == "client"
     assert json.loads(z.get_json("scouting/multicast/enabled")) is True
+
+
+def test_a_session_waits_for_a_router_that_starts_late_and_not_for_one_that_refuses():
+    """``open_session(wait_s=)`` joins a router that starts listening 1 s after it began (a
+    remote worker started before its launcher); with nothing listening it gives up after
+    ``wait_s`` with Zenoh's error."""
+    import threading
+
+    from ctr_common.runtime.bus import wait_listening
+
+    port = _port()
+    ep = (f"tcp/127.0.0.1:{port}",)
+    t0 = time.monotonic()
+    assert not wait_listening(ep, 0.5)
+    assert 0.4 < time.monotonic() - t0 < 3.0
+    with pytest.raises(zenoh.ZError):
+        open_session(BusConfig(mode="client", connect=ep), wait_s=0.5)
+    box = {}
+    late = threading.Timer(1.0, lambda: box.setdefault(
+        "router", open_session(BusConfig(mode="router", listen=ep))))
+    late.start()
+    try:
+        t0 = time.monotonic()
+        with open_session(BusConfig(mode="client", connect=ep), wait_s=20.0) as s:
+            assert time.monotonic() - t0 > 0.9
+            assert str(s.zid())
+    finally:
+        late.join()
+        box["router"].close()

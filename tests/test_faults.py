@@ -44,7 +44,8 @@ def test_a_worker_answering_nan_is_ignored_and_its_share_moves(tmp_path):
     keys = Keys("ctr1", sec.run_id)
     bus = BusConfig(mode="client", connect=(f"tcp/127.0.0.1:{port}",))
     answered = [0]
-    with open_session(bus.with_settings(sec.zenoh_settings("worker-liar"))) as s:
+    # members.json is written before the launcher's router listens: wait for the router
+    with open_session(bus.with_settings(sec.zenoh_settings("worker-liar")), wait_s=60) as s:
         def on_query(query):
             req = decode(query.payload.to_bytes(), SolveRequest)
             query.reply(keys.solve("worker-liar"), _nan_reply(req, "worker-liar"))

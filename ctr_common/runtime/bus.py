@@ -32,6 +32,7 @@ __all__ = [
     "request",
     "service_bus",
     "wait_first",
+    "wait_listening",
     "wait_tick",
 ]
 
@@ -112,9 +113,42 @@ def service_bus(run_bus: BusConfig) -> BusConfig:
                      connect=run_bus.connect or run_bus.listen, multicast=run_bus.multicast)
 
 
-def open_session(cfg: BusConfig) -> zenoh.Session:
-    """Open a session (use it as a context manager so that it is closed)."""
+def open_session(cfg: BusConfig, wait_s: float = 0.0) -> zenoh.Session:
+    """Open a session (use it as a context manager so that it is closed).
+
+    ``wait_s`` > 0: first wait up to that long for one of the endpoints ``cfg`` dials to
+    accept a TCP connection (a remote worker started before the launcher's router listens),
+    then open once. A router that is up but refuses the session (credentials, certificate)
+    is not retried: that :class:`zenoh.ZError` is raised at once.
+    """
+    if wait_s > 0 and cfg.connect:
+        wait_listening(cfg.connect, wait_s)
     return zenoh.open(cfg.zenoh_config())
+
+
+def wait_listening(endpoints: tuple[str, ...], wait_s: float) -> bool:
+    """Whether one of ``endpoints`` (``tcp/`` or ``tls/HOST:PORT``) accepts a TCP connection
+    within ``wait_s`` seconds (tried every 0.2 s; other protocols count as listening)."""
+    import socket
+
+    addrs = []
+    for ep in endpoints:
+        proto, _, addr = ep.partition("/")
+        host, _, port = addr.partition("#")[0].rpartition(":")
+        if proto not in ("tcp", "tls") or not port.isdigit():
+            return True
+        addrs.append((host.strip("[]"), int(port)))
+    deadline = time.monotonic() + wait_s
+    while True:
+        for addr in addrs:
+            try:
+                with socket.create_connection(addr, timeout=0.5):
+                    return True
+            except OSError:
+                pass
+        if time.monotonic() + 0.2 > deadline:
+            return False
+        time.sleep(0.2)
 
 
 @dataclass

@@ -133,7 +133,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--launcher-pid", type=int, default=None,
                    help="stop when this process (the launcher) dies")
     p.add_argument("--duration", type=float, default=None)
-    return p.parse_args(argv)
+    p.add_argument("--join-wait", type=float, default=30.0, metavar="SECONDS",
+                   help="wait this long for the router to listen before joining the bus (a "
+                        "remote worker started before its launcher); default 30")
+    args = p.parse_args(argv)
+    if not (args.join_wait >= 0.0 and args.join_wait < 3600.0):  # NaN fails both
+        p.error(f"--join-wait {args.join_wait!r}: give seconds in [0, 3600)")
+    return args
 
 
 def main(service: str, run: Callable[[Context], int], argv: list[str] | None = None) -> int:
@@ -172,7 +178,7 @@ def main(service: str, run: Callable[[Context], int], argv: list[str] | None = N
     keys = Keys(deploy.run.robot_key, args.run_id)
     run_dir = Path(args.run_dir) if args.run_dir else None
     try:
-        session_cm = open_session(bus)
+        session_cm = open_session(bus, wait_s=args.join_wait)
     except zenoh.ZError as exc:
         log.error("cannot join the run's bus: %s", str(exc).split(" at ")[0])
         return 1
