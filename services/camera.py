@@ -1,6 +1,10 @@
 """One camera: frames from a device, a video file, or rendered from the plant's truth; HSV
 marker detection; ``camera/<id>/detection`` for every frame (with the reason when there is no
-marker) and ``camera/<id>/info`` (its calibrated model, as a query).
+marker) and ``camera/<id>/info`` (its calibrated model, as a query). When the controller
+announces a held pose (``calibration/pose``, ``[controller] task = "poses"``), the next frame
+taken while it is held also gives the robot's centreline, ``camera/<id>/centreline``
+(segmented against a frame of the empty scene: rendered cameras only; a device camera says
+why it has none).
 
 At start-up the camera's world pose is found from the asymmetric circle grid averaged over 30
 views (``[cameras] calibrate_at_start``); the grid is not looked at afterwards. A capture
@@ -19,8 +23,16 @@ import time
 import cv2
 import numpy as np
 
-from ctr_common.runtime.messages import CameraDetection, CameraInfo, PlantTruth, encode
+from ctr_common.runtime.messages import (
+    CameraCentreline,
+    CameraDetection,
+    CameraInfo,
+    PlantTruth,
+    PoseReached,
+    encode,
+)
 from ctr_common.runtime.service import Context, main
+from ctr_common.vision.backbone import view_centreline
 from ctr_common.vision.calibrate import startup_extrinsics
 from ctr_common.vision.camera import (
     RenderedSource,
@@ -94,6 +106,49 @@ def run(ctx: Context) -> int:
             ticks.put(tr)
 
     inbox = ctx.inbox(ctx.keys.truth, PlantTruth, on_message=on_truth)
+    # a held pose whose shape this camera has still to take (the newest announced)
+    pending: list[PoseReached | None] = [None]
+    background: list[np.ndarray | None] = [None]
+
+    def on_pose(msg: PoseReached) -> None:
+        if msg.reached:
+            pending[0] = msg
+
+    poses = ctx.inbox(ctx.keys.pose_reached, PoseReached, single_source=True,
+                      on_message=on_pose)
+    centreline_key = ctx.keys.centreline(cam_id)
+
+    def take_shape(image: np.ndarray, frame_no: int, tick: int, t_capture: float) -> None:
+        """The centreline for the pending pose, from a frame taken while it is held (lockstep:
+        a tick after its announcement, up to its end; realtime: captured after it)."""
+        req = pending[0]
+        if req is None:
+            return
+        if lockstep and not (req.tick < tick <= req.until_tick):
+            if tick > req.until_tick:
+                pending[0] = None
+                ctx.log.warning("pose %d: no frame while it was held", req.pose)
+            return
+        if not lockstep and t_capture <= req.stamp:
+            return
+        pending[0] = None
+        msg = CameraCentreline(camera_id=cam_id, pose=req.pose, tick=tick, frame=frame_no,
+                               capture_time=t_capture)
+        if cfg.source != "rendered":
+            msg.status, msg.reason = "NO_BACKGROUND", (
+                "a device camera has no frame of the empty scene to segment against: click "
+                "the backbone points (ctr_common/vision/backbone.py)")
+        else:
+            if background[0] is None:
+                background[0] = render_frame(true_cam, noise_std=cfg.noise_std_grey,
+                                             rng=seed + 999_983)
+            line, marker = view_centreline(model, image, background[0], detector=detector)
+            msg.line_px = line.reshape(-1, 2)
+            if marker is not None:
+                msg.marker_px = marker
+            if len(line) < 2:
+                msg.status, msg.reason = "NO_LINE", f"{len(line)} centreline points found"
+        ctx.publish(centreline_key, msg)
 
     recorded = [0, 0]  # JPEG bytes and frames recorded
 
@@ -111,6 +166,7 @@ def run(ctx: Context) -> int:
                 ctx.log.error("camera %s frozen: the same frame %d times", cam_id,
                               freeze.repeats + 1)
             return
+        take_shape(image, frame_no, tick, t_capture)
         det = detector.detect(image)
         msg = CameraDetection(
             centroid_px=(np.asarray(det.centroid_px, float) if det.ok else np.full(2, np.nan)),
@@ -127,10 +183,10 @@ def run(ctx: Context) -> int:
                 jpeg_quality=cfg.record_jpeg_quality)
             recorded[1] += 1
 
+    seed = cfg.seed * 1_000_003 + idx * 7_777
     if not ctx.wait_for_start():
         info_q.undeclare()
         return 0
-    seed = cfg.seed * 1_000_003 + idx * 7_777
     if lockstep:
         frame_no = 0
         while not ctx.stop.is_set():
@@ -170,6 +226,7 @@ def run(ctx: Context) -> int:
             analyse(fr.image, fr.seq, tick, fr.capture_time_s)
         th.join(timeout=2.0)
     inbox.close()
+    poses.close()
     info_q.undeclare()
     if source is not None:
         source.close()

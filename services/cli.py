@@ -357,7 +357,7 @@ def _launch(args: argparse.Namespace) -> int:
             merged = merge_run_recordings(run_dir)
         except (RuntimeError, ImportError) as exc:
             print(f"ctr launch: could not merge the recordings: {exc}", file=sys.stderr)
-    law = spec.controller.law
+    law = spec.controller_name
     s = res["controllers"][law]
     if s.get("steps"):
         rows = [("controller", f"{law} ({res['mode']})"), ("steps", s["steps"]),
@@ -591,17 +591,25 @@ def _calibrate_args(p: argparse.ArgumentParser) -> None:
                    help="grid spacing in m (half the distance of circles in one row)")
     q.add_argument("--every", type=int, default=15, help="use every N-th video frame")
     q.add_argument("--min-views", type=int, default=8, help="fewest frames with the grid")
-    c = sub.add_parser("collect", help="backbone shapes of the deploy's simulated rig, for "
-                                       "'ctr calibrate model'")
+    c = sub.add_parser("collect", help="backbone shapes of the deploy's robot at seeded "
+                                       "configurations, for 'ctr calibrate model'")
     c.add_argument("--deploy", default=None, metavar="FILE",
-                   help="deploy file (default: the built-in sim): its design, [plant] and "
-                        "[cameras]")
+                   help="deploy file (default: the built-in sim): its services, cameras, "
+                        "design, [plant] and [poses]")
     c.add_argument("--configs", type=int, default=25, help="configurations (default 25)")
     c.add_argument("--seed", type=int, default=1, help="seed of the configurations")
+    c.add_argument("--run-dir", default=None, metavar="DIR",
+                   help="the collection run's folder (default runs/collect-<time>)")
+    c.add_argument("--mode", choices=("lockstep", "realtime"), default=None,
+                   help="the run's mode (default: the deploy's)")
+    c.add_argument("--in-process", action="store_true",
+                   help="pose the simulated plant and render the cameras in this process, "
+                        "without the services (faster; takes --load)")
     c.add_argument("--load", nargs=3, type=float, default=(0.0, 0.0, 0.0),
-                   metavar=("FX", "FY", "FZ"), help="known tip load of the loaded samples (N)")
+                   metavar=("FX", "FY", "FZ"), help="--in-process: known tip load of the "
+                   "loaded samples (N); through the system the loads are [plant] springs")
     c.add_argument("--loaded-every", type=int, default=0, metavar="K",
-                   help="every K-th sample carries --load (0: none)")
+                   help="--in-process: every K-th sample carries --load (0: none)")
     c.add_argument("--out", required=True, metavar="SHAPES.json")
     m = sub.add_parser("model", help="fit each tube's E and G to measured backbone shapes")
     m.add_argument("shapes", metavar="SHAPES.json", help="ctr-shapes/1 file")
@@ -651,9 +659,25 @@ def _calibrate(args: argparse.Namespace) -> int:
 
 def _calibrate_collect(args: argparse.Namespace) -> int:
     from ctr_common.runtime.config import load_deploy
-    from ctr_common.sim.shape_collection import collect_shapes
 
+    if args.configs < 1:
+        raise ValueError(f"--configs {args.configs}: give at least 1")
     deploy = load_deploy(args.deploy)
+    doc = _collect_in_process(args, deploy) if args.in_process else \
+        _collect_through_system(args, deploy)
+    if doc is None:
+        return 1
+    for why in doc["skipped"]:
+        print(f"ctr calibrate collect: skipped {why}", file=sys.stderr)
+    Path(args.out).write_text(json.dumps(doc))
+    loaded = sum(any(s["force_n"]) for s in doc["samples"])
+    print(f"wrote {args.out}: {len(doc['samples'])} shapes ({loaded} loaded), "
+          f"{len(doc['skipped'])} configurations skipped")
+    return 0 if doc["samples"] else 1
+
+
+def _collect_in_process(args: argparse.Namespace, deploy) -> dict:
+    from ctr_common.sim.shape_collection import collect_shapes
 
     def show(k: int, total: int, what: str) -> None:
         print(f"\rconfiguration {k}/{total}: {what}   ", end="", file=sys.stderr, flush=True)
@@ -661,15 +685,37 @@ def _calibrate_collect(args: argparse.Namespace) -> int:
     doc = collect_shapes(deploy, args.configs, seed=args.seed, loaded_every=args.loaded_every,
                          load_n=args.load, progress=show)
     print(file=sys.stderr)
-    for why in doc["skipped"]:
-        print(f"ctr calibrate collect: skipped {why}", file=sys.stderr)
     if deploy.robot.design.endswith(".toml") and not Path(deploy.robot.design).is_absolute():
         doc["robot"] = str((Path(deploy.source).parent / deploy.robot.design).resolve())
-    Path(args.out).write_text(json.dumps(doc))
-    loaded = sum(any(s["force_n"]) for s in doc["samples"])
-    print(f"wrote {args.out}: {len(doc['samples'])} shapes ({loaded} loaded), "
-          f"{len(doc['skipped'])} configurations skipped")
-    return 0 if doc["samples"] else 1
+    return doc
+
+
+def _collect_through_system(args: argparse.Namespace, deploy) -> dict | None:
+    """Launch the deploy's services with the poses task and the shape collector; the shapes
+    are what the collector wrote (None, with the reason printed, when the run failed)."""
+    from ctr_common.runtime.config import load_deploy
+    from services.launcher import Launcher, collection_deploy
+
+    if args.loaded_every or any(args.load):
+        raise ValueError("--load and --loaded-every are for --in-process; through the system "
+                         "the tip loads are the deploy's [plant] springs")
+    spec = collection_deploy(deploy, args.configs, args.seed, args.mode)
+    run_dir = run_folder(args.run_dir or time.strftime("runs/collect-%Y%m%d-%H%M%S"))
+    path = run_dir / "collect.toml"
+    path.write_text(spec.to_toml())
+    print(f"ctr calibrate collect: {args.configs} configurations through the system, "
+          f"{spec.run.duration_s:.1f} s of run ({spec.run.mode}); run folder {run_dir}",
+          file=sys.stderr)
+    launcher = Launcher(load_deploy(path), run_dir, str(path), status_line=False)
+    rc, res = launcher.run(spec.run.duration_s)
+    shapes = run_dir / "shapes.json"
+    if rc not in (0, 3) or not shapes.exists():
+        print(f"ctr calibrate collect: the collection run failed (exit {rc}): "
+              f"{res.get('message', '')}", file=sys.stderr)
+        return None
+    doc = json.loads(shapes.read_text())
+    doc["source"]["run_dir"] = str(run_dir)
+    return doc
 
 
 def _calibrate_model(args: argparse.Namespace) -> int:

@@ -1,4 +1,6 @@
-"""The controller process: one of the three laws at period T, on the measured tip.
+"""The controller process: one of the three laws at period T, on the measured tip; or, with
+``[controller] task = "poses"``, the robot taken through the ``[poses]`` configurations in joint
+space (ctr_common/control/poses.py), each held pose announced on ``calibration/pose``.
 
 Each tick it runs one :class:`ctr_common.control.steering.Steering` step (the perturbed solves
 spread over the live model workers by :class:`ctr_common.control.worker_pool.WorkerPool`),
@@ -17,21 +19,27 @@ import time
 import numpy as np
 
 from ctr_common.control.laws import ControlGains, ControlStop
+from ctr_common.control.limits import enforce_limits
 from ctr_common.control.setpoint import set_point
 from ctr_common.control.steering import Steering, SteeringConfig
 from ctr_common.control.worker_pool import WorkerPool
 from ctr_common.model.mechanics import Model
+from ctr_common.model.springs import solve_with_springs
 from ctr_common.runtime.bus import wait_first, wait_tick
 from ctr_common.runtime.clock import make_clock
 from ctr_common.runtime.messages import (
     ControllerStatus,
     JointCommand,
     JointState,
+    PoseReached,
     TipMeasurement,
     TipUnavailable,
 )
 from ctr_common.runtime.service import Context, main
 from ctr_common.runtime.states import ControllerState, DriverState
+
+#: a pose is reached when every measured joint is this close to it (m, rad)
+POSE_TOL_M, POSE_TOL_RAD = 2e-4, 2e-3
 
 
 def run(ctx: Context) -> int:
@@ -50,6 +58,9 @@ def run(ctx: Context) -> int:
         gradient=cfg.gradient),
         row_solver=pool)
     traj = ctx.deploy.desired_trajectory(ctx.robot, ctx.q0)
+    poses = ctx.deploy.pose_schedule(ctx.robot, ctx.q0) if cfg.task == "poses" else None
+    guess = [None]  # the model's last solution, poses task (warm start)
+    springs = tuple(ctx.deploy.plant.springs)  # known springs at the tip: part of the model
     tips = ctx.inbox(ctx.keys.measured_cp, TipMeasurement)
     unavailable = ctx.inbox(ctx.keys.tip_unavailable, TipUnavailable)
     joints = ctx.inbox(ctx.keys.measured_js, JointState)
@@ -65,15 +76,68 @@ def run(ctx: Context) -> int:
         status(ControllerState.PAUSED, k, t, reason, due_stamp=due)
         return cmd
 
+    progress = [0]  # the poses task's place in its schedule: ticks held do not advance it
+
+    def pose_step(js: JointState, meas: TipMeasurement | None, k: int, t: float, due: float
+                  ) -> tuple[JointCommand, bool]:
+        """One tick of the poses task: the schedule's next command (made safe), the pose
+        announced where its hold starts, and the nominal model's tip at the measured joints as
+        the desired tip (so the run's error is the model's error against the cameras; none
+        when the cameras give no tip: the task moves in joint space without it). Returns the
+        command and whether its deadline was missed (realtime)."""
+        t0 = time.perf_counter()
+        p = progress[0]
+        progress[0] += 1
+        q_cmd, events = enforce_limits(poses.at(p), js.q, ctx.robot)
+        i = poses.pose_announced_at(p)
+        if i is not None:
+            n = ctx.robot.n
+            off = np.abs(js.q - poses.targets[i])
+            ok = bool(off[:n].max() <= POSE_TOL_M and off[n:].max() <= POSE_TOL_RAD)
+            why = "" if ok else (f"measured joints off the pose by {1e3 * off[:n].max():.3f} "
+                                 f"mm, {off[n:].max():.4f} rad")
+            ctx.publish(ctx.keys.pose_reached, PoseReached(
+                q=poses.targets[i], q_measured=js.q, pose=i, tick=k,
+                until_tick=k + poses.hold_ticks - 1, t_sim=t, reached=ok, reason=why))
+            ctx.log.info("pose %d of %d %s at t = %.2f s%s", i + 1, len(poses.targets),
+                         "held" if ok else "NOT reached", t, f": {why}" if why else "")
+        sol = (solve_with_springs(model, js.q, springs, guess[0]) if springs
+               else model.solve(js.q, guess=guess[0]))
+        guess[0] = sol.guess if sol.converged else None
+        x_model = sol.tip if sol.converged else np.full(3, np.nan)
+        tip = meas.tip if meas is not None else np.full(3, np.nan)
+        cmd = JointCommand(q=q_cmd, tick=k, t_sim=t, meas_stamp=meas.stamp if meas else 0.0,
+                           held_ms=1e3 * (time.perf_counter() - t0))
+        ctx.publish(ctx.keys.servo_jp, cmd)
+        step_ms = 1e3 * (time.perf_counter() - t0)
+        err = float(np.linalg.norm(tip - x_model))
+        st = ControllerStatus.without_step(ControllerState.ENABLED, "" if sol.converged else
+                                           f"model: {sol.reason}", tick=k, t_sim=t,
+                                           x_measured=tip, meas_tick=meas.tick if meas else -1,
+                                           due_stamp=due)
+        st.x_desired, st.error_m, st.margin, st.step_ms = x_model, err, sol.margin, step_ms
+        st.lateness_ms = 1e3 * (cmd.stamp - due)
+        st.deadline_missed = ctx.mode != "lockstep" and st.lateness_ms > 1e3 * period
+        st.limited, st.limit_kinds = [str(e) for e in events], [str(e.kind) for e in events]
+        ctx.publish(ctx.keys.status("controller"), st)
+        if ctx.recorder is not None:
+            ctx.recorder.log_step(k, t, tip_measured=tip, tip_desired=x_model,
+                                  joints=js.q, scalars={"tip_error_mm": 1e3 * err,
+                                                        "model_margin": sol.margin,
+                                                        "step_ms": step_ms})
+        return cmd, st.deadline_missed
+
     K = round(duration / period)
     steering.prime(ctx.q0)  # the first step starts warm, with every kernel loaded
     if not ctx.wait_for_start():
         return 0
-    ctx.log.info("running %s for %d steps (%d model workers)", cfg.law, K, len(pool.workers()))
+    ctx.log.info("running %s for %d steps (%d model workers)",
+                 cfg.law if poses is None else f"{len(poses.targets)} poses", K,
+                 len(pool.workers()))
     misses = 0
     lockstep = ctx.mode == "lockstep"
     clock = make_clock(ctx.mode, period, ctx.stop)
-    if ctx.recorder is not None:
+    if ctx.recorder is not None and poses is None:
         ctx.recorder.log_static_path(np.array([traj.at(clock.time_of(k))[0] for k in range(K)]))
     if not lockstep:  # tick 0 is due once the first tip and joint state are in
         t0 = time.monotonic()
@@ -107,14 +171,18 @@ def run(ctx: Context) -> int:
                     what for what, m in (("joint state", js), ("tip measurement", meas))
                     if m is None), k)
                 return 1
-            if isinstance(meas, TipUnavailable):  # no tip from bad data: hold, say why
+            if isinstance(meas, TipUnavailable) and poses is not None:
+                meas = None  # the poses task moves in joint space: it goes on without a tip
+            elif isinstance(meas, TipUnavailable):  # no tip from bad data: hold, say why
                 last = hold(js, k, t, f"no tip: {meas.reason}", due)
                 k += 1
                 continue
         else:
             meas, recv = tips.fresh_with_stamp(cfg.max_measurement_age_s)
             js, js_recv = joints.fresh_with_stamp(cfg.max_measurement_age_s)
-            if meas is None or js is None:
+            if js is not None and meas is None and poses is not None:
+                pass  # the poses task needs the joints only
+            elif meas is None or js is None:
                 misses += 1
                 status(ControllerState.PAUSED, k, t, "stale measurement or joint state: no "
                        "command sent", deadline_missed=True, due_stamp=due)
@@ -122,6 +190,11 @@ def run(ctx: Context) -> int:
                 continue
         if js.state == DriverState.FAULT:  # the driver holds until reset: hold with it
             last = hold(js, k, t, "driver FAULT: holding until it is reset", due)
+            k += 1
+            continue
+        if poses is not None:
+            last, missed = pose_step(js, meas, k, t, due)
+            misses += int(missed)
             k += 1
             continue
         xd, xd_dot = traj.at(t)

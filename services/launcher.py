@@ -388,7 +388,7 @@ class Launcher:
         FAULT, hold and deadline miss (docs/architecture.md, "Exit codes")."""
         log = col.log(self.robot, self.deploy.mode == "realtime")
         summary = summarize(log)
-        law = self.deploy.controller.law
+        law = self.deploy.controller_name
         planned = round(self.deploy.run.duration_s / self.deploy.run.control_period_s)
         final = col.final
         steps_run = (final.tick if final is not None
@@ -464,6 +464,37 @@ def merge_run_recordings(run_dir: Path) -> Path | None:
 
 
 # ------------------------------------------------------------------ experiments on the system
+def _with_absolute_paths(base: DeployConfig) -> DeployConfig:
+    """``base`` with its design file and TLS folder as absolute paths, so that it can be
+    written anywhere."""
+    design = base.robot.design
+    if design.endswith(".toml") and not Path(design).is_absolute() and not \
+            base.source.startswith("<"):
+        design = str((Path(base.source).parent / design).resolve())
+    tls = base.tls_folder
+    return replace(base, robot=replace(base.robot, design=design),
+                   bus=replace(base.bus, tls_dir=str(tls) if tls else ""))
+
+
+def collection_deploy(base: DeployConfig, count: int, seed: int,
+                      mode: str | None = None) -> DeployConfig:
+    """``base`` set up to collect ``count`` backbone shapes through the system (``ctr
+    calibrate collect``): the controller's poses task over ``[poses]`` ``count`` seeded
+    (``seed``) configurations, the shape collector beside the cameras, and the run exactly as
+    long as the pose schedule. ValueError when ``base`` has no cameras."""
+    if "camera" not in base.services.start:
+        raise ValueError(f"{base.source}: collecting shapes needs the cameras in [services] "
+                         "start")
+    start = (*(s for s in base.services.start if s != "shape_collector"), "shape_collector")
+    spec = replace(_with_absolute_paths(base),
+                   controller=replace(base.controller, task="poses"),
+                   poses=replace(base.poses, count=count, seed=seed),
+                   services=replace(base.services, start=start))
+    sched = spec.pose_schedule()
+    return replace(spec, run=replace(spec.run, duration_s=sched.duration_s,
+                                     mode=mode or base.run.mode), source="<collect>")
+
+
 def trial_deploy(base: DeployConfig, scenario, mode: str | None = None) -> DeployConfig:
     """``base`` with one experiment trial's settings (a :class:`ctr_common.sim.closed_loop.
     Scenario`): its duration and period, law and gains, force task, trajectory, plant seed,
@@ -484,12 +515,8 @@ def trial_deploy(base: DeployConfig, scenario, mode: str | None = None) -> Deplo
         raise ValueError("a trial with a non-isotropic gain K cannot run through a deploy file")
     traj = trajectory_to_dict(scenario.trajectory)
     kind = traj.pop("type")
-    design = base.robot.design
-    if design.endswith(".toml") and not Path(design).is_absolute() and not \
-            base.source.startswith("<"):
-        design = str((Path(base.source).parent / design).resolve())
-    tls = base.tls_folder
-    robot = replace(base.robot, design=design)
+    base = _with_absolute_paths(base)
+    robot = base.robot
     if scenario.q0 is not None:
         n = len(scenario.q0) // 2
         robot = replace(robot, start_beta_m=tuple(scenario.q0[:n]),
@@ -498,7 +525,6 @@ def trial_deploy(base: DeployConfig, scenario, mode: str | None = None) -> Deplo
         base,
         run=replace(base.run, duration_s=scenario.duration_s, control_period_s=cfg.period_s,
                     mode=mode or base.run.mode),
-        bus=replace(base.bus, tls_dir=str(tls) if tls else ""),
         robot=robot,
         controller=replace(base.controller, law=cfg.law, K=float(g.K[0, 0]),
                            upsilon=g.upsilon, dls_lambda=g.dls_lambda,

@@ -66,8 +66,9 @@ def run(ctx: Context) -> int:
         from ctr_common.hardware.tip_check import TipConsistency
         from ctr_common.model.mechanics import Model
 
-        check = TipConsistency(Model(ctx.robot), warn_m=cfg.tip_warn_m, hold_m=cfg.tip_hold_m)
-        check.model.solve(ctx.q0)  # load the compiled code now, not at the first tip
+        check = TipConsistency(Model(ctx.robot), warn_m=cfg.tip_warn_m, hold_m=cfg.tip_hold_m,
+                               springs=tuple(ctx.deploy.plant.springs))
+        check.warm(ctx.q0)  # load the compiled code now, not at the first tip
 
         def on_tip(msg: TipMeasurement) -> None:
             q = driver.measured_q

@@ -10,46 +10,13 @@ lockstep publishes ``tip/unavailable`` with the reason instead, so the controlle
 
 from __future__ import annotations
 
-import json
 import sys
-import time
 
 import numpy as np
 
-from ctr_common.runtime.bus import request
-from ctr_common.runtime.messages import (
-    CameraDetection,
-    CameraInfo,
-    MessageError,
-    TipMeasurement,
-    TipUnavailable,
-    decode,
-)
+from ctr_common.runtime.messages import CameraDetection, TipMeasurement, TipUnavailable
 from ctr_common.runtime.service import Context, main
-from ctr_common.vision.camera import CameraModel
 from ctr_common.vision.triangulate import UnsynchronisedTriangulator
-
-
-def _camera_models(ctx: Context, ids: list[str], timeout_s: float = 60.0) -> list[CameraModel]:
-    models: dict[str, CameraModel] = {}
-    deadline = time.monotonic() + timeout_s
-    while len(models) < len(ids) and not ctx.stop.is_set():
-        for cam_id in ids:
-            if cam_id in models:
-                continue
-            for payload in request(ctx.session, ctx.keys.camera_info(cam_id), b"", 1.0):
-                try:
-                    info = decode(payload, CameraInfo)
-                    models[cam_id] = CameraModel.from_dict(json.loads(info.model_json),
-                                                           f"camera {cam_id} info")
-                    ctx.log.info("camera %s: %s", cam_id, info.calibration)
-                except (MessageError, ValueError) as exc:
-                    ctx.reject(f"camera {cam_id} info rejected: {exc}")
-        if time.monotonic() > deadline:
-            raise RuntimeError(f"no calibrated model from cameras {sorted(set(ids) - set(models))}")
-        if len(models) < len(ids):
-            time.sleep(0.2)
-    return [models[i] for i in ids]
 
 
 def run(ctx: Context) -> int:
@@ -105,7 +72,7 @@ def run(ctx: Context) -> int:
 
     inboxes = [ctx.inbox(ctx.keys.detection(i), CameraDetection, on_reject=ctx.reject,
                      on_message=on_detection) for i in ids]
-    models = _camera_models(ctx, ids)
+    models = ctx.camera_models(ids)
     state["tri"] = UnsynchronisedTriangulator(models, max_age_s=cfg.max_age_s,
                                               interpolate=cfg.interpolate)
     if not ctx.wait_for_start():

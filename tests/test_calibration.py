@@ -139,8 +139,8 @@ def test_collect_then_fit_recovers_the_plant_moduli(tmp_path: Path):
     rendered cameras (calibrated from the grid), the backbone found in the frames; the fit
     of those shapes moves every modulus towards the plant's."""
     shapes, fitted = tmp_path / "shapes.json", tmp_path / "fitted.toml"
-    p = _ctr("calibrate", "collect", "--configs", "12", "--load", "0", "-0.15", "0",
-             "--loaded-every", "3", "--out", str(shapes))
+    p = _ctr("calibrate", "collect", "--in-process", "--configs", "12", "--load", "0",
+             "-0.15", "0", "--loaded-every", "3", "--out", str(shapes))
     assert p.returncode == 0, p.stderr
     doc = json.loads(shapes.read_text())
     assert doc["format"] == SHAPES_FORMAT and len(doc["samples"]) >= 6
@@ -159,3 +159,48 @@ def test_collect_then_fit_recovers_the_plant_moduli(tmp_path: Path):
     # on average; 25 configurations give 18 shapes and 1.1-1.9 %, README)
     assert max(errs) < 0.09, errs
     assert np.mean(errs) < 0.7 * np.mean(starts), (errs, starts)
+
+
+def test_collect_through_the_system_equals_the_in_process_rig_and_the_fit_improves(
+        tmp_path: Path):
+    """`ctr calibrate collect` through the services in lockstep (the controller's poses task,
+    both camera services, the shape collector): the shapes it writes are those of the in-process
+    rig at the same configurations (the plant, cameras and noise seeds are the deploy's), the
+    same configurations are skipped, and the fit of those shapes makes the model's tips closer
+    to the measured ones."""
+    from tests.test_system import _deploy
+
+    # T = 0.1 s and the driver's full speed: fewer lockstep ticks between the poses
+    deploy, _ = _deploy(tmp_path, cameras=True, control_period_s=0.1,
+                        controller__max_speed_beta_m_s=0.05,
+                        controller__max_speed_alpha_rad_s=3.0)
+    system, local = tmp_path / "system.json", tmp_path / "local.json"
+    p = _ctr("calibrate", "collect", "--deploy", str(deploy), "--configs", "6", "--run-dir",
+             str(tmp_path / "collect"), "--out", str(system))
+    assert p.returncode == 0, p.stdout + p.stderr
+    q = _ctr("calibrate", "collect", "--in-process", "--deploy", str(deploy), "--configs", "6",
+             "--out", str(local))
+    assert q.returncode == 0, q.stderr
+    got, ref = json.loads(system.read_text()), json.loads(local.read_text())
+    assert got["format"] == SHAPES_FORMAT and got["source"]["through"] == "system"
+    assert len(got["samples"]) >= 3
+    assert len(got["samples"]) == len(ref["samples"])
+    assert len(got["skipped"]) == len(ref["skipped"]) == 6 - len(ref["samples"])
+    res = json.loads((tmp_path / "collect" / "results.json").read_text())
+    assert res["completed"] and res["controllers"]["poses"]["limit_violations"] == 0
+    for i, s, r in zip(got["source"]["poses"], got["samples"], ref["samples"], strict=True):
+        dq = np.array(s["q"]) - np.array(r["q"])
+        dq[3:] = (dq[3:] + math.pi) % (2 * math.pi) - math.pi  # the same angle, turned round
+        assert np.abs(dq).max() < 1e-6, (i, dq)
+        a, b = np.array(s["backbone_m"]), np.array(r["backbone_m"])
+        # the same robot seen by the same cameras; only the sensor noise differs
+        assert np.linalg.norm(a[-1] - b[-1]) < 5e-5
+        assert len(a) > 20 and abs(len(a) - len(b)) <= 3
+    fitted, report = tmp_path / "fitted.toml", tmp_path / "report.json"
+    p = _ctr("calibrate", "model", str(system), "--out", str(fitted), "--report", str(report))
+    assert p.returncode == 0, p.stderr
+    rep = json.loads(report.read_text())
+    before, after = rep["before"]["max_tip_error_mm"], rep["after"]["max_tip_error_mm"]
+    print(f"through the system: {len(got['samples'])} shapes; max tip error {before:.2f} mm "
+          f"with the design's moduli, {after:.2f} mm fitted")
+    assert after < 0.7 * before

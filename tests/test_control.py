@@ -392,3 +392,41 @@ def test_trajectory_from_dict_errors() -> None:
         trajectory_from_dict({"type": "sinusoid", **SAMPLES["sinusoid"], "period_s": "4"})
     with pytest.raises(ValueError, match="finite"):
         Line(**SAMPLES["line"]).at(math.nan)
+
+
+def test_a_pose_schedule_keeps_eq17_and_the_speeds_and_reaches_every_pose():
+    """The poses task's schedule (ctr_common/control/poses.py): every tick's command is inside
+    eq. 17 and the tip order, moves no joint faster than the speeds, ends each pose at the
+    requested angles modulo 2 pi, and holds it from its announcement on."""
+    from ctr_common.control.poses import pose_schedule, spread_configurations
+    from tests.builders import KHADEM
+
+    robot = KHADEM
+    poses = spread_configurations(robot, 5, seed=4)
+    q0 = np.array(robot.start_q, float)
+    T, vb, va = 0.05, 0.025, 1.5
+    s = pose_schedule(robot, q0, poses, period_s=T, max_speed_beta_m_s=vb,
+                      max_speed_alpha_rad_s=va, settle_s=0.3, hold_s=0.5)
+    n = robot.n
+    assert all(robot.within_limits(q[:n]) for q in s.q)
+    steps = np.abs(np.diff(np.vstack([q0, s.q]), axis=0))
+    assert steps[:, :n].max() <= vb * T * (1 + 1e-9)
+    assert steps[:, n:].max() <= va * T * (1 + 1e-9)
+    assert s.hold_ticks == 10 and s.duration_s == pytest.approx(len(s.q) * T)
+    for i, (k, want) in enumerate(zip(s.announce, poses, strict=True)):
+        assert s.pose_announced_at(int(k)) == i
+        held = s.q[k - 6:k + s.hold_ticks]  # 6 settle ticks, then the hold
+        assert np.all(held == s.targets[i])
+        d = s.targets[i] - want
+        d[n:] = (d[n:] + np.pi) % (2 * np.pi) - np.pi
+        assert np.abs(d).max() < 1e-12
+    # before a pose is turned to, the tubes are aligned (the cold solve's path to it)
+    k = s.announce[1] - 7
+    while not np.allclose(s.q[k, n:], s.q[k, n]):
+        k -= 1
+    assert np.allclose(s.q[k, :n], poses[1, :n])
+    bad = poses.copy()
+    bad[2, 0] = 0.01  # beta_1 > 0: outside eq. 17
+    with pytest.raises(ValueError, match="pose 2"):
+        pose_schedule(robot, q0, bad, period_s=T, max_speed_beta_m_s=vb,
+                      max_speed_alpha_rad_s=va, settle_s=0.3, hold_s=0.5)

@@ -372,3 +372,27 @@ def test_reconnect_leaves_a_board_estop_latched_and_reset_reports_a_refusal(how)
     finally:
         axes.close()
         emu.stop()
+
+
+def test_the_tip_check_knows_the_springs_at_the_tip():
+    """A robot held by a known 10 N/m spring: its tip agrees with the spring-loaded model at
+    its joints, so the check passes; the unloaded model puts the tip more than 10 mm away,
+    and a check without the spring would hold this healthy robot."""
+    from ctr_common.hardware.tip_check import TipConsistency
+    from ctr_common.model.mechanics import Model
+    from ctr_common.model.springs import Spring, solve_with_springs
+
+    model = Model(KHADEM)
+    q = np.array(KHADEM.start_q, float)
+    spring = (Spring(anchor_m=(0.12, 0.05, 0.12), stiffness_n_per_m=10.0),)
+    held = solve_with_springs(model, q, spring)
+    assert held.converged
+    free = model.solve(q)
+    assert np.linalg.norm(held.tip - free.tip) > 0.01
+    with_spring = TipConsistency(model, warn_m=0.005, hold_m=0.01, springs=spring)
+    without = TipConsistency(Model(KHADEM), warn_m=0.005, hold_m=0.01)
+    for _ in range(3):
+        ok = with_spring.check(q, held.tip)
+        bad = without.check(q, held.tip)
+    assert ok.action == "ok" and ok.distance_m < 1e-6
+    assert bad.action == "hold" and bad.distance_m > 0.01

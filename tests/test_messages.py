@@ -30,6 +30,11 @@ SAMPLES = [
     m.SolveRequest(Q=np.zeros((6, 6)), F=np.zeros((6, 3)), want="sensitivities"),
     m.SolveReply(tips=np.zeros((2, 3)), ok=np.array([True, False]), Z=np.zeros((2, 5)),
                  J=np.ones((2, 3, 6)), C=np.stack([np.eye(3), np.full((3, 3), np.nan)])),
+    m.PoseReached(q=np.arange(6.0), q_measured=np.arange(6.0) + 1e-5, pose=3, tick=40,
+                  until_tick=49, t_sim=2.0, reached=False, reason="off by 1 mm"),
+    m.CameraCentreline(line_px=np.random.default_rng(1).random((17, 2)) * 1000,
+                       marker_px=np.array([512.0, 300.5]), camera_id="1", pose=3, tick=41),
+    m.CameraCentreline(status="NO_BACKGROUND", reason="a device camera"),
 ]
 
 
@@ -102,6 +107,12 @@ def test_wrong_type_for_the_key_and_invalid_values():
     with pytest.raises(m.MessageError, match=r"J must be \(2, 3, 2n\)"):
         m.encode(m.SolveReply(tips=np.zeros((2, 3)), ok=np.ones(2, bool), Z=np.zeros((2, 5)),
                               J=np.zeros((1, 3, 6)), C=np.zeros((2, 3, 3))))
+    with pytest.raises(m.MessageError, match="until_tick"):
+        m.encode(m.PoseReached(tick=5, until_tick=4))
+    with pytest.raises(m.MessageError, match="line_px is not finite"):
+        m.encode(m.CameraCentreline(line_px=np.array([[1.0, np.nan], [2.0, 3.0]])))
+    with pytest.raises(m.MessageError, match="fewer than 2 line points"):
+        m.encode(m.CameraCentreline(line_px=np.zeros((1, 2))))
     # a row flagged ok whose J is not finite is refused (a worker with a broken model)
     with pytest.raises(m.MessageError, match="flagged ok carry non-finite"):
         m.encode(m.SolveReply(tips=np.zeros((1, 3)), ok=np.ones(1, bool), Z=np.zeros((1, 5)),

@@ -9,7 +9,10 @@ Whichever it is, the controller would steer with a false picture. :class:`TipCon
 solves the model at the measured joints for each tip measurement and compares (world frame,
 m). Beyond ``warn_m`` it warns, at most once a second. Beyond ``hold_m`` for ``persist``
 measurements in a row it asks for a FAULT. A single outlier of the triangulation does not
-stop the robot; a disagreement that lasts does.
+stop the robot; a disagreement that lasts does. Known springs at the tip (``[plant] springs``
+of the deploy: the rig's, or the simulated plant's) are part of the model it solves: without
+them a 3 N/m spring stretched 60 mm bends the robot 20 mm away from the unloaded model, and
+the check held a healthy robot (seen collecting calibration shapes with a spring).
 
 The bounds must lie above the model's own error on the real robot. With the design's moduli
 off by up to 10 % (the simulated plant's default), the model and the plant differ by at most
@@ -24,6 +27,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ctr_common.model.mechanics import Model
+from ctr_common.model.springs import solve_with_springs
 
 __all__ = ["TipConsistency", "TipVerdict"]
 
@@ -47,6 +51,7 @@ class TipConsistency:
     hold_m: float = 0.02
     persist: int = 3
     force_n: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    springs: tuple = ()          # :class:`ctr_common.model.springs.Spring` at the tip
     beyond: int = 0              # measurements in a row beyond hold_m
     worst_m: float = 0.0
     checked: int = 0
@@ -58,9 +63,14 @@ class TipConsistency:
             raise ValueError(f"TipConsistency: need 0 < warn_m <= hold_m and persist >= 1, "
                              f"got {self.warn_m}, {self.hold_m}, {self.persist}")
 
+    def warm(self, q: np.ndarray) -> None:
+        """Solve once at ``q`` (m, rad): the compiled code loaded, the next check warm."""
+        sol = self._solve(np.asarray(q, float))
+        self._guess = sol.guess if sol.converged else None
+
     def check(self, q_measured: np.ndarray, tip_measured: np.ndarray) -> TipVerdict:
         """Compare one measured tip (m, world) with the model at ``q_measured`` (m, rad)."""
-        sol = self.model.solve(np.asarray(q_measured, float), self.force_n, guess=self._guess)
+        sol = self._solve(np.asarray(q_measured, float))
         if not sol.converged:
             self._guess = None
             return TipVerdict("ok", float("nan"), f"model: {sol.reason}")
@@ -82,3 +92,10 @@ class TipConsistency:
             self._last_warn = time.monotonic()
             return TipVerdict("warn", d, f"{text} (warning beyond {1e3 * self.warn_m:g} mm)")
         return TipVerdict("ok", d)
+
+    def _solve(self, q: np.ndarray):
+        """The model (with the springs) at q, warm from the last check."""
+        if self.springs:
+            return solve_with_springs(self.model, q, self.springs, self._guess,
+                                      force=self.force_n)
+        return self.model.solve(q, self.force_n, guess=self._guess)

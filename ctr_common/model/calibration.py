@@ -16,11 +16,14 @@ solution afterwards, without snap recovery: a trial step on which a sample loses
 gets large residuals, so the trust region refuses it.
 
 Identifiability. An unloaded shape depends only on ratios of the stiffnesses: scaling every E
-and G by one factor leaves it unchanged, so the overall scale needs loaded samples. The fit
-reports the singular values of its Jacobian; a direction the data do not determine (relative
-singular value below 1e-4) is held at the design's value by a weak prior (1e-7 m per unit of
-ln), and every parameter taking part in it is reported ``identifiable: false`` with no value
-and no interval (``held_at``: what the design file carries). A parameter whose 95 % interval
+and G by one factor leaves it unchanged, so the overall scale needs loaded samples. Without
+any, the fit runs in the directions orthogonal to that scale, which stays the design's (its
+difference quotients are not exactly flat: camera shapes gave it a relative singular value of
+5e-4, and the optimiser moved all six moduli 16 % along it). The fit reports the singular
+values of its Jacobian; a further direction the data do not determine (relative singular
+value below 1e-4) is held at the design's value by a weak prior (1e-7 m per unit of ln), and
+every parameter taking part in one is reported ``identifiable: false`` with no value and no
+interval (``held_at``: what the design file carries). A parameter whose 95 % interval
 is wider than a factor 2 is fitted but reported ``identifiable: false`` (poorly determined),
 with its value and interval. Intervals: ``cov = s^2 (J^T J)^+`` over the determined
 directions, J the loss-weighted Jacobian at the solution and ``s^2`` the loss-weighted
@@ -262,27 +265,38 @@ def fit_moduli(base: Robot, samples: list[ShapeSample], *, loss: str = "soft_l1"
     samples, _ = check_samples(base, samples)
     t0 = time.perf_counter()
     ev = _Evaluator(base, samples)
+    loaded = sum(bool(np.any(s.force_n)) for s in samples)
+    # Without a loaded sample the common scale is flat by the physics, not only numerically:
+    # the fit then runs in the directions orthogonal to it (theta = U phi), so that neither
+    # the optimiser nor the noise of its difference quotients can move it.
+    scale = np.full(2 * n, 1.0 / math.sqrt(2 * n))
+    U = (np.linalg.svd(np.eye(2 * n) - np.outer(scale, scale))[0][:, :2 * n - 1] if not loaded
+         else np.eye(2 * n))
     theta0 = np.zeros(2 * n)
     before = _errors(samples, ev.solve(theta0))
-    res = least_squares(ev.residuals, theta0, method="trf", loss=loss,
-                        f_scale=f_scale_m, x_scale=1.0, diff_step=1e-6, max_nfev=max_nfev)
-    theta = res.x
+    res = least_squares(lambda phi: ev.residuals(U @ phi), np.zeros(U.shape[1]),
+                        method="trf", loss=loss, f_scale=f_scale_m, x_scale=1.0,
+                        diff_step=1e-6, max_nfev=max_nfev)
+    theta = U @ res.x
     fitted = ev.robot(theta)
     after_sols = ev.solve(theta)
     after = _errors(samples, after_sols)
     m = sum(s.points_m.size for s in samples)
-    J = res.jac[:m]  # loss-weighted (scipy scales it by the loss' derivative)
+    J = res.jac[:m]  # loss-weighted (scipy scales it by the loss' derivative); d r / d phi
     r = res.fun[:m]
     w = _loss_weight(loss, r, f_scale_m)
-    dof = max(2 * (m // 3) - 2 * n, 1)  # no residual component along the curve
+    dof = max(2 * (m // 3) - U.shape[1], 1)  # no residual component along the curve
     s2 = float(np.sum(w * r * r)) / dof
     _, sv, Vt = np.linalg.svd(J, full_matrices=False)
     rel = sv / sv[0] if sv[0] > 0 else np.zeros_like(sv)
     inv = np.where(rel > _WEAK_SV, 1.0 / np.maximum(sv, 1e-300) ** 2, 0.0)
-    cov = (Vt.T * inv) @ Vt * s2
+    cov = U @ ((Vt.T * inv) @ Vt) @ U.T * s2
     sigma = np.sqrt(np.maximum(np.diag(cov), 0.0))
     half = 1.96 * sigma
-    weak_dirs = [Vt[k] for k in range(len(sv)) if rel[k] <= _WEAK_SV]
+    weak_dirs = [U @ Vt[k] for k in range(len(sv)) if rel[k] <= _WEAK_SV]
+    if not loaded:  # the exact invariance first, with a relative singular value of 0
+        weak_dirs.insert(0, scale)
+        rel = np.append(rel, 0.0)
     held = np.zeros(2 * n, dtype=bool)
     for v in weak_dirs:
         held |= np.abs(v) > 0.2
@@ -307,7 +321,6 @@ def fit_moduli(base: Robot, samples: list[ShapeSample], *, loss: str = "soft_l1"
                 entry["why"] = f"poorly determined: its 95 % interval is wider than a factor " \
                                f"{_WEAK_FACTOR:g}"
         params.append(entry)
-    loaded = sum(bool(np.any(s.force_n)) for s in samples)
     notes = []
     if weak_dirs and not loaded:
         notes.append("no loaded sample: an unloaded shape depends only on stiffness ratios, "

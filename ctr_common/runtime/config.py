@@ -46,7 +46,8 @@ __all__ = [
 ]
 
 #: the services a deploy file may start, in the order the launcher starts them
-SERVICES = ("model_worker", "motor_driver", "plant", "camera", "triangulation", "controller")
+SERVICES = ("model_worker", "motor_driver", "plant", "camera", "triangulation",
+            "shape_collector", "controller")
 #: deploy files shipped as package data, by name
 BUILTIN_DEPLOYS = ("sim", "hil", "multihost")
 
@@ -196,6 +197,9 @@ class ControllerConfig:
 
     law: str = _key("reshaping", "reshaping (eq. 7-8), jacobian (eq. 6) or dls (eq. 16)",
                     choices=("reshaping", "jacobian", "dls"))
+    task: str = _key("track", "track: the law follows [trajectory]; poses: the robot is taken "
+                     "through [poses] in joint space (no law; ctr calibrate collect)",
+                     choices=("track", "poses"))
     K: float = _key(5.0, "proportional gain K (1/s)", lo=0.0, hi=1000.0, lo_open=True)
     upsilon: float = _key(0.05, "null-space gain of eq. 8", lo=0.0, hi=1e6)
     dls_lambda: float = _key(0.5, "damping of eq. 16", lo=0.0, hi=1e3)
@@ -251,6 +255,21 @@ class TrajectoryConfig:
 
 
 @dataclass(frozen=True)
+class PosesConfig:
+    """``[poses]``: with ``[controller] task = "poses"``, the configurations the robot is
+    taken through (ctr_common/control/poses.py), at the controller's speed limits."""
+
+    count: int = _key(25, "configurations, seeded, spread inside eq. 17", lo=1, hi=10_000)
+    seed: int = _key(1, "seed of the configurations", lo=0, hi=2**63 - 1)
+    clearance_m: float = _key(0.005, "each configuration this far inside eq. 17 and the tip "
+                              "order (m)", lo=0.0, hi=0.05)
+    settle_s: float = _key(0.5, "wait at each configuration before it is announced (s)",
+                           lo=0.0, hi=60.0)
+    hold_s: float = _key(0.5, "then hold it this long while the cameras take its shape (s)",
+                         lo=0.0, hi=60.0, lo_open=True)
+
+
+@dataclass(frozen=True)
 class MotorDriverConfig:
     """``[motor_driver]``: the axes' driver and its safety limits."""
 
@@ -290,7 +309,7 @@ class MotorDriverConfig:
 _TABLES: dict[str, type] = {
     "run": RunConfig, "bus": BusTable, "robot": RobotTable, "services": ServicesConfig,
     "plant": PlantConfig, "cameras": CamerasConfig, "controller": ControllerConfig,
-    "trajectory": TrajectoryConfig, "motor_driver": MotorDriverConfig,
+    "trajectory": TrajectoryConfig, "motor_driver": MotorDriverConfig, "poses": PosesConfig,
 }
 # keys renamed since the first deploy files, with the new name (named in the error)
 _RENAMED = {("run", "period_s"): "control_period_s",
@@ -316,6 +335,7 @@ class DeployConfig:
     controller: ControllerConfig = field(default_factory=ControllerConfig)
     trajectory: TrajectoryConfig = field(default_factory=TrajectoryConfig)
     motor_driver: MotorDriverConfig = field(default_factory=MotorDriverConfig)
+    poses: PosesConfig = field(default_factory=PosesConfig)
 
     def __post_init__(self) -> None:
         for name in _TABLES:
@@ -344,6 +364,11 @@ class DeployConfig:
         if not p.is_absolute() and not self.source.startswith("<"):
             p = Path(self.source).parent / p
         return p.resolve()
+
+    @property
+    def controller_name(self) -> str:
+        """What results.json files the run under: the law, or ``poses`` for that task."""
+        return "poses" if self.controller.task == "poses" else self.controller.law
 
     @property
     def uses_cameras(self) -> bool:
@@ -377,6 +402,21 @@ class DeployConfig:
         robot = robot or self.robot_design()
         return study_circle(robot, q0=self.start_q() if q0 is None else q0,
                             radius_m=tr.radius_m, period_s=tr.period_s)
+
+    def pose_schedule(self, robot=None, q0=None):
+        """The ``[poses]`` schedule from ``q0`` (default: the deploy's start) at the control
+        period and the controller's speed limits
+        (:class:`ctr_common.control.poses.PoseSchedule`)."""
+        from ctr_common.control.poses import pose_schedule, spread_configurations
+
+        robot = robot or self.robot_design()
+        p, c = self.poses, self.controller
+        configs = spread_configurations(robot, p.count, p.seed, clearance_m=p.clearance_m)
+        return pose_schedule(robot, self.start_q() if q0 is None else q0, configs,
+                             period_s=self.run.control_period_s,
+                             max_speed_beta_m_s=c.max_speed_beta_m_s,
+                             max_speed_alpha_rad_s=c.max_speed_alpha_rad_s,
+                             settle_s=p.settle_s, hold_s=p.hold_s)
 
     def start_q(self) -> np.ndarray:
         """Where the run starts, ``[beta (m), alpha (rad)]``: ``[robot] start_*`` if given,
@@ -566,6 +606,10 @@ def _check_across(cfg: DeployConfig) -> None:
         _fail(src, "services", "start", list(start), "camera and triangulation go together")
     if len(set(start)) != len(start):
         _fail(src, "services", "start", list(start), "names a service twice")
+    if "shape_collector" in start and not (cfg.controller.task == "poses"
+                                           and "camera" in start):
+        _fail(src, "services", "start", list(start), "shape_collector needs the cameras and "
+              "[controller] task = \"poses\"")
     md = cfg.motor_driver
     for key in ("counts_per_m", "counts_per_rad"):
         if any(x == 0 for x in getattr(md, key)):

@@ -51,6 +51,13 @@ class Keys:
     def camera_info(self, camera_id: str) -> str:
         return self._k("camera", camera_id, "info")
 
+    def centreline(self, camera_id: str) -> str:
+        return self._k("camera", camera_id, "centreline")
+
+    @property
+    def pose_reached(self) -> str:
+        return self._k("calibration", "pose")
+
     @property
     def truth(self) -> str:
         return self._k("plant", "truth")

@@ -31,6 +31,7 @@ import numpy as np
 from ctr_common.runtime.states import ControllerState, DriverState
 
 __all__ = [
+    "CameraCentreline",
     "CameraDetection",
     "CameraInfo",
     "ClockTick",
@@ -42,6 +43,7 @@ __all__ = [
     "Message",
     "MessageError",
     "PlantTruth",
+    "PoseReached",
     "RunControl",
     "SolveReply",
     "SolveRequest",
@@ -592,3 +594,61 @@ class TipUnavailable(Message):
     tick: int = 0
     capture_time: float = 0.0
     reason: str = ""
+
+
+@register
+@dataclass
+class PoseReached(Message):
+    """``calibration/pose``: the controller holds pose ``pose`` (``q``, as commanded) from
+    control tick ``tick`` to ``until_tick``; ``q_measured`` is what the driver read at
+    ``tick``. ``reached`` is False (with ``reason``) when the measured joints are not at the
+    pose: its shape must not be taken."""
+
+    SCHEMA: ClassVar[str] = "ctr.pose_reached"
+    ARRAYS: ClassVar[dict] = {"q": ("f8", 1), "q_measured": ("f8", 1)}
+    q: np.ndarray = field(default_factory=lambda: np.zeros(6))
+    q_measured: np.ndarray = field(default_factory=lambda: np.zeros(6))
+    pose: int = 0
+    tick: int = 0
+    until_tick: int = 0
+    t_sim: float = 0.0
+    reached: bool = True
+    reason: str = ""
+
+    def validate(self) -> None:
+        if self.q.shape != self.q_measured.shape or self.q.size % 2:
+            raise MessageError(f"{self.SCHEMA}: q and q_measured must be the same (2n,)")
+        if not (self.pose >= 0 and 0 <= self.tick <= self.until_tick):
+            raise MessageError(f"{self.SCHEMA}: needs pose >= 0 and 0 <= tick <= until_tick")
+
+
+@register
+@dataclass
+class CameraCentreline(Message):
+    """``camera/<id>/centreline``: the robot's centreline in one frame taken while pose
+    ``pose`` was held, ordered from the entry point (distorted pixels, (M, 2)), and the tip
+    marker's centre (NaN when not seen); ``status`` is ``OK`` or says why there is none
+    (``reason``)."""
+
+    SCHEMA: ClassVar[str] = "ctr.camera_centreline"
+    FINITE: ClassVar[bool] = False  # no marker: NaN
+    ARRAYS: ClassVar[dict] = {"line_px": ("f8", 2), "marker_px": ("f8", 1)}
+    line_px: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    marker_px: np.ndarray = field(default_factory=lambda: np.full(2, np.nan))
+    camera_id: str = "0"
+    pose: int = 0
+    tick: int = 0
+    frame: int = 0
+    capture_time: float = 0.0
+    status: str = "OK"
+    reason: str = ""
+
+    def validate(self) -> None:
+        if self.line_px.ndim != 2 or (self.line_px.size and self.line_px.shape[1] != 2):
+            raise MessageError(f"{self.SCHEMA}: line_px must be (M, 2)")
+        if not np.isfinite(self.line_px).all():
+            raise MessageError(f"{self.SCHEMA}: line_px is not finite")
+        if self.marker_px.shape != (2,) or np.isinf(self.marker_px).any():
+            raise MessageError(f"{self.SCHEMA}: marker_px must be 2 finite values or NaN")
+        if self.status == "OK" and len(self.line_px) < 2:
+            raise MessageError(f"{self.SCHEMA}: status OK with fewer than 2 line points")

@@ -88,7 +88,7 @@ def grants(member: Member, keys: Keys, plant_measures: bool) -> Grants:
     if r == "operator":
         return Grants(put=(keys.driver_reset,))
     if r == "controller":
-        return Grants(put=(keys.servo_jp, keys.status("controller")),
+        return Grants(put=(keys.servo_jp, keys.status("controller"), keys.pose_reached),
                       query=(keys.solve("*"),), token=(keys.alive("controller"),))
     if r == "motor_driver":
         return Grants(put=(keys.measured_js, keys.status("motor_driver")),
@@ -98,13 +98,16 @@ def grants(member: Member, keys: Keys, plant_measures: bool) -> Grants:
                       token=(keys.alive("plant"),))
     if r == "camera":
         cam = n[len("camera"):]
-        return Grants(put=(keys.detection(cam),), answer=(keys.camera_info(cam),),
+        return Grants(put=(keys.detection(cam), keys.centreline(cam)),
+                      answer=(keys.camera_info(cam),),
                       token=(keys.alive(n),))
     if r == "triangulation":
         return Grants(put=(keys.measured_cp, keys.tip_unavailable),
                       query=(keys.camera_info("*"),), token=(keys.alive("triangulation"),))
     if r == "model_worker":
         return Grants(answer=(keys.solve(n),), token=(keys.worker_alive(n),))
+    if r == "shape_collector":
+        return Grants(query=(keys.camera_info("*"),), token=(keys.alive("shape_collector"),))
     raise ValueError(f"no bus role for member {n!r}")
 
 

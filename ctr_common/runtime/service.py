@@ -20,6 +20,7 @@ import logging
 import signal
 import sys
 import threading
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -86,6 +87,35 @@ class Context:
         kw.setdefault("on_reject", self.reject)
         return Inbox(self.session, key, kind,
                      guard=SenderGuard(self.run_id, single_source=single_source), **kw)
+
+    def camera_models(self, ids: list[str], timeout_s: float = 60.0) -> list:
+        """The calibrated model of each camera of ``ids`` (:class:`ctr_common.vision.camera.
+        CameraModel`), asked of the camera services (``camera/<id>/info``) until all have
+        answered; RuntimeError naming the silent ones after ``timeout_s``."""
+        from ctr_common.runtime.bus import request
+        from ctr_common.runtime.messages import CameraInfo, MessageError, decode
+        from ctr_common.vision.camera import CameraModel
+
+        models: dict = {}
+        deadline = time.monotonic() + timeout_s
+        while len(models) < len(ids) and not self.stop.is_set():
+            for cam_id in ids:
+                if cam_id in models:
+                    continue
+                for payload in request(self.session, self.keys.camera_info(cam_id), b"", 1.0):
+                    try:
+                        info = decode(payload, CameraInfo)
+                        models[cam_id] = CameraModel.from_dict(json.loads(info.model_json),
+                                                               f"camera {cam_id} info")
+                        self.log.info("camera %s: %s", cam_id, info.calibration)
+                    except (MessageError, ValueError) as exc:
+                        self.reject(f"camera {cam_id} info rejected: {exc}")
+            if time.monotonic() > deadline:
+                raise RuntimeError("no calibrated model from cameras "
+                                   f"{sorted(set(ids) - set(models))}")
+            if len(models) < len(ids):
+                time.sleep(0.2)
+        return [models[i] for i in ids]
 
     def wait_for_start(self) -> bool:
         """Announce the service, then wait for the launcher's start; False if stopped first."""

@@ -25,39 +25,12 @@ from collections.abc import Callable
 
 import numpy as np
 
-from ctr_common.control.limits import eq17_violation_m
+from ctr_common.control.poses import spread_configurations
 from ctr_common.model.calibration import SHAPES_FORMAT
 from ctr_common.model.mechanics import Model
-from ctr_common.model.robot import Robot
 from ctr_common.sim.plant import SimulatedPlant
 
 __all__ = ["collect_shapes", "spread_configurations"]
-
-
-def spread_configurations(robot: Robot, count: int, seed: int, *,
-                          clearance_m: float = 0.005) -> np.ndarray:
-    """``count`` joint configurations (count, 2n), seeded: betas uniform inside eq. 17 and
-    the tip order (with ``clearance_m`` to every bound), each alpha uniform in (-pi, pi]."""
-    rng = np.random.default_rng([seed, 11])
-    n, L = robot.n, robot.lengths
-    lim = robot.limits
-    out = []
-    while len(out) < count:
-        beta = np.empty(n)
-        beta[0] = rng.uniform(-lim.beta_min_m + clearance_m, -(n - 1) * lim.eps_m - 0.02)
-        ok = True
-        for i in range(1, n):
-            lo = beta[i - 1] + lim.eps_m + clearance_m
-            hi = min(beta[i - 1] + L[i - 1] - L[i] - clearance_m,
-                     -(n - 1 - i) * lim.eps_m - clearance_m)
-            if hi <= lo:
-                ok = False
-                break
-            beta[i] = rng.uniform(lo, hi)
-        if not ok or eq17_violation_m(robot, beta) > 0:
-            continue
-        out.append(np.concatenate([beta, rng.uniform(-math.pi, math.pi, n)]))
-    return np.array(out)
 
 
 def collect_shapes(deploy, count: int = 25, *, seed: int = 1, loaded_every: int = 0,

@@ -234,6 +234,42 @@ def match_epipolar(cam_a: CameraModel, line_a: np.ndarray, cam_b: CameraModel,
     return np.array(out_a).reshape(-1, 2), np.array(out_b).reshape(-1, 2)
 
 
+def view_centreline(cam: CameraModel, image: np.ndarray, background: np.ndarray,
+                    base_m: Sequence[float] = (0.0, 0.0, 0.0), threshold: int = 20,
+                    detector: MarkerDetector | None = None
+                    ) -> tuple[np.ndarray, np.ndarray | None]:
+    """One view's part of :func:`backbone_from_images`: the robot's centreline (M, 2) px,
+    ordered from the projection of ``base_m`` (m, world; where the robot enters), and the tip
+    marker's centre (2,) px or None. The marker (found with ``detector``, default
+    :class:`MarkerDetector`) is cut out of the segment, so the line ends at the last tube."""
+    detector = detector or MarkerDetector()
+    base = np.asarray(base_m, dtype=float).reshape(1, 3)
+    mask = segment_robot(image, background, threshold)
+    det = detector.detect(image)
+    marker = None
+    if det.ok and det.centroid_px is not None:
+        r = int(np.ceil(np.sqrt(det.area_px / np.pi))) + 3
+        c = np.round(det.centroid_px).astype(int)
+        cv2.circle(mask, (int(c[0]), int(c[1])), r, 0, -1)
+        marker = np.asarray(det.centroid_px, dtype=float)
+    return centreline_2d(mask, cam.project(base)[0]), marker
+
+
+def backbone_from_views(cam_a: CameraModel, line_a: np.ndarray, marker_a: np.ndarray | None,
+                        cam_b: CameraModel, line_b: np.ndarray, marker_b: np.ndarray | None,
+                        n_points: int = 40, max_reprojection_px: float = 3.0) -> np.ndarray:
+    """The two-view part of :func:`backbone_from_images`: the centrelines matched along
+    epipolar lines and triangulated, (N, 3) world points, m, from the base; when both views
+    see the marker, its triangulated centre ends the backbone."""
+    pa, pb = match_epipolar(cam_a, line_a, cam_b, line_b, n_points)
+    if marker_a is not None and marker_b is not None:
+        pa = np.vstack([pa, np.asarray(marker_a, float)[None]])
+        pb = np.vstack([pb, np.asarray(marker_b, float)[None]])
+    if len(pa) == 0:
+        return np.zeros((0, 3))
+    return backbone_from_pairs(cam_a, pa, cam_b, pb, max_reprojection_px)
+
+
 def backbone_from_images(cam_a: CameraModel, image_a: np.ndarray, background_a: np.ndarray,
                          cam_b: CameraModel, image_b: np.ndarray, background_b: np.ndarray,
                          base_m: Sequence[float] = (0.0, 0.0, 0.0), n_points: int = 40,
@@ -248,21 +284,7 @@ def backbone_from_images(cam_a: CameraModel, image_a: np.ndarray, background_a: 
     segments and, when both views see it, its triangulated centre ends the backbone.
     """
     detector = detector or MarkerDetector()
-    base = np.asarray(base_m, dtype=float).reshape(1, 3)
-    lines, marks = [], []
-    for cam, img, bg in ((cam_a, image_a, background_a), (cam_b, image_b, background_b)):
-        mask = segment_robot(img, bg, threshold)
-        det = detector.detect(img)
-        if det.ok and det.centroid_px is not None:
-            r = int(np.ceil(np.sqrt(det.area_px / np.pi))) + 3
-            c = np.round(det.centroid_px).astype(int)
-            cv2.circle(mask, (int(c[0]), int(c[1])), r, 0, -1)
-            marks.append(det.centroid_px)
-        lines.append(centreline_2d(mask, cam.project(base)[0]))
-    pa, pb = match_epipolar(cam_a, lines[0], cam_b, lines[1], n_points)
-    if len(marks) == 2:
-        pa = np.vstack([pa, marks[0][None]])
-        pb = np.vstack([pb, marks[1][None]])
-    if len(pa) == 0:
-        return np.zeros((0, 3))
-    return backbone_from_pairs(cam_a, pa, cam_b, pb, max_reprojection_px)
+    line_a, mark_a = view_centreline(cam_a, image_a, background_a, base_m, threshold, detector)
+    line_b, mark_b = view_centreline(cam_b, image_b, background_b, base_m, threshold, detector)
+    return backbone_from_views(cam_a, line_a, mark_a, cam_b, line_b, mark_b, n_points,
+                               max_reprojection_px)

@@ -1,0 +1,152 @@
+"""Joint-space pose sequences: the robot taken through a list of configurations, waiting at
+each (``[controller] task = "poses"``; ``ctr calibrate collect`` through the system;
+docs/model.md §8).
+
+The path from one pose ``p`` to the next ``q`` has three linear pieces in joint space:
+
+1. un-turn: every alpha_i goes to alpha_1 of ``p`` (the tubes aligned; the reverse of how
+   ``p`` was reached);
+2. move aligned: the betas go from ``p``'s to ``q``'s and the common angle turns the short
+   way to ``q``'s alpha_1;
+3. turn: each relative angle alpha_i - alpha_1 goes from 0 to ``q``'s, the short way.
+
+Piece 3 is how a cold model solve reaches ``q`` from its aligned configuration, so the robot
+and a fit's solves end on the same branch. Eq. 17 and the tip order are linear in beta, so a
+straight line between two configurations that satisfy them satisfies them too. Each piece
+takes as many control periods as its slowest joint needs at the given speeds. At ``q`` the
+robot waits ``settle_s`` and is then held ``hold_s`` with the pose announced.
+
+Units: beta in m, alpha in rad, times in s; ``q = [beta_1..n, alpha_1..n]``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from ctr_common.control.limits import eq17_violation_m
+from ctr_common.model.robot import Robot
+
+__all__ = ["PoseSchedule", "pose_schedule", "spread_configurations"]
+
+
+def _wrap(a: np.ndarray | float) -> np.ndarray:
+    """Angles (rad) wrapped to (-pi, pi]."""
+    return math.pi - np.mod(math.pi - np.asarray(a, dtype=float), 2 * math.pi)
+
+
+def spread_configurations(robot: Robot, count: int, seed: int, *,
+                          clearance_m: float = 0.005) -> np.ndarray:
+    """``count`` joint configurations (count, 2n), seeded: betas uniform inside eq. 17 and
+    the tip order (with ``clearance_m`` to every bound), each alpha uniform in (-pi, pi]."""
+    rng = np.random.default_rng([seed, 11])
+    n, L = robot.n, robot.lengths
+    lim = robot.limits
+    out = []
+    while len(out) < count:
+        beta = np.empty(n)
+        beta[0] = rng.uniform(-lim.beta_min_m + clearance_m, -(n - 1) * lim.eps_m - 0.02)
+        ok = True
+        for i in range(1, n):
+            lo = beta[i - 1] + lim.eps_m + clearance_m
+            hi = min(beta[i - 1] + L[i - 1] - L[i] - clearance_m,
+                     -(n - 1 - i) * lim.eps_m - clearance_m)
+            if hi <= lo:
+                ok = False
+                break
+            beta[i] = rng.uniform(lo, hi)
+        if not ok or eq17_violation_m(robot, beta) > 0:
+            continue
+        out.append(np.concatenate([beta, rng.uniform(-math.pi, math.pi, n)]))
+    return np.array(out).reshape(count, 2 * n)
+
+
+@dataclass(frozen=True)
+class PoseSchedule:
+    """The joint command of every control tick of a pose sequence.
+
+    ``q``: (K, 2n) command of tick k; ``targets``: (P, 2n) the poses as commanded (angles
+    continuous, equal to the requested ones modulo 2 pi); ``announce``: (P,) the tick from
+    which pose i is held and announced; ``hold_ticks``: how many ticks it is held from there.
+    """
+
+    q: np.ndarray
+    targets: np.ndarray
+    announce: np.ndarray
+    hold_ticks: int
+    period_s: float
+
+    @property
+    def ticks(self) -> int:
+        return len(self.q)
+
+    @property
+    def duration_s(self) -> float:
+        return self.ticks * self.period_s
+
+    def at(self, k: int) -> np.ndarray:
+        """The command of tick ``k`` (the last pose is held after the end)."""
+        return self.q[min(max(int(k), 0), self.ticks - 1)].copy()
+
+    def pose_announced_at(self, k: int) -> int | None:
+        """The index of the pose whose hold starts at tick ``k``, or None."""
+        hit = np.nonzero(self.announce == int(k))[0]
+        return int(hit[0]) if len(hit) else None
+
+
+def pose_schedule(robot: Robot, q_start: np.ndarray, poses: np.ndarray, *, period_s: float,
+                  max_speed_beta_m_s: float, max_speed_alpha_rad_s: float,
+                  settle_s: float, hold_s: float) -> PoseSchedule:
+    """The schedule that takes the robot from ``q_start`` through ``poses`` (P, 2n) in turn
+    (the module text says how). ValueError naming the pose when one is outside eq. 17 or
+    the tip order, or is not finite; the speeds and times must be > 0 (``settle_s`` >= 0)."""
+    n = robot.n
+    q_start = np.asarray(q_start, dtype=float).reshape(-1)
+    poses = np.asarray(poses, dtype=float)
+    if q_start.shape != (2 * n,) or not np.isfinite(q_start).all():
+        raise ValueError(f"start configuration must be {2 * n} finite numbers")
+    if poses.ndim != 2 or poses.shape[1] != 2 * n or len(poses) == 0:
+        raise ValueError(f"poses must be (P, {2 * n}) with P >= 1, got {poses.shape}")
+    if not (period_s > 0 and max_speed_beta_m_s > 0 and max_speed_alpha_rad_s > 0
+            and hold_s > 0 and settle_s >= 0):
+        raise ValueError("period, speeds and hold must be > 0, settle >= 0")
+    for i, p in enumerate(poses):
+        if not np.isfinite(p).all():
+            raise ValueError(f"pose {i} is not finite")
+        if not robot.within_limits(p[:n]):
+            raise ValueError(f"pose {i}: beta = {np.round(p[:n], 6).tolist()} m is outside "
+                             "eq. 17 or the tip order")
+    step = np.concatenate([np.full(n, max_speed_beta_m_s), np.full(n, max_speed_alpha_rad_s)])
+    step = step * period_s
+
+    rows: list[np.ndarray] = []
+
+    def line(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        m = max(1, math.ceil(float(np.max(np.abs(b - a) / step)) - 1e-9))
+        for j in range(1, m + 1):
+            rows.append(a + (j / m) * (b - a))
+        return b
+
+    settle = math.ceil(settle_s / period_s - 1e-9)
+    hold = max(1, math.ceil(hold_s / period_s - 1e-9))
+    here = q_start.copy()
+    targets, announce = [], []
+    for p in poses:
+        aligned = here.copy()
+        aligned[n:] = here[n]
+        here = line(here, aligned) if not np.array_equal(here, aligned) else here
+        common = here[n] + float(_wrap(p[n] - here[n]))
+        moved = np.concatenate([p[:n], np.full(n, common)])
+        here = line(here, moved)
+        target = moved.copy()
+        target[n:] = common + _wrap(p[n:] - p[n])
+        here = line(here, target)
+        rows.extend([target] * settle)
+        announce.append(len(rows))
+        rows.extend([target] * hold)
+        targets.append(target)
+    return PoseSchedule(q=np.array(rows), targets=np.array(targets),
+                        announce=np.array(announce, dtype=int), hold_ticks=hold,
+                        period_s=float(period_s))
