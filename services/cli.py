@@ -672,8 +672,10 @@ def _calibrate_collect(args: argparse.Namespace) -> int:
     Path(args.out).write_text(json.dumps(doc))
     loaded = sum(any(s["force_n"]) for s in doc["samples"])
     print(f"wrote {args.out}: {len(doc['samples'])} shapes ({loaded} loaded), "
-          f"{len(doc['skipped'])} configurations skipped")
-    return 0 if doc["samples"] else 1
+          f"{len(doc['skipped'])} configurations skipped"
+          + (" (the run failed: these are the shapes taken before)"
+             if doc["source"].get("run_failed") else ""))
+    return 0 if doc["samples"] and not doc["source"].get("run_failed") else 1
 
 
 def _collect_in_process(args: argparse.Namespace, deploy) -> dict:
@@ -709,12 +711,16 @@ def _collect_through_system(args: argparse.Namespace, deploy) -> dict | None:
     launcher = Launcher(load_deploy(path), run_dir, str(path), status_line=False)
     rc, res = launcher.run(spec.run.duration_s)
     shapes = run_dir / "shapes.json"
-    if rc not in (0, 3) or not shapes.exists():
+    failed = rc not in (0, 3)
+    if failed:
         print(f"ctr calibrate collect: the collection run failed (exit {rc}): "
               f"{res.get('message', '')}", file=sys.stderr)
+    if not shapes.exists():
         return None
     doc = json.loads(shapes.read_text())
     doc["source"]["run_dir"] = str(run_dir)
+    if failed:  # what was taken before the failure is kept, and the exit says it failed
+        doc["source"]["run_failed"] = res.get("message", f"exit {rc}")
     return doc
 
 

@@ -19,7 +19,7 @@ import time
 import numpy as np
 
 from ctr_common.control.laws import ControlGains, ControlStop
-from ctr_common.control.limits import enforce_limits
+from ctr_common.control.limits import clearance_limits, enforce_limits
 from ctr_common.control.setpoint import set_point
 from ctr_common.control.steering import Steering, SteeringConfig
 from ctr_common.control.worker_pool import WorkerPool
@@ -53,6 +53,7 @@ def run(ctx: Context) -> int:
         gains=ControlGains(K=cfg.K, upsilon=cfg.upsilon, dls_lambda=cfg.dls_lambda),
         max_speed_beta_m_s=cfg.max_speed_beta_m_s,
         max_speed_alpha_rad_s=cfg.max_speed_alpha_rad_s, min_margin=cfg.min_margin,
+        clearance_m=ctx.deploy.motor_driver.clearance_m,  # the driver then never clamps
         force_direction=tuple(cfg.force_direction) if cfg.force_direction else None,
         nu=cfg.nu, stiffness_n_per_m=cfg.stiffness_n_per_m, kinematics=cfg.kinematics,
         gradient=cfg.gradient),
@@ -89,6 +90,9 @@ def run(ctx: Context) -> int:
         p = progress[0]
         progress[0] += 1
         q_cmd, events = enforce_limits(poses.at(p), js.q, ctx.robot)
+        q_cmd, inside = clearance_limits(q_cmd, js.setpoint, ctx.robot,
+                                         ctx.deploy.motor_driver.clearance_m)
+        events = [*events, *inside]
         i = poses.pose_announced_at(p)
         if i is not None:
             n = ctx.robot.n

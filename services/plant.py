@@ -3,7 +3,10 @@ camera measures the tip (none in ``[services] start``), an ideal tip sensor on
 ``tip/measured_cp`` (seeded Gaussian noise).
 
 lockstep: tick k+1 is published after the joints of tick k arrive (tick 0 at start);
-realtime: the plant runs at ``[plant] rate_hz`` on the latest joints.
+realtime: the plant runs at ``[plant] rate_hz`` on the latest joints. A plant that follows no
+motion for ``MAX_FAULT_S`` of simulated time (no equilibrium on its branch, or joints the
+model refuses) exits 1 with the reason, which ends the run: its robot would stand frozen
+while the axes move on.
 """
 
 from __future__ import annotations
@@ -17,6 +20,9 @@ from ctr_common.runtime.messages import JointState, PlantTruth, TipMeasurement
 from ctr_common.runtime.service import Context, main
 from ctr_common.sim.plant import SimulatedPlant, TipSensor
 
+#: simulated time (s) a plant may fail every motion before it stops the run
+MAX_FAULT_S = 1.0
+
 
 def run(ctx: Context) -> int:
     cfg = ctx.deploy.plant
@@ -26,6 +32,26 @@ def run(ctx: Context) -> int:
                            springs=cfg.springs)
     sensor = TipSensor(cfg.noise_std_m, cfg.sensor_seed)
     k_pub = [0]
+    fault_since = [None]  # simulated time since which every motion has failed
+
+    def failed_for_too_long(t_sim: float) -> bool:
+        """A plant that has followed no motion for MAX_FAULT_S stops the run: its robot
+        stands frozen while the axes move, and whatever measures it would lie."""
+        st = plant.state
+        if not st.fault:
+            fault_since[0] = None
+            return False
+        if fault_since[0] is None:
+            fault_since[0] = t_sim
+        if t_sim - fault_since[0] < MAX_FAULT_S:
+            return False
+        ctx.log.error("plant stopped: no motion followed for %.1f s (%s); the simulated robot "
+                      "cannot follow its joints", t_sim - fault_since[0], st.fault)
+        ctx.stop.set()
+        failed[0] = True
+        return True
+
+    failed = [False]
 
     def publish(tick: int, t_sim: float) -> None:
         st = plant.state
@@ -60,6 +86,8 @@ def run(ctx: Context) -> int:
                 return  # the driver's initial state, or a replay
             t_next = (msg.tick + 1) * period
             plant.move_to(msg.q, t_next)
+            if failed[0] or failed_for_too_long(t_next):
+                return
             k_pub[0] = msg.tick + 2
             publish(msg.tick + 1, t_next)
 
@@ -70,7 +98,7 @@ def run(ctx: Context) -> int:
         k_pub[0] = 1
         ctx.stop.wait()
         inbox.close()
-        return 0
+        return 1 if failed[0] else 0
 
     inbox = ctx.inbox(ctx.keys.measured_js, JointState)
     if not ctx.wait_for_start():
@@ -84,11 +112,13 @@ def run(ctx: Context) -> int:
         js = inbox.latest
         if js is not None and js.tick >= 0:
             plant.move_to(js.q, t)
+        if failed_for_too_long(t):
+            break
         publish(k, t)
         k += 1
     ctx.log.info("loop: %s", clock.summary())
     inbox.close()
-    return 0
+    return 1 if failed[0] else 0
 
 
 if __name__ == "__main__":

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import replace
 
@@ -187,3 +188,29 @@ def test_command_is_integrated_from_the_set_point_over_the_time_it_covers(model)
         steering.step(Q0, x, xd, np.zeros(3), dt_s=0.0)
     with pytest.raises(ControlStop, match="q_set has shape"):
         steering.step(Q0, x, xd, np.zeros(3), q_set=q_set[:4])
+
+
+@pytest.mark.parametrize("law", ["jacobian", "reshaping"])
+def test_a_safe_law_keeps_the_drivers_clearance_so_the_driver_changes_nothing(law):
+    """Driven at an unreachable target 20 cm along the insertion axis, a safe law with the
+    driver's 0.5 mm clearance stops every base and tip 0.5 mm inside eq. 17 and the tip
+    order, and the driver's own clamp (the same rule, from the driver's set-point) leaves
+    every one of its commands as it is."""
+    from ctr_common.control.limits import beta_constraints, clearance_limits
+
+    c = 5e-4
+    x0 = Model(KHADEM).solve(Q0).tip
+    sc = Scenario(trajectory=Step(start=x0, target=x0 + np.array([0.0, 0.0, 0.2]), t_step=0.0),
+                  controller=SteeringConfig(law=law, clearance_m=c), duration_s=4.0,
+                  perturbation=0.0)
+    log = run_closed_loop(sc, KHADEM)
+    q = log["q"][: log["steps_done"]]
+    assert log["clamps"].sum() > 0  # the limits were reached
+    A, b, _ = beta_constraints(KHADEM, 0.0)
+    slack = (b - q[:, :3] @ A.T).min(axis=1)
+    start = float((b - A @ np.asarray(Q0[:3])).min())
+    assert start > c and slack.min() >= c - 1e-12  # never closer than the clearance
+    assert slack.min() < c + 1e-6                  # and it went right up to it
+    for prev, row in itertools.pairwise(q):  # the driver's clamp: nothing to do
+        same, events = clearance_limits(row, prev, KHADEM, c)
+        assert events == [] and np.array_equal(same, row)

@@ -17,7 +17,8 @@ import numpy as np
 from ctr_common.control.laws import ControlStop, finite_array
 from ctr_common.model.robot import JointLimits, Robot
 
-__all__ = ["LimitEvent", "LimitKind", "enforce_limits", "eq17_violation_m", "model_only_limits"]
+__all__ = ["LimitEvent", "LimitKind", "beta_constraints", "clearance_limits", "enforce_limits",
+           "eq17_violation_m", "model_only_limits"]
 
 class LimitKind(StrEnum):
     """Why a command was changed on its way to the motors."""
@@ -51,7 +52,7 @@ class LimitEvent:
 _LIMIT_MARGIN_M = 1e-12
 
 
-def _beta_constraints(robot: Robot, margin: float) -> tuple[np.ndarray, np.ndarray, list[str]]:
+def beta_constraints(robot: Robot, margin: float) -> tuple[np.ndarray, np.ndarray, list[str]]:
     """Rows ``A beta <= b`` of eq. 17 plus tip order, shrunk inwards by ``margin`` (m)."""
     n, lim, L = robot.n, robot.limits, robot.lengths
     rows: list[np.ndarray] = []
@@ -159,7 +160,7 @@ def enforce_limits(
     box_hi = -(n - 1 - idx) * lim.eps_m
     beta = np.clip(requested, box_lo, box_hi)
     if not robot.within_limits(beta):
-        A, b, _ = _beta_constraints(robot, _LIMIT_MARGIN_M)
+        A, b, _ = beta_constraints(robot, _LIMIT_MARGIN_M)
         projected = _project_polytope(beta, A, b)
         if projected is None:
             raise ValueError(
@@ -172,7 +173,7 @@ def enforce_limits(
     if not robot.within_limits(beta):
         raise ControlStop(f"internal error: no safe configuration found for beta {requested}")
 
-    A0, b0, labels = _beta_constraints(robot, 0.0)
+    A0, b0, labels = beta_constraints(robot, 0.0)
     active = np.abs(A0 @ beta - b0) <= 1e-9
     for i in range(n):
         if beta[i] != requested[i]:
@@ -186,6 +187,58 @@ def enforce_limits(
             )
     q_cmd[:n] = beta
     return q_cmd, reasons
+
+
+#: round-off allowed on the clearance bounds, and the inward margin of a projection onto them
+#: (m): far below any encoder's resolution; the true limits are always checked exactly
+_ROUND_OFF_M = 1e-12
+
+
+def clearance_limits(q_cmd: np.ndarray, q_now: np.ndarray, robot: Robot, clearance_m: float
+                     ) -> tuple[np.ndarray, list[LimitEvent]]:
+    """``q_cmd`` with its translations kept ``clearance_m`` (m) inside eq. 17 and the tip
+    order, never deeper into that band than ``q_now`` (the current set-point, which must
+    satisfy the limits) already is; rotations untouched (m, rad; shape (2n,), both finite).
+
+    Each constraint ``a . beta <= b`` of eq. 17 and the tip order is replaced by
+    ``a . beta <= max(b - clearance_m, a . beta_now)``. A command that satisfies them (and the
+    exact limits) is returned unchanged; otherwise its translations are projected exactly onto
+    them (Euclidean, all constraints at once; 1e-12 m inwards so that round-off cannot leave
+    them) and verified; should that ever fail, the translations stay at ``q_now``'s, which
+    satisfy every bound by construction. Returns ``(q_safe, events)``, one ``JOINT_LIMIT``
+    event per changed translation.
+    """
+    n = robot.n
+    beta_now = q_now[:n]
+    requested = q_cmd[:n]
+    A, b, labels = beta_constraints(robot, 0.0)
+    bound = np.maximum(b - clearance_m, A @ beta_now)
+
+    def allowed(beta: np.ndarray) -> bool:
+        return bool(robot.within_limits(beta)) and bool(np.all(A @ beta <= bound + _ROUND_OFF_M))
+
+    if allowed(requested):
+        return q_cmd, []
+    beta = _project_polytope(requested, A, bound - _ROUND_OFF_M)
+    if beta is None or not allowed(beta):
+        beta = beta_now.copy()
+    active = np.abs(A @ beta - bound) <= 1e-9
+    deeper = bound > b - clearance_m   # rows where the set-point itself is inside the band
+    events = []
+    for i in range(n):
+        if beta[i] != requested[i]:
+            why = [f"{lab} with {1e3 * clearance_m:g} mm clearance"
+                   + (" (kept at the set-point's depth in it)" if deep else "")
+                   for lab, row, act, deep in zip(labels, A, active, deeper, strict=True)
+                   if act and row[i] != 0.0]
+            events.append(LimitEvent(
+                LimitKind.JOINT_LIMIT,
+                f"beta_{i + 1} requested {requested[i]:.6g} m, clamped to {beta[i]:.6g} m"
+                + (f" ({'; '.join(why)})" if why else ""),
+                joint=f"beta_{i + 1}", requested=float(requested[i]), applied=float(beta[i])))
+    q_safe = q_cmd.copy()
+    q_safe[:n] = beta
+    return q_safe, events
 
 
 #: the least length of tube 1 a command must leave outside (m): the model needs a tip

@@ -22,7 +22,13 @@ import numpy as np
 
 from ctr_common.control import manipulability as um
 from ctr_common.control.laws import LAWS, ControlGains, ControlStop
-from ctr_common.control.limits import LimitEvent, LimitKind, enforce_limits, model_only_limits
+from ctr_common.control.limits import (
+    LimitEvent,
+    LimitKind,
+    clearance_limits,
+    enforce_limits,
+    model_only_limits,
+)
 from ctr_common.model.kinematics import (
     DEFAULT_OUTER,
     DEFAULT_STEPS,
@@ -66,7 +72,11 @@ class SteeringConfig:
     ``min_margin``: beyond the paper, a safe law sees the model's stability margin: a command
     whose configuration the nominal model predicts below this margin (and below the margin
     now) is shortened to 1/2, 1/4, 1/8 of its step, or held, so the robot stops short of a
-    fold instead of snapping (0 turns it off; ignored by the literal laws).
+    fold instead of snapping (0 turns it off; ignored by the literal laws). ``clearance_m``:
+    a safe law keeps its commands this far inside eq. 17 and the tip order, never deeper into
+    that band than the set-point already is (the motor driver's rule,
+    :func:`ctr_common.control.limits.clearance_limits`); the controller service sets it to the
+    driver's clearance, so that the driver's clamp finds nothing to change (0: none).
     ``kinematics``: how J, C and the derivative of mu are computed, "analytic" (the shooting
     sensitivities, docs/model.md §4.2) or "differences" (central differences, the reference).
     ``gradient``: which derivatives of the cost the reshaping law gets. Eq. 7 uses the gradient
@@ -92,6 +102,7 @@ class SteeringConfig:
     max_speed_alpha_rad_s: float = 1.5
     safe: bool = True
     min_margin: float = 0.3
+    clearance_m: float = 0.0
     kinematics: str = "analytic"
     gradient: str = "null_space"
 
@@ -108,6 +119,8 @@ class SteeringConfig:
             raise ValueError(f"period_s must be > 0, got {self.period_s}")
         if not (self.stiffness_n_per_m > 0):
             raise ValueError(f"stiffness_n_per_m must be > 0, got {self.stiffness_n_per_m}")
+        if not (0.0 <= self.clearance_m <= 0.01):
+            raise ValueError(f"clearance_m must be in [0, 0.01] m, got {self.clearance_m}")
         if not (0.0 <= self.min_margin < 1.0):
             raise ValueError(f"min_margin must be in [0, 1), got {self.min_margin}")
         if not (0.0 < self.nu < 1.0):
@@ -367,6 +380,9 @@ class Steering:
         else:  # literal: the law's velocity as it is
             q_dot_safe, speed = q_dot, []
         q_cmd, clamped = enforce_limits(q_set + dt * q_dot_safe, q_set, self._command_robot)
+        if cfg.safe and cfg.clearance_m > 0:  # the driver's band, kept by the law itself
+            q_cmd, inside = clearance_limits(q_cmd, q_set, self.robot, cfg.clearance_m)
+            clamped = [*clamped, *inside]
         t4 = time.perf_counter()
         stability: list[LimitEvent] = []
         predicted = float("nan")

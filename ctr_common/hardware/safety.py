@@ -5,7 +5,9 @@ limits of eq. 17 and the tip order with a clearance to spare, at no more than it
 it checks that the axes really are where it sends them; and once anything is wrong it holds
 position in FAULT until it is explicitly reset. The rules, all in :class:`DriverSafety`:
 
-* **Clearance.** Every accepted set-point keeps ``clearance_m`` inside every constraint of
+* **Clearance** (:func:`ctr_common.control.limits.clearance_limits`, which the safe control
+  laws apply too, so that the driver's clamp finds nothing to do). Every accepted set-point
+  keeps ``clearance_m`` inside every constraint of
   eq. 17 and the tip order (``a . beta <= b`` becomes ``a . beta <= b - clearance``), so no
   set-point sits on a boundary that the axes, which do not follow the set-point exactly, could
   then cross. A set-point already inside the clearance band (the start, or the measured joints
@@ -37,73 +39,19 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ctr_common.control.laws import ControlStop, finite_array
-
-# The rows of eq. 17 and the tip order, and the exact projection onto a polytope of them: the
-# one definition in limits.py, used here with per-row bounds (the clearance rule above), which
-# the public enforce_limits does not take.
 from ctr_common.control.limits import (
     LimitEvent,
     LimitKind,
-    _beta_constraints,
-    _project_polytope,
+    beta_constraints,
+    clearance_limits,
 )
 from ctr_common.model.robot import Robot
 from ctr_common.runtime.states import DriverState
 
-__all__ = ["DriverSafety", "clearance_limits"]
+__all__ = ["DriverSafety"]
 
 #: a command may be this fraction beyond the reach of the watchdog time (round-off, jitter)
 REACH_TOLERANCE = 0.01
-#: round-off allowed on the clearance bounds, and the inward margin of a projection onto them
-#: (m): far below any encoder's resolution; the true limits are always checked exactly
-_ROUND_OFF_M = 1e-12
-
-
-def clearance_limits(q_cmd: np.ndarray, q_now: np.ndarray, robot: Robot, clearance_m: float
-                     ) -> tuple[np.ndarray, list[LimitEvent]]:
-    """``q_cmd`` with its translations kept ``clearance_m`` (m) inside eq. 17 and the tip
-    order, never deeper into that band than ``q_now`` (the current set-point, which must
-    satisfy the limits) already is; rotations untouched (m, rad; shape (2n,), both finite).
-
-    Each constraint ``a . beta <= b`` of eq. 17 and the tip order is replaced by
-    ``a . beta <= max(b - clearance_m, a . beta_now)``. A command that satisfies them (and the
-    exact limits) is returned unchanged; otherwise its translations are projected exactly onto
-    them (Euclidean, all constraints at once; 1e-12 m inwards so that round-off cannot leave
-    them) and verified; should that ever fail, the translations stay at ``q_now``'s, which
-    satisfy every bound by construction. Returns ``(q_safe, events)``, one ``JOINT_LIMIT``
-    event per changed translation.
-    """
-    n = robot.n
-    beta_now = q_now[:n]
-    requested = q_cmd[:n]
-    A, b, labels = _beta_constraints(robot, 0.0)
-    bound = np.maximum(b - clearance_m, A @ beta_now)
-
-    def allowed(beta: np.ndarray) -> bool:
-        return bool(robot.within_limits(beta)) and bool(np.all(A @ beta <= bound + _ROUND_OFF_M))
-
-    if allowed(requested):
-        return q_cmd, []
-    beta = _project_polytope(requested, A, bound - _ROUND_OFF_M)
-    if beta is None or not allowed(beta):
-        beta = beta_now.copy()
-    active = np.abs(A @ beta - bound) <= 1e-9
-    deeper = bound > b - clearance_m   # rows where the set-point itself is inside the band
-    events = []
-    for i in range(n):
-        if beta[i] != requested[i]:
-            why = [f"{lab} with {1e3 * clearance_m:g} mm clearance"
-                   + (" (kept at the set-point's depth in it)" if deep else "")
-                   for lab, row, act, deep in zip(labels, A, active, deeper, strict=True)
-                   if act and row[i] != 0.0]
-            events.append(LimitEvent(
-                LimitKind.JOINT_LIMIT,
-                f"beta_{i + 1} requested {requested[i]:.6g} m, clamped to {beta[i]:.6g} m"
-                + (f" ({'; '.join(why)})" if why else ""),
-                joint=f"beta_{i + 1}", requested=float(requested[i]), applied=float(beta[i])))
-    q_safe = q_cmd.copy()
-    q_safe[:n] = beta
-    return q_safe, events
 
 
 @dataclass
@@ -286,7 +234,7 @@ class DriverSafety:
         if q_meas.shape != (2 * n,) or not np.all(np.isfinite(q_meas)):
             why = f"measured joints are not {2 * n} finite numbers: {q_meas!r}"
         elif not self.robot.within_limits(q_meas[:n]):
-            A, b, labels = _beta_constraints(self.robot, 0.0)
+            A, b, labels = beta_constraints(self.robot, 0.0)
             over = A @ q_meas[:n] - b
             j = int(np.argmax(over))
             why = (f"measured joints outside eq. 17 / the tip order ({labels[j]}: "

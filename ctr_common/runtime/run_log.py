@@ -89,8 +89,9 @@ def summarize(log: dict) -> dict:
     return {
         "rmse_mm": float(1e3 * np.sqrt(np.mean(err[ok] ** 2))) if ok.any() else float("nan"),
         "max_error_mm": float(1e3 * np.max(err[ok])) if ok.any() else float("nan"),
-        "isotropy_min": float(np.nanmin(iso)) if done else float("nan"),
-        "isotropy_mean": float(np.nanmean(iso)) if done else float("nan"),
+        # (a poses run has no law, and no isotropy)
+        "isotropy_min": float(np.nanmin(iso)) if np.isfinite(iso).any() else float("nan"),
+        "isotropy_mean": float(np.nanmean(iso)) if np.isfinite(iso).any() else float("nan"),
         "snaps": len(log["snap_events"]),
         "snap_times_s": [float(e.t_s) for e in log["snap_events"]],
         "snap_jumps_mm": [1e3 * float(e.tip_jump_m) for e in log["snap_events"]],
