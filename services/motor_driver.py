@@ -43,7 +43,9 @@ def run(ctx: Context) -> int:
     driver = MotorDriver(
         ctx.robot, axes, control_period_s=ctx.deploy.run.control_period_s,
         loop_period_s=cfg.loop_period_s, max_speed_beta_m_s=cfg.max_speed_beta_m_s,
-        max_speed_alpha_rad_s=cfg.max_speed_alpha_rad_s, watchdog_s=cfg.watchdog_s,
+        max_speed_alpha_rad_s=cfg.max_speed_alpha_rad_s,
+        max_accel_beta_m_s2=cfg.max_accel_beta_m_s2,
+        max_accel_alpha_rad_s2=cfg.max_accel_alpha_rad_s2, watchdog_s=cfg.watchdog_s,
         clearance_m=cfg.clearance_m, following_error_m=cfg.following_error_m,
         following_error_rad=cfg.following_error_rad, lockstep=ctx.mode == "lockstep",
         publish_joints=lambda m: ctx.publish(ctx.keys.measured_js, m),

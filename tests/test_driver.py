@@ -51,9 +51,10 @@ def test_lockstep_answers_each_command_with_its_own_tick_and_speed_limited_motio
             _wait(lambda k=k: len(joints) == k + 2)
             js = joints[-1]
             assert js.tick == k and js.cmd_tick == k and js.state == DriverState.ENABLED
-            # one period at the driver's speed limits: 2.5 mm, 0.15 rad a tick
-            expected = Q0 + np.array([min(0.0025 * (k + 1), 0.004), 0, 0,
-                                      min(0.15 * (k + 1), 0.25), 0, 0])
+            # the set-point goes straight to the target, the fraction a pass that the slowest
+            # joint allows: the rotation's 0.15 of 0.25 rad (3 rad/s for 50 ms) at the first
+            # tick; from that speed it can stop at the target within the second
+            expected = Q0 + min(1.0, 0.6 * (k + 1)) * (target - Q0)
             np.testing.assert_allclose(js.q, expected, atol=1e-12)
             np.testing.assert_array_equal(js.setpoint, target)
     finally:

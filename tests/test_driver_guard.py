@@ -396,3 +396,47 @@ def test_the_tip_check_knows_the_springs_at_the_tip():
         bad = without.check(q, held.tip)
     assert ok.action == "ok" and ok.distance_m < 1e-6
     assert bad.action == "hold" and bad.distance_m > 0.01
+
+
+def test_the_set_point_accelerates_and_stops_within_the_limits():
+    """Sent 40 mm and 2 rad away at once, the set-point (5 ms passes) changes its speed by at
+    most a dt a pass (2 a dt on the pass that arrives), never exceeds the caps, never passes
+    the target, and reaches it exactly; a target that turns back
+    stops it where it is. In lockstep (one pass of a whole 50 ms period) a command of one
+    period's motion is reached in that pass, as without the acceleration limit."""
+    q0 = np.array(KHADEM.start_q, float)
+    s = DriverSafety(KHADEM, q0, watchdog_s=2.0, clearance_m=0.0)
+    far = q0 + np.array([0.0, 0.0, 0.04, 0.0, 2.0, 0.0])
+    assert s.command(far, 0.0) == []
+    a, cap, dt = s.accel, s.cap, 0.005
+    v_prev, t = np.zeros(6), 0.0
+    passed = False
+    while not np.array_equal(s.q, far):
+        before = s.q.copy()
+        t += dt
+        s.advance(dt, t)
+        v = (s.q - before) / dt
+        arrived = np.isclose(s.q, far, rtol=0.0, atol=1e-15)  # that pass may slow 2 a dt
+        assert np.all(np.abs(v - v_prev) <= np.where(arrived, 2.0, 1.0) * a * dt * (1 + 1e-9)
+                      + 1e-12)
+        assert np.all(np.abs(v) <= cap * (1 + 1e-12))
+        passed |= bool(np.any((s.q - far) * (far - q0) > 1e-15))
+        v_prev = v
+        assert t < 3.0
+    assert not passed
+    # the time: accelerate, cruise, decelerate (beta_3: 40 mm at 0.05 m/s, 2 m/s^2)
+    assert 0.04 / 0.05 + 0.05 / 2.0 - 0.02 < t < 0.04 / 0.05 + 0.05 / 2.0 + 0.02
+    # a target that turns back: the set-point stops where it is, and then goes back
+    s.command(q0, t)
+    s.advance(dt, t + dt)
+    s.command(far, t + dt)
+    here = s.q.copy()
+    s.command(q0, t + 2 * dt)
+    s.advance(dt, t + 3 * dt)
+    assert np.all((s.q - here) * (q0 - far) >= -1e-15)
+    # lockstep: one period's motion at the caps, in one pass of the period
+    L = DriverSafety(KHADEM, q0, watchdog_s=2.0, clearance_m=0.0)
+    step = q0 + 0.05 * np.concatenate([np.full(3, 0.0), np.full(3, 3.0)])
+    step[2] = q0[2] + 0.05 * 0.05
+    L.command(step, 0.0)
+    assert np.array_equal(L.advance(0.05, 0.05), step)

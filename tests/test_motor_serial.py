@@ -320,7 +320,8 @@ def test_heartbeats_keep_the_board_enabled_and_disable_stops_it(emu, backend):
 
 
 def test_command_without_dt_uses_the_time_since_the_last_step(emu, backend):
-    safety = DriverSafety(KHADEM, backend.last.q, max_speed_alpha_rad_s=3.0)
+    safety = DriverSafety(KHADEM, backend.last.q, max_speed_alpha_rad_s=3.0,
+                          max_accel_alpha_rad_s2=1e6)  # the speed cap alone sets the step
     q0 = safety.q.copy()
     backend.command(q0 + 0.2 * ALPHA3, 1.0, safety)    # first step: dt 0, nothing moves yet
     assert np.array_equal(safety.q, q0)

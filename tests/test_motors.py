@@ -37,11 +37,14 @@ def test_never_moves_outside_the_limits(steps, clearance_m):
 
 
 def test_speed_limit_and_exact_arrival():
-    d = DriverSafety(KHADEM, Q0, max_speed_beta_m_s=0.05, max_speed_alpha_rad_s=3.0)
+    """At the speed caps alone (accelerations far above them), every joint moves the same
+    fraction of the way a pass, the one the slowest allows: the rotation's 0.03 of 0.3 rad."""
+    d = DriverSafety(KHADEM, Q0, max_speed_beta_m_s=0.05, max_speed_alpha_rad_s=3.0,
+                     max_accel_beta_m_s2=1e6, max_accel_alpha_rad_s2=1e6)
     target = Q0 + np.array([0.0, 0.0, 0.004, 0.0, 0.0, 0.3])   # reach: 5 mm, 0.3 rad
     d.command(target, 0.0)
     q1 = d.advance(0.01, 0.01)
-    np.testing.assert_allclose(q1 - Q0, [0, 0, 0.0005, 0, 0, 0.03], atol=1e-15)
+    np.testing.assert_allclose(q1 - Q0, [0, 0, 0.0004, 0, 0, 0.03], atol=1e-15)
     for k in range(30):
         d.command(target, 0.01 * (k + 2))
         d.advance(0.01, 0.01 * (k + 2))

@@ -132,12 +132,15 @@ class MotorDriver:
                  log: logging.Logger,
                  on_event: Callable[[int, float, str], None] | None = None,
                  clearance_m: float = 0.0005, following_error_m: float = 0.002,
-                 following_error_rad: float = 0.1) -> None:
+                 following_error_rad: float = 0.1, max_accel_beta_m_s2: float = 2.0,
+                 max_accel_alpha_rad_s2: float = 100.0) -> None:
         self.robot, self.axes, self.log = robot, axes, log
         self.control_period_s, self.loop_period_s = control_period_s, loop_period_s
         self._safety_args = dict(
             max_speed_beta_m_s=max_speed_beta_m_s, max_speed_alpha_rad_s=max_speed_alpha_rad_s,
-            watchdog_s=watchdog_s, clearance_m=clearance_m,
+            max_accel_beta_m_s2=max_accel_beta_m_s2,
+            max_accel_alpha_rad_s2=max_accel_alpha_rad_s2, watchdog_s=watchdog_s,
+            clearance_m=clearance_m,
             following_error_m=following_error_m, following_error_rad=following_error_rad)
         self.lockstep = lockstep
         self._publish_joints, self._publish_status = publish_joints, publish_status

@@ -16,6 +16,18 @@ position in FAULT until it is explicitly reset. The rules, all in :class:`Driver
   current set-point is always allowed, a command can move it out of the band but never
   further in, and once out it cannot return. A command outside these bounds is projected
   onto them (the nearest allowed translations; rotations untouched).
+* **Acceleration.** Each pass moves the set-point one fraction of the way to its target, the
+  same for every joint, so it stays on the straight segment between the previous set-point
+  and the target: both satisfy eq. 17, the tip order and the clearance, and these are linear
+  in beta, so every set-point does. The fraction is the largest that keeps every joint within
+  its speed cap, within the speed it gains by at most ``max_accel_* x dt`` a pass, and within
+  the speed it can still stop from before the target in such passes (``k a dt`` with
+  ``a dt^2 k (k + 1) / 2 = d``, the discrete form of ``sqrt(2 a d)``). The axes are asked for
+  nothing they cannot follow, with two exceptions where the rule gives way to staying on the
+  segment: the pass that lands on the target may slow by up to ``2 a dt``, and a target that
+  turns away from the set-point's motion stops that motion at once (overshooting a target
+  that sits at the clearance could leave eq. 17). In lockstep a pass covers a whole control
+  period and at the defaults the profile reaches any command of one period in that pass.
 * **Reach.** A command farther from the current set-point, in any joint, than the speed limits
   cover in the watchdog time (``cap * watchdog_s``, 1 % tolerance) is no set-point a
   controller integrating from the driver's set-point can send: refused, FAULT. So are
@@ -61,7 +73,9 @@ class DriverSafety:
 
     ``q0``: where the set-point starts (m, rad): it must satisfy eq. 17 and the tip order (it
     may lie in the clearance band). ``max_speed_beta_m_s`` (m/s), ``max_speed_alpha_rad_s``
-    (rad/s): the set-point's speed limits; ``watchdog_s`` (s): longest time without a valid
+    (rad/s): the set-point's speed limits; ``max_accel_beta_m_s2`` (m/s^2),
+    ``max_accel_alpha_rad_s2`` (rad/s^2): its acceleration limits (the emulated board's
+    defaults); ``watchdog_s`` (s): longest time without a valid
     command while ENABLED; ``clearance_m`` (m, >= 0): how far accepted set-points stay inside
     the limits; ``following_error_m`` (m), ``following_error_rad`` (rad): how far the measured
     translations / rotations may be from the set-point.
@@ -78,6 +92,8 @@ class DriverSafety:
     q0: np.ndarray
     max_speed_beta_m_s: float = 0.05
     max_speed_alpha_rad_s: float = 3.0
+    max_accel_beta_m_s2: float = 2.0
+    max_accel_alpha_rad_s2: float = 100.0
     watchdog_s: float = 0.1
     clearance_m: float = 0.0005
     following_error_m: float = 0.002
@@ -87,6 +103,7 @@ class DriverSafety:
     q: np.ndarray = field(init=False)
     target: np.ndarray = field(init=False)
     q_from: np.ndarray = field(init=False)
+    v: np.ndarray = field(init=False)
     target_tick: int = field(init=False, default=-1)  # command tick of the target (-1: none)
     last_command_s: float = field(init=False, default=-1.0)
     hold_since_s: float = field(init=False, default=-1.0)
@@ -94,8 +111,9 @@ class DriverSafety:
     faults: list[tuple[float, str]] = field(init=False, default_factory=list)
 
     def __post_init__(self) -> None:
-        for name in ("max_speed_beta_m_s", "max_speed_alpha_rad_s", "watchdog_s",
-                     "following_error_m", "following_error_rad"):
+        for name in ("max_speed_beta_m_s", "max_speed_alpha_rad_s", "max_accel_beta_m_s2",
+                     "max_accel_alpha_rad_s2", "watchdog_s", "following_error_m",
+                     "following_error_rad"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
                 raise ValueError(f"DriverSafety {name} must be a finite number > 0, got {v!r}")
@@ -110,6 +128,13 @@ class DriverSafety:
         """Speed limit of each joint: n translations (m/s), then n rotations (rad/s)."""
         n = self.robot.n
         return np.array([self.max_speed_beta_m_s] * n + [self.max_speed_alpha_rad_s] * n)
+
+    @property
+    def accel(self) -> np.ndarray:
+        """Acceleration limit of each joint: n translations (m/s^2), then n rotations
+        (rad/s^2)."""
+        n = self.robot.n
+        return np.array([self.max_accel_beta_m_s2] * n + [self.max_accel_alpha_rad_s2] * n)
 
     @property
     def reach(self) -> np.ndarray:
@@ -134,6 +159,7 @@ class DriverSafety:
             raise ValueError(f"joints to start from violate the limits (eq. 17 / tip order): "
                              f"beta = {np.array2string(q[:n], precision=6)} m")
         self.q, self.target, self.q_from = q, q.copy(), q.copy()
+        self.v = np.zeros(2 * n)  # the set-point's velocity (m/s, rad/s)
         self.state, self.reason = DriverState.DISABLED, reason
         self.target_tick, self.last_command_s, self.hold_since_s = -1, -1.0, -1.0
 
@@ -151,6 +177,7 @@ class DriverSafety:
             self.hold_since_s = now_s
         self.state, self.reason = DriverState.FAULT, reason
         self.target = self.q.copy()
+        self.v = np.zeros_like(self.q)
         self.faults.append((now_s, reason))
         return entered
 
@@ -201,14 +228,26 @@ class DriverSafety:
                 and now_s - self.last_command_s > self.watchdog_s):
             self.fault(f"no valid command for {1e3 * (now_s - self.last_command_s):.0f} ms "
                        f"(watchdog {1e3 * self.watchdog_s:.0f} ms): holding position", now_s)
-        if self.state != DriverState.ENABLED:
+        if self.state != DriverState.ENABLED or not dt_s > 0:
+            self.v = np.zeros_like(self.q)
             return self.q
         delta = self.target - self.q
-        reach = self.cap * dt_s
-        if np.all(np.abs(delta) <= reach):
-            self.q = self.target.copy()  # reached exactly, no rounding drift
-        else:
-            self.q = self.q + np.clip(delta, -reach, reach)
+        moving = np.abs(delta) > 0.0
+        if not moving.any():
+            self.v = np.zeros_like(self.q)
+            return self.q
+        d, dv = np.abs(delta[moving]), self.accel[moving] * dt_s
+        # one fraction r of the way to the target for every joint, so that the set-point stays
+        # on the segment to it; each joint bounds r by its cap, by the speed it can still stop
+        # from before the target in passes like this one (from k a dt, k passes of -a dt cover
+        # a dt^2 k (k + 1) / 2), and by the speed it may gain this pass
+        k = np.sqrt(0.25 + 2.0 * d / (dv * dt_s)) - 0.5
+        v_along = self.v[moving] * np.sign(delta[moving])  # its speed toward the target now
+        bound = np.minimum(np.minimum(self.cap[moving], k * dv), v_along + dv) * dt_s / d
+        r = float(min(1.0, max(0.0, np.min(bound))))
+        q = self.target.copy() if r >= 1.0 else self.q + r * delta
+        self.v = (q - self.q) / dt_s
+        self.q = q
         return self.q
 
     # ------------------------------------------------------------------ measured joints

@@ -284,6 +284,12 @@ class MotorDriverConfig:
                                      lo_open=True)
     max_speed_alpha_rad_s: float = _key(3.0, "rotation speed limit (rad/s)", lo=0.0, hi=100.0,
                                         lo_open=True)
+    max_accel_beta_m_s2: float = _key(2.0, "set-point acceleration limit of the translations "
+                                      "(m/s^2; the emulated board's)", lo=0.0, hi=100.0,
+                                      lo_open=True)
+    max_accel_alpha_rad_s2: float = _key(100.0, "set-point acceleration limit of the rotations "
+                                         "(rad/s^2; the emulated board's)", lo=0.0, hi=1e4,
+                                         lo_open=True)
     clearance_m: float = _key(0.0005, "set-points stay this far inside eq. 17 and the tip "
                               "order (m)", lo=0.0, hi=0.01)
     following_error_m: float = _key(0.002, "measured translation this far from the driver's "
