@@ -204,3 +204,30 @@ def test_collect_through_the_system_equals_the_in_process_rig_and_the_fit_improv
     print(f"through the system: {len(got['samples'])} shapes; max tip error {before:.2f} mm "
           f"with the design's moduli, {after:.2f} mm fitted")
     assert after < 0.7 * before
+
+
+def test_a_plant_that_cannot_follow_ends_the_collection_and_keeps_its_shapes(tmp_path: Path):
+    """A 3 N/m spring pulls the simulated robot across a fold on the way to the third pose,
+    onto a branch with no spring equilibrium: the plant stops the run within 1 s of simulated
+    time (exit 1, the plant named), and the shapes taken before are written, the run's failure
+    beside them."""
+    from ctr_common.model.springs import Spring
+    from tests.test_system import _deploy
+
+    spring = Spring(anchor_m=(0.05, 0.0, 0.16), stiffness_n_per_m=3.0)
+    deploy, _ = _deploy(tmp_path, cameras=True, plant__springs=(spring,))
+    out, run_dir = tmp_path / "shapes.json", tmp_path / "collect"
+    p = _ctr("calibrate", "collect", "--deploy", str(deploy), "--configs", "6", "--run-dir",
+             str(run_dir), "--out", str(out))
+    assert p.returncode == 1, p.stdout + p.stderr
+    assert "service plant died" in p.stderr and "cannot follow its joints" in p.stderr
+    doc = json.loads(out.read_text())
+    assert doc["source"]["run_failed"] and 1 <= len(doc["samples"]) < 6
+    assert all(np.linalg.norm(s["force_n"]) > 0.01 for s in doc["samples"])  # the spring's
+    assert any("never announced" in why for why in doc["skipped"])
+    res = json.loads((run_dir / "results.json").read_text())
+    assert res["exit"] == 1 and "plant" in res["stopped_by"]
+    assert res["controllers"]["poses"]["limit_violations"] == 0
+    log = (run_dir / "logs" / "plant.log").read_text()
+    fails = [ln for ln in log.splitlines() if "plant fault" in ln]
+    assert 1 <= len(fails) <= 25  # stopped after 1 s of simulated time (20 ticks), not later
