@@ -54,6 +54,7 @@ def run(ctx: Context) -> int:
         max_speed_beta_m_s=cfg.max_speed_beta_m_s,
         max_speed_alpha_rad_s=cfg.max_speed_alpha_rad_s, min_margin=cfg.min_margin,
         clearance_m=ctx.deploy.motor_driver.clearance_m,  # the driver then never clamps
+        metric=cfg.metric,
         force_direction=tuple(cfg.force_direction) if cfg.force_direction else None,
         nu=cfg.nu, stiffness_n_per_m=cfg.stiffness_n_per_m, kinematics=cfg.kinematics,
         gradient=cfg.gradient),

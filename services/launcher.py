@@ -507,7 +507,8 @@ def trial_deploy(base: DeployConfig, scenario, mode: str | None = None) -> Deplo
     g = cfg.gains
     # what a deploy file cannot say is refused, not dropped
     plain = SteeringConfig()
-    for name in ("safe", "k_c", "mu_scale", "penalise_tip_order", "steps", "outer"):
+    for name in ("safe", "k_c", "mu_scale", "penalise_tip_order", "steps", "outer",
+                 "clearance_m"):  # (the service's clearance is the driver's)
         if getattr(cfg, name) != getattr(plain, name):
             raise ValueError(f"a trial with controller {name} = {getattr(cfg, name)!r} cannot "
                              "run through a deploy file (it has no such key)")
@@ -533,7 +534,7 @@ def trial_deploy(base: DeployConfig, scenario, mode: str | None = None) -> Deplo
                            min_margin=cfg.min_margin,
                            force_direction=tuple(cfg.force_direction or ()), nu=cfg.nu,
                            stiffness_n_per_m=cfg.stiffness_n_per_m, kinematics=cfg.kinematics,
-                           gradient=cfg.gradient),
+                           gradient=cfg.gradient, metric=cfg.metric),
         trajectory=replace(base.trajectory, type=kind, params=traj),
         plant=replace(base.plant, seed=scenario.plant_seed,
                       perturbation=scenario.perturbation, noise_std_m=scenario.noise_std_m,

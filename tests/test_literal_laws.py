@@ -183,3 +183,53 @@ def test_the_stability_filter_only_ever_commands_within_eq17(model):
     held = reps["held"]
     assert [e.kind.value for e in held.stability] == ["stability"]
     assert str(held.stability[0]).startswith("held") and np.array_equal(held.q_cmd, q_twisted)
+
+
+def test_in_the_speed_metric_the_null_space_motion_is_a_share_of_the_speed_limits():
+    """With joint speeds in units of the speed limits (SteeringConfig metric "speed"), the
+    reshaping law's null-space part never takes more than upsilon of a joint's limit, moves
+    the tip by nothing to first order, and vanishes with upsilon (then the law is the
+    Jacobian law of the same metric)."""
+    from ctr_common.control.laws import ControlGains, jacobian_law, reshaping_law
+
+    model = Model(KHADEM)
+    q = np.array(KHADEM.start_q, float)
+    J = jacobian(model, q)
+    D = (0.025,) * 3 + (1.5,) * 3
+    rng = np.random.default_rng(5)
+    x = model.solve(q).tip
+    for _ in range(5):
+        grad = rng.normal(size=6) * 10.0 ** rng.uniform(-3, 3)
+        xd = x + rng.normal(size=3) * 1e-3
+        for ups in (0.05, 0.5):
+            g = ControlGains(upsilon=ups, joint_scale=D)
+            task = jacobian_law(J, x, xd, np.zeros(3), g)
+            null = reshaping_law(J, x, xd, np.zeros(3), g, grad) - task
+            assert np.max(np.abs(null) / np.array(D)) <= ups * (1 + 1e-9)
+            assert np.linalg.norm(J @ null) <= 1e-9 * np.linalg.norm(null) + 1e-15
+        g0 = ControlGains(upsilon=0.0, joint_scale=D)
+        assert np.allclose(reshaping_law(J, x, xd, np.zeros(3), g0, grad),
+                           jacobian_law(J, x, xd, np.zeros(3), g0), atol=1e-15)
+
+
+def test_the_literal_reshaping_law_in_the_speed_metric_needs_no_caps():
+    """The study circle, 6 s: in SI the literal reshaping law asks for hundreds of times the
+    speed limits and leaves eq. 17 by centimetres; in the speed metric its joints stay under
+    half their limits, inside eq. 17, and it tracks within 2 mm (measured: 18 s, RMSE 59.9 mm
+    in SI against 1.48 mm)."""
+    cap = np.array([0.025] * 3 + [1.5] * 3)
+    out = {}
+    for metric in ("si", "speed"):
+        cfg = SteeringConfig(law="reshaping", safe=False, metric=metric)
+        sc = Scenario(trajectory=study_circle(KHADEM), duration_s=6.0, plant_seed=1,
+                      controller=cfg)
+        log = run_closed_loop(sc, KHADEM)
+        q = log["q"][: log["steps_done"]]
+        share = np.max(np.abs(np.diff(q, axis=0)) / (cap * cfg.period_s))
+        out[metric] = (share, summarize(log))
+    share, s = out["si"]
+    assert share > 10.0 and s["max_violation_mm"] > 10.0
+    share, s = out["speed"]
+    assert share < 0.5 and s["limit_violations"] == 0 and s["rmse_mm"] < 2.0
+    print(f"literal reshaping, 6 s: SI {out['si'][0]:.0f}x the caps, RMSE "
+          f"{out['si'][1]['rmse_mm']:.1f} mm; speed metric {share:.2f}x, {s['rmse_mm']:.2f} mm")

@@ -53,14 +53,25 @@ class ControlGains:
     """Gains of the control laws (paper: ``K = 5 I``, ``upsilon = 0.05``, ``lambda = 0.5``).
 
     ``K``: proportional gain (1/s), a scalar (meaning ``K I``) or a symmetric positive definite
-    3x3 matrix; stored as a read-only 3x3 array. ``upsilon``: step of the null-space gradient
-    descent of eq. 8 (>= 0; units of q^2 per unit cost per s). ``dls_lambda``: damping factor of
-    eq. 16 (>= 0, units of J: m per unit joint; 0 gives the pseudo-inverse).
+    3x3 matrix; stored as a read-only 3x3 array.
+
+    ``joint_scale``: the metric the laws' norms use. None (the paper): SI, 1 m counts as 1 rad;
+    then ``upsilon`` is the step of the null-space gradient descent of eq. 8 (>= 0; units of
+    q^2 per unit cost per s) and ``dls_lambda`` the damping of eq. 16 (>= 0, units of J: m per
+    unit joint; 0 gives the pseudo-inverse). Given (2n values, each joint's speed limit, m/s
+    and rad/s: ``D``), the laws work on joint speeds in units of those limits, ``s_dot =
+    D^-1 q_dot``, with ``J_s = J D`` (m/s of tip per unit of s_dot) and the cost gradient
+    ``g_s = D grad`` (1/s), and every gain is dimensionless (docs/model.md §6.2):
+    ``upsilon`` is the largest share of any joint's speed limit the null-space motion takes
+    (``|s_dot_null| <= upsilon``; it fades out as ``upsilon g / k`` once the projected gradient
+    is below ``k``, the mean eigenvalue of K), and ``dls_lambda`` is the damping relative to the
+    largest singular value of ``J_s``.
     """
 
     K: float | np.ndarray = 5.0
     upsilon: float = 0.05
     dls_lambda: float = 0.5
+    joint_scale: tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
         K = np.asarray(self.K, dtype=float)
@@ -81,10 +92,25 @@ class ControlGains:
             if bad or not math.isfinite(v) or v < 0:
                 raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
             object.__setattr__(self, name, float(v))
+        if self.joint_scale is not None:
+            d = np.asarray(self.joint_scale, dtype=float)
+            if d.ndim != 1 or d.size % 2 or not np.all(np.isfinite(d)) or np.any(d <= 0):
+                raise ValueError("joint_scale must be 2n finite speed limits > 0 (m/s, rad/s), "
+                                 f"got {self.joint_scale!r}")
+            object.__setattr__(self, "joint_scale", tuple(float(x) for x in d))
 
     def __repr__(self) -> str:
         return (f"ControlGains(K={self.K.tolist()}, upsilon={self.upsilon}, "
-                f"dls_lambda={self.dls_lambda})")
+                f"dls_lambda={self.dls_lambda}, joint_scale={self.joint_scale})")
+
+    def scale(self, n_joints: int) -> np.ndarray | None:
+        """``D`` as an array of ``n_joints`` (None in SI); ValueError if it has another size."""
+        if self.joint_scale is None:
+            return None
+        if len(self.joint_scale) != n_joints:
+            raise ValueError(f"joint_scale has {len(self.joint_scale)} values for "
+                             f"{n_joints} joints")
+        return np.asarray(self.joint_scale)
 
 
 # ------------------------------------------------------------------------------- laws
@@ -152,9 +178,14 @@ def jacobian_law(
     gains: ControlGains,
     cost_grad: np.ndarray | None = None,
 ) -> np.ndarray:
-    """Eq. 6: ``q_dot = J+ (xd_dot + K (xd - x))``; ``cost_grad`` is unused (only checked)."""
+    """Eq. 6: ``q_dot = J+ (xd_dot + K (xd - x))``; ``cost_grad`` is unused (only checked).
+    With ``gains.joint_scale`` D: ``q_dot = D (J D)+ v``, the least joint speed in units of
+    the speed limits."""
     J, v, _ = _task_velocity(J, x, xd, xd_dot, gains, cost_grad)
-    return _checked_command(np.linalg.pinv(J) @ v, "jacobian")
+    D = gains.scale(J.shape[1])
+    if D is None:
+        return _checked_command(np.linalg.pinv(J) @ v, "jacobian")
+    return _checked_command(D * (np.linalg.pinv(J * D) @ v), "jacobian")
 
 
 def reshaping_law(
@@ -170,10 +201,24 @@ def reshaping_law(
     ``v = xd_dot + K (xd - x)``; ``cost_grad`` (shape (2n,), 1/m and 1/rad) is the gradient of
     the manipulability cost (``manipulability.cost_gradient``) and is required. The null-space
     term is evaluated as ``q0_dot - J+ (J q0_dot)``: it does not move the tip to first order.
+    With ``gains.joint_scale`` D (see :class:`ControlGains`): ``s_dot = J_s+ v + s0`` with
+    ``s0 = -upsilon P g_s / max(|P g_s|_inf, k)``, ``P`` the projector on the null space of
+    ``J_s = J D``, and ``q_dot = D s_dot``. ``P g_s`` is exact also when ``cost_grad`` is only
+    the gradient's projection on the null space of J (``gradient = "null_space"``): the null
+    space of ``J_s`` is ``D^-1`` times that of J, and a derivative along it sees no other part.
     """
     J, v, grad = _task_velocity(J, x, xd, xd_dot, gains, cost_grad)
     if grad is None:
         raise ControlStop("reshaping law needs cost_grad (d cost / d q), got None")
+    D = gains.scale(J.shape[1])
+    if D is not None:
+        Js = J * D
+        Js_pinv = np.linalg.pinv(Js)
+        g = D * grad
+        g = g - Js_pinv @ (Js @ g)  # P g_s
+        k = float(np.trace(gains.K)) / 3.0
+        s0 = -gains.upsilon * g / max(float(np.max(np.abs(g))), k)
+        return _checked_command(D * (Js_pinv @ v + s0), "reshaping")
     J_pinv = np.linalg.pinv(J)
     q0_dot = -gains.upsilon * grad
     return _checked_command(J_pinv @ v + (q0_dot - J_pinv @ (J @ q0_dot)), "reshaping")
@@ -190,9 +235,16 @@ def dls_law(
     """Eq. 16: ``q_dot = (J^T J + lambda^2 I)^-1 J^T v``; ``cost_grad`` is unused (only checked).
 
     Evaluated in the equivalent 3x3 form ``J^T (J J^T + lambda^2 I)^-1 v``; at ``lambda = 0``
-    it is the pseudo-inverse law (the limit lambda -> 0 for any J).
+    it is the pseudo-inverse law (the limit lambda -> 0 for any J). With ``gains.joint_scale``
+    D: the same with ``J_s = J D`` and ``lambda sigma_max(J_s)``, and ``q_dot = D s_dot``.
     """
     J, v, _ = _task_velocity(J, x, xd, xd_dot, gains, cost_grad)
+    D = gains.scale(J.shape[1])
+    if D is not None:
+        Js = J * D
+        lam = gains.dls_lambda * float(np.linalg.norm(Js, 2))
+        s_dot = Js.T @ np.linalg.solve(Js @ Js.T + lam**2 * np.eye(3), v)
+        return _checked_command(D * s_dot, "dls")
     lam2 = gains.dls_lambda**2
     if lam2 == 0.0:
         return _checked_command(np.linalg.pinv(J) @ v, "dls")

@@ -16,7 +16,7 @@ from __future__ import annotations
 import math
 import time
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -42,10 +42,12 @@ from ctr_common.model.kinematics import (
 )
 from ctr_common.model.mechanics import Model, Solution
 
-__all__ = ["GRADIENTS", "RowSolver", "Steering", "SteeringConfig", "StepReport"]
+__all__ = ["GRADIENTS", "METRICS", "RowSolver", "Steering", "SteeringConfig", "StepReport"]
 
 #: the derivatives of the cost a reshaping step computes (SteeringConfig.gradient)
 GRADIENTS: tuple[str, ...] = ("null_space", "joints")
+#: the laws' metrics (SteeringConfig.metric)
+METRICS: tuple[str, ...] = ("si", "speed")
 #: half-step of the central differences along a unit null-space direction (m and rad mixed).
 #: J and C are exact (analytic), so a small step costs no accuracy. Forward differences (half
 #: the rows) were tried and dropped: near the joint limits the cost is so stiff (gradients up
@@ -77,6 +79,11 @@ class SteeringConfig:
     that band than the set-point already is (the motor driver's rule,
     :func:`ctr_common.control.limits.clearance_limits`); the controller service sets it to the
     driver's clearance, so that the driver's clamp finds nothing to change (0: none).
+    ``metric``: the norm of the laws' joint space. "si" (the paper): 1 m counts as 1 rad, and
+    the gains have the units of that choice. "speed": joint speeds in units of the speed
+    limits ``max_speed_*`` (:class:`ControlGains` ``joint_scale``), where ``upsilon`` is the
+    largest share of a joint's speed limit the null-space motion takes and ``dls_lambda`` is
+    relative to J's largest singular value (docs/model.md §6.2).
     ``kinematics``: how J, C and the derivative of mu are computed, "analytic" (the shooting
     sensitivities, docs/model.md §4.2) or "differences" (central differences, the reference).
     ``gradient``: which derivatives of the cost the reshaping law gets. Eq. 7 uses the gradient
@@ -103,6 +110,7 @@ class SteeringConfig:
     safe: bool = True
     min_margin: float = 0.3
     clearance_m: float = 0.0
+    metric: str = "si"
     kinematics: str = "analytic"
     gradient: str = "null_space"
 
@@ -119,6 +127,8 @@ class SteeringConfig:
             raise ValueError(f"period_s must be > 0, got {self.period_s}")
         if not (self.stiffness_n_per_m > 0):
             raise ValueError(f"stiffness_n_per_m must be > 0, got {self.stiffness_n_per_m}")
+        if self.metric not in METRICS:
+            raise ValueError(f"unknown metric {self.metric!r}; choose one of {list(METRICS)}")
         if not (0.0 <= self.clearance_m <= 0.01):
             raise ValueError(f"clearance_m must be in [0, 0.01] m, got {self.clearance_m}")
         if not (0.0 <= self.min_margin < 1.0):
@@ -166,6 +176,10 @@ class Steering:
         self.robot = model.robot
         self.config = config or SteeringConfig()
         self.law = LAWS[self.config.law]
+        c, n = self.config, self.robot.n
+        # the laws' metric: SI (the paper), or joint speeds in units of the speed limits
+        self.gains = (c.gains if c.metric == "si" else replace(
+            c.gains, joint_scale=(c.max_speed_beta_m_s,) * n + (c.max_speed_alpha_rad_s,) * n))
         self.rows: RowSolver | None = row_solver  # None: solved in this process
         # the limits commands are kept in: eq. 17 and the tip order, or what the model needs
         self._command_robot = self.robot if self.config.safe else model_only_limits(self.robot)
@@ -372,9 +386,9 @@ class Steering:
             raise ControlStop(f"manipulability cost undefined: {exc}") from exc
         t3 = time.perf_counter()
         xd_a, xd_dot_a = np.asarray(xd, float), np.asarray(xd_dot, float)
-        q_dot = self.law(J, x, xd_a, xd_dot_a, cfg.gains, grad)
+        q_dot = self.law(J, x, xd_a, xd_dot_a, self.gains, grad)
         # task priority under the speed limits: the null-space part of eq. 7 is scaled first
-        q_task = LAWS["jacobian"](J, x, xd_a, xd_dot_a, cfg.gains) if reshaping else q_dot
+        q_task = LAWS["jacobian"](J, x, xd_a, xd_dot_a, self.gains) if reshaping else q_dot
         if cfg.safe:
             q_dot_safe, speed = self._speed_limited(q_task, q_dot - q_task)
         else:  # literal: the law's velocity as it is

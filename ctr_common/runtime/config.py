@@ -222,6 +222,10 @@ class ControllerConfig:
                                 "on, in rows solved for their tip (a row with J and C counts "
                                 "8); smaller batches are solved in the controller", lo=1,
                                 hi=100000)
+    metric: str = _key("si", "the laws' joint metric: si (the paper: 1 m counts as 1 rad) or "
+                       "speed (joint speeds in units of the speed limits; upsilon then is the "
+                       "null-space motion's largest share of them, dls_lambda relative to J's "
+                       "largest singular value)", choices=("si", "speed"))
     kinematics: str = _key("analytic", "J and C: analytic (the shooting sensitivities) or "
                            "differences (central differences, the reference)",
                            choices=("analytic", "differences"))
