@@ -252,6 +252,11 @@ def _experiment_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--hold", type=float, default=5.0, metavar="S",
                    help="force: seconds each level is held")
     p.add_argument("--laps", type=float, default=2.0, help="snap: laps of the circle (20 s each)")
+    p.add_argument("--metric", choices=("si", "speed"), default="si",
+                   help="snap: the laws' joint metric (si: the paper's; speed: joint speeds in "
+                        "units of the speed limits, docs/model.md §6.2)")
+    p.add_argument("--min-margin", type=float, default=None, metavar="M",
+                   help="snap: the safe laws' stability filter (default 0.3; 0: off)")
     p.add_argument("--deploy", default=None, metavar="FILE",
                    help="step, track, force: run each trial as a launch of this deploy file "
                         "(sim: through the cameras; hil: through the serial emulator; a rig's "
@@ -288,7 +293,8 @@ def _experiment(args: argparse.Namespace) -> int:
                              f"--laps > 0 (got {' '.join(bad) or args.laps})")
         res = run_snap_experiment(run_dir, trials=args.trials or 3, seed=args.seed, rows=rows,
                                   laps=args.laps, record=not args.no_record,
-                                  progress=not args.no_progress)
+                                  progress=not args.no_progress, metric=args.metric,
+                                  min_margin=args.min_margin)
         print(snap_markdown(res))
     else:
         from ctr_common.sim.sec6 import markdown, run_experiment

@@ -233,3 +233,19 @@ def test_the_literal_reshaping_law_in_the_speed_metric_needs_no_caps():
     assert share < 0.5 and s["limit_violations"] == 0 and s["rmse_mm"] < 2.0
     print(f"literal reshaping, 6 s: SI {out['si'][0]:.0f}x the caps, RMSE "
           f"{out['si'][1]['rmse_mm']:.1f} mm; speed metric {share:.2f}x, {s['rmse_mm']:.2f} mm")
+
+
+def test_in_the_speed_metric_the_snap_circle_is_tracked_without_a_snap():
+    """The snap experiment's circle (2 laps, plant seed 1), where the literal Jacobian law
+    snaps in SI: in the speed metric the safe reshaping law (filter at 0.1) and the literal
+    Jacobian law both go round within 2 mm and never snap (measured: 0.33 and 0.31 mm); the
+    plant's margin comes down to 0.11 on the way (0.04-0.05 with seeds 2 and 3)."""
+    from ctr_common.sim.experiments import snap_circle
+
+    for law, safe in (("reshaping", True), ("jacobian", False)):
+        cfg = SteeringConfig(law=law, safe=safe, metric="speed", min_margin=0.1)
+        sc = Scenario(trajectory=snap_circle(KHADEM), duration_s=40.0, plant_seed=1,
+                      controller=cfg)
+        s = summarize(run_closed_loop(sc, KHADEM))
+        assert s["snaps"] == 0 and s["rmse_mm"] < 2.0 and s["limit_violations"] == 0, (law, s)
+        assert s["min_margin"] < 0.2  # it did pass near a fold (the study circle: >= 0.98)

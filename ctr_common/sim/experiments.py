@@ -30,6 +30,7 @@ from __future__ import annotations
 import json
 import math
 import uuid
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -63,8 +64,10 @@ def snap_circle(robot: Robot, q0=None, period_s: float = 20.0) -> Circle:
 def run_snap_experiment(run_dir: str | Path, *, robot: Robot | None = None, trials: int = 3,
                         seed: int = 1, rows=ROWS, laps: float = 2.0, period_s: float = 20.0,
                         control_period_s: float = 0.05, record: bool = True,
-                        figures: bool = True, progress: bool = True) -> dict:
-    """Run the snap experiment into ``run_dir``; returns what results.json holds."""
+                        figures: bool = True, progress: bool = True, metric: str = "si",
+                        min_margin: float | None = None) -> dict:
+    """Run the snap experiment into ``run_dir``; returns what results.json holds. ``metric``
+    and ``min_margin`` go to every row's :class:`SteeringConfig` (None: its default)."""
     from ctr_common.runtime.telemetry import RunRecorder
     from ctr_common.sim import figures as figs
 
@@ -82,9 +85,10 @@ def run_snap_experiment(run_dir: str | Path, *, robot: Robot | None = None, tria
         law, safe = row_law(name)
         runs[name], per_run[name] = {}, {}
         for s in range(seed, seed + trials):
-            sc = Scenario(trajectory=traj, duration_s=duration, plant_seed=s,
-                          controller=SteeringConfig(law=law, safe=safe,
-                                                    period_s=control_period_s))
+            cfg = SteeringConfig(law=law, safe=safe, period_s=control_period_s, metric=metric)
+            if min_margin is not None:
+                cfg = replace(cfg, min_margin=min_margin)
+            sc = Scenario(trajectory=traj, duration_s=duration, plant_seed=s, controller=cfg)
             recorder = (RunRecorder(run_dir / f"{name}-seed{s}.rrd",
                                     recording_id=f"{rec_id}-{name}-{s}",
                                     application_id="ctr-experiment-snap",
@@ -112,7 +116,9 @@ def run_snap_experiment(run_dir: str | Path, *, robot: Robot | None = None, tria
         "experiment": "snap", "summary": summary, "rows": rows_out, "runs": per_run,
         "scenario": {"robot": robot.name, "q0": list(robot.start_q), "seeds": list(
             range(seed, seed + trials)), "duration_s": duration, "laps": laps,
-            "control_period_s": control_period_s,
+            "control_period_s": control_period_s, "metric": metric,
+            "min_margin": SteeringConfig(min_margin=min_margin).min_margin
+            if min_margin is not None else SteeringConfig().min_margin,
             "circle": {"center_mm": (1e3 * c.center).tolist(), "radius_mm": 1e3 * c.radius,
                        "period_s": c.period_s}},
     }
