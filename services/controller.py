@@ -106,15 +106,16 @@ def run(ctx: Context) -> int:
                 until_tick=k + poses.hold_ticks - 1, t_sim=t, reached=ok, reason=why))
             ctx.log.info("pose %d of %d %s at t = %.2f s%s", i + 1, len(poses.targets),
                          "held" if ok else "NOT reached", t, f": {why}" if why else "")
+        cmd = JointCommand(q=q_cmd, tick=k, t_sim=t, meas_stamp=meas.stamp if meas else 0.0,
+                           held_ms=1e3 * (time.perf_counter() - t0))
+        ctx.publish(ctx.keys.servo_jp, cmd)
+        step_ms = 1e3 * (time.perf_counter() - t0)
+        # the model's tip for the report only, after the command is out
         sol = (solve_with_springs(model, js.q, springs, guess[0]) if springs
                else model.solve(js.q, guess=guess[0]))
         guess[0] = sol.guess if sol.converged else None
         x_model = sol.tip if sol.converged else np.full(3, np.nan)
         tip = meas.tip if meas is not None else np.full(3, np.nan)
-        cmd = JointCommand(q=q_cmd, tick=k, t_sim=t, meas_stamp=meas.stamp if meas else 0.0,
-                           held_ms=1e3 * (time.perf_counter() - t0))
-        ctx.publish(ctx.keys.servo_jp, cmd)
-        step_ms = 1e3 * (time.perf_counter() - t0)
         err = float(np.linalg.norm(tip - x_model))
         st = ControllerStatus.without_step(ControllerState.ENABLED, "" if sol.converged else
                                            f"model: {sol.reason}", tick=k, t_sim=t,
