@@ -110,9 +110,12 @@ def run(ctx: Context) -> int:
     pending: list[PoseReached | None] = [None]
     background: list[np.ndarray | None] = [None]
 
+    pending_lock = threading.Lock()
+
     def on_pose(msg: PoseReached) -> None:
         if msg.reached:
-            pending[0] = msg
+            with pending_lock:
+                pending[0] = msg
 
     poses = ctx.inbox(ctx.keys.pose_reached, PoseReached, single_source=True,
                       on_message=on_pose)
@@ -120,18 +123,25 @@ def run(ctx: Context) -> int:
 
     def take_shape(image: np.ndarray, frame_no: int, tick: int, t_capture: float) -> None:
         """The centreline for the pending pose, from a frame taken while it is held (lockstep:
-        a tick after its announcement, up to its end; realtime: captured after it)."""
-        req = pending[0]
+        a tick after its announcement, up to its end; realtime: the first frame captured after
+        the announcement, within the hold as long as the loop keeps up with the frames)."""
+        with pending_lock:
+            req = pending[0]
         if req is None:
             return
-        if lockstep and not (req.tick < tick <= req.until_tick):
-            if tick > req.until_tick:
-                pending[0] = None
+        # the commands of ticks tick..until_tick hold the pose: truth ticks tick+1..until+1
+        if lockstep and not (req.tick < tick <= req.until_tick + 1):
+            if tick > req.until_tick + 1:
+                with pending_lock:
+                    if pending[0] is req:
+                        pending[0] = None
                 ctx.log.warning("pose %d: no frame while it was held", req.pose)
             return
         if not lockstep and t_capture <= req.stamp:
             return
-        pending[0] = None
+        with pending_lock:
+            if pending[0] is req:  # not replaced by a newer pose meanwhile
+                pending[0] = None
         msg = CameraCentreline(camera_id=cam_id, pose=req.pose, tick=tick, frame=frame_no,
                                capture_time=t_capture)
         if cfg.source != "rendered":

@@ -693,8 +693,7 @@ def _collect_in_process(args: argparse.Namespace, deploy) -> dict:
     doc = collect_shapes(deploy, args.configs, seed=args.seed, loaded_every=args.loaded_every,
                          load_n=args.load, progress=show)
     print(file=sys.stderr)
-    if deploy.robot.design.endswith(".toml") and not Path(deploy.robot.design).is_absolute():
-        doc["robot"] = str((Path(deploy.source).parent / deploy.robot.design).resolve())
+    doc["robot"] = deploy.design_path
     return doc
 
 

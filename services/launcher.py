@@ -467,12 +467,8 @@ def merge_run_recordings(run_dir: Path) -> Path | None:
 def _with_absolute_paths(base: DeployConfig) -> DeployConfig:
     """``base`` with its design file and TLS folder as absolute paths, so that it can be
     written anywhere."""
-    design = base.robot.design
-    if design.endswith(".toml") and not Path(design).is_absolute() and not \
-            base.source.startswith("<"):
-        design = str((Path(base.source).parent / design).resolve())
     tls = base.tls_folder
-    return replace(base, robot=replace(base.robot, design=design),
+    return replace(base, robot=replace(base.robot, design=base.design_path),
                    bus=replace(base.bus, tls_dir=str(tls) if tls else ""))
 
 

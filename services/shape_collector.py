@@ -17,7 +17,6 @@ import json
 import os
 import sys
 import threading
-from pathlib import Path
 
 import numpy as np
 
@@ -36,15 +35,12 @@ def shape_document(ctx: Context, samples: list[dict], poses: list[int],
                    skipped: list[str]) -> dict:
     """The ``ctr-shapes/1`` document of what was collected so far (``poses``: the pose index
     of each sample, kept under ``source``)."""
-    design = ctx.deploy.robot.design
-    src = ctx.deploy.source
-    if design.endswith(".toml") and not Path(design).is_absolute() and not src.startswith("<"):
-        design = str((Path(src).parent / design).resolve())
     p = ctx.deploy.plant
-    return {"format": SHAPES_FORMAT, "robot": design, "samples": samples, "skipped": skipped,
-            "source": {"deploy": src, "run_id": ctx.run_id, "through": "system",
-                       "plant_seed": p.seed, "perturbation": p.perturbation,
-                       "configs_seed": ctx.deploy.poses.seed, "poses": poses}}
+    source = {"deploy": ctx.deploy.source, "run_id": ctx.run_id, "through": "system",
+              "plant_seed": p.seed, "perturbation": p.perturbation,
+              "configs_seed": ctx.deploy.poses.seed, "poses": poses}
+    return {"format": SHAPES_FORMAT, "robot": ctx.deploy.design_path, "samples": samples,
+            "skipped": skipped, "source": source}
 
 
 def run(ctx: Context) -> int:
@@ -105,7 +101,10 @@ def run(ctx: Context) -> int:
             skip(pose, req.reason or "the robot did not reach it")
         elif len(got) == len(ids):
             done.add(pose)
-            shape_of(req, got)
+            try:
+                shape_of(req, got)
+            except (ValueError, np.linalg.LinAlgError) as exc:  # bad views: named, not lost
+                skip(pose, f"the views could not be triangulated: {exc}")
         else:
             return
         save()

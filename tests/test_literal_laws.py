@@ -238,8 +238,8 @@ def test_the_literal_reshaping_law_in_the_speed_metric_needs_no_caps():
 def test_in_the_speed_metric_the_snap_circle_is_tracked_without_a_snap():
     """The snap experiment's circle (2 laps, plant seed 1), where the literal Jacobian law
     snaps in SI: in the speed metric the safe reshaping law (filter at 0.1) and the literal
-    Jacobian law both go round within 2 mm and never snap (measured: 0.33 and 0.31 mm); the
-    plant's margin comes down to 0.11 on the way (0.04-0.05 with seeds 2 and 3)."""
+    Jacobian law both go round within 2 mm and never snap (measured with this seed: 0.33 and
+    0.31 mm); the plant's margin comes down to 0.11 on the way (0.04-0.05 with seeds 2, 3)."""
     from ctr_common.sim.experiments import snap_circle
 
     for law, safe in (("reshaping", True), ("jacobian", False)):

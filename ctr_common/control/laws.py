@@ -243,7 +243,8 @@ def dls_law(
     if D is not None:
         Js = J * D
         lam = gains.dls_lambda * float(np.linalg.norm(Js, 2))
-        s_dot = Js.T @ np.linalg.solve(Js @ Js.T + lam**2 * np.eye(3), v)
+        s_dot = (np.linalg.pinv(Js) @ v if lam == 0.0
+                 else Js.T @ np.linalg.solve(Js @ Js.T + lam**2 * np.eye(3), v))
         return _checked_command(D * s_dot, "dls")
     lam2 = gains.dls_lambda**2
     if lam2 == 0.0:

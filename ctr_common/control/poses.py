@@ -45,7 +45,12 @@ def spread_configurations(robot: Robot, count: int, seed: int, *,
     n, L = robot.n, robot.lengths
     lim = robot.limits
     out = []
+    tries = 0
     while len(out) < count:
+        tries += 1
+        if tries > 1000 * count + 10_000:
+            raise ValueError(f"no configuration of robot {robot.name!r} lies {clearance_m} m "
+                             "inside eq. 17 and the tip order: lower the clearance")
         beta = np.empty(n)
         beta[0] = rng.uniform(-lim.beta_min_m + clearance_m, -(n - 1) * lim.eps_m - 0.02)
         ok = True

@@ -129,6 +129,9 @@ class SteeringConfig:
             raise ValueError(f"stiffness_n_per_m must be > 0, got {self.stiffness_n_per_m}")
         if self.metric not in METRICS:
             raise ValueError(f"unknown metric {self.metric!r}; choose one of {list(METRICS)}")
+        if self.gains.joint_scale is not None:  # one way to set it: the metric
+            raise ValueError("give SteeringConfig.metric = \"speed\", not gains.joint_scale "
+                             "(the steering sets it from the speed limits)")
         if not (0.0 <= self.clearance_m <= 0.01):
             raise ValueError(f"clearance_m must be in [0, 0.01] m, got {self.clearance_m}")
         if not (0.0 <= self.min_margin < 1.0):

@@ -22,12 +22,14 @@ position in FAULT until it is explicitly reset. The rules, all in :class:`Driver
   in beta, so every set-point does. The fraction is the largest that keeps every joint within
   its speed cap, within the speed it gains by at most ``max_accel_* x dt`` a pass, and within
   the speed it can still stop from before the target in such passes (``k a dt`` with
-  ``a dt^2 k (k + 1) / 2 = d``, the discrete form of ``sqrt(2 a d)``). The axes are asked for
-  nothing they cannot follow, with two exceptions where the rule gives way to staying on the
-  segment: the pass that lands on the target may slow by up to ``2 a dt``, and a target that
-  turns away from the set-point's motion stops that motion at once (overshooting a target
-  that sits at the clearance could leave eq. 17). In lockstep a pass covers a whole control
-  period and at the defaults the profile reaches any command of one period in that pass.
+  ``a dt^2 k (k + 1) / 2 = d``, the discrete form of ``sqrt(2 a d)``). Staying on the segment
+  comes first, so the acceleration limit bounds speeding up, not slowing down: the pass that
+  lands on the target may slow by up to ``2 a dt``; a target that turns a joint back stops
+  the whole motion at once (overshooting a target at the clearance could leave eq. 17); and
+  a new target that starts a joint from rest slows the others to that joint's pace. Each
+  command is a target to stop at, so a stream of commands moves the set-point in pulses, as
+  it did before the limit (then with instant jumps to the cap). In lockstep a pass covers a
+  whole control period, and a command within the controller's speeds is reached in it.
 * **Reach.** A command farther from the current set-point, in any joint, than the speed limits
   cover in the watchdog time (``cap * watchdog_s``, 1 % tolerance) is no set-point a
   controller integrating from the driver's set-point can send: refused, FAULT. So are
@@ -221,8 +223,9 @@ class DriverSafety:
         return reasons
 
     def advance(self, dt_s: float, now_s: float) -> np.ndarray:
-        """Move the set-point toward the target for ``dt_s`` (s) at the speed limits (each
-        joint at its own cap); the watchdog latches FAULT. Returns the set-point (m, rad)."""
+        """Move the set-point toward the target for ``dt_s`` (s) within the speed and
+        acceleration limits, on the segment to the target (see the module); the watchdog
+        latches FAULT. Returns the set-point (m, rad)."""
         self.q_from = self.q.copy()
         if (self.state == DriverState.ENABLED and self.last_command_s >= 0
                 and now_s - self.last_command_s > self.watchdog_s):

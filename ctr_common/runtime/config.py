@@ -385,17 +385,24 @@ class DeployConfig:
         """The cameras measure the tip; otherwise the plant's ideal sensor does."""
         return "camera" in self.services.start
 
-    def robot_design(self):
-        """The robot design (:class:`ctr_common.model.robot.Robot`)."""
-        from ctr_common.model.robot import Robot
-
+    @property
+    def design_path(self) -> str:
+        """``[robot] design``: a built-in name as it is, a design file as an absolute path
+        (relative to the deploy file's folder)."""
         design = self.robot.design
         if design.endswith(".toml"):
             p = Path(design)
             if not p.is_absolute() and not self.source.startswith("<"):
                 p = Path(self.source).parent / p
-            return Robot.from_toml(p)
-        return Robot.builtin(design)
+            return str(p.resolve())
+        return design
+
+    def robot_design(self):
+        """The robot design (:class:`ctr_common.model.robot.Robot`)."""
+        from ctr_common.model.robot import Robot
+
+        design = self.design_path
+        return Robot.from_toml(design) if design.endswith(".toml") else Robot.builtin(design)
 
     def desired_trajectory(self, robot=None, q0=None):
         """The desired tip trajectory (:class:`ctr_common.control.trajectories.Trajectory`,

@@ -115,6 +115,8 @@ class Context:
                                    f"{sorted(set(ids) - set(models))}")
             if len(models) < len(ids):
                 time.sleep(0.2)
+        if len(models) < len(ids):  # stopped first
+            raise RuntimeError("stopped before every camera's model was in")
         return [models[i] for i in ids]
 
     def wait_for_start(self) -> bool:

@@ -117,8 +117,7 @@ def run_snap_experiment(run_dir: str | Path, *, robot: Robot | None = None, tria
         "scenario": {"robot": robot.name, "q0": list(robot.start_q), "seeds": list(
             range(seed, seed + trials)), "duration_s": duration, "laps": laps,
             "control_period_s": control_period_s, "metric": metric,
-            "min_margin": SteeringConfig(min_margin=min_margin).min_margin
-            if min_margin is not None else SteeringConfig().min_margin,
+            "min_margin": SteeringConfig().min_margin if min_margin is None else min_margin,
             "circle": {"center_mm": (1e3 * c.center).tolist(), "radius_mm": 1e3 * c.radius,
                        "period_s": c.period_s}},
     }
