@@ -111,8 +111,7 @@ def run(ctx: Context) -> int:
         ctx.publish(ctx.keys.servo_jp, cmd)
         step_ms = 1e3 * (time.perf_counter() - t0)
         # the model's tip for the report only, after the command is out
-        sol = (solve_with_springs(model, js.q, springs, guess[0]) if springs
-               else model.solve(js.q, guess=guess[0]))
+        sol = solve_with_springs(model, js.q, springs, guess[0])  # (no springs: plain solve)
         guess[0] = sol.guess if sol.converged else None
         x_model = sol.tip if sol.converged else np.full(3, np.nan)
         tip = meas.tip if meas is not None else np.full(3, np.nan)
@@ -134,7 +133,8 @@ def run(ctx: Context) -> int:
         return cmd, st.deadline_missed
 
     K = round(duration / period)
-    steering.prime(ctx.q0)  # the first step starts warm, with every kernel loaded
+    if poses is None:  # (the poses task runs no law)
+        steering.prime(ctx.q0)  # the first step starts warm, with every kernel loaded
     if not ctx.wait_for_start():
         return 0
     ctx.log.info("running %s for %d steps (%d model workers)",

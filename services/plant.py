@@ -33,6 +33,7 @@ def run(ctx: Context) -> int:
     sensor = TipSensor(cfg.noise_std_m, cfg.sensor_seed)
     k_pub = [0]
     fault_since = [None]  # simulated time since which every motion has failed
+    failed = [False]      # ... for MAX_FAULT_S: the run is being stopped
 
     def failed_for_too_long(t_sim: float) -> bool:
         """A plant that has followed no motion for MAX_FAULT_S stops the run: its robot
@@ -50,8 +51,6 @@ def run(ctx: Context) -> int:
         ctx.stop.set()
         failed[0] = True
         return True
-
-    failed = [False]
 
     def publish(tick: int, t_sim: float) -> None:
         st = plant.state

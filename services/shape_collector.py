@@ -85,7 +85,7 @@ def run(ctx: Context) -> int:
         if gap > TIP_MATCH_M:
             return skip(req.pose, f"the backbone found does not reach the tip marker "
                                   f"({1e3 * gap:.1f} mm short)")
-        force = spring_force(springs, marker) if springs else np.zeros(3)
+        force = spring_force(springs, marker)  # zero without springs
         samples.append({"q": req.q_measured.tolist(), "force_n": force.tolist(),
                         "backbone_m": pts.tolist()})
         kept.append(req.pose)

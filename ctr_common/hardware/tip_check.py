@@ -94,8 +94,5 @@ class TipConsistency:
         return TipVerdict("ok", d)
 
     def _solve(self, q: np.ndarray):
-        """The model (with the springs) at q, warm from the last check."""
-        if self.springs:
-            return solve_with_springs(self.model, q, self.springs, self._guess,
-                                      force=self.force_n)
-        return self.model.solve(q, self.force_n, guess=self._guess)
+        """The model (with the springs, if any) at q, warm from the last check."""
+        return solve_with_springs(self.model, q, self.springs, self._guess, force=self.force_n)
