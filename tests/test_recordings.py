@@ -99,7 +99,7 @@ _KILLED_WRITER = textwrap.dedent(
     while True:
         rec.log_step(k, 0.01 * k, scalars={"tip_error_mm": 0.5, "cost": 1.0 + k})
         if k == 40:
-            rec.rec.flush(timeout_sec=10.0)
+            rec.flush(timeout_s=10.0)
             print("flushed", flush=True)
         k += 1
         time.sleep(0.002)

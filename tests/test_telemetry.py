@@ -340,3 +340,61 @@ def test_ellipsoid_axes_and_orientation():
 def test_ellipsoid_rejects_bad_mu(mu):
     with pytest.raises(ValueError):
         ellipsoid_from_mu(mu)
+
+
+def test_steps_are_sent_as_column_chunks_and_close_sends_the_rest(tmp_path):
+    """Rows kept until they are flush_s old go out as one chunk per entity, all of them: a long
+    flush_s keeps a whole run in one chunk, which close() still sends, values and ticks whole."""
+    path = tmp_path / "cols.rrd"
+    with RunRecorder(path, recording_id="cols", flush_s=1e6) as rec:
+        for k in range(K):
+            rec.log_step(k, k * PERIOD_S, tip_measured=_circle(k), scalars={"cost": float(k)},
+                         events=[("INFO", f"step {k}")] if k % 5 == 0 else ())
+    chunks = [c for c in RrdReader(path).stream()
+              if not c.is_static and str(c.entity_path).lstrip("/") == ENTITY["cost"]]
+    assert [int(c.num_rows) for c in chunks] == [K]
+    v = _values(path, ENTITY["cost"], "Scalars:scalars")
+    assert {k: x[0] for k, x in v.items()} == {k: float(k) for k in range(K)}
+    assert [t for t, _, _ in read_text_log(path)] == [0, 5, 10, 15]
+    assert read_timelines(path)[ENTITY["tip_measured"]] >= {TIMELINE_TICK, TIMELINE_SIM_TIME}
+
+
+def test_due_rows_are_sent_while_the_run_goes_on(tmp_path):
+    """With flush_s tiny, every step finds the rows of the steps before due: the entity's rows
+    arrive in several chunks, none lost."""
+    path = tmp_path / "due.rrd"
+    with RunRecorder(path, recording_id="due", flush_s=1e-9, flush_budget_s=1.0) as rec:
+        for k in range(K):
+            rec.log_step(k, k * PERIOD_S, scalars={"cost": float(k)})
+    chunks = [int(c.num_rows) for c in RrdReader(path).stream()
+              if not c.is_static and str(c.entity_path).lstrip("/") == ENTITY["cost"]]
+    assert len(chunks) > 1 and sum(chunks) == K
+
+
+def test_a_chunk_that_cannot_be_sent_is_a_warn_naming_it(tmp_path, monkeypatch):
+    """A send that fails (caused here by hand: nothing valid fails) loses that entity's rows
+    only, and says so on the event log; the other entities are whole."""
+    path = tmp_path / "fail.rrd"
+    with RunRecorder(path, recording_id="fail", flush_s=1e6) as rec:
+        real = rec.rec.send_columns
+
+        def send(entity, **kw):
+            if entity == ENTITY["cost"]:
+                raise RuntimeError("sink refused")
+            return real(entity, **kw)
+
+        monkeypatch.setattr(rec.rec, "send_columns", send)
+        for k in range(4):
+            rec.log_step(k, k * PERIOD_S, scalars={"cost": 1.0, "margin": 0.5})
+    temporal = read_entities(path, static=False)
+    assert ENTITY["cost"] not in temporal and temporal[ENTITY["margin"]] == 4
+    texts = [t for _, _, t in read_text_log(path)]
+    assert any("plots/cost: 4 rows (ticks 0-3) skipped: RuntimeError: sink refused" in t
+               for t in texts), texts
+
+
+@pytest.mark.parametrize("kw", [{"flush_s": 0.0}, {"flush_s": float("nan")},
+                                {"flush_budget_s": -1.0}])
+def test_bad_flush_settings_are_refused(tmp_path, kw):
+    with pytest.raises(ValueError, match="flush"):
+        RunRecorder(tmp_path / "x.rrd", recording_id="x", **kw)

@@ -21,6 +21,17 @@ Every process of a run creates its own :class:`RunRecorder` with the run's ``rec
 its own ``.rrd`` file; ``rerun rrd merge a.rrd b.rrd -o run.rrd`` joins them into one recording.
 No global recording is used: each recorder owns an explicit :class:`rerun.RecordingStream`.
 
+Rows are sent in columns
+------------------------
+A ``rr.log`` call costs about 0.12 ms here, and a control step logs some twenty items: row by
+row that was 3.5 ms a step, more than the reshaping step itself. :meth:`RunRecorder.log_step`
+therefore keeps each entity's rows and sends them as one column chunk
+(``RecordingStream.send_columns``) once the oldest is ``flush_s`` old (default 1 s). Each call
+sends at most ``flush_budget_s`` worth of due entities (at least one), so the cost is spread
+over the following steps instead of landing in one. :meth:`RunRecorder.flush` and
+:meth:`RunRecorder.close` send everything. The file and the viewer hold the same rows as before,
+on the same timelines; a live viewer sees them up to ``flush_s`` late.
+
 Reading back
 ------------
 :func:`read_entities`, :func:`read_timelines` and :func:`read_text_log` read a saved file with
@@ -32,7 +43,10 @@ from __future__ import annotations
 
 import logging
 import math
+import threading
+import time
 from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from types import MappingProxyType, TracebackType
 from typing import Any
@@ -286,6 +300,44 @@ def _quat_xyzw(R: np.ndarray) -> np.ndarray:
     return qa / np.linalg.norm(qa)
 
 
+@dataclass
+class _Rows:
+    """The rows of one entity (one archetype) waiting to be sent as a column chunk: the tick of
+    each, its sim_time (s; None: the row has no sim_time) and the archetype's values."""
+
+    kind: str  # "scalar", "point", "strip", "ellipsoid", "text"
+    timed: bool  # every row has a sim_time (rows without one are kept apart)
+    since: float  # time.monotonic() of the oldest row
+    ticks: list[int] = field(default_factory=list)
+    times: list[float] = field(default_factory=list)
+    values: list[Any] = field(default_factory=list)
+
+    def columns(self, style: Mapping[str, Any]) -> Any:
+        """The archetype's component columns, one entry a row (``style``: per-entity constants
+        repeated on every row, as a row-wise log would have stored them)."""
+        n = len(self.values)
+        if self.kind == "scalar":
+            return rr.Scalars.columns(scalars=np.asarray(self.values, dtype=float))
+        if self.kind == "point":
+            return rr.Points3D.columns(positions=np.asarray(self.values, dtype=float),
+                                       radii=np.full(n, style["radius"]),
+                                       colors=[style["color"]] * n)
+        if self.kind == "strip":
+            radius = style["radius"]
+            return rr.LineStrips3D.columns(
+                strips=self.values, colors=[style["color"]] * n,
+                radii=None if radius is None else np.full(n, radius))
+        if self.kind == "ellipsoid":
+            centres, halves, quats = (np.asarray(v, dtype=float)
+                                      for v in zip(*self.values, strict=True))
+            return rr.Ellipsoids3D.columns(
+                centers=centres, half_sizes=halves, quaternions=quats,
+                colors=[_COLOR_UME] * n,
+                fill_mode=[rr.components.FillMode.TransparentFillMajorWireframe] * n)
+        levels, texts = zip(*self.values, strict=True)
+        return rr.TextLog.columns(text=list(texts), level=list(levels))
+
+
 class RunRecorder:
     """Rerun recording of one run in one process, saved to an ``.rrd`` file.
 
@@ -308,9 +360,14 @@ class RunRecorder:
         the file is complete either way.
     send_blueprint:
         Send the default blueprint (give False in all but one process of a multi-process run).
+    flush_s:
+        An entity's rows are sent once the oldest is this old (s, wall clock; > 0).
+    flush_budget_s:
+        Time (s) one :meth:`log_step` may spend sending due entities; it always sends at least
+        one when any is due.
 
-    Use as a context manager or call :meth:`close`. ``log_step`` may be called from any one
-    thread at a time (Rerun's time cursor is per thread). Bad items (non-finite or misshaped
+    Use as a context manager or call :meth:`close`. The methods may be called from any thread;
+    the recorder's own lock orders them. Bad items (non-finite or misshaped
     arrays) are skipped and reported as a WARN entry on ``log/events``; the rest of the step is
     still logged.
     """
@@ -326,7 +383,19 @@ class RunRecorder:
         viewer_url: str | None = None,
         send_blueprint: bool = True,
         camera_ids: Sequence[str] = (),
+        flush_s: float = 1.0,
+        flush_budget_s: float = 0.001,
     ) -> None:
+        if not (math.isfinite(flush_s) and flush_s > 0.0):
+            raise ValueError(f"flush_s must be a positive number of seconds, got {flush_s}")
+        if not (math.isfinite(flush_budget_s) and flush_budget_s >= 0.0):
+            raise ValueError(f"flush_budget_s must be >= 0 s, got {flush_budget_s}")
+        self.flush_s = float(flush_s)
+        self.flush_budget_s = float(flush_budget_s)
+        self._rows: dict[tuple[str, bool], _Rows] = {}
+        self._style: dict[str, dict[str, Any]] = {}
+        self._cursor: tuple[int, float | None] | None = None  # the step being logged
+        self._lock = threading.RLock()
         self.path = Path(path)
         self.recording_id = str(recording_id)
         self.application_id = str(application_id)
@@ -372,9 +441,11 @@ class RunRecorder:
 
     def close(self) -> None:
         """Flush everything to the file (and viewer), write the footer, end. Idempotent."""
-        if self._closed:
-            return
-        self._closed = True
+        with self._lock:
+            if self._closed:
+                return
+            self._send_all()
+            self._closed = True
         try:
             self.rec.flush(timeout_sec=10.0)
         except Exception as e:  # e.g. an unreachable viewer; the file sink is still flushed
@@ -382,27 +453,37 @@ class RunRecorder:
         finally:
             self.rec.disconnect()
 
+    def flush(self, timeout_s: float = 10.0) -> None:
+        """Send every row kept so far and wait up to ``timeout_s`` (s) for the sinks to take
+        them (after this a SIGKILL loses nothing logged before)."""
+        with self._lock:
+            self._check_open()
+            self._send_all()
+        self.rec.flush(timeout_sec=timeout_s)
+
     # -- logging ---------------------------------------------------------------------------
 
     def log_static_path(self, points_m: np.ndarray) -> None:
         """Log the desired trajectory, (M, 3) points in m in the base frame, as a static strip,
     and (the recorder that sends the blueprint) frame the 3D view on it and the base."""
-        self._check_open()
-        pts = _as_polyline(points_m)
-        if pts is None:
-            self._warn(f"desired_path skipped: {_describe(points_m)}, expected finite (M>=2, 3)")
-            return
-        self._safe(
-            "desired_path",
-            lambda: self.rec.log(
-                ENTITY["desired_path"],
-                rr.LineStrips3D([pts], radii=_PATH_RADIUS_M, colors=_COLOR_PATH),
-                static=True,
-            ),
-        )
-        if self._send_blueprint:  # now the scene's extent is known: frame it
-            self._safe("blueprint", lambda: self.rec.send_blueprint(_default_blueprint(
-                self._n_tubes_bp, camera_ids=self._camera_ids, frame_points_m=pts)))
+        with self._lock:
+            self._check_open()
+            pts = _as_polyline(points_m)
+            if pts is None:
+                self._warn(f"desired_path skipped: {_describe(points_m)}, "
+                           "expected finite (M>=2, 3)")
+                return
+            self._safe(
+                "desired_path",
+                lambda: self.rec.log(
+                    ENTITY["desired_path"],
+                    rr.LineStrips3D([pts], radii=_PATH_RADIUS_M, colors=_COLOR_PATH),
+                    static=True,
+                ),
+            )
+            if self._send_blueprint:  # now the scene's extent is known: frame it
+                self._safe("blueprint", lambda: self.rec.send_blueprint(_default_blueprint(
+                    self._n_tubes_bp, camera_ids=self._camera_ids, frame_points_m=pts)))
 
     def log_camera_frame(self, camera_id: str, tick: int, image_bgr: np.ndarray,
                          marker_px: np.ndarray | None, scale: int = 4,
@@ -419,12 +500,13 @@ class RunRecorder:
         if not ok:
             raise ValueError(f"camera {camera_id}: frame of shape {small.shape} does not "
                              "encode as JPEG")
-        self.rec.set_time("tick", sequence=tick)
-        self.rec.log(f"cameras/{camera_id}/image",
-                     rr.EncodedImage(contents=jpeg.tobytes(), media_type="image/jpeg"))
-        if marker_px is not None:
-            self.rec.log(f"cameras/{camera_id}/image/marker",
-                         rr.Points2D([np.asarray(marker_px) / scale], radii=3.0))
+        with self._lock:
+            self.rec.set_time("tick", sequence=tick)
+            self.rec.log(f"cameras/{camera_id}/image",
+                         rr.EncodedImage(contents=jpeg.tobytes(), media_type="image/jpeg"))
+            if marker_px is not None:
+                self.rec.log(f"cameras/{camera_id}/image/marker",
+                             rr.Points2D([np.asarray(marker_px) / scale], radii=3.0))
         return int(jpeg.nbytes)
 
     def log_step(
@@ -462,26 +544,31 @@ class RunRecorder:
         events:
             ``(level, text)`` pairs, level one of CRITICAL, ERROR, WARN, INFO, DEBUG, TRACE.
         """
-        self._check_open()
-        self.rec.set_time(TIMELINE_TICK, sequence=int(k))
-        try:
-            t = float(t_s)
-        except (TypeError, ValueError):
-            t = math.nan
-        if math.isfinite(t):
-            self.rec.set_time(TIMELINE_SIM_TIME, duration=t)
-        else:
-            self.rec.disable_timeline(TIMELINE_SIM_TIME)
-            self._warn(f"sim_time not set at tick {k}: t_s={t_s!r}")
+        with self._lock:
+            self._check_open()
+            try:
+                t: float | None = float(t_s)
+            except (TypeError, ValueError):
+                t = math.nan
+            if not math.isfinite(t):
+                t = None
+            self._cursor = (int(k), t)
+            if t is None:
+                self._warn(f"sim_time not set at tick {k}: t_s={t_s!r}")
+            self._log_items(tip_true, tip_measured, tip_desired, backbones, mu, mu_scale_m,
+                            scalars, joints, events)
+            self._send_due()
 
-        tips = {"tip_true": tip_true, "tip_measured": tip_measured, "tip_desired": tip_desired}
-        colors = {
-            "tip_true": _COLOR_TRUE,
-            "tip_measured": _COLOR_MEASURED,
-            "tip_desired": _COLOR_DESIRED,
-        }
+    # -- items -----------------------------------------------------------------------------
+
+    def _log_items(self, tip_true: Any, tip_measured: Any, tip_desired: Any,
+                   backbones: Sequence[Any], mu: Any, mu_scale_m: float | None,
+                   scalars: Mapping[str, float], joints: Any,
+                   events: Sequence[tuple[str, str]]) -> None:
         good_tips: dict[str, np.ndarray] = {}
-        for name, value in tips.items():
+        for name, value, color in (("tip_true", tip_true, _COLOR_TRUE),
+                                   ("tip_measured", tip_measured, _COLOR_MEASURED),
+                                   ("tip_desired", tip_desired, _COLOR_DESIRED)):
             if value is None:
                 continue
             p = _as_point(value)
@@ -489,12 +576,7 @@ class RunRecorder:
                 self._warn(f"{name} skipped: {_describe(value)}, expected finite (3,)")
                 continue
             good_tips[name] = p
-            self._safe(
-                name,
-                lambda name=name, p=p: self.rec.log(
-                    ENTITY[name], rr.Points3D([p], radii=_TIP_RADIUS_M, colors=colors[name])
-                ),
-            )
+            self._add(ENTITY[name], "point", p, radius=_TIP_RADIUS_M, color=color)
 
         for i, bb in enumerate(backbones, start=1):
             self._log_backbone(i, bb)
@@ -512,8 +594,6 @@ class RunRecorder:
         for ev in events:
             self._log_event(ev)
 
-    # -- items -----------------------------------------------------------------------------
-
     def _log_backbone(self, i: int, bb: Any) -> None:
         strip = _as_polyline(bb)
         name = f"tubes/{i}"
@@ -521,13 +601,8 @@ class RunRecorder:
             self._warn(f"{name} skipped: {_describe(bb)}, expected finite (N>=2, 3)")
             return
         radius = self.tube_radii_m[i - 1] if i <= len(self.tube_radii_m) else None
-        color = _TUBE_COLORS[(i - 1) % len(_TUBE_COLORS)]
-        self._safe(
-            name,
-            lambda: self.rec.log(
-                tube_entity(i), rr.LineStrips3D([strip], radii=radius, colors=color)
-            ),
-        )
+        self._add(tube_entity(i), "strip", strip, radius=radius,
+                  color=_TUBE_COLORS[(i - 1) % len(_TUBE_COLORS)])
 
     def _log_ume(self, mu: Any, centre: np.ndarray | None, mu_scale_m: float | None) -> None:
         if centre is None:
@@ -539,19 +614,7 @@ class RunRecorder:
         except (ValueError, TypeError, np.linalg.LinAlgError) as e:
             self._warn(f"ume skipped: {e}")
             return
-        self._safe(
-            "ume",
-            lambda: self.rec.log(
-                ENTITY["ume"],
-                rr.Ellipsoids3D(
-                    centers=[centre],
-                    half_sizes=[half],
-                    quaternions=[rr.Quaternion(xyzw=quat)],
-                    colors=_COLOR_UME,
-                    fill_mode=rr.components.FillMode.TransparentFillMajorWireframe,
-                ),
-            ),
-        )
+        self._add(ENTITY["ume"], "ellipsoid", (centre, half, quat))
 
     def _log_scalar(self, entity: str, name: str, value: Any) -> None:
         try:
@@ -561,7 +624,7 @@ class RunRecorder:
         if not math.isfinite(v):
             self._warn(f"{name} skipped: value {value!r} is not a finite number")
             return
-        self._safe(name, lambda: self.rec.log(entity, rr.Scalars(v)))
+        self._add(entity, "scalar", v)
 
     def _log_joints(self, joints: Any) -> None:
         try:
@@ -582,7 +645,57 @@ class RunRecorder:
         except (TypeError, ValueError):
             self._warn(f"event skipped: {ev!r} is not a (level, text) pair")
             return
-        self._safe("event", lambda: self.rec.log(ENTITY["events"], rr.TextLog(text, level=level)))
+        self._add(ENTITY["events"], "text", (level, text))
+
+    # -- rows, sent in columns -------------------------------------------------------------
+
+    def _add(self, entity: str, kind: str, value: Any, **style: Any) -> None:
+        """Keep one row of ``entity`` at the current step (see :class:`_Rows`)."""
+        assert self._cursor is not None
+        tick, t = self._cursor
+        key = (entity, t is not None)
+        rows = self._rows.get(key)
+        if rows is None:
+            rows = self._rows[key] = _Rows(kind, t is not None, time.monotonic())
+            if style:
+                self._style[entity] = style
+        rows.ticks.append(tick)
+        rows.times.append(0.0 if t is None else t)
+        rows.values.append(value)
+
+    def _send(self, key: tuple[str, bool]) -> None:
+        """Send the kept rows of one entity as one chunk; a failure becomes a WARN naming it."""
+        rows = self._rows.pop(key)
+        entity = key[0]
+        try:
+            indexes = [rr.TimeColumn(TIMELINE_TICK, sequence=rows.ticks)]
+            if rows.timed:
+                indexes.append(rr.TimeColumn(TIMELINE_SIM_TIME, duration=rows.times))
+            self.rec.send_columns(entity, indexes=indexes,
+                                  columns=rows.columns(self._style.get(entity, {})))
+        except Exception as e:  # telemetry never breaks the caller
+            text = (f"{entity}: {len(rows.ticks)} rows (ticks {rows.ticks[0]}-"
+                    f"{rows.ticks[-1]}) skipped: {type(e).__name__}: {e}")
+            _log.warning("telemetry: %s", text)
+            try:
+                self.rec.log(ENTITY["events"], rr.TextLog(text, level="WARN"))
+            except Exception:
+                _log.exception("telemetry: could not log warning %r", text)
+
+    def _send_due(self) -> None:
+        """Send the entities whose oldest row is ``flush_s`` old, oldest first, for at most
+        ``flush_budget_s`` (at least one)."""
+        now = time.monotonic()
+        due = sorted((r.since, key) for key, r in self._rows.items()
+                     if now - r.since >= self.flush_s)
+        for _, key in due:
+            self._send(key)
+            if time.monotonic() - now >= self.flush_budget_s:
+                break
+
+    def _send_all(self) -> None:
+        for key in list(self._rows):
+            self._send(key)
 
     # -- helpers ---------------------------------------------------------------------------
 
@@ -606,7 +719,12 @@ class RunRecorder:
             raise RuntimeError(f"RunRecorder for {self.path} is closed")
 
     def _warn(self, text: str) -> None:
+        """A WARN on the text log: a row of the current step, or (before the first step) an
+        entry on Rerun's own clock."""
         _log.debug("telemetry: %s", text)
+        if self._cursor is not None:
+            self._add(ENTITY["events"], "text", ("WARN", text))
+            return
         try:
             self.rec.log(ENTITY["events"], rr.TextLog(text, level="WARN"))
         except Exception:  # telemetry never breaks the caller
