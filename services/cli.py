@@ -252,11 +252,12 @@ def _experiment_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--hold", type=float, default=5.0, metavar="S",
                    help="force: seconds each level is held")
     p.add_argument("--laps", type=float, default=2.0, help="snap: laps of the circle (20 s each)")
-    p.add_argument("--metric", choices=("si", "speed"), default="si",
-                   help="snap: the laws' joint metric (si: the paper's; speed: joint speeds in "
-                        "units of the speed limits, docs/model.md §6.2)")
+    p.add_argument("--metric", choices=("si", "speed"), default=None,
+                   help="snap: every law's joint metric (default: speed, joint speeds in units "
+                        "of the speed limits, for the safe laws and si, the paper's, for the "
+                        "literal ones; docs/model.md §6.2)")
     p.add_argument("--min-margin", type=float, default=None, metavar="M",
-                   help="snap: the safe laws' stability filter (default 0.3; 0: off)")
+                   help="snap: the safe laws' stability filter (default 0.1; 0: off)")
     p.add_argument("--deploy", default=None, metavar="FILE",
                    help="step, track, force: run each trial as a launch of this deploy file "
                         "(sim: through the cameras; hil: through the serial emulator; a rig's "

@@ -80,9 +80,10 @@ def test_model_only_limits_keep_what_the_model_needs_and_drop_eq17():
 
 @pytest.fixture(scope="module")
 def circle_runs():
-    """The study's circle (18 s) by the plain Jacobian law, literal and safe."""
+    """The study's circle (18 s) by the plain Jacobian law, literal and safe, both in SI (the
+    safe law then runs at its speed caps)."""
     traj = study_circle(KHADEM)
-    base = Scenario(trajectory=traj, duration_s=18.0)
+    base = Scenario(trajectory=traj, duration_s=18.0, controller=SteeringConfig(metric="si"))
     return {safe: run_closed_loop(base.with_law("jacobian", safe=safe), KHADEM)
             for safe in (True, False)}
 
@@ -150,15 +151,16 @@ def test_safe_reshaping_does_not_snap_on_the_snap_circle():
 
 def test_the_stability_filter_stops_the_safe_jacobian_law_short_of_the_snap():
     """Beyond the paper: a safe law that sees the model's margin. Without the filter the safe
-    Jacobian law snaps on the snap circle (plant seed 1); with it the model's margin stays at
-    the floor, the plant's stays clear of zero, and nothing snaps."""
+    Jacobian law in SI snaps on the snap circle (plant seed 1); with it the model's margin
+    stays at the floor, the plant's stays clear of zero, and nothing snaps. (In the speed
+    metric this law does not snap there, filter or not: test_in_the_speed_metric_...)"""
     from ctr_common.sim.experiments import snap_circle
 
     traj = snap_circle(KHADEM)
     out = {}
     for floor in (0.0, 0.3):
         sc = Scenario(trajectory=traj, duration_s=40.0,
-                      controller=SteeringConfig(law="jacobian", min_margin=floor))
+                      controller=SteeringConfig(law="jacobian", min_margin=floor, metric="si"))
         out[floor] = summarize(run_closed_loop(sc, KHADEM))
     assert out[0.0]["snaps"] >= 1 and out[0.0]["stability_limited_steps"] == 0
     held = out[0.3]
@@ -176,7 +178,7 @@ def test_the_stability_filter_only_ever_commands_within_eq17(model):
     bad_set[2] = bad_set[1] + 0.005  # tube 3's base only 5 mm from tube 2's: outside eq. 17
     reps = {}
     for name, q_set in (("held", q_twisted), ("bad set-point", bad_set)):
-        st = Steering(model, SteeringConfig(law="jacobian", min_margin=0.99))
+        st = Steering(model, SteeringConfig(law="jacobian", min_margin=0.99, metric="si"))
         reps[name] = rep = st.step(q_twisted, x, xd, np.zeros(3), q_set=q_set)
         assert KHADEM.within_limits(rep.q_cmd[:3]), name
         assert rep.predicted_margin >= min(0.99, rep.margin) - 1e-12, name

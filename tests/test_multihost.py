@@ -103,6 +103,11 @@ def test_a_worker_on_another_host_serves_the_run_and_strangers_are_refused(tmp_p
         bus = json.dumps({"mode": "client", "connect": [f"tls/{ROBOT_IP}:{port}"]})
         worker = [sys.executable, "-m", "services.cli", "service", "model_worker", "--name",
                   "worker-box1", "--deploy", str(deploy), "--bus", bus, "--tls-host", "box1"]
+        # the worker joins first, so that it is in the run however long the checks below take
+        # (a lockstep run of 300 steps may be over in a few seconds)
+        remote = subprocess.Popen(_in(worker_ns, *worker, "--secrets", str(copied)),
+                                  stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                                  env=env, cwd=ROOT)
         # strangers on the compute host: another run's secrets, and no secrets at all
         other = tmp_path / "other-run"
         RunSecrets.generate(other, "9" * 32, "ctr1", ["worker-box1"], True)
@@ -122,9 +127,6 @@ def test_a_worker_on_another_host_serves_the_run_and_strangers_are_refused(tmp_p
                 f"c.insert_json5('connect/endpoints', json.dumps(['{scheme}/{ROBOT_IP}:{port}'])"
                 "); zenoh.open(c)")), capture_output=True, text=True, timeout=60, env=env)
             assert anon.returncode != 0 and "Unable to connect" in anon.stderr, scheme
-        remote = subprocess.Popen(_in(worker_ns, *worker, "--secrets", str(copied)),
-                                  stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                                  env=env, cwd=ROOT)
         rc, out, err = _finish(launcher, timeout=300)
     finally:
         if launcher.poll() is None:

@@ -225,10 +225,11 @@ def test_invariants_hold_to_round_off(model):
 def test_default_reshaping_tracks_the_study_circle_like_the_reference():
     """A whole run, not single steps: the study's circle reaches the joint limits, where the
     floored cost is stiff (a forward-difference gradient went wrong there, 5.0 mm RMSE). The
-    default step (analytic, along the null space) tracks as the 252-solve reference does."""
+    default step (analytic, along the null space) tracks as the 252-solve reference does. In
+    SI, where the null-space motion is largest (it runs at the speed caps)."""
     def run(**kw):
         sc = Scenario(trajectory=study_circle(KHADEM), duration_s=18.0,
-                      controller=SteeringConfig(**kw))
+                      controller=SteeringConfig(metric="si", **kw))
         return summarize(run_closed_loop(sc, KHADEM))
 
     fast = run()

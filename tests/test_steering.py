@@ -56,8 +56,8 @@ def test_each_law_drives_the_error_to_zero_on_a_perfect_plant(model, law, steps,
 def test_nullspace_term_does_not_move_the_tip_to_first_order(model):
     x = model.solve(Q0).tip
     xd = x + np.array([0.001, -0.001, 0.0005])
-    reshaping = Steering(model, SteeringConfig(law="reshaping"))
-    jac = Steering(model, SteeringConfig(law="jacobian"))
+    reshaping = Steering(model, SteeringConfig(law="reshaping", metric="si"))
+    jac = Steering(model, SteeringConfig(law="jacobian", metric="si"))
     r = reshaping.step(Q0, x, xd, np.zeros(3))
     j = jac.step(Q0, x, xd, np.zeros(3))
     assert np.linalg.norm(r.q_dot - j.q_dot) > 1e-3  # the null-space motion is there
@@ -128,7 +128,7 @@ def test_closed_loop_is_deterministic_to_the_last_bit():
 
 
 def test_speed_limits_keep_the_task_first(model):
-    cfg = SteeringConfig(law="reshaping", gains=ControlGains(upsilon=50.0),
+    cfg = SteeringConfig(law="reshaping", gains=ControlGains(upsilon=50.0), metric="si",
                          max_speed_beta_m_s=0.01, max_speed_alpha_rad_s=0.5)
     st = Steering(model, cfg)
     x = model.solve(Q0).tip
@@ -145,7 +145,10 @@ def test_speed_limits_keep_the_task_first(model):
 
 def test_summary_reports_the_run():
     traj = study_circle(KHADEM)
-    sc = Scenario(trajectory=traj, duration_s=0.5, controller=SteeringConfig(law="dls"))
+    # (in SI: in the speed metric DLS at the paper's relative damping takes longer than 0.5 s
+    # to close the start error)
+    sc = Scenario(trajectory=traj, duration_s=0.5,
+                  controller=SteeringConfig(law="dls", metric="si"))
     log = run_closed_loop(sc, KHADEM)
     s = summarize(log)
     assert sc.steps == 10 and s["steps"] == log["steps_done"] == 10

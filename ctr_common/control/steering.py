@@ -42,12 +42,15 @@ from ctr_common.model.kinematics import (
 )
 from ctr_common.model.mechanics import Model, Solution
 
-__all__ = ["GRADIENTS", "METRICS", "RowSolver", "Steering", "SteeringConfig", "StepReport"]
+__all__ = ["GRADIENTS", "METRICS", "PAPER_METRIC", "RowSolver", "Steering", "SteeringConfig",
+           "StepReport"]
 
 #: the derivatives of the cost a reshaping step computes (SteeringConfig.gradient)
 GRADIENTS: tuple[str, ...] = ("null_space", "joints")
 #: the laws' metrics (SteeringConfig.metric)
 METRICS: tuple[str, ...] = ("si", "speed")
+#: the paper's metric: the literal laws (the paper's, as published) run in it
+PAPER_METRIC = "si"
 #: half-step of the central differences along a unit null-space direction (m and rad mixed).
 #: J and C are exact (analytic), so a small step costs no accuracy. Forward differences (half
 #: the rows) were tried and dropped: near the joint limits the cost is so stiff (gradients up
@@ -79,11 +82,14 @@ class SteeringConfig:
     that band than the set-point already is (the motor driver's rule,
     :func:`ctr_common.control.limits.clearance_limits`); the controller service sets it to the
     driver's clearance, so that the driver's clamp finds nothing to change (0: none).
-    ``metric``: the norm of the laws' joint space. "si" (the paper): 1 m counts as 1 rad, and
-    the gains have the units of that choice. "speed": joint speeds in units of the speed
-    limits ``max_speed_*`` (:class:`ControlGains` ``joint_scale``), where ``upsilon`` is the
-    largest share of a joint's speed limit the null-space motion takes and ``dls_lambda`` is
-    relative to J's largest singular value (docs/model.md §6.2).
+    ``metric``: the norm of the laws' joint space. "speed" (the default, beyond the paper):
+    joint speeds in units of the speed limits ``max_speed_*`` (:class:`ControlGains`
+    ``joint_scale``), where ``upsilon`` is the largest share of a joint's speed limit the
+    null-space motion takes and ``dls_lambda`` is relative to J's largest singular value.
+    "si" (the paper, :data:`PAPER_METRIC`): 1 m counts as 1 rad, and the gains have the units of
+    that choice (docs/model.md §6.2). The default ``min_margin`` 0.1 sits below the least
+    margin the nominal model predicts on the snap experiment's circle in this metric (0.19),
+    which the robot follows without snapping.
     ``kinematics``: how J, C and the derivative of mu are computed, "analytic" (the shooting
     sensitivities, docs/model.md §4.2) or "differences" (central differences, the reference).
     ``gradient``: which derivatives of the cost the reshaping law gets. Eq. 7 uses the gradient
@@ -108,9 +114,9 @@ class SteeringConfig:
     max_speed_beta_m_s: float = 0.025
     max_speed_alpha_rad_s: float = 1.5
     safe: bool = True
-    min_margin: float = 0.3
+    min_margin: float = 0.1
     clearance_m: float = 0.0
-    metric: str = "si"
+    metric: str = "speed"
     kinematics: str = "analytic"
     gradient: str = "null_space"
 

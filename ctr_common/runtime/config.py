@@ -212,7 +212,7 @@ class ControllerConfig:
     first_input_timeout_s: float = _key(90.0, "realtime: the first tip measurement and joint "
                                         "state must come within this of the start, else FAULT "
                                         "(s)", lo=0.0, hi=3600.0, lo_open=True)
-    min_margin: float = _key(0.3, "a step the model predicts below this stability margin is "
+    min_margin: float = _key(0.1, "a step the model predicts below this stability margin is "
                              "shortened or held (0: off)", lo=0.0, hi=0.99)
     query_timeout_s: float = _key(2.0, "a worker's share is re-sent after this (s)", lo=0.0,
                                   hi=60.0, lo_open=True)
@@ -222,10 +222,10 @@ class ControllerConfig:
                                 "on, in rows solved for their tip (a row with J and C counts "
                                 "8); smaller batches are solved in the controller", lo=1,
                                 hi=100000)
-    metric: str = _key("si", "the laws' joint metric: si (the paper: 1 m counts as 1 rad) or "
-                       "speed (joint speeds in units of the speed limits; upsilon then is the "
-                       "null-space motion's largest share of them, dls_lambda relative to J's "
-                       "largest singular value)", choices=("si", "speed"))
+    metric: str = _key("speed", "the laws' joint metric: speed (joint speeds in units of the "
+                       "speed limits; upsilon is the null-space motion's largest share of them, "
+                       "dls_lambda relative to J's largest singular value) or si (the paper: "
+                       "1 m counts as 1 rad)", choices=("si", "speed"))
     kinematics: str = _key("analytic", "J and C: analytic (the shooting sensitivities) or "
                            "differences (central differences, the reference)",
                            choices=("analytic", "differences"))

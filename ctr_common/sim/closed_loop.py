@@ -17,7 +17,7 @@ import numpy as np
 
 from ctr_common.control.laws import ControlStop
 from ctr_common.control.limits import eq17_violation_m
-from ctr_common.control.steering import Steering, SteeringConfig
+from ctr_common.control.steering import PAPER_METRIC, Steering, SteeringConfig
 from ctr_common.control.trajectories import Trajectory
 from ctr_common.model.mechanics import Model
 from ctr_common.model.robot import Robot
@@ -43,8 +43,11 @@ class Scenario:
     springs: tuple[Spring, ...] = ()      # at the plant's tip (docs/model.md §3.8)
 
     def with_law(self, law: str, safe: bool = True) -> Scenario:
-        """The same run with another law, safe (speed limits, eq. 17) or literal."""
-        return replace(self, controller=replace(self.controller, law=law, safe=safe))
+        """The same run with another law: safe (speed limits, eq. 17, the controller's
+        metric) or literal (the paper's law as published, so in the paper's SI metric)."""
+        metric = self.controller.metric if safe else PAPER_METRIC
+        return replace(self, controller=replace(self.controller, law=law, safe=safe,
+                                                metric=metric))
 
     @property
     def steps(self) -> int:

@@ -35,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ctr_common.control.steering import SteeringConfig
+from ctr_common.control.steering import PAPER_METRIC, SteeringConfig
 from ctr_common.control.trajectories import Circle
 from ctr_common.model.mechanics import Model
 from ctr_common.model.robot import Robot
@@ -64,10 +64,11 @@ def snap_circle(robot: Robot, q0=None, period_s: float = 20.0) -> Circle:
 def run_snap_experiment(run_dir: str | Path, *, robot: Robot | None = None, trials: int = 3,
                         seed: int = 1, rows=ROWS, laps: float = 2.0, period_s: float = 20.0,
                         control_period_s: float = 0.05, record: bool = True,
-                        figures: bool = True, progress: bool = True, metric: str = "si",
+                        figures: bool = True, progress: bool = True, metric: str | None = None,
                         min_margin: float | None = None) -> dict:
     """Run the snap experiment into ``run_dir``; returns what results.json holds. ``metric``
-    and ``min_margin`` go to every row's :class:`SteeringConfig` (None: its default)."""
+    and ``min_margin`` go to every row's :class:`SteeringConfig`; None: their defaults, with
+    the literal rows (the paper's laws as published) in the paper's metric."""
     from ctr_common.runtime.telemetry import RunRecorder
     from ctr_common.sim import figures as figs
 
@@ -85,7 +86,8 @@ def run_snap_experiment(run_dir: str | Path, *, robot: Robot | None = None, tria
         law, safe = row_law(name)
         runs[name], per_run[name] = {}, {}
         for s in range(seed, seed + trials):
-            cfg = SteeringConfig(law=law, safe=safe, period_s=control_period_s, metric=metric)
+            cfg = replace(SteeringConfig(law=law, safe=safe, period_s=control_period_s),
+                          metric=metric or (SteeringConfig().metric if safe else PAPER_METRIC))
             if min_margin is not None:
                 cfg = replace(cfg, min_margin=min_margin)
             sc = Scenario(trajectory=traj, duration_s=duration, plant_seed=s, controller=cfg)
@@ -116,7 +118,8 @@ def run_snap_experiment(run_dir: str | Path, *, robot: Robot | None = None, tria
         "experiment": "snap", "summary": summary, "rows": rows_out, "runs": per_run,
         "scenario": {"robot": robot.name, "q0": list(robot.start_q), "seeds": list(
             range(seed, seed + trials)), "duration_s": duration, "laps": laps,
-            "control_period_s": control_period_s, "metric": metric,
+            "control_period_s": control_period_s,
+            "metric": metric or f"{SteeringConfig().metric} (literal rows: {PAPER_METRIC})",
             "min_margin": SteeringConfig().min_margin if min_margin is None else min_margin,
             "circle": {"center_mm": (1e3 * c.center).tolist(), "radius_mm": 1e3 * c.radius,
                        "period_s": c.period_s}},

@@ -163,6 +163,9 @@ def _describe(sc: Scenario, robot: Robot) -> dict:
         "max_speed": {"beta_m_s": sc.controller.max_speed_beta_m_s,
                       "alpha_rad_s": sc.controller.max_speed_alpha_rad_s},
         "penalise_tip_order": sc.controller.penalise_tip_order,
+        "metric": {"safe": sc.controller.metric, "literal": sc.with_law("reshaping",
+                                                                         False).controller.metric},
+        "min_margin": sc.controller.min_margin,
     }
 
 
