@@ -213,6 +213,9 @@ def _study_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--upsilon", type=float, default=0.05)
     p.add_argument("--also-upsilon", type=float, nargs="*", default=[0.005],
                    help="extra reshaping runs with these null-space gains")
+    p.add_argument("--metric", choices=("si", "speed"), default=None,
+                   help="the safe rows' joint metric (default speed; the literal rows, the "
+                        "paper's laws as published, always run in si)")
     p.add_argument("--no-record", action="store_true", help="skip the Rerun recordings")
     p.add_argument("--no-progress", action="store_true")
 
@@ -223,7 +226,7 @@ def _study(args: argparse.Namespace) -> int:
     from ctr_common.sim.study import results_markdown, run_study
 
     res = run_study(run_folder(args.run_dir), duration_s=args.duration, plant_seed=args.seed,
-                    upsilon=args.upsilon, record=not args.no_record,
+                    upsilon=args.upsilon, record=not args.no_record, metric=args.metric,
                     progress=not args.no_progress, extra_upsilon=tuple(args.also_upsilon))
     print(results_markdown(res))
     print(f"written to {args.run_dir}")

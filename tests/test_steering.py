@@ -74,12 +74,11 @@ def test_cost_gradient_matches_differences_of_the_cost(model):
     projected = Steering(model, SteeringConfig(law="reshaping")).step(q, x, x, np.zeros(3))
     lim = KHADEM.translation_bounds
     mu_d = st.mu_desired
-    floor = 1e-6 * np.trace(mu_d) / 3 * np.eye(3)
 
-    def cost(qq):
+    def cost(qq):  # floored by 1e-6 of mu's own mean eigenvalue, which moves with q
         J, C, _ = jacobian_and_compliance(model, qq)
         mu = um.ume(um.constrained_jacobian(J, qq, lim), C, um.PAPER_LAMBDA)
-        return um.cost(mu + floor, mu_d)
+        return um.cost(mu + 1e-6 * np.trace(mu) / 3 * np.eye(3), mu_d)
 
     h = np.array([2e-4] * 3 + [2e-3] * 3)
     fd = np.array([(cost(q + h[k] * e) - cost(q - h[k] * e)) / (2 * h[k])
@@ -89,6 +88,25 @@ def test_cost_gradient_matches_differences_of_the_cost(model):
     np.testing.assert_allclose(projected.cost_grad, P @ fd, rtol=0,
                                atol=1e-2 * np.abs(P @ fd).max())
     np.testing.assert_allclose(projected.q_cmd, rep.q_cmd, rtol=0, atol=1e-5)
+
+
+def test_the_cost_floor_is_relative_to_mu_whatever_the_desired_size(model):
+    """The floor keeps the cost finite where the penalty zeroes columns; it is 1e-6 of mu's
+    own mean eigenvalue, so it changes the cost by under 0.1 % whatever the desired size. A
+    floor sized from mu_d would swamp mu with mu_d at the paper's unit scale (mu_scale 1,
+    some 1e4 times mu here): it changes the cost by more than 10 %."""
+    q = np.array([-0.2858, -0.2025, -0.0945, 1.57, 2.07, 1.17])
+    x = model.solve(q).tip
+    for scale in (None, 1.0):
+        st = Steering(model, SteeringConfig(law="reshaping", mu_scale=scale))
+        rep = st.step(q, x, x, np.zeros(3))
+        mu, mu_d = rep.mu, st.mu_desired
+        floored = um.cost(mu + 1e-6 * np.trace(mu) / 3 * np.eye(3), mu_d)
+        assert rep.cost == pytest.approx(floored, rel=1e-12)
+        assert rep.cost == pytest.approx(um.cost(mu, mu_d), rel=1e-3)
+    assert np.trace(mu_d) > 1e4 * np.trace(mu)
+    from_desired = um.cost(mu + 1e-6 * np.trace(mu_d) / 3 * np.eye(3), mu_d)
+    assert abs(from_desired - um.cost(mu, mu_d)) > 0.1 * um.cost(mu, mu_d)
 
 
 def test_nan_measurement_stops_without_commanding(model):

@@ -33,6 +33,8 @@ def test_study_writes_results_figures_and_recordings(tmp_path: Path):
     sc = res["scenario"]
     assert sc["duration_s"] == 1.0 and sc["period_s"] == 0.05
     assert sc["circle"]["radius_mm"] == 20.0
+    # the safe rows in the default metric, the literal rows (the paper's laws) in SI
+    assert sc["metric"] == {"safe": "speed", "literal": "si"} and sc["min_margin"] == 0.1
     steps = round(sc["duration_s"] / sc["period_s"])
     assert steps == 20
     assert set(res["controllers"]) == set(ROWS)  # no extra upsilon run

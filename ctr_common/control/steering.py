@@ -51,6 +51,8 @@ GRADIENTS: tuple[str, ...] = ("null_space", "joints")
 METRICS: tuple[str, ...] = ("si", "speed")
 #: the paper's metric: the literal laws (the paper's, as published) run in it
 PAPER_METRIC = "si"
+#: the cost is evaluated at mu + MU_FLOOR (tr(mu) / 3) I (docs/model.md §5)
+MU_FLOOR = 1e-6
 #: half-step of the central differences along a unit null-space direction (m and rad mixed).
 #: J and C are exact (analytic), so a small step costs no accuracy. Forward differences (half
 #: the rows) were tried and dropped: near the joint limits the cost is so stiff (gradients up
@@ -60,7 +62,7 @@ NULL_SPACE_STEP = 2e-5
 
 @dataclass(frozen=True)
 class SteeringConfig:
-    """Controller settings (paper values by default).
+    """Controller settings: the paper's gains by default, in the speed metric (``metric``).
 
     ``law``: "reshaping" (eq. 7-8), "jacobian" (eq. 6) or "dls" (eq. 16). ``stiffness_n_per_m``:
     Lambda = s I of eq. 10. ``force_direction``: unit vector of a force task (world frame);
@@ -378,9 +380,9 @@ class Steering:
                               "cannot size the desired ellipsoid")
         mu_d = self._desired(mu)
         # the penalty of eq. 15 zeroes columns at the joint limits and can make mu singular;
-        # a floor of 1e-6 of the desired size keeps the log-det cost and its gradient finite
-        floor = 1e-6 * float(np.trace(mu_d)) / 3.0 * np.eye(3)
-        mu_r = mu + floor
+        # a floor of 1e-6 of mu's own mean eigenvalue keeps the log-det cost and its gradient
+        # finite whatever the size of mu_d (docs/model.md §5), and moves with mu
+        mu_r = mu + (MU_FLOOR * float(np.trace(mu)) / 3.0) * np.eye(3)
         try:
             grad = None
             if grad_in is None:
@@ -389,7 +391,9 @@ class Steering:
                 Jp, Cp, Jm, Cm, qp, qm, dq, D = grad_in
                 dmu = um.ume_derivative(Jp, Cp, Jm, Cm, qp, qm, dq, limits,
                                         cfg.stiffness_n_per_m, cfg.k_c, directions=D)
-                cost, g = um.cost_and_gradient(mu_r, mu_d, dmu)
+                tr = np.trace(dmu, axis1=1, axis2=2)
+                dmu_r = dmu + (MU_FLOOR / 3.0) * tr[:, None, None] * np.eye(3)
+                cost, g = um.cost_and_gradient(mu_r, mu_d, dmu_r)
                 grad = D.T @ g
         except ValueError as exc:
             raise ControlStop(f"manipulability cost undefined: {exc}") from exc

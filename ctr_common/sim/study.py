@@ -82,10 +82,12 @@ def run_study(run_dir: str | Path, *, robot: Robot | None = None, duration_s: fl
               period_s: float = 0.05, plant_seed: int = 1, noise_std_m: float = 0.0,
               upsilon: float = 0.05, controllers=ROWS, radius_m: float = 0.020,
               record: bool = True, figures: bool = True, progress: bool = True,
-              extra_upsilon: tuple[float, ...] = (), lap_s: float = STUDY_LAP_S) -> dict:
+              extra_upsilon: tuple[float, ...] = (), lap_s: float = STUDY_LAP_S,
+              metric: str | None = None) -> dict:
     """Run the study into ``run_dir``; returns the results dict written to results.json.
     The circle takes ``lap_s`` for one lap whatever ``duration_s`` is: a shorter run is the
-    same circle cut short."""
+    same circle cut short. ``metric``: the safe rows' (None: SteeringConfig's default); the
+    literal rows are the paper's laws as published, in its SI metric."""
     from ctr_common.runtime.telemetry import RunRecorder
     from ctr_common.sim import figures as figs
 
@@ -98,6 +100,8 @@ def run_study(run_dir: str | Path, *, robot: Robot | None = None, duration_s: fl
                     controller=SteeringConfig(period_s=period_s,
                                               gains=ControlGains(K=5.0, upsilon=upsilon,
                                                                  dls_lambda=0.5)))
+    if metric is not None:
+        base = replace(base, controller=replace(base.controller, metric=metric))
     runs: dict[str, dict] = {}
     results: dict = {"controllers": {}, "scenario": _describe(base, robot)}
     rec_id = str(uuid.uuid4())
