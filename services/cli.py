@@ -256,11 +256,11 @@ def _experiment_args(p: argparse.ArgumentParser) -> None:
                    help="force: seconds each level is held")
     p.add_argument("--laps", type=float, default=2.0, help="snap: laps of the circle (20 s each)")
     p.add_argument("--metric", choices=("si", "speed"), default=None,
-                   help="snap: every law's joint metric (default: speed, joint speeds in units "
-                        "of the speed limits, for the safe laws and si, the paper's, for the "
-                        "literal ones; docs/model.md §6.2)")
+                   help="every law's joint metric (default: speed, joint speeds in units of "
+                        "the speed limits; snap: si, the paper's, for the literal rows; "
+                        "docs/model.md §6.2)")
     p.add_argument("--min-margin", type=float, default=None, metavar="M",
-                   help="snap: the safe laws' stability filter (default 0.1; 0: off)")
+                   help="the safe laws' stability filter (default 0.1; 0: off)")
     p.add_argument("--deploy", default=None, metavar="FILE",
                    help="step, track, force: run each trial as a launch of this deploy file "
                         "(sim: through the cameras; hil: through the serial emulator; a rig's "
@@ -331,7 +331,8 @@ def _experiment(args: argparse.Namespace) -> int:
         res = run_experiment(args.which, run_dir, robot=robot, trials=args.trials or 10,
                              seed=args.seed, controller=_one_law(args.controller, args.which),
                              record=not args.no_record, progress=not args.no_progress,
-                             runner=runner, **kw)
+                             runner=runner, metric=args.metric, min_margin=args.min_margin,
+                             **kw)
         print(markdown(res))
     print(f"written to {run_dir}")
     return 0

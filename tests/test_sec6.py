@@ -110,6 +110,22 @@ def test_experiments_repeat_bit_for_bit(tmp_path: Path, which, kw):
             np.testing.assert_array_equal(ra[key], rb[key], err_msg=key)
 
 
+def test_the_metric_and_filter_reach_every_trial(tmp_path: Path):
+    """--metric and --min-margin are every trial's: the same step trial in SI is another run
+    (the speed metric is the default), and a bad floor is a one-line error."""
+    kw = {"trials": 1, "duration_s": 1.0, "record": False, "figures": False, "progress": False}
+    a = run_experiment("step", tmp_path / "a", **kw)
+    b = run_experiment("step", tmp_path / "b", metric="si", min_margin=0.3, **kw)
+    assert (a["scenario"]["metric"], a["scenario"]["min_margin"]) == ("speed", 0.1)
+    assert (b["scenario"]["metric"], b["scenario"]["min_margin"]) == ("si", 0.3)
+    qa = np.load(tmp_path / "a" / "runs.npz")["step-00/q"]
+    qb = np.load(tmp_path / "b" / "runs.npz")["step-00/q"]
+    assert np.abs(qa - qb).max() > 1e-4
+    p = _ctr("experiment", "step", "--min-margin", "1.5", "--run-dir", str(tmp_path / "x"))
+    assert p.returncode == 2 and "min_margin" in p.stderr, p.stderr
+    assert len(p.stderr.strip().splitlines()) == 1, p.stderr
+
+
 def test_reachability_of_drawn_targets():
     model = Model(KHADEM)
     q0 = np.array(KHADEM.start_q)

@@ -30,7 +30,8 @@ therefore keeps each entity's rows and sends them as one column chunk
 sends at most ``flush_budget_s`` worth of due entities (at least one), so the cost is spread
 over the following steps instead of landing in one. :meth:`RunRecorder.flush` and
 :meth:`RunRecorder.close` send everything. The file and the viewer hold the same rows as before,
-on the same timelines; a live viewer sees them up to ``flush_s`` late.
+on the same timelines; a live viewer sees them up to ``flush_s`` late, and a process killed
+with SIGKILL loses up to ``flush_s`` of rows (besides the sink's last batch).
 
 Reading back
 ------------

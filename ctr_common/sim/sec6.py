@@ -47,6 +47,7 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -305,9 +306,11 @@ def force_capability(log: dict, levels: int, hold_s: float, period_s: float) -> 
 def run_experiment(which: str, run_dir: str | Path, *, robot: Robot | None = None,
                    trials: int = 10, seed: int = 1, controller: str = "reshaping",
                    record: bool = True, figures: bool = True, progress: bool = True,
-                   runner=None, **kw) -> dict:
+                   runner=None, metric: str | None = None, min_margin: float | None = None,
+                   **kw) -> dict:
     """Run ``step``, ``track`` or ``force`` into ``run_dir``; returns what results.json holds.
-    ``kw``: ``duration_s`` (step, track), ``levels`` and ``hold_s`` (force). ``runner``: how
+    ``kw``: ``duration_s`` (step, track), ``levels`` and ``hold_s`` (force). ``metric`` and
+    ``min_margin`` go to every trial's :class:`SteeringConfig` (None: its default). ``runner``: how
     the trials run, ``(trials, robot, run_dir, application_id=, record=, progress=) -> logs
     by name``; default :func:`run_trials` in this process (``ctr experiment --deploy`` passes
     one that launches the system of a deploy file per trial)."""
@@ -329,6 +332,11 @@ def run_experiment(which: str, run_dir: str | Path, *, robot: Robot | None = Non
         jobs = track_trials(robot, trials, seed, controller, period, **kw)
     else:
         jobs = force_trials(robot, trials, seed, controller, period, **kw)
+    settings = {k: v for k, v in (("metric", metric), ("min_margin", min_margin))
+                if v is not None}
+    jobs = [replace(j, scenario=replace(j.scenario, controller=replace(j.scenario.controller,
+                                                                       **settings)))
+            for j in jobs]
     def metrics(job: Trial, log: dict) -> dict:
         if which == "step":
             return step_metrics(log, job)
@@ -355,6 +363,8 @@ def run_experiment(which: str, run_dir: str | Path, *, robot: Robot | None = Non
                "scenario": {"robot": robot.name, "q0": list(robot.start_q),
                             "controller": controller, "seed": seed, "trials": trials,
                             "period_s": period, "K": 5.0, "upsilon": 0.05,
+                            "metric": jobs[0].scenario.controller.metric,
+                            "min_margin": jobs[0].scenario.controller.min_margin,
                             "perturbation": 0.10, **{k: v for k, v in kw.items()}}}
     (run_dir / "results.json").write_text(json.dumps(results, indent=2, default=json_default))
     (run_dir / "results.md").write_text(markdown(results))
