@@ -256,9 +256,9 @@ def _experiment_args(p: argparse.ArgumentParser) -> None:
                    help="force: seconds each level is held")
     p.add_argument("--laps", type=float, default=2.0, help="snap: laps of the circle (20 s each)")
     p.add_argument("--metric", choices=("si", "speed"), default=None,
-                   help="every law's joint metric (default: speed, joint speeds in units of "
-                        "the speed limits; snap: si, the paper's, for the literal rows; "
-                        "docs/model.md §6.2)")
+                   help="the safe laws' joint metric (default: speed, joint speeds in units "
+                        "of the speed limits; docs/model.md §6.2); snap's literal rows, the "
+                        "paper's laws as published, always run in si")
     p.add_argument("--min-margin", type=float, default=None, metavar="M",
                    help="the safe laws' stability filter (default 0.1; 0: off)")
     p.add_argument("--deploy", default=None, metavar="FILE",

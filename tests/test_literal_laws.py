@@ -221,7 +221,8 @@ def test_in_the_speed_metric_the_null_space_motion_is_a_share_of_the_speed_limit
 
 def test_the_literal_reshaping_law_in_the_speed_metric_needs_no_caps():
     """The study circle, 6 s: in SI the literal reshaping law asks for hundreds of times the
-    speed limits and leaves eq. 17 by about a centimetre (63 mm over 18 s); in the speed
+    speed limits and runs its bases into each other (10 mm inside eq. 17's spacing, as far as
+the model allows); in the speed
     metric its joints stay under
     half their limits, inside eq. 17, and it tracks within 2 mm (measured: 18 s, RMSE 59.9 mm
     in SI against 1.48 mm)."""

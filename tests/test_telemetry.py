@@ -398,3 +398,36 @@ def test_a_chunk_that_cannot_be_sent_is_a_warn_naming_it(tmp_path, monkeypatch):
 def test_bad_flush_settings_are_refused(tmp_path, kw):
     with pytest.raises(ValueError, match="flush"):
         RunRecorder(tmp_path / "x.rrd", recording_id="x", **kw)
+
+
+def test_rows_keep_their_timelines_and_a_copy_of_the_values(tmp_path):
+    """A row carries tick, sim_time and Rerun's log_time (a step without a finite time only
+    tick and log_time), and the value as it was at log time, whatever the caller does to its
+    array afterwards."""
+    path = tmp_path / "t.rrd"
+    buf = np.array([0.01, 0.02, 0.03])
+    with RunRecorder(path, recording_id="t", flush_s=1e6) as rec:
+        rec.log_step(0, 0.0, tip_true=buf)
+        buf[:] = 9.0  # the caller reuses its buffer
+        rec.log_step(1, float("nan"), tip_true=np.array([0.0, 0.0, 0.1]))
+    v = _values(path, ENTITY["tip_true"], "Points3D:positions")
+    np.testing.assert_allclose(v[0][0], [0.01, 0.02, 0.03], rtol=0, atol=1e-7)
+    by_chunk = [set(c.timeline_names) for c in RrdReader(path).stream()
+                if not c.is_static and str(c.entity_path).lstrip("/") == ENTITY["tip_true"]]
+    assert {TIMELINE_TICK, TIMELINE_SIM_TIME, "log_time"} in by_chunk
+    assert {TIMELINE_TICK, "log_time"} in by_chunk
+
+
+def test_rows_no_step_sends_are_sent_by_the_recorder_itself(tmp_path):
+    """A process that logs once and then nothing (a driver's rare ERROR): its row does not wait
+    for close(); the recorder's thread sends it once it is 2 flush_s old."""
+    import time
+
+    with RunRecorder(tmp_path / "r.rrd", recording_id="r", flush_s=0.05) as rec:
+        rec.log_step(0, 0.0, events=[("ERROR", "fault")])
+        assert rec._rows  # kept
+        deadline = time.monotonic() + 10.0
+        while rec._rows and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert not rec._rows
+    assert read_text_log(tmp_path / "r.rrd") == [(0, "ERROR", "fault")]

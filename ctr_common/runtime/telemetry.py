@@ -26,12 +26,20 @@ Rows are sent in columns
 A ``rr.log`` call costs about 0.12 ms here, and a control step logs some twenty items: row by
 row that was 3.5 ms a step, more than the reshaping step itself. :meth:`RunRecorder.log_step`
 therefore keeps each entity's rows and sends them as one column chunk
-(``RecordingStream.send_columns``) once the oldest is ``flush_s`` old (default 1 s). Each call
-sends at most ``flush_budget_s`` worth of due entities (at least one), so the cost is spread
-over the following steps instead of landing in one. :meth:`RunRecorder.flush` and
+(``RecordingStream.send_columns``) once the oldest is ``flush_s`` old. Each call sends at
+most ``flush_budget_s`` worth of due entities (at least one), so the cost is spread over the
+following steps instead of landing in one. :meth:`RunRecorder.flush` and
 :meth:`RunRecorder.close` send everything. The file and the viewer hold the same rows as before,
-on the same timelines; a live viewer sees them up to ``flush_s`` late, and a process killed
-with SIGKILL loses up to ``flush_s`` of rows (besides the sink's last batch).
+on the same timelines (``tick``, ``sim_time`` and ``log_time``); a live viewer sees them up
+to ``flush_s`` late, and a process killed with SIGKILL loses up to ``flush_s`` of rows
+(besides the sink's last batch). Rows no later step sends (a process that logs rarely, or has
+stopped logging) are sent by the recorder's own thread once they are ``2 flush_s`` old.
+
+The SDK keeps about 1 kB per chunk sent until the file is closed (measured: a controller's
+twenty entities at 20 chunks a second grew 11 MB in 50 s, and 2.3 MB at 2 a second), so a
+recording's memory grows with the number of chunks, not rows. ``flush_s`` is therefore 5 s
+by default for a file alone (a controller's twenty entities then keep about 2.5 MB over
+10 min), and 1 s when a live viewer is attached.
 
 Reading back
 ------------
@@ -60,6 +68,8 @@ from rerun.chunk import RrdReader
 __all__ = [
     "DEFAULT_MU_SCALE_M",
     "ENTITY",
+    "FLUSH_S_FILE",
+    "FLUSH_S_VIEWER",
     "TIMELINE_SIM_TIME",
     "TIMELINE_TICK",
     "RunRecorder",
@@ -81,6 +91,11 @@ TIMELINE_SIM_TIME = "sim_time"
 """Duration timeline: step time in s (simulated clock in lockstep, wall clock in realtime)."""
 
 DEFAULT_MU_SCALE_M = 0.01
+
+FLUSH_S_FILE = 5.0
+"""Default age (s) at which kept rows are sent when recording to a file alone."""
+FLUSH_S_VIEWER = 1.0
+"""Default age (s) at which kept rows are sent when a live viewer is attached."""
 """Default length (m) of the largest half-axis of the drawn manipulability ellipsoid."""
 
 _N_TUBES_DEFAULT = 3
@@ -303,39 +318,54 @@ def _quat_xyzw(R: np.ndarray) -> np.ndarray:
 
 @dataclass
 class _Rows:
-    """The rows of one entity (one archetype) waiting to be sent as a column chunk: the tick of
-    each, its sim_time (s; None: the row has no sim_time) and the archetype's values."""
+    """The rows of one entity (one archetype) waiting to be sent as a column chunk, each
+    ``(tick, sim_time s (0 when the rows are not timed), wall-clock time s, value)``."""
 
     kind: str  # "scalar", "point", "strip", "ellipsoid", "text"
     timed: bool  # every row has a sim_time (rows without one are kept apart)
     since: float  # time.monotonic() of the oldest row
-    ticks: list[int] = field(default_factory=list)
-    times: list[float] = field(default_factory=list)
-    values: list[Any] = field(default_factory=list)
+    rows: list[tuple[int, float, float, Any]] = field(default_factory=list)
+
+    @property
+    def ticks(self) -> list[int]:
+        return [r[0] for r in self.rows]
+
+    @property
+    def values(self) -> list[Any]:
+        return [r[3] for r in self.rows]
+
+    def indexes(self) -> list[Any]:
+        """The rows' timelines: tick, sim_time (when timed) and Rerun's own log_time."""
+        out = [rr.TimeColumn(TIMELINE_TICK, sequence=[r[0] for r in self.rows]),
+               rr.TimeColumn("log_time", timestamp=[r[2] for r in self.rows])]
+        if self.timed:
+            out.append(rr.TimeColumn(TIMELINE_SIM_TIME, duration=[r[1] for r in self.rows]))
+        return out
 
     def columns(self, style: Mapping[str, Any]) -> Any:
         """The archetype's component columns, one entry a row (``style``: per-entity constants
         repeated on every row, as a row-wise log would have stored them)."""
-        n = len(self.values)
+        values = self.values
+        n = len(values)
         if self.kind == "scalar":
-            return rr.Scalars.columns(scalars=np.asarray(self.values, dtype=float))
+            return rr.Scalars.columns(scalars=np.asarray(values, dtype=float))
         if self.kind == "point":
-            return rr.Points3D.columns(positions=np.asarray(self.values, dtype=float),
+            return rr.Points3D.columns(positions=np.asarray(values, dtype=float),
                                        radii=np.full(n, style["radius"]),
                                        colors=[style["color"]] * n)
         if self.kind == "strip":
             radius = style["radius"]
             return rr.LineStrips3D.columns(
-                strips=self.values, colors=[style["color"]] * n,
+                strips=values, colors=[style["color"]] * n,
                 radii=None if radius is None else np.full(n, radius))
         if self.kind == "ellipsoid":
             centres, halves, quats = (np.asarray(v, dtype=float)
-                                      for v in zip(*self.values, strict=True))
+                                      for v in zip(*values, strict=True))
             return rr.Ellipsoids3D.columns(
                 centers=centres, half_sizes=halves, quaternions=quats,
                 colors=[_COLOR_UME] * n,
                 fill_mode=[rr.components.FillMode.TransparentFillMajorWireframe] * n)
-        levels, texts = zip(*self.values, strict=True)
+        levels, texts = zip(*values, strict=True)
         return rr.TextLog.columns(text=list(texts), level=list(levels))
 
 
@@ -362,7 +392,8 @@ class RunRecorder:
     send_blueprint:
         Send the default blueprint (give False in all but one process of a multi-process run).
     flush_s:
-        An entity's rows are sent once the oldest is this old (s, wall clock; > 0).
+        An entity's rows are sent once the oldest is this old (s, wall clock; > 0). None:
+        :data:`FLUSH_S_VIEWER` with a live viewer, else :data:`FLUSH_S_FILE`.
     flush_budget_s:
         Time (s) one :meth:`log_step` may spend sending due entities; it always sends at least
         one when any is due.
@@ -384,9 +415,11 @@ class RunRecorder:
         viewer_url: str | None = None,
         send_blueprint: bool = True,
         camera_ids: Sequence[str] = (),
-        flush_s: float = 1.0,
+        flush_s: float | None = None,
         flush_budget_s: float = 0.001,
     ) -> None:
+        if flush_s is None:
+            flush_s = FLUSH_S_VIEWER if (spawn_viewer or viewer_url is not None) else FLUSH_S_FILE
         if not (math.isfinite(flush_s) and flush_s > 0.0):
             raise ValueError(f"flush_s must be a positive number of seconds, got {flush_s}")
         if not (math.isfinite(flush_budget_s) and flush_budget_s >= 0.0):
@@ -421,6 +454,12 @@ class RunRecorder:
                      if send_blueprint else None)
         self.rec.set_sinks(*sinks, default_blueprint=blueprint)
         self._log_styles()
+        # rows nobody's log_step sends (a process that logs rarely, or stopped logging) are sent
+        # by this thread once they are 2 flush_s old
+        self._stop = threading.Event()
+        self._sender = threading.Thread(target=self._send_stale, name="telemetry-sender",
+                                        daemon=True)
+        self._sender.start()
 
     # -- context manager -------------------------------------------------------------------
 
@@ -447,6 +486,8 @@ class RunRecorder:
                 return
             self._send_all()
             self._closed = True
+        self._stop.set()
+        self._sender.join(timeout=5.0)
         try:
             self.rec.flush(timeout_sec=10.0)
         except Exception as e:  # e.g. an unreachable viewer; the file sink is still flushed
@@ -460,7 +501,10 @@ class RunRecorder:
         with self._lock:
             self._check_open()
             self._send_all()
-        self.rec.flush(timeout_sec=timeout_s)
+        try:
+            self.rec.flush(timeout_sec=timeout_s)
+        except Exception as e:  # e.g. an unreachable viewer; telemetry never breaks the caller
+            _log.warning("telemetry: flush of %s incomplete: %s", self.path, e)
 
     # -- logging ---------------------------------------------------------------------------
 
@@ -502,12 +546,15 @@ class RunRecorder:
             raise ValueError(f"camera {camera_id}: frame of shape {small.shape} does not "
                              "encode as JPEG")
         with self._lock:
+            self._check_open()
             self.rec.set_time("tick", sequence=tick)
-            self.rec.log(f"cameras/{camera_id}/image",
-                         rr.EncodedImage(contents=jpeg.tobytes(), media_type="image/jpeg"))
+            self._safe(f"cameras/{camera_id}/image", lambda: self.rec.log(
+                f"cameras/{camera_id}/image",
+                rr.EncodedImage(contents=jpeg.tobytes(), media_type="image/jpeg")))
             if marker_px is not None:
-                self.rec.log(f"cameras/{camera_id}/image/marker",
-                             rr.Points2D([np.asarray(marker_px) / scale], radii=3.0))
+                self._safe(f"cameras/{camera_id}/image/marker", lambda: self.rec.log(
+                    f"cameras/{camera_id}/image/marker",
+                    rr.Points2D([np.asarray(marker_px) / scale], radii=3.0)))
         return int(jpeg.nbytes)
 
     def log_step(
@@ -660,25 +707,24 @@ class RunRecorder:
             rows = self._rows[key] = _Rows(kind, t is not None, time.monotonic())
             if style:
                 self._style[entity] = style
-        rows.ticks.append(tick)
-        rows.times.append(0.0 if t is None else t)
-        rows.values.append(value)
+        if isinstance(value, np.ndarray):  # the caller may reuse its buffer
+            value = value.copy()
+        rows.rows.append((tick, 0.0 if t is None else t, time.time(), value))
 
     def _send(self, key: tuple[str, bool]) -> None:
         """Send the kept rows of one entity as one chunk; a failure becomes a WARN naming it."""
         rows = self._rows.pop(key)
         entity = key[0]
         try:
-            indexes = [rr.TimeColumn(TIMELINE_TICK, sequence=rows.ticks)]
-            if rows.timed:
-                indexes.append(rr.TimeColumn(TIMELINE_SIM_TIME, duration=rows.times))
-            self.rec.send_columns(entity, indexes=indexes,
+            self.rec.send_columns(entity, indexes=rows.indexes(),
                                   columns=rows.columns(self._style.get(entity, {})))
         except Exception as e:  # telemetry never breaks the caller
-            text = (f"{entity}: {len(rows.ticks)} rows (ticks {rows.ticks[0]}-"
-                    f"{rows.ticks[-1]}) skipped: {type(e).__name__}: {e}")
+            ticks = rows.ticks
+            text = (f"{entity}: {len(ticks)} rows (ticks {ticks[0]}-{ticks[-1]}) skipped: "
+                    f"{type(e).__name__}: {e}")
             _log.warning("telemetry: %s", text)
             try:
+                self.rec.set_time(TIMELINE_TICK, sequence=ticks[-1])
                 self.rec.log(ENTITY["events"], rr.TextLog(text, level="WARN"))
             except Exception:
                 _log.exception("telemetry: could not log warning %r", text)
@@ -697,6 +743,18 @@ class RunRecorder:
     def _send_all(self) -> None:
         for key in list(self._rows):
             self._send(key)
+
+    def _send_stale(self) -> None:
+        """The sender thread: every flush_s, send the entities whose oldest row is 2 flush_s
+        old (log_step sends rows at flush_s, so this acts only when no step comes)."""
+        while not self._stop.wait(self.flush_s):
+            with self._lock:
+                if self._closed:
+                    return
+                now = time.monotonic()
+                for key in [k for k, r in self._rows.items()
+                            if now - r.since >= 2.0 * self.flush_s]:
+                    self._send(key)
 
     # -- helpers ---------------------------------------------------------------------------
 

@@ -44,7 +44,8 @@ class Scenario:
 
     def with_law(self, law: str, safe: bool = True) -> Scenario:
         """The same run with another law: safe (speed limits, eq. 17, the controller's
-        metric) or literal (the paper's law as published, so in the paper's SI metric)."""
+        metric) or literal (the paper's law as published, so in the paper's SI metric, whatever
+        metric the controller had; a safe law made from a literal scenario keeps SI)."""
         metric = self.controller.metric if safe else PAPER_METRIC
         return replace(self, controller=replace(self.controller, law=law, safe=safe,
                                                 metric=metric))

@@ -67,8 +67,8 @@ def run_snap_experiment(run_dir: str | Path, *, robot: Robot | None = None, tria
                         figures: bool = True, progress: bool = True, metric: str | None = None,
                         min_margin: float | None = None) -> dict:
     """Run the snap experiment into ``run_dir``; returns what results.json holds. ``metric``
-    and ``min_margin`` go to every row's :class:`SteeringConfig`; None: their defaults, with
-    the literal rows (the paper's laws as published) in the paper's metric."""
+    (the safe rows'; the literal rows are the paper's laws as published, in its metric) and
+    ``min_margin`` go to the rows' :class:`SteeringConfig` (None: its default)."""
     from ctr_common.runtime.telemetry import RunRecorder
     from ctr_common.sim import figures as figs
 
@@ -87,7 +87,7 @@ def run_snap_experiment(run_dir: str | Path, *, robot: Robot | None = None, tria
         runs[name], per_run[name] = {}, {}
         for s in range(seed, seed + trials):
             cfg = replace(SteeringConfig(law=law, safe=safe, period_s=control_period_s),
-                          metric=metric or (SteeringConfig().metric if safe else PAPER_METRIC))
+                          metric=(metric or SteeringConfig().metric) if safe else PAPER_METRIC)
             if min_margin is not None:
                 cfg = replace(cfg, min_margin=min_margin)
             sc = Scenario(trajectory=traj, duration_s=duration, plant_seed=s, controller=cfg)
@@ -119,7 +119,7 @@ def run_snap_experiment(run_dir: str | Path, *, robot: Robot | None = None, tria
         "scenario": {"robot": robot.name, "q0": list(robot.start_q), "seeds": list(
             range(seed, seed + trials)), "duration_s": duration, "laps": laps,
             "control_period_s": control_period_s,
-            "metric": metric or f"{SteeringConfig().metric} (literal rows: {PAPER_METRIC})",
+            "metric": {"safe": metric or SteeringConfig().metric, "literal": PAPER_METRIC},
             "min_margin": SteeringConfig().min_margin if min_margin is None else min_margin,
             "circle": {"center_mm": (1e3 * c.center).tolist(), "radius_mm": 1e3 * c.radius,
                        "period_s": c.period_s}},
