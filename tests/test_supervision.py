@@ -46,7 +46,13 @@ def test_no_service_outlives_its_launcher(tmp_path, sig):
     t0 = time.monotonic()
     proc.send_signal(sig)
     rc, out, err = _finish(proc, timeout=60)
-    _wait_for(lambda: not any(_alive(p) for p in pids.values()), 20, "every service to stop")
+    try:
+        _wait_for(lambda: not any(_alive(p) for p in pids.values()), 20,
+                  "every service to stop")
+    finally:  # a service that outlived its launcher fails the test, and is ended here
+        for pid in pids.values():
+            if _alive(pid):
+                os.kill(pid, signal.SIGKILL)
     gone_s = time.monotonic() - t0
     print(f"{sig.name}: every service gone {gone_s:.2f} s after the signal")
     _no_process_left(run_dir)
