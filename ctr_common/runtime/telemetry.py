@@ -324,6 +324,7 @@ class _Rows:
     kind: str  # "scalar", "point", "strip", "ellipsoid", "text"
     timed: bool  # every row has a sim_time (rows without one are kept apart)
     since: float  # time.monotonic() of the oldest row
+    style: Mapping[str, Any]  # per-entity constants (radius, color) repeated on every row
     rows: list[tuple[int, float, float, Any]] = field(default_factory=list)
 
     @property
@@ -336,15 +337,16 @@ class _Rows:
 
     def indexes(self) -> list[Any]:
         """The rows' timelines: tick, sim_time (when timed) and Rerun's own log_time."""
-        out = [rr.TimeColumn(TIMELINE_TICK, sequence=[r[0] for r in self.rows]),
+        out = [rr.TimeColumn(TIMELINE_TICK, sequence=self.ticks),
                rr.TimeColumn("log_time", timestamp=[r[2] for r in self.rows])]
         if self.timed:
             out.append(rr.TimeColumn(TIMELINE_SIM_TIME, duration=[r[1] for r in self.rows]))
         return out
 
-    def columns(self, style: Mapping[str, Any]) -> Any:
-        """The archetype's component columns, one entry a row (``style``: per-entity constants
-        repeated on every row, as a row-wise log would have stored them)."""
+    def columns(self) -> Any:
+        """The archetype's component columns, one entry a row (the style repeated on every
+        row, as a row-wise log would have stored it)."""
+        style = self.style
         values = self.values
         n = len(values)
         if self.kind == "scalar":
@@ -427,7 +429,6 @@ class RunRecorder:
         self.flush_s = float(flush_s)
         self.flush_budget_s = float(flush_budget_s)
         self._rows: dict[tuple[str, bool], _Rows] = {}
-        self._style: dict[str, dict[str, Any]] = {}
         self._cursor: tuple[int, float | None] | None = None  # the step being logged
         self._lock = threading.RLock()
         self.path = Path(path)
@@ -704,9 +705,7 @@ class RunRecorder:
         key = (entity, t is not None)
         rows = self._rows.get(key)
         if rows is None:
-            rows = self._rows[key] = _Rows(kind, t is not None, time.monotonic())
-            if style:
-                self._style[entity] = style
+            rows = self._rows[key] = _Rows(kind, t is not None, time.monotonic(), style)
         if isinstance(value, np.ndarray):  # the caller may reuse its buffer
             value = value.copy()
         rows.rows.append((tick, 0.0 if t is None else t, time.time(), value))
@@ -717,7 +716,7 @@ class RunRecorder:
         entity = key[0]
         try:
             self.rec.send_columns(entity, indexes=rows.indexes(),
-                                  columns=rows.columns(self._style.get(entity, {})))
+                                  columns=rows.columns())
         except Exception as e:  # telemetry never breaks the caller
             ticks = rows.ticks
             text = (f"{entity}: {len(ticks)} rows (ticks {ticks[0]}-{ticks[-1]}) skipped: "

@@ -30,7 +30,6 @@ from __future__ import annotations
 import json
 import math
 import uuid
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -86,10 +85,11 @@ def run_snap_experiment(run_dir: str | Path, *, robot: Robot | None = None, tria
         law, safe = row_law(name)
         runs[name], per_run[name] = {}, {}
         for s in range(seed, seed + trials):
-            cfg = replace(SteeringConfig(law=law, safe=safe, period_s=control_period_s),
-                          metric=(metric or SteeringConfig().metric) if safe else PAPER_METRIC)
-            if min_margin is not None:
-                cfg = replace(cfg, min_margin=min_margin)
+            cfg = SteeringConfig(law=law, safe=safe, period_s=control_period_s,
+                                 metric=(metric or SteeringConfig().metric) if safe
+                                 else PAPER_METRIC,
+                                 min_margin=(SteeringConfig().min_margin if min_margin is None
+                                             else min_margin))
             sc = Scenario(trajectory=traj, duration_s=duration, plant_seed=s, controller=cfg)
             recorder = (RunRecorder(run_dir / f"{name}-seed{s}.rrd",
                                     recording_id=f"{rec_id}-{name}-{s}",
