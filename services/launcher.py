@@ -223,7 +223,7 @@ class Launcher:
 
     def _send(self, session: zenoh.Session, key: str, msg: Message) -> None:
         """Publish as the launcher (run id, source, sequence number)."""
-        session.put(key, self.sender.encode(msg))
+        self.sender.send(lambda payload: session.put(key, payload), msg)
 
     # ------------------------------------------------------------------ run
     def run(self, duration_s: float) -> tuple[int, dict]:

@@ -64,7 +64,7 @@ def run(ctx: Context) -> int:
             x = sensor.measure(st)
             ctx.publish(ctx.keys.measured_cp, TipMeasurement(tip=x, tick=tick,
                                                              capture_time=t_sim, quality=1.0,
-                                                             source="ideal"))
+                                                             sensor="ideal"))
         if st.snapped:
             ctx.log.warning("snap at t = %.3f s: tip jumped %.2f mm", t_sim, 1e3 * st.tip_jump_m)
         if st.fault:

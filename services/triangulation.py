@@ -30,7 +30,7 @@ def run(ctx: Context) -> int:
         if est.ok:
             ctx.publish(ctx.keys.measured_cp, TipMeasurement(
                 tip=np.asarray(est.tip_m, float), tick=tick, capture_time=est.capture_time_s,
-                quality=float(est.quality_px), source=f"cameras ({est.mode or 'paired'})"))
+                quality=float(est.quality_px), sensor=f"cameras ({est.mode or 'paired'})"))
             state["published"] += 1
         else:
             state["refused"] += 1

@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 import zenoh
 
-from ctr_common.runtime.bus import BusConfig, Inbox, live_names, open_session, request
+from ctr_common.runtime.bus import (BusConfig, Inbox, Sender, SenderGuard, live_names,
+                                    open_session, request)
 from ctr_common.runtime.keys import Keys
 from ctr_common.runtime.messages import JointCommand, TipMeasurement, encode
 
@@ -82,6 +83,41 @@ def test_newest_only_inbox_acts_on_a_valid_command_before_any_burst_of_garbage(p
     assert [m.tick for m in acted] == [1, 2]
     assert inbox.rejected == burst
     assert burst <= NEWEST_KEPT or inbox.dropped >= burst - NEWEST_KEPT
+    inbox.close()
+
+
+def test_a_sender_shared_by_threads_sends_in_sequence(pair):
+    """Two threads publish through one sender, as the triangulation's two camera callbacks
+    do: every message arrives in sequence and the receiver's guard refuses none (without the
+    sender's lock, a soak's controller refused a tip every few seconds: "seq 64 after 65")."""
+    import threading
+
+    router, client = pair
+    key = Keys("t").measured_cp
+    reasons: list[str] = []
+    inbox = Inbox(router, key, TipMeasurement, on_reject=reasons.append,
+                  guard=SenderGuard("run-a"))
+    time.sleep(0.2)
+    sender = Sender("run-a")
+    pub = client.declare_publisher(key)
+    per_thread = 1500
+
+    def burst(cam: int) -> None:
+        for i in range(per_thread):
+            sender.send(pub.put, TipMeasurement(tip=np.array([0.0, 0.0, 0.1]), tick=i,
+                                                sensor=f"camera {cam}"))
+
+    threads = [threading.Thread(target=burst, args=(c,)) for c in (0, 1)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    deadline = time.monotonic() + 5.0
+    while inbox.count + inbox.rejected < 2 * per_thread and time.monotonic() < deadline:
+        time.sleep(0.02)
+    assert reasons == [] and inbox.count == 2 * per_thread
+    assert sender.seq == 2 * per_thread
+    pub.undeclare()
     inbox.close()
 
 

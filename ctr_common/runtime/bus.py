@@ -160,13 +160,23 @@ class Sender:
     run_id: str
     source: str = field(default_factory=lambda: uuid.uuid4().hex[:16])
     seq: int = 0
+    _lock: threading.Lock = field(default_factory=threading.Lock, repr=False, compare=False)
 
     def encode(self, msg: Message) -> bytes:
-        """``msg`` stamped as this sender's next message, encoded."""
+        """``msg`` stamped as this sender's next message, encoded (one thread only; a sender
+        used by several threads sends with :meth:`send`)."""
         self.seq += 1
         msg.seq, msg.stamp = self.seq, time.time()
         msg.run_id, msg.source = self.run_id, self.source
         return encode(msg)
+
+    def send(self, put: Callable[[bytes], None], msg: Message) -> None:
+        """Stamp, encode and ``put`` ``msg`` under one lock, so that messages leave in the
+        order of their sequence numbers whatever threads send them (a receiver refuses a
+        lower number after a higher one: two camera callbacks of the triangulation lost a
+        tip that way)."""
+        with self._lock:
+            put(self.encode(msg))
 
 
 @dataclass

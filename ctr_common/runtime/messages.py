@@ -316,7 +316,8 @@ class JointState(_Joints):
 @register
 @dataclass
 class TipMeasurement(Message):
-    """``tip/measured_cp``: measured tip (m, world frame) at ``capture_time`` (s)."""
+    """``tip/measured_cp``: measured tip (m, world frame) at ``capture_time`` (s), and the
+    sensor that measured it ("ideal", or "cameras (paired | interpolated ...)")."""
 
     SCHEMA: ClassVar[str] = "ctr.tip_measurement"
     ARRAYS: ClassVar[dict] = {"tip": ("f8", 1)}
@@ -324,7 +325,7 @@ class TipMeasurement(Message):
     tick: int = 0
     capture_time: float = 0.0
     quality: float = 1.0
-    source: str = "ideal"
+    sensor: str = "ideal"  # (``source`` is the sender's id, Message)
 
     def validate(self) -> None:
         if self.tip.shape != (3,):

@@ -75,7 +75,7 @@ class Context:
         if pub is None:
             pub = self.session.declare_publisher(key, express=express)
             self._pubs[key] = pub
-        pub.put(self.sender.encode(msg))
+        self.sender.send(pub.put, msg)
 
     def reject(self, reason: str) -> None:
         self.log.warning(reason)
