@@ -103,7 +103,7 @@ def lockstep_runs(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("lockstep")
     dirs = []
     for i in range(2):
-        deploy, _ = _deploy(tmp, duration_s=1.5, controller__min_remote_rows=1 if i else 32)
+        deploy, _ = _deploy(tmp, duration_s=1.5, **({"controller__min_remote_rows": 1} if i else {}))
         run_dir = tmp / f"run{i}"
         rc, out, err = _finish(_launch(deploy, run_dir))
         assert rc == 0, out + err
@@ -118,6 +118,10 @@ def test_lockstep_equals_single_process_and_repeats_bit_for_bit(lockstep_runs):
     a, b = (np.load(d / "run_log.npz") for d in lockstep_runs)
     ctl = (lockstep_runs[1] / "logs" / "controller.log").read_text()
     assert "worker shares" in ctl and "no shares sent" not in ctl, ctl[-2000:]
+    # the shipped threshold keeps a reshaping step's batches (J and C: 8 tip rows; the
+    # gradient's 6 null-space rows: 48) in the controller: a round trip costs more
+    ctl = (lockstep_runs[0] / "logs" / "controller.log").read_text()
+    assert "no shares sent to workers" in ctl, ctl[-2000:]
     for key in ("x_true", "x_measured", "q", "isotropy", "cost", "error_m"):
         assert np.array_equal(a[key], b[key]), key
     sc = Scenario(trajectory=study_circle(KHADEM, period_s=18.0), duration_s=1.5,

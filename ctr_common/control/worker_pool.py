@@ -37,7 +37,7 @@ class WorkerPool:
     """Row solver over the live model workers (found by their liveliness tokens)."""
 
     def __init__(self, session: zenoh.Session, keys: Keys, model: Model, log: logging.Logger,
-                 timeout_s: float, max_workers: int = 0, min_remote_rows: int = 32):
+                 timeout_s: float, max_workers: int = 0, min_remote_rows: int = 256):
         self.session, self.keys, self.log = session, keys, log
         self.model = model
         self.timeout_s = timeout_s

@@ -218,7 +218,7 @@ class ControllerConfig:
                                   hi=60.0, lo_open=True)
     max_workers: int = _key(0, "most model workers a step is spread over (0: all live)",
                             lo=0, hi=256)
-    min_remote_rows: int = _key(32, "a batch is spread over the workers from this much work "
+    min_remote_rows: int = _key(256, "a batch is spread over the workers from this much work "
                                 "on, in rows solved for their tip (a row with J and C counts "
                                 "8); smaller batches are solved in the controller", lo=1,
                                 hi=100000)
