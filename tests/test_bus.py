@@ -10,8 +10,15 @@ import numpy as np
 import pytest
 import zenoh
 
-from ctr_common.runtime.bus import (BusConfig, Inbox, Sender, SenderGuard, live_names,
-                                    open_session, request)
+from ctr_common.runtime.bus import (
+    BusConfig,
+    Inbox,
+    Sender,
+    SenderGuard,
+    live_names,
+    open_session,
+    request,
+)
 from ctr_common.runtime.keys import Keys
 from ctr_common.runtime.messages import JointCommand, TipMeasurement, encode
 

@@ -103,7 +103,8 @@ def lockstep_runs(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("lockstep")
     dirs = []
     for i in range(2):
-        deploy, _ = _deploy(tmp, duration_s=1.5, **({"controller__min_remote_rows": 1} if i else {}))
+        spread = {"controller__min_remote_rows": 1} if i else {}
+        deploy, _ = _deploy(tmp, duration_s=1.5, **spread)
         run_dir = tmp / f"run{i}"
         rc, out, err = _finish(_launch(deploy, run_dir))
         assert rc == 0, out + err
