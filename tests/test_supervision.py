@@ -67,6 +67,57 @@ def test_no_service_outlives_its_launcher(tmp_path, sig):
         pass
 
 
+_CHILD = """
+import signal, sys, threading
+signal.signal(signal.SIGTERM, signal.SIG_IGN)  # a main thread that never acts on SIGTERM
+from ctr_common.runtime.supervision import die_with_parent
+assert die_with_parent(int(sys.argv[1]), hard=sys.argv[2] == "hard")
+print("ready", flush=True)
+threading.Event().wait()  # blocked in a futex wait for ever
+"""
+
+_PARENT = """
+import os, subprocess, sys, time
+child = subprocess.Popen([sys.executable, "-c", sys.argv[1], str(os.getpid()), sys.argv[2]],
+                         stdout=open(sys.argv[3], "w"), stderr=subprocess.STDOUT)
+print(child.pid, flush=True)
+time.sleep(600)
+"""
+
+
+@pytest.mark.parametrize("mode", ["hard", "orderly"])
+def test_a_child_that_never_handles_sigterm_still_ends_with_its_parent(tmp_path, mode):
+    """A service whose main thread never acts on SIGTERM (ignored here; in a soak, a plant
+    stuck in a futex wait) still ends when its parent is SIGKILLed: by the kernel's SIGKILL
+    ("hard", every service but the driver), or by faulthandler's C watchdog one second after
+    a thread saw the parent gone ("orderly", the driver, whose SIGTERM would hold the axes)."""
+    import subprocess
+    import sys
+
+    out = tmp_path / "child.txt"
+    parent = subprocess.Popen([sys.executable, "-c", _PARENT, _CHILD, mode, str(out)],
+                              stdout=subprocess.PIPE, text=True, cwd=os.getcwd())
+    child = int(parent.stdout.readline())
+    try:
+        _wait_for(lambda: out.exists() and "ready" in out.read_text(), 60, "the child")
+        t0 = time.monotonic()
+        parent.kill()
+        parent.wait(10)
+        _wait_for(lambda: not _alive(child), 10, "the child to end")
+        print(f"{mode}: the child ended {time.monotonic() - t0:.2f} s after its parent")
+    finally:
+        parent.kill()
+        parent.wait(10)
+        if _alive(child):
+            os.kill(child, signal.SIGKILL)
+    text = out.read_text()
+    if mode == "orderly":  # the fallback ended it, and said where its threads were
+        assert "is gone: this process ends in 1 s" in text, text
+        assert "Timeout (0:00:01)!" in text and "Thread 0x" in text, text
+    else:
+        assert "Timeout" not in text, text
+
+
 def test_a_failed_spawn_stops_what_it_started(tmp_path):
     deploy, _ = _deploy(tmp_path, duration_s=1.5)
     run_dir = tmp_path / "bad-spawn"

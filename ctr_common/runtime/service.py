@@ -187,7 +187,8 @@ def main(service: str, run: Callable[[Context], int], argv: list[str] | None = N
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
-    die_with_parent(args.launcher_pid)
+    # the driver holds its axes before it exits; nothing else holds hardware
+    die_with_parent(args.launcher_pid, hard=service != "motor_driver")
     try:
         deploy = load_deploy(args.deploy).with_run(mode=args.mode, duration_s=args.duration)
         robot, q0 = check_against_robot(deploy)

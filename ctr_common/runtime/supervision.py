@@ -2,8 +2,11 @@
 
 Two mechanisms, one for each way a launcher can go:
 
-* on the same host, :func:`die_with_parent` asks Linux to send this process SIGTERM when its
-  parent dies (``prctl(PR_SET_PDEATHSIG)``), SIGKILL of the launcher included;
+* on the same host, :func:`die_with_parent` asks Linux to signal this process when its parent
+  dies (``prctl(PR_SET_PDEATHSIG)``), SIGKILL of the launcher included: SIGKILL for a
+  service that holds no hardware, which the kernel carries out whatever the process's threads
+  are doing; SIGTERM, for an orderly hold, for one that does (the motor driver), with a thread
+  that ends it one second later if it is still running;
 * on any host, the service watches the launcher's liveliness token
   (:meth:`ctr_common.runtime.keys.Keys.launcher_alive`) and stops when it goes
   (:func:`watch_launcher`): Zenoh drops the token when the launcher's session ends or its
@@ -16,10 +19,12 @@ axes.
 from __future__ import annotations
 
 import ctypes
+import faulthandler
 import os
 import signal
 import sys
 import threading
+import time
 from collections.abc import Callable
 
 import zenoh
@@ -29,20 +34,44 @@ __all__ = ["die_with_parent", "watch_launcher"]
 _PR_SET_PDEATHSIG = 1
 
 
-def die_with_parent(parent_pid: int | None) -> bool:
-    """SIGTERM to this process when its parent dies; exits at once if the parent (the
-    launcher, pid ``parent_pid``) is already gone. False where the OS has no such call."""
+#: how long a process that holds hardware has after its parent's death to stop by itself
+ORDERLY_STOP_S = 1.0
+
+
+def die_with_parent(parent_pid: int | None, *, hard: bool = True) -> bool:
+    """End this process when its parent (the launcher, pid ``parent_pid``) dies; at once if it
+    is already gone. False where the OS has no such call.
+
+    ``hard``: the kernel sends SIGKILL, which needs nothing of the process (one plant whose
+    main thread sat in a futex wait outlived its SIGKILLed launcher under SIGTERM: its Python
+    handler never ran). The cost is the tail of its recording. Otherwise SIGTERM, so that the
+    process can stop in order (the driver holds its axes), and a thread that sees the parent
+    gone arms faulthandler's watchdog, a C thread that dumps every thread's stack to stderr
+    and exits the process ``ORDERLY_STOP_S`` later, if the orderly stop has not by then.
+    """
     if parent_pid is None or not sys.platform.startswith("linux"):
         return False
+    sig = signal.SIGKILL if hard else signal.SIGTERM
     try:
         libc = ctypes.CDLL(None, use_errno=True)
-        if libc.prctl(_PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0) != 0:
+        if libc.prctl(_PR_SET_PDEATHSIG, int(sig), 0, 0, 0) != 0:
             return False
     except (OSError, AttributeError):
         return False
+    if not hard:
+        threading.Thread(target=_exit_after_parent, args=(parent_pid,), daemon=True,
+                         name="die-with-parent").start()
     if os.getppid() != parent_pid:  # it died before the call above
-        os.kill(os.getpid(), signal.SIGTERM)
+        os.kill(os.getpid(), sig)
     return True
+
+
+def _exit_after_parent(parent_pid: int, poll_s: float = 0.1) -> None:
+    while os.getppid() == parent_pid:
+        time.sleep(poll_s)
+    print(f"the launcher (pid {parent_pid}) is gone: this process ends in "
+          f"{ORDERLY_STOP_S:g} s unless it stops by itself", file=sys.stderr, flush=True)
+    faulthandler.dump_traceback_later(ORDERLY_STOP_S, exit=True)
 
 
 def watch_launcher(session: zenoh.Session, key: str, on_gone: Callable[[], None]
