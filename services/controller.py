@@ -71,11 +71,12 @@ def run(ctx: Context) -> int:
         ctx.publish(ctx.keys.status("controller"),
                     ControllerStatus.without_step(state, reason, tick=k, t_sim=t, **kw))
 
-    def hold(js: JointState, k: int, t: float, reason: str, due: float) -> JointCommand:
+    def hold(js: JointState, k: int, t: float, reason: str, due: float,
+             missed: bool = False) -> JointCommand:
         """Send the driver's own set-point back for tick k (PAUSED, why); the command sent."""
         cmd = JointCommand(q=js.setpoint, tick=k, t_sim=t)
         ctx.publish(ctx.keys.servo_jp, cmd)
-        status(ControllerState.PAUSED, k, t, reason, due_stamp=due)
+        status(ControllerState.PAUSED, k, t, reason, due_stamp=due, deadline_missed=missed)
         return cmd
 
     progress = [0]  # the poses task's place in its schedule: ticks held do not advance it
@@ -188,10 +189,18 @@ def run(ctx: Context) -> int:
             js, js_recv = joints.fresh_with_stamp(cfg.max_measurement_age_s)
             if js is not None and meas is None and poses is not None:
                 pass  # the poses task needs the joints only
-            elif meas is None or js is None:
+            elif js is None:  # the driver's own link: its watchdog decides
                 misses += 1
-                status(ControllerState.PAUSED, k, t, "stale measurement or joint state: no "
-                       "command sent", deadline_missed=True, due_stamp=due)
+                status(ControllerState.PAUSED, k, t, "stale joint state: no command sent",
+                       deadline_missed=True, due_stamp=due)
+                k += 1
+                continue
+            elif meas is None and js.state != DriverState.FAULT:
+                # blind, not dead: hold where the driver is, so that its watchdog keeps
+                # meaning "no controller" (a camera's 250 ms gap latched a FAULT in soaks);
+                # no control happened, so the tick counts as missed
+                misses += 1
+                last = hold(js, k, t, "stale tip measurement: holding", due, missed=True)
                 k += 1
                 continue
         if js.state == DriverState.FAULT:  # the driver holds until reset: hold with it

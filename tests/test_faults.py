@@ -116,6 +116,39 @@ def test_a_watchdog_fault_latches_until_ctr_driver_reset(tmp_path):
     _no_process_left(run_dir)
 
 
+def test_a_blind_controller_holds_and_the_watchdog_stays_for_a_dead_one(tmp_path):
+    """The tip sensor (the plant's ideal sensor) frozen for 0.6 s (SIGSTOP), longer than the
+    driver's 250 ms watchdog: the controller, blind but alive, holds the driver's set-point
+    every tick, so the watchdog does not fire and the run goes on when the tip is back; the
+    held ticks are named, and counted as deadline misses. (In the soaks a camera's 250 ms gap
+    latched the watchdog's FAULT, as the controller sent nothing while its tip was stale.)"""
+    import os
+    import signal
+
+    deploy, _ = _deploy(tmp_path, duration_s=8.0)
+    run_dir = tmp_path / "blind"
+    proc = _launch(deploy, run_dir, "--mode", "realtime")
+    _started(run_dir)
+    time.sleep(2.0)
+    pids = json.loads((run_dir / "pids.json").read_text())
+    os.kill(pids["plant"], signal.SIGSTOP)
+    time.sleep(0.6)
+    os.kill(pids["plant"], signal.SIGCONT)
+    rc, out, err = _finish(proc, timeout=120)
+    res = json.loads((run_dir / "results.json").read_text())
+    assert res["driver_faults"] == 0, res["driver_fault_list"]
+    held = res["pause_reasons"].get("stale tip measurement", 0)
+    assert held >= 8, res["pause_reasons"]  # 0.6 s at T = 50 ms, less the 0.1 s of age
+    assert res["deadline_misses"] >= held and res["steps_run"] == res["steps_planned"]
+    assert rc in (0, 3), out + err  # complete; degraded if the misses pass the allowance
+    log = np.load(run_dir / "run_log.npz")
+    assert log["t"][-1] > 7.5  # it steered again after the tip came back
+    assert res["controllers"]["reshaping"]["limit_violations"] == 0
+    drv = (run_dir / "logs" / "motor_driver.log").read_text()
+    assert "watchdog" not in drv, drv
+    _no_process_left(run_dir)
+
+
 def test_a_tip_that_disagrees_with_the_encoders_holds_the_robot(tmp_path):
     """The driver compares each measured tip with the model's tip at the joints it reads. The
     plant's moduli are 10 % off the design's, so the two differ by about 1.5 mm: with bounds
