@@ -8,7 +8,10 @@ samples every process's resident memory (VmRSS, /proc) every 5 s by the PIDs the
 writes, and reports per process: RSS after the first minute (warm-up: compilation, caches,
 first allocations), at the end, the growth between, and the slope (MB/min, least squares
 over the samples after warm-up). Then the run's deadline misses and the driver's messaging
-latency. Run it alone on the machine.
+latency, and the machine's own stops (platform_stalls.py's SCHED_FIFO probes run beside it):
+the longest gaps between two published commands, each with how much of it the machine was
+stopped, so that a watchdog FAULT can be told apart from the system's own slowness. Run it
+alone on the machine.
 """
 
 from __future__ import annotations
@@ -23,6 +26,9 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import platform_stalls as ps
 
 from ctr_common.runtime.config import load_deploy
 
@@ -57,6 +63,7 @@ def main() -> int:
     deploy = tmp / "soak.toml"
     deploy.write_text(cfg.to_toml())
     run_dir = tmp / "run"
+    probes = ps.start(tmp / "stalls")
     proc = subprocess.Popen([sys.executable, "-m", "services.cli", "launch", str(deploy),
                              "--mode", "realtime", "--run-dir", str(run_dir), "--quiet"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -85,6 +92,7 @@ def main() -> int:
         if proc.poll() is None:
             proc.terminate()
             proc.wait(30)
+        ps.stop(probes)
     print(f"soak: {args.minutes:g} min realtime, T = {1e3 * args.period:g} ms, "
           f"{'cameras' if args.cameras else 'ideal sensor'}, recording "
           f"{'off' if args.no_recording else 'on'}; exit {proc.returncode}")
@@ -109,6 +117,19 @@ def main() -> int:
     drv = (run_dir / "logs" / "motor_driver.log").read_text().splitlines()
     print("\n".join(line.split(" INFO ")[-1] for line in drv if "latency" in line
                     or "transport" in line))
+    stops, fifo = ps.machine_stops(tmp / "stalls")
+    log = np.load(run_dir / "run_log.npz")
+    wall = np.sort(log["wall_stamp"][np.isfinite(log["wall_stamp"])])
+    if wall.size > 1:
+        stopped = ps.stopped_within(stops, wall[0], wall[-1])
+        longest = 1e3 * float((stops[:, 1] - stops[:, 0]).max()) if stops.size else 0.0
+        print(f"machine stopped (every CPU at once{'' if fifo else '; probes not FIFO'}): "
+              f"{stopped:.2f} s of {wall[-1] - wall[0]:.0f} s, longest {longest:.0f} ms")
+        gaps = np.diff(wall)
+        for k in np.argsort(gaps)[::-1][:3]:
+            print(f"  gap of {1e3 * gaps[k]:.0f} ms between commands at "
+                  f"{wall[k] - wall[0]:.1f} s: machine stopped "
+                  f"{1e3 * ps.stopped_within(stops, wall[k], wall[k + 1]):.0f} ms of it")
     print(f"run folder: {run_dir}")
     return 0
 
