@@ -7,8 +7,8 @@ spread over the live model workers by :class:`ctr_common.control.worker_pool.Wor
 publishes ``joints/servo_jp`` and ``status/controller``. lockstep: tick k waits for the
 measurement of tick k and the joints of tick k-1; realtime: a periodic loop on the wall clock
 that acts on the newest due tick (skipping ticks it is too late for), holds the driver's
-set-point on a stale tip, sends nothing on a stale joint state, and counts a deadline missed for every tick whose command was not published
-within T of its due time.
+set-point on a stale tip, sends nothing on a stale joint state, and counts a deadline missed
+for every tick whose command was not published within T of its due time.
 """
 
 from __future__ import annotations
