@@ -301,3 +301,35 @@ def test_agrees_with_independent_world_frame_scipy_model(model, force):
         r = ref.solve(q, force, sol.guess.z[:3] + 0.05)
         assert sol.converged and r.converged
         assert np.linalg.norm(r.tip - sol.tip) < 1e-7
+
+
+@pytest.mark.parametrize("loaded", [False, True], ids=["n_unknowns", "loaded_form"])
+def test_aligned_reference_b_equals_the_integrated_one(model, loaded):
+    """The margin's reference B, integrated as tangent rows only at the uniform aligned state
+    (shooting.aligned_b), equals the full integration of that configuration (alpha_i =
+    alpha_1, z = 0, F = 0, same grid and formulation) to round-off, on 42 configurations and
+    the segments their betas make."""
+    from ctr_common.model import shooting as k
+
+    rng = np.random.default_rng(17)
+    n = model.n
+    nz = n + 2 if loaded else n
+    qs = [*random_valid_q(rng, KHADEM, 40), START, TWISTED]
+    grid = np.empty(0, dtype=np.int64)
+    for q in qs:
+        beta = q[:n].copy()
+        y, Y, KS, T, TY, TK, bounds, steps, present, keff = k._scratch(n, nz, 2 * n + 6)
+        nseg = k.segments(model._tubes, beta, model.step_m, grid, bounds, steps, present, keff)
+        mp = k.max_points(beta[0] + KHADEM.lengths[0], model.step_m, n)
+        rec = (np.empty(mp), np.empty((mp, 3)), np.empty((mp, 2 * n + 3)))
+        ref_int, ref_fast = np.empty((nz, nz)), np.empty((nz, nz))
+        k.integrate(model._tubes, np.full(n, q[n]), beta, np.zeros(3), loaded, np.zeros(nz),
+                    nz, nz, nseg, bounds, steps, present, keff, False, *rec,
+                    np.zeros(n, dtype=np.int64), np.empty(nz), ref_int, y, Y, KS, T, TY, TK, 0,
+                    k.NO_DH)
+        k.aligned_b(model._tubes, beta, loaded, nz, nseg, bounds, steps, present, keff,
+                    ref_fast, T, TY, TK)
+        scale = np.abs(ref_int).max()
+        assert scale > 1e-3
+        np.testing.assert_allclose(ref_fast, ref_int, rtol=0, atol=1e-12 * scale)
+        assert math.isclose(np.linalg.det(ref_fast), np.linalg.det(ref_int), rel_tol=1e-11)

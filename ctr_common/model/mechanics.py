@@ -206,8 +206,9 @@ class Model:
                 f"[beta_1..{n} (m), alpha_1..{n} (rad)]"
             )
         vals = qa.tolist()
-        if not all(math.isfinite(v) for v in vals):
-            bad = [f"q[{i}]" for i in range(2 * n) if not math.isfinite(vals[i])]
+        bad = [] if math.isfinite(sum(vals)) else [
+            f"q[{i}]" for i in range(2 * n) if not math.isfinite(vals[i])]
+        if bad:  # (a finite sum has only finite terms; an overflowed one is checked term-wise)
             raise ValueError(f"q has non-finite values: {', '.join(bad)}")
         lengths = self._lengths_list
         tips = [vals[i] + lengths[i] for i in range(n)]
@@ -239,8 +240,9 @@ class Model:
             raise ValueError("force must be 3 numbers (N, world frame)") from exc
         if f.shape[0] != 3:
             raise ValueError(f"force has {f.shape[0]} values; it must be (Fx, Fy, Fz) in N")
-        if not all(math.isfinite(v) for v in f.tolist()):
-            raise ValueError(f"force has non-finite values: {f.tolist()}")
+        fl = f.tolist()
+        if not math.isfinite(sum(fl)) and not all(math.isfinite(v) for v in fl):
+            raise ValueError(f"force has non-finite values: {fl}")
         return f
 
     # ------------------------------------------------------------------ public API
@@ -474,11 +476,13 @@ class Model:
         n = self.n
         # an upper bound whatever the grid: a row whose segments differ from ``grid`` makes
         # its own (the kernel also refuses to write past the buffer)
-        tip = float(Q[:, 0].max()) + self._lengths_list[0]
-        mp = max(_k.max_points(tip, self.step_m, n), int(grid.sum()) + 1)
+        tip = (float(Q[0, 0]) if nb == 1 else float(Q[:, 0].max())) + self._lengths_list[0]
+        mp = max(_k.max_points(tip, self.step_m, n), sum(grid.tolist()) + 1)
+        B = np.empty((nb, n + 2, n + 2))
+        B.fill(math.nan)
         return (np.empty((nb, mp)), np.empty((nb, mp, 3)), np.empty((nb, mp, 2 * n + 3)),
-                np.zeros((nb, 2 * n + 1), dtype=np.int64), np.empty((nb, 3, 3)),
-                np.full((nb, n + 2, n + 2), math.nan), np.empty((nb, _k.N_INFO)))
+                np.zeros((nb, 2 * n + 1), dtype=np.int64), np.empty((nb, 3, 3)), B,
+                np.empty((nb, _k.N_INFO)))
 
     def _run(self, Q: np.ndarray, Fs: np.ndarray, Z: np.ndarray, grid: np.ndarray,
              max_iter: int | None = None, *, loaded_form: bool = False,
@@ -509,7 +513,7 @@ class Model:
             z[: self.n] = gz
         else:
             raise ValueError(f"guess.z must hold {self.n + 2} unknowns, got {gz.shape[0]}")
-        if not math.isfinite(float(z.sum())):
+        if not math.isfinite(sum(z.tolist())):
             raise ValueError("guess.z has non-finite values")
         return z
 
@@ -525,17 +529,19 @@ class Model:
         Continuity: the unknowns move by at most ``max_jump`` (1/m) and the margin by at most a
         factor 4, so that a step cannot hop to another branch or across two folds at once.
         """
-        Z, info = out.Z, out.info
-        if int(info[b, _k.I_STATUS]) != _k.CONVERGED:
+        row = out.info[b].tolist()
+        if int(row[_k.I_STATUS]) != _k.CONVERGED:
             return False
-        m = self._margin(info[b])
+        det, ref = row[_k.I_DET], row[_k.I_DETREF]
+        m = det / ref if math.isfinite(det) and math.isfinite(ref) and ref != 0.0 else math.nan
         if not (m > 0.0):
             return False
         if math.isfinite(margin_start) and margin_start > 0.0 and not (
             0.25 * margin_start <= m <= 4.0 * margin_start
         ):
             return False
-        return float(np.abs(Z[b] - z_start).max()) <= self.max_jump
+        return max(abs(a - c) for a, c in zip(out.Z[b].tolist(), z_start.tolist(),
+                                                strict=True)) <= self.max_jump
 
     def _make(self, out, b: int, q: np.ndarray, f: np.ndarray, *, snapped: bool = False,
               tip_jump: float = 0.0, details: dict | None = None) -> Solution:
@@ -551,15 +557,17 @@ class Model:
         det, ref = row[_k.I_DET], row[_k.I_DETREF]
         margin = det / ref if ref != 0.0 else math.nan
         z = Z[b]
-        if f[0] == 0.0 and f[1] == 0.0 and f[2] == 0.0:
+        fx, fy, fz = f.tolist()
+        tx, ty, tz = tip.tolist()
+        if fx == 0.0 and fy == 0.0 and fz == 0.0:
             z[n:] = 0.0
         return Solution(
             converged=True, reason="converged", q=q, force=f, tip=tip,
             tip_rotation=R[b], s=rs[b, :npts], backbone=backbone,
             twist=x[:, :n], torsion=x[:, n:2 * n], moment_body=x[:, 2 * n:2 * n + 3],
-            tube_end_index=tuple(int(v) for v in row[_k.I_END0:_k.I_END0 + n]),
+            tube_end_index=tuple([int(v) for v in row[_k.I_END0:_k.I_END0 + n]]),
             margin=margin, energy=energy,
-            potential=energy - (f[0] * tip[0] + f[1] * tip[1] + f[2] * tip[2]),
+            potential=energy - (fx * tx + fy * ty + fz * tz),
             iterations=int(row[_k.I_ITERS]), residual=row[_k.I_RESID],
             grid=steps[b, :int(row[_k.I_NSEG])],
             guess=Guess(z=z, q=q, force=f, tip=tip, margin=margin, B=_filled_b(Bs[b], n)),

@@ -451,6 +451,104 @@ def integrate(tubes, alpha, beta, F, loaded, z, nres, nz, nseg, bounds, steps, p
     return npts
 
 
+@njit(cache=_CACHE, nogil=True, error_model="numpy")
+def aligned_b(tubes, beta, loaded, nz, nseg, bounds, steps, present, keff, B, T, TY, TK):
+    """B at the aligned, untwisted, unloaded configuration of the same betas, formulation and
+    grid: the margin's reference (docs/model.md §3.7). Fills B (nz, nz).
+
+    There the state is uniform along s (psi_i = alpha_1, uz = 0, mb = fb = 0, so that
+    th_i = 0 and u = (u_x, 0, 0) with u_x = sum_P kb_i kappa_i / sum_P kb_i per segment), and
+    stays so exactly under RK4; r, R and the energy do not enter the tangent rows. So only the
+    nz tangent rows are integrated, by the same RK4 steps as :func:`integrate`, with its
+    right-hand side linearised at that state: the same B up to round-off (test_mechanics),
+    without the state's cost (a third of a warm solve's integrations). Scratch T, TY
+    (nz, 2n + 6), TK (4, nz, 2n + 6).
+    """
+    n = tubes.shape[0]
+    TD = 2 * n + 6
+    MB = 2 * n
+    FB = MB + 3
+    Ksc = 0.0
+    for i in range(n):
+        Ksc += tubes[i, KB]
+    for k in range(nz):
+        for j in range(TD):
+            T[k, j] = 0.0
+    for i in range(n):
+        T[i, i] = -beta[i]
+        T[i, n + i] = 1.0
+        if loaded:
+            T[i, MB + 2] = tubes[i, KT]
+    if loaded and nz == n + 2:
+        T[n, MB] = Ksc
+        T[n + 1, MB + 1] = Ksc
+    w = np.zeros(3)
+    gk = np.zeros(3)
+    on = np.zeros(3, dtype=np.bool_)
+    for g in range(nseg):
+        K = 0.0
+        ux = 0.0
+        for i in range(n):
+            on[i] = present[g, i]
+            w[i] = tubes[i, KB] * keff[g, i] if on[i] else 0.0
+            gk[i] = w[i] / tubes[i, KT]
+            if on[i]:
+                K += tubes[i, KB]
+            ux += w[i]
+        invK = 1.0 / K
+        ux *= invK
+        ns = steps[g]
+        h = (bounds[g + 1] - bounds[g]) / ns
+        for _st in range(ns):
+            for stage in range(4):
+                if stage == 0:
+                    for k in range(nz):
+                        for j in range(TD):
+                            TY[k, j] = T[k, j]
+                else:
+                    a = h if stage == 3 else 0.5 * h
+                    for k in range(nz):
+                        for j in range(TD):
+                            TY[k, j] = T[k, j] + a * TK[stage - 1, k, j]
+                for k in range(nz):
+                    d0 = TY[k, 0]
+                    duy = 0.0
+                    for i in range(n):
+                        duy += w[i] * (TY[k, i] - d0)
+                    if loaded:
+                        duy += TY[k, MB + 1]
+                    duy *= invK
+                    for i in range(n):
+                        if on[i]:
+                            TK[stage, k, n + i] = -gk[i] * (duy - (TY[k, i] - d0) * ux)
+                            TK[stage, k, i] = TY[k, n + i]
+                        else:
+                            TK[stage, k, n + i] = 0.0
+                            TK[stage, k, i] = 0.0
+                    if loaded:  # m = f = 0, u = (ux, 0, 0): the moment and force rows
+                        TK[stage, k, MB] = TY[k, FB + 1]
+                        TK[stage, k, MB + 1] = ux * TY[k, MB + 2] - TY[k, FB]
+                        TK[stage, k, MB + 2] = -ux * TY[k, MB + 1]
+                        TK[stage, k, FB] = 0.0
+                        TK[stage, k, FB + 1] = ux * TY[k, FB + 2]
+                        TK[stage, k, FB + 2] = -ux * TY[k, FB + 1]
+                    else:
+                        for j in range(6):
+                            TK[stage, k, MB + j] = 0.0
+            h6 = h / 6.0
+            for k in range(nz):
+                for j in range(TD):
+                    T[k, j] += h6 * (TK[0, k, j] + 2.0 * TK[1, k, j] + 2.0 * TK[2, k, j]
+                                     + TK[3, k, j])
+    for i in range(n):
+        for k in range(nz):
+            B[i, k] = T[k, n + i]
+    if loaded:
+        for k in range(nz):
+            B[n, k] = T[k, MB] / Ksc
+            B[n + 1, k] = T[k, MB + 1] / Ksc
+
+
 @njit(cache=_CACHE, nogil=True)
 def _scratch(n, rows, width):
     """Work arrays of one integration: state y, stage input Y, stage slopes KS (4, D), tangent
@@ -610,7 +708,6 @@ def solve_one(tubes, q, F, z, step_m, steps_override, tol, max_iter, max_step, f
     alpha = q[n:]
     loaded = form_loaded or F[0] != 0.0 or F[1] != 0.0 or F[2] != 0.0
     nz = n + 2 if loaded else n
-    D = 4 * n + 19
     TD = 2 * n + 6
     y, Y, KS, T, TY, TK, bounds, steps, present, keff = _scratch(n, nz, TD)
     nseg = segments(tubes, beta, step_m, steps_override, bounds, steps, present, keff)
@@ -670,17 +767,8 @@ def solve_one(tubes, q, F, z, step_m, steps_override, tol, max_iter, max_step, f
                     B_out[a, b] = B[a, b]
         info[I_DET] = _det(B, M)
         # reference: aligned (all alpha = alpha_1), zero twist, zero load, same grid and form
-        alpha_ref = np.empty(n)
-        for i in range(n):
-            alpha_ref[i] = alpha[0]
-        z0 = np.zeros(nz)
-        F0 = np.zeros(3)
         Bref = np.empty((nz, nz))
-        resref = np.empty(nz)
-        y2 = np.empty(D)
-        integrate(tubes, alpha_ref, beta, F0, loaded, z0, nz, nz, nseg, bounds, steps, present,
-                  keff, False, rec_s, rec_r, rec_x, ends, resref, Bref, y2, Y, KS, T, TY, TK, 0,
-                  NO_DH)
+        aligned_b(tubes, beta, loaded, nz, nseg, bounds, steps, present, keff, Bref, T, TY, TK)
         info[I_DETREF] = _det(Bref, M)
     return npts
 
