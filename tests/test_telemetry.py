@@ -431,3 +431,36 @@ def test_rows_no_step_sends_are_sent_by_the_recorder_itself(tmp_path):
             time.sleep(0.02)
         assert not rec._rows
     assert read_text_log(tmp_path / "r.rrd") == [(0, "ERROR", "fault")]
+
+
+def test_camera_frames_are_sent_in_columns_and_read_back_as_the_frames(tmp_path):
+    """30 rendered-like frames, a marker on every third: one chunk per entity (a chunk per
+    frame kept ~1 kB each in the SDK until close), each frame's JPEG decodes to the frame at
+    a quarter of its size, and the markers sit on their own ticks at a quarter of their
+    pixels. A misshaped marker is a WARN, and the frame is kept."""
+    import cv2
+
+    path = tmp_path / "cam.rrd"
+    rng = np.random.default_rng(4)
+    frames = [np.full((240, 320, 3), 8 * k, np.uint8) for k in range(30)]
+    with RunRecorder(path, recording_id="cam", flush_s=1e6, send_blueprint=False) as rec:
+        for k, f in enumerate(frames):
+            px = rng.uniform(0, 320, 2) if k % 3 == 0 else None
+            rec.log_camera_frame("0", k, f, px if k != 9 else np.zeros(3))
+            if px is not None and k != 9:
+                frames[k] = (f, px)
+    image = [c for c in RrdReader(path).stream()
+             if str(c.entity_path).lstrip("/") == "cameras/0/image"]
+    assert [int(c.num_rows) for c in image] == [30]
+    blobs = _values(path, "cameras/0/image", "EncodedImage:blob")
+    assert sorted(blobs) == list(range(30))
+    for k in (0, 17, 29):
+        jpeg = np.frombuffer(bytes(blobs[k][0]), np.uint8)
+        img = cv2.imdecode(jpeg, cv2.IMREAD_COLOR)
+        assert img.shape == (60, 80, 3) and abs(int(img.mean()) - 8 * k) <= 2
+    markers = _values(path, "cameras/0/image/marker", "Points2D:positions")
+    want = {k: v[1] for k, v in enumerate(frames) if isinstance(v, tuple)}
+    assert sorted(markers) == sorted(want) == [0, 3, 6, 12, 15, 18, 21, 24, 27]
+    for k, px in want.items():
+        np.testing.assert_allclose(markers[k][0], px / 4, rtol=0, atol=1e-4)
+    assert any("marker skipped" in t for _, _, t in read_text_log(path))

@@ -321,7 +321,7 @@ class _Rows:
     """The rows of one entity (one archetype) waiting to be sent as a column chunk, each
     ``(tick, sim_time s (0 when the rows are not timed), wall-clock time s, value)``."""
 
-    kind: str  # "scalar", "point", "strip", "ellipsoid", "text"
+    kind: str  # "scalar", "point", "strip", "ellipsoid", "text", "image" (JPEG), "marker" (2D)
     timed: bool  # every row has a sim_time (rows without one are kept apart)
     since: float  # time.monotonic() of the oldest row
     style: Mapping[str, Any]  # per-entity constants (radius, color) repeated on every row
@@ -367,6 +367,11 @@ class _Rows:
                 centers=centres, half_sizes=halves, quaternions=quats,
                 colors=[_COLOR_UME] * n,
                 fill_mode=[rr.components.FillMode.TransparentFillMajorWireframe] * n)
+        if self.kind == "image":
+            return rr.EncodedImage.columns(blob=values, media_type=["image/jpeg"] * n)
+        if self.kind == "marker":
+            return rr.Points2D.columns(positions=np.asarray(values, dtype=float),
+                                       radii=np.full(n, style["radius"]))
         levels, texts = zip(*values, strict=True)
         return rr.TextLog.columns(text=list(texts), level=list(levels))
 
@@ -536,7 +541,11 @@ class RunRecorder:
                          jpeg_quality: int = 75) -> int:
         """A camera frame at ``1/scale`` of its size (``cameras/<id>/image``), JPEG-compressed
         at ``jpeg_quality`` (1-100), on the ``tick`` timeline, with the detected marker
-        (pixels of the full frame) if there is one. Returns the bytes recorded."""
+        (pixels of the full frame) if there is one. Returns the bytes recorded.
+
+        Frames are kept and sent in columns like a step's rows: one chunk per frame made a
+        camera's recording keep ~1 kB per frame in memory until the file closed (5 MB over a
+        10 min soak at 4.75 frames/s)."""
         import cv2  # only the camera services log frames: the others need not load OpenCV
 
         self._check_open()
@@ -548,14 +557,17 @@ class RunRecorder:
                              "encode as JPEG")
         with self._lock:
             self._check_open()
-            self.rec.set_time("tick", sequence=tick)
-            self._safe(f"cameras/{camera_id}/image", lambda: self.rec.log(
-                f"cameras/{camera_id}/image",
-                rr.EncodedImage(contents=jpeg.tobytes(), media_type="image/jpeg")))
+            self._cursor = (int(tick), None)
+            self._add(f"cameras/{camera_id}/image", "image", jpeg.tobytes())
             if marker_px is not None:
-                self._safe(f"cameras/{camera_id}/image/marker", lambda: self.rec.log(
-                    f"cameras/{camera_id}/image/marker",
-                    rr.Points2D([np.asarray(marker_px) / scale], radii=3.0)))
+                m = np.asarray(marker_px, dtype=float).reshape(-1)
+                if m.shape == (2,) and np.all(np.isfinite(m)):
+                    self._add(f"cameras/{camera_id}/image/marker", "marker", m / scale,
+                              radius=3.0)
+                else:
+                    self._warn(f"camera {camera_id} marker skipped: {_describe(marker_px)}, "
+                               "expected finite (2,) pixels")
+            self._send_due()
         return int(jpeg.nbytes)
 
     def log_step(
