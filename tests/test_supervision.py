@@ -118,6 +118,35 @@ def test_a_child_that_never_handles_sigterm_still_ends_with_its_parent(tmp_path,
         assert "Timeout" not in text, text
 
 
+def test_a_service_that_does_not_stop_in_time_says_where_it_is(tmp_path):
+    """A stop asked of a process that then stays blocked: 0.5 s later its threads' stacks are
+    in its log (the blocked call named), and it is not ended by that (the launcher's SIGKILL
+    does that, at 5 s)."""
+    import subprocess
+    import sys
+
+    code = ("import threading\n"
+            "from ctr_common.runtime.supervision import dump_stacks_later\n"
+            "def stuck_in_a_native_wait():\n"
+            "    threading.Event().wait()\n"
+            "dump_stacks_later(0.5)\n"
+            "print('ready', flush=True)\n"
+            "stuck_in_a_native_wait()\n")
+    out = tmp_path / "log.txt"
+    with open(out, "w") as fh:
+        proc = subprocess.Popen([sys.executable, "-c", code], stdout=fh,
+                                stderr=subprocess.STDOUT, cwd=os.getcwd())
+    try:
+        _wait_for(lambda: "stuck_in_a_native_wait" in out.read_text(), 30, "the stacks")
+        time.sleep(0.5)
+        assert proc.poll() is None  # dumped, not ended
+    finally:
+        proc.kill()
+        proc.wait(10)
+    text = out.read_text()
+    assert "Timeout (0:00:00.500000)!" in text and "in wait" in text, text
+
+
 def test_a_failed_spawn_stops_what_it_started(tmp_path):
     deploy, _ = _deploy(tmp_path, duration_s=1.5)
     run_dir = tmp_path / "bad-spawn"

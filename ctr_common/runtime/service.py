@@ -41,7 +41,7 @@ from ctr_common.runtime.config import DeployConfig, check_against_robot, load_de
 from ctr_common.runtime.keys import Keys
 from ctr_common.runtime.messages import Message, RunControl
 from ctr_common.runtime.security import RunSecrets, SecretsError
-from ctr_common.runtime.supervision import die_with_parent, watch_launcher
+from ctr_common.runtime.supervision import die_with_parent, dump_stacks_later, watch_launcher
 from ctr_common.runtime.tls import tls_settings
 
 
@@ -184,6 +184,7 @@ def main(service: str, run: Callable[[Context], int], argv: list[str] | None = N
 
     def on_signal(_sig, _frm):
         stop.set()
+        dump_stacks_later()
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
@@ -228,11 +229,13 @@ def main(service: str, run: Callable[[Context], int], argv: list[str] | None = N
             else:
                 log.info("stop from the launcher")
                 stop.set()
+                dump_stacks_later()
 
         def on_launcher_gone() -> None:
             if not stop.is_set():
                 log.error("the launcher is gone: stopping")
                 stop.set()
+                dump_stacks_later()
 
         ctl = ctx.inbox(keys.run_control, RunControl, single_source=True,
                         on_message=on_control)

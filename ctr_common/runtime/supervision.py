@@ -29,13 +29,14 @@ from collections.abc import Callable
 
 import zenoh
 
-__all__ = ["die_with_parent", "watch_launcher"]
+__all__ = ["die_with_parent", "dump_stacks_later", "watch_launcher"]
 
 _PR_SET_PDEATHSIG = 1
 
 
 #: how long a process that holds hardware has after its parent's death to stop by itself
 ORDERLY_STOP_S = 1.0
+_EXIT_ARMED = threading.Event()
 
 
 def die_with_parent(parent_pid: int | None, *, hard: bool = True) -> bool:
@@ -71,7 +72,23 @@ def _exit_after_parent(parent_pid: int, poll_s: float = 0.1) -> None:
         time.sleep(poll_s)
     print(f"the launcher (pid {parent_pid}) is gone: this process ends in "
           f"{ORDERLY_STOP_S:g} s unless it stops by itself", file=sys.stderr, flush=True)
+    _EXIT_ARMED.set()  # faulthandler keeps one timer: dump_stacks_later must not replace it
     faulthandler.dump_traceback_later(ORDERLY_STOP_S, exit=True)
+
+
+#: a service asked to stop that is still running this much later dumps its threads' stacks
+#: (the launcher's SIGKILL follows at 5 s)
+STOP_DUMP_S = 4.0
+
+
+def dump_stacks_later(after_s: float = STOP_DUMP_S) -> None:
+    """If this process is still running ``after_s`` from now, write every thread's stack to
+    stderr (the service's log), from faulthandler's C thread, which needs no interpreter lock.
+    Called when a stop is asked: a plant once kept running past the launcher's grace and was
+    SIGKILLed without a word of where it was. (Does nothing once the parent-death exit is
+    armed: faulthandler keeps a single timer.)"""
+    if not _EXIT_ARMED.is_set():
+        faulthandler.dump_traceback_later(after_s, exit=False)
 
 
 def watch_launcher(session: zenoh.Session, key: str, on_gone: Callable[[], None]
