@@ -138,7 +138,9 @@ def finite_array(name: str, a: Any, shape: tuple[int, ...], what: str = "") -> n
         raise ValueError(f"{name} must have shape {shape}, got {arr.shape}")
     # one reduction on the good path (a sum is finite iff every entry is, barring overflow,
     # which the exact check below then names as it is)
-    if not math.isfinite(arr.sum()) and not np.isfinite(arr).all():
+    with np.errstate(invalid="ignore", over="ignore"):  # inf - inf: named below, no warning
+        total = arr.sum()
+    if not math.isfinite(total) and not np.isfinite(arr).all():
         idx = tuple(int(i) for i in np.argwhere(~np.isfinite(arr))[0])
         label = f"{name} ({what})" if what else name
         raise ControlStop(f"non-finite {label}: {name}[{', '.join(map(str, idx))}] = {arr[idx]}")
