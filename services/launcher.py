@@ -252,7 +252,7 @@ class Launcher:
         (self.run_dir / "run.json").write_text(json.dumps(
             {"run_id": self.run_id, "recording_id": self.recording_id}))
         bus = self.deploy.bus_config
-        collector = RunCollector()
+        collector = RunCollector(n=self.robot.n)
         rc = 0
         message = ""
         plan = self._plan()

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import math
 import time
-from collections import deque
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -41,12 +40,16 @@ from ctr_common.model.kinematics import (
     solution_sensitivities,
 )
 from ctr_common.model.mechanics import Model, Solution
+from ctr_common.runtime.buffers import FloatRing
 
 __all__ = ["GRADIENTS", "METRICS", "PAPER_METRIC", "RowSolver", "Steering", "SteeringConfig",
            "StepReport"]
 
 #: the derivatives of the cost a reshaping step computes (SteeringConfig.gradient)
 GRADIENTS: tuple[str, ...] = ("null_space", "joints")
+#: the parts of a step's time (ms) in ``StepReport.timings_ms`` and the timing summary
+TIMING_PARTS: tuple[str, ...] = ("model", "kinematics", "manipulability", "law", "stability",
+                                 "total")
 #: the laws' metrics (SteeringConfig.metric)
 METRICS: tuple[str, ...] = ("si", "speed")
 #: the paper's metric: the literal laws (the paper's, as published) run in it
@@ -196,7 +199,7 @@ class Steering:
         self._command_robot = self.robot if self.config.safe else model_only_limits(self.robot)
         self._sol: Solution | None = None
         self.mu_desired: np.ndarray | None = None
-        self._timings: deque[dict[str, float]] = deque(maxlen=2000)  # latest steps' parts (bounded)
+        self._timings = FloatRing(2000, len(TIMING_PARTS))  # latest steps' parts (ms)
 
     # ------------------------------------------------------------------ pieces
     def nominal(self, q_now: np.ndarray) -> Solution:
@@ -419,7 +422,7 @@ class Steering:
         timings = {"model": 1e3 * (t1 - t0), "kinematics": 1e3 * (t2 - t1),
                    "manipulability": 1e3 * (t3 - t2), "law": 1e3 * (t4 - t3),
                    "stability": 1e3 * (t5 - t4), "total": 1e3 * (t5 - t0)}
-        self._timings.append(timings)
+        self._timings.append(*(timings[name] for name in TIMING_PARTS))
         return StepReport(
             q_cmd=q_cmd, q_dot=q_dot, x_model=sol.tip.copy(),
             error_m=float(np.linalg.norm(np.asarray(xd, float) - x)), J=J, C=C, mu=mu,
@@ -432,7 +435,7 @@ class Steering:
 
     def timing_summary(self) -> str:
         """Median time (ms) of each part of the latest steps, for the log."""
-        if not self._timings:
+        if not len(self._timings):
             return "no steps"
-        return ", ".join(f"{name} {np.median([t[name] for t in self._timings]):.2f}"
-                         for name in self._timings[0])
+        med = np.median(self._timings.values(), axis=0)
+        return ", ".join(f"{name} {m:.2f}" for name, m in zip(TIMING_PARTS, med, strict=True))

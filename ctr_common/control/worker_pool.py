@@ -16,12 +16,12 @@ import os
 import threading
 import time
 import uuid
-from collections import deque
 
 import numpy as np
 import zenoh
 
 from ctr_common.model.mechanics import Guess, Model
+from ctr_common.runtime.buffers import FloatRing
 from ctr_common.runtime.bus import live_names
 from ctr_common.runtime.keys import Keys
 from ctr_common.runtime.messages import MessageError, SolveReply, SolveRequest, decode, encode
@@ -50,7 +50,8 @@ class WorkerPool:
         # below this many tip rows' worth of work a round trip costs more than the solves
         self.min_rows_remote = min_remote_rows
         # (to worker, compute, back) ms of the latest shares
-        self.trace: deque[tuple[float, float, float]] = deque(maxlen=10000)
+        # (to worker, compute, back) ms of the latest shares
+        self.trace = FloatRing(10000, 3)
         self.own_share = (os.cpu_count() or 1) > len(self.alive) + 2
         self._sub = session.liveliness().declare_subscriber(
             self.prefix + "/**", self._on_token, history=True)
@@ -155,8 +156,8 @@ class WorkerPool:
             rep = self._collect(handler, rows.size, req.request_id, sens)
             if rep is not None:
                 now = time.time()
-                self.trace.append((1e3 * (rep.stamp - rep.compute_ms / 1e3 - req.stamp),
-                                   rep.compute_ms, 1e3 * (now - rep.stamp)))
+                self.trace.append(1e3 * (rep.stamp - rep.compute_ms / 1e3 - req.stamp),
+                                  rep.compute_ms, 1e3 * (now - rep.stamp))
             if rep is None:
                 rep = self._resend(worker, rows, req, sens)
             if rep is None:
@@ -181,9 +182,9 @@ class WorkerPool:
 
     def summary(self) -> str:
         """The shares' timing (median / p99 ms) for the log."""
-        if not self.trace:
+        if not len(self.trace):
             return "no shares sent to workers"
-        tr = np.array(self.trace)
+        tr = self.trace.values()
         p50, p99 = np.percentile(tr, 50, axis=0), np.percentile(tr, 99, axis=0)
         return (f"worker shares (ms, median / p99): to worker {p50[0]:.2f} / {p99[0]:.2f}, "
                 f"compute {p50[1]:.2f} / {p99[1]:.2f}, back {p50[2]:.2f} / {p99[2]:.2f}")

@@ -32,7 +32,6 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections import deque
 from collections.abc import Callable
 from pathlib import Path
 from typing import Protocol
@@ -42,6 +41,7 @@ import numpy as np
 from ctr_common.control.limits import LimitEvent
 from ctr_common.hardware.safety import DriverSafety
 from ctr_common.model.robot import Robot
+from ctr_common.runtime.buffers import FloatRing
 from ctr_common.runtime.clock import make_clock
 from ctr_common.runtime.messages import DriverStatus, JointCommand, JointState
 from ctr_common.runtime.states import DriverState
@@ -91,19 +91,19 @@ class LoopLatency:
     fields (same-host clocks)."""
 
     def __init__(self) -> None:
-        self.ms: deque = deque(maxlen=20000)
+        self.ms = FloatRing(20000, 2)  # (received at, latency ms) of the latest commands
 
     def add(self, msg: JointCommand) -> None:
         if msg.meas_stamp > 0:
             now = time.time()
-            self.ms.append((now, 1e3 * (now - msg.meas_stamp) - msg.held_ms))
+            self.ms.append(now, 1e3 * (now - msg.meas_stamp) - msg.held_ms)
 
     def report(self, log: logging.Logger, run_dir: Path | None) -> None:
         """Log median and p99; with a run folder, keep (received at, latency ms) per command
         in ``loop_latency.npy``."""
-        if not self.ms:
+        if not len(self.ms):
             return
-        a = np.array(self.ms)
+        a = self.ms.values()
         p50, p99 = np.percentile(a[:, 1], [50, 99])
         log.info("loop messaging latency (measurement published -> command received, less "
                  "compute and the wait for the tick): %.2f ms median, %.2f ms p99 over %d "

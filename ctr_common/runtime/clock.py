@@ -15,8 +15,9 @@ from __future__ import annotations
 import math
 import threading
 import time
-from collections import deque
 from dataclasses import dataclass, field
+
+from ctr_common.runtime.buffers import FloatRing
 
 __all__ = ["Clock", "LockstepClock", "RealtimeClock", "make_clock"]
 
@@ -29,8 +30,9 @@ class Clock:
     stop: threading.Event = field(default_factory=threading.Event)
     skipped: int = 0
     ticks: int = 0
-    # the latest ticks' lateness (bounded: a long run's memory stays flat)
-    lateness_s: deque[float] = field(default_factory=lambda: deque(maxlen=100_000))
+    # the latest ticks' lateness, allocated once (a deque of Python floats grew 3.2 MB in a
+    # driver at 200 Hz before it was full)
+    lateness_s: FloatRing = field(default_factory=lambda: FloatRing(100_000))
 
     def __post_init__(self) -> None:
         if not (self.period_s > 0):
@@ -56,7 +58,7 @@ class Clock:
         raise NotImplementedError
 
     def summary(self) -> dict[str, float]:
-        lat = sorted(self.lateness_s)
+        lat = sorted(self.lateness_s.values().tolist())
         pick = (lambda q: 1e3 * lat[min(len(lat) - 1, int(q * len(lat)))]) if lat else (
             lambda q: float("nan"))
         return {"period_ms": 1e3 * self.period_s, "ticks": self.ticks, "skipped": self.skipped,

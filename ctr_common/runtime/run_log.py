@@ -37,6 +37,7 @@ import numpy as np
 
 from ctr_common.control.limits import LimitKind, eq17_violation_m
 from ctr_common.model.robot import Robot
+from ctr_common.runtime.buffers import RowTable
 from ctr_common.runtime.messages import (
     ControllerStatus,
     DriverStatus,
@@ -141,11 +142,14 @@ class RunCollector:
     """What a multiprocess run publishes, aggregated into a run log as it arrives: one compact
     row per controller step (joined with the plant's truth of the tick it acted on), the snap
     events, and the driver's changes of state. Memory grows by one row per control step and
-    nothing else: the truth is kept for the latest plant ticks only. The ``on_*`` methods take
-    Zenoh samples and count the ones they cannot decode in ``rejected``."""
+    nothing else (22 + 9 + 2n floats in :class:`RowTable` blocks, 296 bytes a step for three
+    tubes; one numpy array a step cost twice that); the truth is kept for the latest plant
+    ticks only. ``n`` is the robot's number of tubes. The ``on_*`` methods take Zenoh samples
+    and count the ones they cannot decode in ``rejected``."""
 
-    steps: list[np.ndarray] = field(default_factory=list)   # rows of _STEP + x_d + x_m
-    truth_of: list[np.ndarray | None] = field(default_factory=list)  # per step: its truth
+    n: int = 3
+    steps: RowTable = field(init=False)      # rows of _STEP + x_d + x_m
+    truth_of: RowTable = field(init=False)   # per step: its truth (NaN until it arrives)
     truth: dict[int, np.ndarray] = field(default_factory=dict)
     snap_events: list = field(default_factory=list)
     driver: list[DriverStatus] = field(default_factory=list)   # each change of state/reason
@@ -160,6 +164,10 @@ class RunCollector:
     lock: threading.Lock = field(default_factory=threading.Lock)
     _waiting: dict[int, list[int]] = field(default_factory=dict)  # meas_tick -> step rows
     _last_tip: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        self.steps = RowTable(len(_STEP) + 6)
+        self.truth_of = RowTable(9 + 2 * self.n)
 
     def _decode(self, sample, kind):
         try:
@@ -185,11 +193,11 @@ class RunCollector:
                     sum(k in (LimitKind.JOINT_LIMIT, LimitKind.MEASURED_OUTSIDE) for k in kinds),
                     LimitKind.SPEED in kinds, LimitKind.STABILITY in kinds, st.meas_tick,
                     *st.x_desired, *st.x_measured], dtype=float)
-                self.steps.append(row)
+                i = self.steps.append(row)
                 tr = self.truth.get(st.meas_tick)
-                self.truth_of.append(tr)
+                self.truth_of.append(np.nan if tr is None else tr)
                 if tr is None:
-                    self._waiting.setdefault(st.meas_tick, []).append(len(self.steps) - 1)
+                    self._waiting.setdefault(st.meas_tick, []).append(i)
                 self.last_status = st
             elif st.state == ControllerState.PAUSED:
                 self.paused += 1
@@ -212,7 +220,7 @@ class RunCollector:
             self._last_tip = tr.tip
             self.truth[tr.tick] = row
             for i in self._waiting.pop(tr.tick, ()):
-                self.truth_of[i] = row
+                self.truth_of.set(i, row)
             while len(self.truth) > _TRUTH_KEEP:
                 del self.truth[next(iter(self.truth))]
 
@@ -229,7 +237,9 @@ class RunCollector:
         """The run log of the steps the controller reported (in tick order)."""
         n = robot.n
         with self.lock:
-            rows = sorted(zip(self.steps, self.truth_of, strict=True), key=lambda r: r[0][1])
+            steps, truths = self.steps.array(), self.truth_of.array()
+            order = np.argsort(steps[:, 1], kind="stable")  # tick order
+            rows = [(steps[i], None if np.isnan(truths[i, 0]) else truths[i]) for i in order]
             log = new_run_log(len(rows), 2 * n)
             log["steps_done"] = len(rows)
             log["snap_events"] = list(self.snap_events)
