@@ -100,14 +100,18 @@ def main() -> int:
     worst = 0.0
     for name, rows in sorted(samples.items()):
         a = np.array(rows)
-        warm = a[a[:, 0] >= 60.0]
+        # after the first minute and until the run's end (the launcher then merges the
+        # recordings, which the run's growth is not; its peak is printed apart)
+        warm = a[(a[:, 0] >= 60.0) & (a[:, 0] <= duration + 1.0)]
+        after = a[a[:, 0] > duration + 1.0]
         if len(warm) < 3:
             continue
         slope = np.polyfit(warm[:, 0] / 60.0, warm[:, 1], 1)[0]
         growth = warm[-1, 1] - warm[0, 1]
         worst = max(worst, growth)
         print(f"{name:<16}{warm[0, 1]:>10.1f}MB{warm[-1, 1]:>8.1f}MB{growth:>7.2f}MB"
-              f"{slope:>9.3f}")
+              f"{slope:>9.3f}" + (f"   (after the run: up to {after[:, 1].max():.1f} MB)"
+                                  if len(after) else ""))
     res = json.loads((run_dir / "results.json").read_text())
     s = next(iter(res["controllers"].values()))
     print(f"largest growth after warm-up: {worst:.2f} MB")
