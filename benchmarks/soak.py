@@ -131,7 +131,8 @@ def main() -> int:
               f"{stopped:.2f} s of {wall[-1] - wall[0]:.0f} s, longest {longest:.0f} ms")
         gaps = np.diff(wall)
         for k in np.argsort(gaps)[::-1][:3]:
-            print(f"  gap of {1e3 * gaps[k]:.0f} ms between commands at "
+            print(f"  gap of {1e3 * gaps[k]:.0f} ms between steered commands (holds are not "
+                  f"in the run log) at "
                   f"{wall[k] - wall[0]:.1f} s: machine stopped "
                   f"{1e3 * ps.stopped_within(stops, wall[k], wall[k + 1]):.0f} ms of it")
     print(f"run folder: {run_dir}")

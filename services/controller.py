@@ -72,9 +72,10 @@ def run(ctx: Context) -> int:
                     ControllerStatus.without_step(state, reason, tick=k, t_sim=t, **kw))
 
     def hold(js: JointState, k: int, t: float, reason: str, due: float,
-             missed: bool = False) -> JointCommand:
-        """Send the driver's own set-point back for tick k (PAUSED, why); the command sent."""
-        cmd = JointCommand(q=js.setpoint, tick=k, t_sim=t)
+             missed: bool = False, q: np.ndarray | None = None) -> JointCommand:
+        """Send the driver's own set-point (or ``q``) back for tick k (PAUSED, why); the
+        command sent."""
+        cmd = JointCommand(q=js.setpoint if q is None else q, tick=k, t_sim=t)
         ctx.publish(ctx.keys.servo_jp, cmd)
         status(ControllerState.PAUSED, k, t, reason, due_stamp=due, deadline_missed=missed)
         return cmd
@@ -160,6 +161,7 @@ def run(ctx: Context) -> int:
     clock.start()
     k = 0
     last: JointCommand | None = None  # the newest command sent
+    blind_since: float | None = None  # realtime: when the tip went stale (monotonic s)
     while k < K and not ctx.stop.is_set():
         free = time.time()  # the loop is ready for the next tick
         j = clock.next_tick(k)
@@ -196,13 +198,24 @@ def run(ctx: Context) -> int:
                 k += 1
                 continue
             elif meas is None and js.state != DriverState.FAULT:
-                # blind, not dead: hold where the driver is, so that its watchdog keeps
+                # blind, not dead: hold where the driver is heading (its set-point, or our
+                # newest command if the joint state predates it), so that its watchdog keeps
                 # meaning "no controller" (a camera's 250 ms gap latched a FAULT in soaks);
-                # no control happened, so the tick counts as missed
+                # no control happened, so the tick counts as missed. Blind too long: FAULT
+                now = time.monotonic()
+                blind_since = now if blind_since is None else blind_since
+                if now - blind_since > cfg.max_blind_s:
+                    reason = (f"no fresh tip measurement for {now - blind_since:.2f} s "
+                              f"([controller] max_blind_s {cfg.max_blind_s:g} s)")
+                    ctx.log.error("controller stopped at t = %.2f s: %s", t, reason)
+                    status(ControllerState.FAULT, k, t, reason, due_stamp=due)
+                    return 1
                 misses += 1
-                last = hold(js, k, t, "stale tip measurement: holding", due, missed=True)
+                last = hold(js, k, t, "stale tip measurement: holding", due, missed=True,
+                            q=set_point(js, js_recv, last, k, period)[0])
                 k += 1
                 continue
+            blind_since = None
         if js.state == DriverState.FAULT:  # the driver holds until reset: hold with it
             last = hold(js, k, t, "driver FAULT: holding until it is reset", due)
             k += 1

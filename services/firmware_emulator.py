@@ -44,7 +44,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     done = threading.Event()
     for s in (signal.SIGINT, signal.SIGTERM):
         signal.signal(s, lambda _sig, _frm: done.set())
-    die_with_parent(args.launcher_pid)
+    # like the driver it serves: an orderly stop first (the driver holds through it), then 1 s
+    die_with_parent(args.launcher_pid, hard=False)
     try:
         emu_cm = FirmwareEmulator(scales, q0=q0, baud=args.baud, require_home=not args.no_home)
     except ValueError as exc:

@@ -23,6 +23,8 @@ def test_ring_keeps_the_latest_rows_oldest_first():
     assert two.values().tolist() == [[1, 10], [2, 20], [3, 30]]
     r.clear()
     assert len(r) == 0
+    with pytest.raises(ValueError, match="has 2 numbers, got 1"):
+        two.append(1.0)
 
 
 def test_table_keeps_every_row_across_blocks_and_rows_can_be_filled_later():

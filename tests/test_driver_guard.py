@@ -161,7 +161,9 @@ def test_emulated_encoders_stay_inside_while_commands_push_into_the_tip_order():
     axes, which do not move together, never cross the tip order: no FAULT on any pass."""
     q0 = Q0.copy()
     q0[1] = -0.1878                                   # 1 mm inside the tip order 1-2
-    emu = FirmwareEmulator(q0=q0).start()
+    # the property is the tip order, not the link watchdog: a 200 ms scheduling stall of this
+    # lockstep loop tripped the board's in one CI run (WATCHDOG_TRIPPED at tick 7)
+    emu = FirmwareEmulator(q0=q0, watchdog_s=2.0).start()
     axes = SerialAxes(SerialMotorBackend(KHADEM), emu.device_path, 115200)
     try:
         d, joints, _ = _driver(axes, lockstep=True)

@@ -143,9 +143,41 @@ def test_a_blind_controller_holds_and_the_watchdog_stays_for_a_dead_one(tmp_path
     assert rc in (0, 3), out + err  # complete; degraded if the misses pass the allowance
     log = np.load(run_dir / "run_log.npz")
     assert log["t"][-1] > 7.5  # it steered again after the tip came back
+    # the robot stayed put while held: across the held ticks q moved no more than the
+    # commands on either side of them can (one period at the speed limits, each)
+    gap = int(np.argmax(np.diff(log["tick"])))
+    assert log["tick"][gap + 1] - log["tick"][gap] >= held
+    step = np.array([0.025] * 3 + [1.5] * 3) * 0.05
+    assert np.all(np.abs(log["q"][gap + 1] - log["q"][gap]) <= 2 * step + 1e-9)
     assert res["controllers"]["reshaping"]["limit_violations"] == 0
     drv = (run_dir / "logs" / "motor_driver.log").read_text()
     assert "watchdog" not in drv, drv
+    _no_process_left(run_dir)
+
+
+def test_a_controller_blind_for_longer_than_max_blind_s_faults(tmp_path):
+    """The tip sensor frozen for 1.6 s, over [controller] max_blind_s (1 s): the controller
+    holds, then FAULTs naming the blindness; the run exits 1 and says so, and the driver holds
+    the robot inside eq. 17."""
+    import os
+    import signal
+
+    deploy, _ = _deploy(tmp_path, duration_s=8.0)
+    run_dir = tmp_path / "blind-too-long"
+    proc = _launch(deploy, run_dir, "--mode", "realtime")
+    _started(run_dir)
+    time.sleep(2.0)
+    pids = json.loads((run_dir / "pids.json").read_text())
+    os.kill(pids["plant"], signal.SIGSTOP)
+    time.sleep(1.6)
+    os.kill(pids["plant"], signal.SIGCONT)
+    rc, out, err = _finish(proc, timeout=120)
+    assert rc == 1, out + err
+    res = json.loads((run_dir / "results.json").read_text())
+    assert "no fresh tip measurement for" in res["message"], res["message"]
+    assert res["pause_reasons"].get("stale tip measurement", 0) >= 15
+    assert res["steps_run"] < res["steps_planned"] and not res["completed"]
+    assert res["controllers"]["reshaping"]["limit_violations"] == 0
     _no_process_left(run_dir)
 
 

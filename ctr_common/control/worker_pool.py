@@ -50,7 +50,6 @@ class WorkerPool:
         # below this many tip rows' worth of work a round trip costs more than the solves
         self.min_rows_remote = min_remote_rows
         # (to worker, compute, back) ms of the latest shares
-        # (to worker, compute, back) ms of the latest shares
         self.trace = FloatRing(10000, 3)
         self.own_share = (os.cpu_count() or 1) > len(self.alive) + 2
         self._sub = session.liveliness().declare_subscriber(

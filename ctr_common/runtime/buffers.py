@@ -29,6 +29,9 @@ class FloatRing:
 
     def append(self, *row: float) -> None:
         """Keep one row (``width`` numbers)."""
+        if len(row) != self._a.shape[1]:
+            raise ValueError(f"a row of this ring has {self._a.shape[1]} numbers, got "
+                             f"{len(row)}")
         self._a[self._n % self._a.shape[0]] = row
         self._n += 1
 

@@ -209,6 +209,9 @@ class ControllerConfig:
                                         lo_open=True)
     max_measurement_age_s: float = _key(0.1, "realtime: older measurements are not acted on "
                                         "(s)", lo=0.0, hi=10.0, lo_open=True)
+    max_blind_s: float = _key(1.0, "realtime: the controller holds while its tip is stale, and "
+                              "FAULTs once it has been for this long (s)", lo=0.0, hi=60.0,
+                              lo_open=True)
     first_input_timeout_s: float = _key(90.0, "realtime: the first tip measurement and joint "
                                         "state must come within this of the start, else FAULT "
                                         "(s)", lo=0.0, hi=3600.0, lo_open=True)

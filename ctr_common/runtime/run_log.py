@@ -147,7 +147,7 @@ class RunCollector:
     ticks only. ``n`` is the robot's number of tubes. The ``on_*`` methods take Zenoh samples
     and count the ones they cannot decode in ``rejected``."""
 
-    n: int = 3
+    n: int
     steps: RowTable = field(init=False)      # rows of _STEP + x_d + x_m
     truth_of: RowTable = field(init=False)   # per step: its truth (NaN until it arrives)
     truth: dict[int, np.ndarray] = field(default_factory=dict)

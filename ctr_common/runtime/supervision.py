@@ -37,6 +37,7 @@ _PR_SET_PDEATHSIG = 1
 #: how long a process that holds hardware has after its parent's death to stop by itself
 ORDERLY_STOP_S = 1.0
 _EXIT_ARMED = threading.Event()
+_TIMER_LOCK = threading.Lock()  # faulthandler keeps one timer: who sets it, and how
 
 
 def die_with_parent(parent_pid: int | None, *, hard: bool = True) -> bool:
@@ -72,8 +73,9 @@ def _exit_after_parent(parent_pid: int, poll_s: float = 0.1) -> None:
         time.sleep(poll_s)
     print(f"the launcher (pid {parent_pid}) is gone: this process ends in "
           f"{ORDERLY_STOP_S:g} s unless it stops by itself", file=sys.stderr, flush=True)
-    _EXIT_ARMED.set()  # faulthandler keeps one timer: dump_stacks_later must not replace it
-    faulthandler.dump_traceback_later(ORDERLY_STOP_S, exit=True)
+    with _TIMER_LOCK:  # dump_stacks_later must not replace this timer
+        _EXIT_ARMED.set()
+        faulthandler.dump_traceback_later(ORDERLY_STOP_S, exit=True)
 
 
 #: a service asked to stop that is still running this much later dumps its threads' stacks
@@ -87,8 +89,13 @@ def dump_stacks_later(after_s: float = STOP_DUMP_S) -> None:
     Called when a stop is asked: a plant once kept running past the launcher's grace and was
     SIGKILLed without a word of where it was. (Does nothing once the parent-death exit is
     armed: faulthandler keeps a single timer.)"""
-    if not _EXIT_ARMED.is_set():
-        faulthandler.dump_traceback_later(after_s, exit=False)
+    if not _TIMER_LOCK.acquire(timeout=0.05):  # (a signal handler must not wait long)
+        return
+    try:
+        if not _EXIT_ARMED.is_set():
+            faulthandler.dump_traceback_later(after_s, exit=False)
+    finally:
+        _TIMER_LOCK.release()
 
 
 def watch_launcher(session: zenoh.Session, key: str, on_gone: Callable[[], None]
