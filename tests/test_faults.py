@@ -116,26 +116,32 @@ def test_a_watchdog_fault_latches_until_ctr_driver_reset(tmp_path):
     _no_process_left(run_dir)
 
 
+def _run_with_the_tip_frozen(tmp_path, seconds: float):
+    """An 8 s realtime run on the ideal sensor whose plant is SIGSTOPped for ``seconds`` after
+    2 s: (run folder, exit code, stdout, stderr, results)."""
+    import os
+    import signal
+
+    deploy, _ = _deploy(tmp_path, duration_s=8.0)
+    run_dir = tmp_path / f"tip-frozen-{seconds:g}s"
+    proc = _launch(deploy, run_dir, "--mode", "realtime")
+    _started(run_dir)
+    time.sleep(2.0)
+    pids = json.loads((run_dir / "pids.json").read_text())
+    os.kill(pids["plant"], signal.SIGSTOP)
+    time.sleep(seconds)
+    os.kill(pids["plant"], signal.SIGCONT)
+    rc, out, err = _finish(proc, timeout=120)
+    return run_dir, rc, out, err, json.loads((run_dir / "results.json").read_text())
+
+
 def test_a_blind_controller_holds_and_the_watchdog_stays_for_a_dead_one(tmp_path):
     """The tip sensor (the plant's ideal sensor) frozen for 0.6 s (SIGSTOP), longer than the
     driver's 250 ms watchdog: the controller, blind but alive, holds the driver's set-point
     every tick, so the watchdog does not fire and the run goes on when the tip is back; the
     held ticks are named, and counted as deadline misses. (In the soaks a camera's 250 ms gap
     latched the watchdog's FAULT, as the controller sent nothing while its tip was stale.)"""
-    import os
-    import signal
-
-    deploy, _ = _deploy(tmp_path, duration_s=8.0)
-    run_dir = tmp_path / "blind"
-    proc = _launch(deploy, run_dir, "--mode", "realtime")
-    _started(run_dir)
-    time.sleep(2.0)
-    pids = json.loads((run_dir / "pids.json").read_text())
-    os.kill(pids["plant"], signal.SIGSTOP)
-    time.sleep(0.6)
-    os.kill(pids["plant"], signal.SIGCONT)
-    rc, out, err = _finish(proc, timeout=120)
-    res = json.loads((run_dir / "results.json").read_text())
+    run_dir, rc, out, err, res = _run_with_the_tip_frozen(tmp_path, 0.6)
     assert res["driver_faults"] == 0, res["driver_fault_list"]
     held = res["pause_reasons"].get("stale tip measurement", 0)
     assert held >= 8, res["pause_reasons"]  # 0.6 s at T = 50 ms, less the 0.1 s of age
@@ -159,21 +165,8 @@ def test_a_controller_blind_for_longer_than_max_blind_s_faults(tmp_path):
     """The tip sensor frozen for 1.6 s, over [controller] max_blind_s (1 s): the controller
     holds, then FAULTs naming the blindness; the run exits 1 and says so, and the driver holds
     the robot inside eq. 17."""
-    import os
-    import signal
-
-    deploy, _ = _deploy(tmp_path, duration_s=8.0)
-    run_dir = tmp_path / "blind-too-long"
-    proc = _launch(deploy, run_dir, "--mode", "realtime")
-    _started(run_dir)
-    time.sleep(2.0)
-    pids = json.loads((run_dir / "pids.json").read_text())
-    os.kill(pids["plant"], signal.SIGSTOP)
-    time.sleep(1.6)
-    os.kill(pids["plant"], signal.SIGCONT)
-    rc, out, err = _finish(proc, timeout=120)
+    run_dir, rc, out, err, res = _run_with_the_tip_frozen(tmp_path, 1.6)
     assert rc == 1, out + err
-    res = json.loads((run_dir / "results.json").read_text())
     assert "no fresh tip measurement for" in res["message"], res["message"]
     assert res["pause_reasons"].get("stale tip measurement", 0) >= 15
     assert res["steps_run"] < res["steps_planned"] and not res["completed"]
