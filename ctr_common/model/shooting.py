@@ -441,6 +441,15 @@ def integrate(tubes, alpha, beta, F, loaded, z, nres, nz, nseg, bounds, steps, p
         res[n + 1] = y[MB + 1] / Ksc
     if nz != nres:
         return npts
+    _b_from_tangents(T, n, nz, loaded, Ksc, B)
+    return npts
+
+
+@njit(cache=_CACHE, nogil=True)
+def _b_from_tangents(T, n, nz, loaded, Ksc, B):
+    """The residual Jacobian B (nz, nz) from the tangent rows T at the tip: distal torsions
+    (columns n..2n-1) and, loaded, the tip moment over K (columns 2n, 2n+1)."""
+    MB = 2 * n
     for i in range(n):
         for k in range(nz):
             B[i, k] = T[k, n + i]
@@ -448,7 +457,6 @@ def integrate(tubes, alpha, beta, F, loaded, z, nres, nz, nseg, bounds, steps, p
         for k in range(nz):
             B[n, k] = T[k, MB] / Ksc
             B[n + 1, k] = T[k, MB + 1] / Ksc
-    return npts
 
 
 @njit(cache=_CACHE, nogil=True, error_model="numpy")
@@ -540,13 +548,7 @@ def aligned_b(tubes, beta, loaded, nz, nseg, bounds, steps, present, keff, B, T,
                 for j in range(TD):
                     T[k, j] += h6 * (TK[0, k, j] + 2.0 * TK[1, k, j] + 2.0 * TK[2, k, j]
                                      + TK[3, k, j])
-    for i in range(n):
-        for k in range(nz):
-            B[i, k] = T[k, n + i]
-    if loaded:
-        for k in range(nz):
-            B[n, k] = T[k, MB] / Ksc
-            B[n + 1, k] = T[k, MB + 1] / Ksc
+    _b_from_tangents(T, n, nz, loaded, Ksc, B)
 
 
 @njit(cache=_CACHE, nogil=True)
