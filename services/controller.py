@@ -71,11 +71,13 @@ def run(ctx: Context) -> int:
         ctx.publish(ctx.keys.status("controller"),
                     ControllerStatus.without_step(state, reason, tick=k, t_sim=t, **kw))
 
-    def hold(js: JointState, k: int, t: float, reason: str, due: float,
-             missed: bool = False, q: np.ndarray | None = None) -> JointCommand:
-        """Send the driver's own set-point (or ``q``) back for tick k (PAUSED, why); the
-        command sent."""
-        cmd = JointCommand(q=js.setpoint if q is None else q, tick=k, t_sim=t)
+    def hold(js: JointState, js_recv: float, last: JointCommand | None, k: int, t: float,
+             reason: str, due: float, missed: bool = False) -> JointCommand:
+        """Send back for tick k the set-point the next command would start from (the
+        driver's, or our newest command when the joint state predates it: ``set_point``),
+        PAUSED with why; the command sent."""
+        q = set_point(js, js_recv, last, k, period)[0]
+        cmd = JointCommand(q=q, tick=k, t_sim=t)
         ctx.publish(ctx.keys.servo_jp, cmd)
         status(ControllerState.PAUSED, k, t, reason, due_stamp=due, deadline_missed=missed)
         return cmd
@@ -183,7 +185,7 @@ def run(ctx: Context) -> int:
             if isinstance(meas, TipUnavailable) and poses is not None:
                 meas = None  # the poses task moves in joint space: it goes on without a tip
             elif isinstance(meas, TipUnavailable):  # no tip from bad data: hold, say why
-                last = hold(js, k, t, f"no tip: {meas.reason}", due)
+                last = hold(js, js_recv, last, k, t, f"no tip: {meas.reason}", due)
                 k += 1
                 continue
         else:
@@ -211,13 +213,13 @@ def run(ctx: Context) -> int:
                     status(ControllerState.FAULT, k, t, reason, due_stamp=due)
                     return 1
                 misses += 1
-                last = hold(js, k, t, "stale tip measurement: holding", due, missed=True,
-                            q=set_point(js, js_recv, last, k, period)[0])
+                last = hold(js, js_recv, last, k, t, "stale tip measurement: holding", due,
+                            missed=True)
                 k += 1
                 continue
             blind_since = None
         if js.state == DriverState.FAULT:  # the driver holds until reset: hold with it
-            last = hold(js, k, t, "driver FAULT: holding until it is reset", due)
+            last = hold(js, js_recv, last, k, t, "driver FAULT: holding until it is reset", due)
             k += 1
             continue
         if poses is not None:
