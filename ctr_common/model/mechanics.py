@@ -517,8 +517,11 @@ class Model:
             raise ValueError("guess.z has non-finite values")
         return z
 
-    def _margin(self, info: np.ndarray) -> float:
-        det, ref = info[_k.I_DET], info[_k.I_DETREF]
+    @staticmethod
+    def _margin(info) -> float:
+        """det B / det B_aligned from one row of a kernel's info (array or list); NaN when it
+        cannot be formed."""
+        det, ref = float(info[_k.I_DET]), float(info[_k.I_DETREF])
         if not (math.isfinite(det) and math.isfinite(ref)) or ref == 0.0:
             return math.nan
         return det / ref
@@ -532,8 +535,7 @@ class Model:
         row = out.info[b].tolist()
         if int(row[_k.I_STATUS]) != _k.CONVERGED:
             return False
-        det, ref = row[_k.I_DET], row[_k.I_DETREF]
-        m = det / ref if math.isfinite(det) and math.isfinite(ref) and ref != 0.0 else math.nan
+        m = self._margin(row)
         if not (m > 0.0):
             return False
         if math.isfinite(margin_start) and margin_start > 0.0 and not (
@@ -554,8 +556,7 @@ class Model:
         x = rx[b, :npts]
         tip = backbone[-1]
         energy = row[_k.I_ENERGY]
-        det, ref = row[_k.I_DET], row[_k.I_DETREF]
-        margin = det / ref if ref != 0.0 else math.nan
+        margin = self._margin(row)
         z = Z[b]
         fx, fy, fz = f.tolist()
         tx, ty, tz = tip.tolist()
