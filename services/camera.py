@@ -106,8 +106,10 @@ def run(ctx: Context) -> int:
             ticks.put(tr)
 
     inbox = ctx.inbox(ctx.keys.truth, PlantTruth, on_message=on_truth)
-    # a held pose whose shape this camera has still to take (the newest announced)
+    # a held pose whose shape this camera has still to take (the newest announced), and when
+    # its announcement arrived (monotonic s, the clock of realtime capture times)
     pending: list[PoseReached | None] = [None]
+    announced_at = [0.0]
     background: list[np.ndarray | None] = [None]
 
     pending_lock = threading.Lock()
@@ -115,7 +117,7 @@ def run(ctx: Context) -> int:
     def on_pose(msg: PoseReached) -> None:
         if msg.reached:
             with pending_lock:
-                pending[0] = msg
+                pending[0], announced_at[0] = msg, time.monotonic()
 
     poses = ctx.inbox(ctx.keys.pose_reached, PoseReached, single_source=True,
                       on_message=on_pose)
@@ -126,7 +128,7 @@ def run(ctx: Context) -> int:
         a tick after its announcement, up to its end; realtime: the first frame captured after
         the announcement, within the hold as long as the loop keeps up with the frames)."""
         with pending_lock:
-            req = pending[0]
+            req, since = pending[0], announced_at[0]
         if req is None:
             return
         # the commands of ticks tick..until_tick hold the pose: truth ticks tick+1..until+1
@@ -137,7 +139,7 @@ def run(ctx: Context) -> int:
                         pending[0] = None
                 ctx.log.warning("pose %d: no frame while it was held", req.pose)
             return
-        if not lockstep and t_capture <= req.stamp:
+        if not lockstep and t_capture <= since:
             return
         with pending_lock:
             if pending[0] is req:  # not replaced by a newer pose meanwhile
@@ -215,7 +217,7 @@ def run(ctx: Context) -> int:
 
         def capture() -> None:
             src = grab or RenderedSource(cam_id, true_cam, scene, cfg.fps, phase,
-                                         cfg.noise_std_grey, seed, clock=time.time)
+                                         cfg.noise_std_grey, seed)  # monotonic clock
             while not ctx.stop.is_set():
                 try:
                     fr = src.wait_next(timeout_s=1.0)

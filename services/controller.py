@@ -5,10 +5,11 @@ space (ctr_common/control/poses.py), each held pose announced on ``calibration/p
 Each tick it runs one :class:`ctr_common.control.steering.Steering` step (the perturbed solves
 spread over the live model workers by :class:`ctr_common.control.worker_pool.WorkerPool`),
 publishes ``joints/servo_jp`` and ``status/controller``. lockstep: tick k waits for the
-measurement of tick k and the joints of tick k-1; realtime: a periodic loop on the wall clock
-that acts on the newest due tick (skipping ticks it is too late for), holds the driver's
-set-point on a stale tip, sends nothing on a stale joint state, and counts a deadline missed
-for every tick whose command was not published within T of its due time.
+measurement of tick k and the joints of tick k-1; realtime: a periodic loop on the monotonic
+clock (a stepped wall clock changes nothing it decides) that acts on the newest due tick
+(skipping ticks it is too late for), holds the driver's set-point on a stale tip, sends nothing
+on a stale joint state, and counts a deadline missed for every tick whose command was not
+published within T of its due time.
 """
 
 from __future__ import annotations
@@ -71,14 +72,21 @@ def run(ctx: Context) -> int:
         ctx.publish(ctx.keys.status("controller"),
                     ControllerStatus.without_step(state, reason, tick=k, t_sim=t, **kw))
 
+    sent_at = [0.0]  # when the newest command was sent (monotonic s)
+
+    def send(cmd: JointCommand) -> JointCommand:
+        """Publish ``cmd`` on ``joints/servo_jp``, noting when (for ``set_point``)."""
+        ctx.publish(ctx.keys.servo_jp, cmd)
+        sent_at[0] = time.monotonic()
+        return cmd
+
     def hold(js: JointState, js_recv: float, last: JointCommand | None, k: int, t: float,
              reason: str, due: float, missed: bool = False) -> JointCommand:
         """Send back for tick k the set-point the next command would start from (the
         driver's, or our newest command when the joint state predates it: ``set_point``),
         PAUSED with why; the command sent."""
-        q = set_point(js, js_recv, last, k, period)[0]
-        cmd = JointCommand(q=q, tick=k, t_sim=t)
-        ctx.publish(ctx.keys.servo_jp, cmd)
+        q = set_point(js, js_recv, last, sent_at[0], k, period)[0]
+        cmd = send(JointCommand(q=q, tick=k, t_sim=t))
         status(ControllerState.PAUSED, k, t, reason, due_stamp=due, deadline_missed=missed)
         return cmd
 
@@ -110,9 +118,10 @@ def run(ctx: Context) -> int:
                 until_tick=k + poses.hold_ticks - 1, t_sim=t, reached=ok, reason=why))
             ctx.log.info("pose %d of %d %s at t = %.2f s%s", i + 1, len(poses.targets),
                          "held" if ok else "NOT reached", t, f": {why}" if why else "")
-        cmd = JointCommand(q=q_cmd, tick=k, t_sim=t, meas_stamp=meas.stamp if meas else 0.0,
-                           held_ms=1e3 * (time.perf_counter() - t0))
-        ctx.publish(ctx.keys.servo_jp, cmd)
+        cmd = send(JointCommand(q=q_cmd, tick=k, t_sim=t,
+                                meas_stamp=meas.stamp if meas else 0.0,
+                                held_ms=1e3 * (time.perf_counter() - t0)))
+        lateness_ms = 1e3 * (sent_at[0] - clock.due_monotonic(k))
         step_ms = 1e3 * (time.perf_counter() - t0)
         # the model's tip for the report only, after the command is out
         sol = solve_with_springs(model, js.q, springs, guess[0])  # (no springs: plain solve)
@@ -125,7 +134,7 @@ def run(ctx: Context) -> int:
                                            x_measured=tip, meas_tick=meas.tick if meas else -1,
                                            due_stamp=due)
         st.x_desired, st.error_m, st.margin, st.step_ms = x_model, err, sol.margin, step_ms
-        st.lateness_ms = 1e3 * (cmd.stamp - due)
+        st.lateness_ms = lateness_ms
         st.deadline_missed = ctx.mode != "lockstep" and st.lateness_ms > 1e3 * period
         st.limited, st.limit_kinds = [str(e) for e in events], [str(e.kind) for e in events]
         ctx.publish(ctx.keys.status("controller"), st)
@@ -165,7 +174,7 @@ def run(ctx: Context) -> int:
     last: JointCommand | None = None  # the newest command sent
     blind_since: float | None = None  # realtime: when the tip went stale (monotonic s)
     while k < K and not ctx.stop.is_set():
-        free = time.time()  # the loop is ready for the next tick
+        free = time.monotonic()  # the loop is ready for the next tick
         j = clock.next_tick(k)
         misses += j - k  # ticks already past when the loop came round: no command for them
         k = j
@@ -175,7 +184,7 @@ def run(ctx: Context) -> int:
         recv = 0.0
         if lockstep:
             js = joints.wait(lambda m, k=k: m.tick >= k - 1, 20.0)
-            js_recv = joints.received_stamp
+            js_recv = joints.received_at
             meas = wait_tick([tips, unavailable], k, 20.0)
             if js is None or meas is None:
                 ctx.log.error("lockstep: no %s for tick %d", " and no ".join(
@@ -189,8 +198,8 @@ def run(ctx: Context) -> int:
                 k += 1
                 continue
         else:
-            meas, recv = tips.fresh_with_stamp(cfg.max_measurement_age_s)
-            js, js_recv = joints.fresh_with_stamp(cfg.max_measurement_age_s)
+            meas, recv = tips.fresh_with_arrival(cfg.max_measurement_age_s)
+            js, js_recv = joints.fresh_with_arrival(cfg.max_measurement_age_s)
             if js is not None and meas is None and poses is not None:
                 pass  # the poses task needs the joints only
             elif js is None:  # the driver's own link: its watchdog decides
@@ -229,7 +238,7 @@ def run(ctx: Context) -> int:
             continue
         xd, xd_dot = traj.at(t)
         t0 = time.perf_counter()
-        q_set, dt = set_point(js, js_recv, last, k, period)
+        q_set, dt = set_point(js, js_recv, last, sent_at[0], k, period)
         try:
             rep = steering.step(js.q, meas.tip, xd, xd_dot, q_set=q_set, dt_s=dt)
         except ControlStop as exc:
@@ -240,12 +249,13 @@ def run(ctx: Context) -> int:
         # held on purpose: the sample's wait for its tick (or, when the loop overran, for the
         # step before to finish), and the computation; the rest is messaging and scheduling
         compute_ms = rep.timings_ms["total"]
-        held_ms = 1e3 * max(0.0, max(due, free) - recv) + compute_ms if recv else compute_ms
-        last = JointCommand(q=rep.q_cmd, tick=k, t_sim=t, meas_stamp=meas.stamp,
-                            held_ms=held_ms)
-        ctx.publish(ctx.keys.servo_jp, last)
+        # (monotonic times: a stepped wall clock changes none of these)
+        due_m = clock.due_monotonic(k)
+        held_ms = 1e3 * max(0.0, max(due_m, free) - recv) + compute_ms if recv else compute_ms
+        last = send(JointCommand(q=rep.q_cmd, tick=k, t_sim=t, meas_stamp=meas.stamp,
+                                 held_ms=held_ms))
         step_ms = 1e3 * (time.perf_counter() - t0)
-        lateness_ms = 1e3 * (last.stamp - due)
+        lateness_ms = 1e3 * (sent_at[0] - due_m)
         deadline_missed = not lockstep and lateness_ms > 1e3 * period
         misses += int(deadline_missed)
         if step_ms > 0.5e3 * period:

@@ -17,8 +17,8 @@ __all__ = ["DRIVER_ANSWER_S", "set_point"]
 DRIVER_ANSWER_S = 0.05
 
 
-def set_point(js: JointState, js_recv: float, last: JointCommand | None, k: int,
-              period: float) -> tuple[np.ndarray, float]:
+def set_point(js: JointState, js_recv: float, last: JointCommand | None, last_sent: float,
+              k: int, period: float) -> tuple[np.ndarray, float]:
     """The set-point to integrate the command of tick ``k`` from (m, rad), and the time it
     covers (s).
 
@@ -27,9 +27,10 @@ def set_point(js: JointState, js_recv: float, last: JointCommand | None, k: int,
     command. The time covers the ticks since the newest command (at most 3: after a longer gap
     the loop starts again rather than catching up). In lockstep the driver has always answered
     and every tick has its command: the set-point and one period. ``js_recv``: when ``js``
-    arrived (wall clock, s)."""
+    arrived and ``last_sent`` when ``last`` was sent, both on the monotonic clock
+    (``time.monotonic()``, s: a stepped wall clock must not change the rule)."""
     if last is None:
         return js.setpoint, period
-    answered = js.cmd_tick >= last.tick or js_recv > last.stamp + DRIVER_ANSWER_S
+    answered = js.cmd_tick >= last.tick or js_recv > last_sent + DRIVER_ANSWER_S
     q_set = js.setpoint if answered else last.q
     return q_set, period * min(max(k - last.tick, 1), 3)

@@ -241,7 +241,6 @@ class Inbox:
     newest_only: bool = False
     latest: Message | None = None
     received_at: float = 0.0       # monotonic clock, for ages
-    received_stamp: float = 0.0    # wall clock, to compare with the sender's stamp
     rejected: int = 0
     count: int = 0
     dropped: int = 0               # newest_only: payloads overtaken before they were decoded
@@ -350,9 +349,10 @@ class Inbox:
         with self._cond:
             self.latest = msg
             self.received_at = time.monotonic()
-            self.received_stamp = time.time()
             self.count += 1
-            self.latency_s.append(self.received_stamp - msg.stamp)  # same-host clocks only
+            # against the sender's wall-clock stamp: same-host clocks only, and a statistic
+            # only (a stepped wall clock spoils the samples in flight, decides nothing)
+            self.latency_s.append(time.time() - msg.stamp)
             self._cond.notify_all()
         if self.on_message is not None:
             self.on_message(msg)
@@ -369,14 +369,14 @@ class Inbox:
 
     def fresh(self, max_age_s: float) -> Message | None:
         """The latest message if it arrived within ``max_age_s``, else None (stale)."""
-        return self.fresh_with_stamp(max_age_s)[0]
+        return self.fresh_with_arrival(max_age_s)[0]
 
-    def fresh_with_stamp(self, max_age_s: float) -> tuple[Message | None, float]:
-        """Like :meth:`fresh`, with the wall-clock time the message was received."""
+    def fresh_with_arrival(self, max_age_s: float) -> tuple[Message | None, float]:
+        """Like :meth:`fresh`, with when the message arrived (``time.monotonic()``, s)."""
         with self._cond:
             if self.latest is None or time.monotonic() - self.received_at > max_age_s:
                 return None, 0.0
-            return self.latest, self.received_stamp
+            return self.latest, self.received_at
 
     def latency_ms(self) -> tuple[float, float]:
         """Median and p99 transport latency (publish stamp to delivery, ms; same host)."""

@@ -54,7 +54,13 @@ class Clock:
         raise NotImplementedError
 
     def wall_of(self, k: int) -> float:
-        """Wall-clock time (``time.time()``, s) at which tick k is due."""
+        """Wall-clock time (``time.time()``, s) at which tick k is due: for the record only (a
+        wall clock can be stepped; nothing is decided on it)."""
+        raise NotImplementedError
+
+    def due_monotonic(self, k: int) -> float:
+        """``time.monotonic()`` (s) at which tick k is due: what lateness and deadlines are
+        measured against (lockstep: when tick k was asked for)."""
         raise NotImplementedError
 
     def summary(self) -> dict[str, float]:
@@ -83,6 +89,9 @@ class RealtimeClock(Clock):
     def wall_of(self, k: int) -> float:
         return self._wall0 + k * self.period_s
 
+    def due_monotonic(self, k: int) -> float:
+        return self._t0 + k * self.period_s
+
     def next_tick(self, k: int) -> int:
         now = time.monotonic() - self._t0
         latest = math.floor(now / self.period_s + 1e-9)
@@ -103,6 +112,7 @@ class LockstepClock(Clock):
     """Simulated clock: tick k is at k T; due as soon as the caller's inputs for it are in."""
 
     _k: int = 0
+    _asked: float = 0.0
 
     def now(self) -> float:
         return self._k * self.period_s
@@ -110,8 +120,12 @@ class LockstepClock(Clock):
     def wall_of(self, k: int) -> float:
         return time.time()  # no wall-clock deadline: a tick is due when it is asked for
 
+    def due_monotonic(self, k: int) -> float:
+        return self._asked
+
     def next_tick(self, k: int) -> int:
         self._k = k
+        self._asked = time.monotonic()
         self.ticks += 1
         return k
 
