@@ -57,8 +57,11 @@ def run(ctx: Context) -> int:
         ctx.log.error("cannot open the axes: %s", exc)
         return 1
     # one controller, this run's, newest command first (docs/security.md)
+    # realtime: a command longer than the watchdog time on its way is no command (a slow
+    # link delivers them regularly, and would keep the watchdog quiet)
     inbox = ctx.inbox(ctx.keys.servo_jp, JointCommand, on_message=driver.on_command,
-                      single_source=True, newest_only=True)
+                      single_source=True, newest_only=True,
+                      max_transit_s=0.0 if ctx.mode == "lockstep" else cfg.watchdog_s)
     driver.inbox_rejected = lambda: inbox.rejected
 
     # the camera against the encoders: the measured tip against the model at the measured

@@ -11,10 +11,12 @@ import pytest
 import zenoh
 
 from ctr_common.runtime.bus import (
+    HOST,
     BusConfig,
     Inbox,
     Sender,
     SenderGuard,
+    age_s,
     live_names,
     open_session,
     request,
@@ -57,6 +59,40 @@ def test_inbox_keeps_good_messages_and_reports_bad_ones(pair):
     time.sleep(0.15)
     assert inbox.fresh(0.1) is None  # stale: never acted on
     inbox.close()
+
+
+def test_a_message_long_on_its_way_is_old_on_arrival_and_refused_past_max_transit(pair):
+    """The age of a message sent from this host runs from its sending (its monotonic
+    stamp), not from its arrival: one that spent 0.3 s on a slow link is 0.3 s old when it
+    arrives. An inbox with ``max_transit_s`` refuses it, naming the time in transit; a
+    message from another host (whose monotonic clock is not ours) is aged from its arrival."""
+    router, client = pair
+    key = Keys("t").servo_jp
+    reasons: list[str] = []
+    strict = Inbox(router, key, JointCommand, on_reject=reasons.append, max_transit_s=0.25)
+    lax = Inbox(router, Keys("t").measured_cp, TipMeasurement)
+    time.sleep(0.2)
+    sender = Sender("run")
+
+    def sent_ago(msg, seconds: float, host: str = HOST) -> bytes:
+        sender.encode(msg)  # stamped now; then made to look as if sent earlier
+        msg.mono, msg.host = msg.mono - seconds, host
+        return encode(msg)
+
+    client.put(key, sent_ago(JointCommand(q=np.zeros(6), tick=1), 0.3))
+    client.put(key, sent_ago(JointCommand(q=np.zeros(6), tick=2), 0.1))
+    msg = strict.wait(lambda m: m.tick == 2, 3.0)
+    assert msg is not None and strict.latest.tick == 2 and strict.rejected == 1
+    assert "ms in transit (more than 250 ms): too old to act on" in reasons[0], reasons
+    assert 0.1 <= age_s(msg, strict.received_at) < 0.25
+    assert strict.fresh(0.09) is None and strict.fresh(0.5) is msg
+    # another host's monotonic stamp means nothing here: aged from its arrival
+    client.put(Keys("t").measured_cp, sent_ago(TipMeasurement(tip=np.zeros(3), tick=7), 1e6,
+                                               host="another-host"))
+    tip = lax.wait(lambda m: m.tick == 7, 3.0)
+    assert tip is not None and age_s(tip, lax.received_at) < 0.5 and lax.fresh(0.5) is tip
+    strict.close()
+    lax.close()
 
 
 @pytest.mark.parametrize("burst", [3, 40])

@@ -295,7 +295,7 @@ def test_watchdog_fault_is_latched_a_valid_command_does_not_re_enable_reset_does
     assert d.safety.state == DriverState.ENABLED and joints[-1].state == DriverState.ENABLED
     assert len(d.faults) == 1 and "watchdog" in d.faults[0][1]
     assert {f.name for f in fields(d.status())} == {
-        "seq", "stamp", "run_id", "source",  # every message's
+        "seq", "stamp", "mono", "host", "run_id", "source",  # every message's
         "state", "reason", "last_command_age_s", "hold_since_s", "last_command_s", "limited",
         "rejected"}
 

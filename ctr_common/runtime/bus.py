@@ -16,6 +16,7 @@ import uuid
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import zenoh
@@ -23,10 +24,12 @@ import zenoh
 from ctr_common.runtime.messages import Message, MessageError, decode, encode
 
 __all__ = [
+    "HOST",
     "BusConfig",
     "Inbox",
     "Sender",
     "SenderGuard",
+    "age_s",
     "live_names",
     "open_session",
     "request",
@@ -37,6 +40,28 @@ __all__ = [
 ]
 
 MODES = ("peer", "client", "router")
+
+
+def _boot_id() -> str:
+    try:
+        return Path("/proc/sys/kernel/random/boot_id").read_text().strip().replace("-", "")
+    except OSError:  # no boot id: no receiver trusts this process's monotonic stamps
+        return "unknown-" + uuid.uuid4().hex
+
+
+#: this host's boot id, which every message sent from here carries (``Message.host``):
+#: processes of one boot share CLOCK_MONOTONIC, so a receiver with the same id can tell how
+#: long a message has been on its way (network namespaces of one machine share it too)
+HOST = _boot_id()
+
+
+def age_s(msg: Message, received_at: float, now: float | None = None) -> float:
+    """How old ``msg`` is (s) at ``now`` (``time.monotonic()``; default: now): since it was
+    sent when its sender shares this host's monotonic clock, else since it arrived
+    (``received_at``, monotonic). A slow link makes a message old before it arrives, however
+    regularly such messages keep coming."""
+    now = time.monotonic() if now is None else now
+    return now - (msg.mono if msg.host == HOST else received_at)
 
 
 @dataclass(frozen=True)
@@ -90,6 +115,12 @@ class BusConfig:
         cfg.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
         cfg.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
         cfg.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast))
+        if self.connect:
+            # a link that dropped is dialled again after 0.1 s, then at most every second
+            # (Zenoh's default first retry is after 1 s: longer than the services wait for
+            # the launcher's token to come back, supervision.LAUNCHER_GRACE_S)
+            cfg.insert_json5("connect/retry", json.dumps(
+                {"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2}))
         for path, value in self.settings:
             cfg.insert_json5(path, json.dumps(value))
         return cfg
@@ -155,7 +186,8 @@ def wait_listening(endpoints: tuple[str, ...], wait_s: float) -> bool:
 class Sender:
     """What a sender puts in every message it publishes (docs/security.md): the run id, its
     own source id (drawn once) and a sequence number that increases by one per message, with
-    the wall-clock stamp. The receiving end's :class:`SenderGuard` checks them."""
+    the wall-clock stamp and the monotonic one of this host (:data:`HOST`). The receiving
+    end's :class:`SenderGuard` checks them; :func:`age_s` reads the monotonic one."""
 
     run_id: str
     source: str = field(default_factory=lambda: uuid.uuid4().hex[:16])
@@ -166,7 +198,7 @@ class Sender:
         """``msg`` stamped as this sender's next message, encoded (one thread only; a sender
         used by several threads sends with :meth:`send`)."""
         self.seq += 1
-        msg.seq, msg.stamp = self.seq, time.time()
+        msg.seq, msg.stamp, msg.mono, msg.host = self.seq, time.time(), time.monotonic(), HOST
         msg.run_id, msg.source = self.run_id, self.source
         return encode(msg)
 
@@ -222,6 +254,8 @@ class Inbox:
     Rejected payloads (garbage, wrong type or version, NaN, refused by ``guard`` or
     ``accept``) are counted and reported through ``on_reject(reason)``; the subscriber keeps
     running. ``wait(pred, timeout)`` blocks until a message satisfying ``pred`` has arrived.
+    With ``max_transit_s`` (> 0) a message sent from this host that was on its way longer is
+    refused as too old to act on (:func:`age_s`).
 
     With ``newest_only``, Zenoh's delivery thread only keeps the newest payloads (the last
     ``NEWEST_KEPT``), and a thread of the inbox decodes and checks them newest first, acting on
@@ -239,6 +273,7 @@ class Inbox:
     accept: Callable[[Message], str] | None = None  # returns "" or why the message is refused
     guard: SenderGuard | None = None
     newest_only: bool = False
+    max_transit_s: float = 0.0     # > 0: refuse messages longer than this on their way
     latest: Message | None = None
     received_at: float = 0.0       # monotonic clock, for ages
     rejected: int = 0
@@ -331,6 +366,11 @@ class Inbox:
         try:
             msg = decode(raw, self.kind)
             why = self.guard.check(msg) if self.guard is not None else ""
+            if not why and self.max_transit_s > 0 and msg.host == HOST:
+                late = time.monotonic() - msg.mono
+                if late > self.max_transit_s:
+                    why = (f"{1e3 * late:.0f} ms in transit (more than "
+                           f"{1e3 * self.max_transit_s:.0f} ms): too old to act on")
             if not why and self.accept is not None:
                 why = self.accept(msg)
         except MessageError as exc:
@@ -368,13 +408,14 @@ class Inbox:
             return self.latest
 
     def fresh(self, max_age_s: float) -> Message | None:
-        """The latest message if it arrived within ``max_age_s``, else None (stale)."""
+        """The latest message if it is at most ``max_age_s`` old (:func:`age_s`: since it
+        was sent, on this host), else None (stale)."""
         return self.fresh_with_arrival(max_age_s)[0]
 
     def fresh_with_arrival(self, max_age_s: float) -> tuple[Message | None, float]:
         """Like :meth:`fresh`, with when the message arrived (``time.monotonic()``, s)."""
         with self._cond:
-            if self.latest is None or time.monotonic() - self.received_at > max_age_s:
+            if self.latest is None or age_s(self.latest, self.received_at) > max_age_s:
                 return None, 0.0
             return self.latest, self.received_at
 

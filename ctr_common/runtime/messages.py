@@ -4,13 +4,14 @@ Wire format of every payload::
 
     b"CTR" | format byte (1) | u32 little-endian header length | JSON header | array bytes
 
-The JSON header carries ``schema`` (message type), ``v`` (its version), ``seq``, ``stamp``
-(sender's clock, s), the scalar ``fields`` and a table of ``arrays`` (name, dtype, shape,
-offset); the arrays follow as raw little-endian bytes. Small control messages stay readable
-in a packet dump, and the 234-row solve batches of the controller travel without text
-conversion (``benchmarks/bench_messages.py``: a 234-row solve request is 26.8 kB instead of
-68.5 kB of JSON and encodes plus decodes in 0.13 ms instead of 2.7 ms; a small control
-message costs 28 us with full validation, against 10 us for unvalidated JSON).
+The JSON header carries ``schema`` (message type), ``v`` (its version), the scalar ``fields``
+(the base's ``seq``, ``stamp``, ``mono``, ``host``, ``run_id``, ``source`` among them) and a
+table of ``arrays`` (name, dtype, shape, offset); the arrays follow as raw little-endian
+bytes. Small control messages stay readable in a packet dump, and the 234-row solve batches
+of the controller travel without text conversion (``benchmarks/bench_messages.py``: a
+234-row solve request is 26.8 kB instead of 68.5 kB of JSON and encodes plus decodes in
+0.13 ms instead of 2.7 ms; a small control message costs 28 us with full validation, against
+10 us for unvalidated JSON).
 
 Decoding validates everything: magic, format, schema and version, required fields and their
 types, array dtypes and shapes, finiteness. A bad payload raises :class:`MessageError` with the
@@ -54,7 +55,7 @@ __all__ = [
 ]
 
 MAGIC = b"CTR"
-FORMAT = 2  # 2: run_id and source in every message
+FORMAT = 3  # 2: run_id and source in every message; 3: mono and host
 _HDR = struct.Struct("<3sBI")
 _DTYPES = {"f8": np.dtype("<f8"), "i8": np.dtype("<i8"), "b1": np.dtype("bool")}
 MAX_PAYLOAD = 64 * 1024 * 1024
@@ -66,7 +67,10 @@ class MessageError(ValueError):
 
 @dataclass
 class Message:
-    """Base of all messages: the sender's sequence number and timestamp (s, wall clock), the
+    """Base of all messages: the sender's sequence number and timestamp (``stamp``: s, wall
+    clock, for the record), the sender's monotonic clock when it sent the message (``mono``, s)
+    and the host whose monotonic clock that is (``host``, its boot id: a receiver on the same
+    host knows how long the message has been on its way, whatever the wall clock does), the
     run it belongs to (``run_id``, the launcher's id of the run) and the sender (``source``, an
     id the sending process draws once at start). A receiver that guards its inputs
     (:class:`ctr_common.runtime.bus.SenderGuard`) refuses messages of another run, a second
@@ -79,6 +83,8 @@ class Message:
 
     seq: int = 0
     stamp: float = 0.0
+    mono: float = 0.0
+    host: str = ""
     run_id: str = ""
     source: str = ""
 

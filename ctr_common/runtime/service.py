@@ -41,7 +41,12 @@ from ctr_common.runtime.config import DeployConfig, check_against_robot, load_de
 from ctr_common.runtime.keys import Keys
 from ctr_common.runtime.messages import Message, RunControl
 from ctr_common.runtime.security import RunSecrets, SecretsError
-from ctr_common.runtime.supervision import die_with_parent, dump_stacks_later, watch_launcher
+from ctr_common.runtime.supervision import (
+    LAUNCHER_GRACE_S,
+    die_with_parent,
+    dump_stacks_later,
+    watch_launcher,
+)
 from ctr_common.runtime.tls import tls_settings
 
 
@@ -233,13 +238,15 @@ def main(service: str, run: Callable[[Context], int], argv: list[str] | None = N
 
         def on_launcher_gone() -> None:
             if not stop.is_set():
-                log.error("the launcher is gone: stopping")
+                log.error("the launcher is gone (its token for %g s): stopping",
+                          LAUNCHER_GRACE_S)
                 stop.set()
                 dump_stacks_later()
 
         ctl = ctx.inbox(keys.run_control, RunControl, single_source=True,
                         on_message=on_control)
-        watcher = watch_launcher(session, keys.launcher_alive, on_launcher_gone)
+        watcher = watch_launcher(session, keys.launcher_alive, on_launcher_gone,
+                                 on_note=log.warning)
         recorder = None
         try:
             if run_dir is not None and deploy.run.recording:

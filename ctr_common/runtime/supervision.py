@@ -8,9 +8,12 @@ Two mechanisms, one for each way a launcher can go:
   are doing; SIGTERM, for an orderly hold, for one that does (the motor driver), with a thread
   that ends it one second later if it is still running;
 * on any host, the service watches the launcher's liveliness token
-  (:meth:`ctr_common.runtime.keys.Keys.launcher_alive`) and stops when it goes
-  (:func:`watch_launcher`): Zenoh drops the token when the launcher's session ends or its
-  link times out.
+  (:meth:`ctr_common.runtime.keys.Keys.launcher_alive`) and stops when it has been gone for
+  :data:`LAUNCHER_GRACE_S` (:func:`watch_launcher`): Zenoh drops the token when the
+  launcher's session ends, and also when this service's own link to the router drops, which
+  a network glitch does; the service then reconnects (``BusConfig``: first retry after
+  0.1 s) and sees the token again. Stopping at once made a 0.5 s cut of the link end every
+  service of the run (tests/test_link_delay.py).
 
 Each alone stops the service and thereby its commands: the driver's watchdog then holds the
 axes.
@@ -29,7 +32,11 @@ from collections.abc import Callable
 
 import zenoh
 
-__all__ = ["die_with_parent", "dump_stacks_later", "watch_launcher"]
+__all__ = ["LAUNCHER_GRACE_S", "die_with_parent", "dump_stacks_later", "watch_launcher"]
+
+#: how long (s) the launcher's token may be gone before a service stops: a link that drops
+#: and reconnects comes back well within it; a launcher that died does not
+LAUNCHER_GRACE_S = 1.0
 
 _PR_SET_PDEATHSIG = 1
 
@@ -98,16 +105,43 @@ def dump_stacks_later(after_s: float = STOP_DUMP_S) -> None:
         _TIMER_LOCK.release()
 
 
-def watch_launcher(session: zenoh.Session, key: str, on_gone: Callable[[], None]
-                   ) -> zenoh.Subscriber:
-    """Call ``on_gone()`` when the launcher's token ``key`` is deleted (after it was seen).
-    Returns the liveliness subscriber (undeclare it when done)."""
+def watch_launcher(session: zenoh.Session, key: str, on_gone: Callable[[], None],
+                   grace_s: float = LAUNCHER_GRACE_S,
+                   on_note: Callable[[str], None] | None = None) -> zenoh.Subscriber:
+    """Call ``on_gone()`` once the launcher's token ``key``, after it was seen, has been gone
+    for ``grace_s`` without coming back; ``on_note(text)`` (optional) hears of a token that
+    went and came back. Returns the liveliness subscriber (undeclare it when done)."""
     seen = threading.Event()
+    lock = threading.Lock()
+    pending: list[threading.Timer] = []
+    went = [0.0]
+
+    def gone() -> None:
+        with lock:
+            if not pending:
+                return  # back meanwhile
+            pending.clear()
+        on_gone()
 
     def on_sample(sample: zenoh.Sample) -> None:
-        if sample.kind == zenoh.SampleKind.PUT:
-            seen.set()
-        elif seen.is_set():
-            on_gone()
+        with lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                seen.set()
+                if pending:
+                    pending.pop().cancel()
+                    if on_note is not None:
+                        on_note(f"the launcher's token is back after "
+                                f"{time.monotonic() - went[0]:.2f} s (a link that dropped)")
+                return
+            if not seen.is_set() or pending:
+                return
+            went[0] = time.monotonic()
+            timer = threading.Timer(grace_s, gone)
+            timer.daemon = True
+            pending.append(timer)
+            timer.start()
+        if on_note is not None:
+            on_note(f"the launcher's token is gone: stopping unless it is back within "
+                    f"{grace_s:g} s")
 
     return session.liveliness().declare_subscriber(key, on_sample, history=True)
