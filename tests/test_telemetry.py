@@ -464,3 +464,38 @@ def test_camera_frames_are_sent_in_columns_and_read_back_as_the_frames(tmp_path)
     for k, px in want.items():
         np.testing.assert_allclose(markers[k][0], px / 4, rtol=0, atol=1e-4)
     assert any("marker skipped" in t for _, _, t in read_text_log(path))
+
+
+def test_a_long_recording_goes_on_in_new_files_that_merge_into_one(tmp_path):
+    """Every ``segment_s`` the recorder closes its file (the SDK then frees the file's chunk
+    index, which otherwise grows with every chunk sent) and goes on in ``<stem>.part<k>.rrd``.
+    Each file is complete (its footer written), and merged they hold every step once, as
+    one file would."""
+    import time
+
+    from ctr_common.runtime.recordings import merge_recordings
+
+    path = tmp_path / "long.rrd"
+    n = 60
+    with RunRecorder(path, recording_id="long", flush_s=0.05, segment_s=0.3) as rec:
+        for k in range(n):
+            rec.log_step(k, k * PERIOD_S, tip_measured=_circle(k), scalars={"cost": float(k)})
+            time.sleep(0.02)
+    assert len(rec.paths) >= 3, rec.paths
+    assert rec.paths[0] == path and rec.paths[1].name == "long.part1.rrd"
+    per_file = [read_entities(p, static=False).get(ENTITY["cost"], 0) for p in rec.paths]
+    assert sum(per_file) == n and sum(1 for c in per_file if c) >= 2, per_file
+    for p in rec.paths:
+        assert "chunks" in repr(RrdReader(p).store())  # the footer of a closed file
+    merged = merge_recordings(rec.paths, tmp_path / "merged.rrd")
+    v = _values(merged, ENTITY["cost"], "Scalars:scalars")
+    assert {k: x[0] for k, x in v.items()} == {k: float(k) for k in range(n)}
+    assert read_entities(merged, static=True) == read_entities(path, static=True)
+
+
+def test_segment_s_is_checked():
+    with pytest.raises(ValueError, match="segment_s must be a positive"):
+        RunRecorder("/tmp/never.rrd", recording_id="x", segment_s=0.0)
+    with pytest.raises(ValueError, match="without a live viewer"):
+        RunRecorder("/tmp/never.rrd", recording_id="x", viewer_url="rerun+http://127.0.0.1:1/proxy",
+                    segment_s=10.0)

@@ -36,10 +36,14 @@ to ``flush_s`` late, and a process killed with SIGKILL loses up to ``flush_s`` o
 stopped logging) are sent by the recorder's own thread once they are ``2 flush_s`` old.
 
 The SDK keeps about 1 kB per chunk sent until the file is closed (measured: a controller's
-twenty entities at 20 chunks a second grew 11 MB in 50 s, and 2.3 MB at 2 a second), so a
-recording's memory grows with the number of chunks, not rows. ``flush_s`` is therefore 5 s
-by default for a file alone (a controller's twenty entities then keep about 2.5 MB over
-10 min), and 1 s when a live viewer is attached.
+twenty entities at 20 chunks a second grew 11 MB in 50 s, and 2.3 MB at 2 a second): the
+index of the file's chunks, which it writes as the file's footer. ``flush_s`` is therefore 5 s
+by default for a file alone, and 1 s when a live viewer is attached. Even so the controller
+grew 5 MB over a 10 min soak, so a recorder with a file alone also starts a new file every
+``segment_s`` (:data:`SEGMENT_S_FILE`, 120 s): ``<name>.rrd``, then ``<name>.part1.rrd``, ...,
+which the launcher merges with the rest (every ``*.rrd`` of the run folder). Closing a file
+frees its index (measured: 120 000 chunks grew a stream 26 MB in one file, and at most 9 MB,
+back to 0 at each new file, in files of 10 000).
 
 Reading back
 ------------
@@ -70,6 +74,7 @@ __all__ = [
     "ENTITY",
     "FLUSH_S_FILE",
     "FLUSH_S_VIEWER",
+    "SEGMENT_S_FILE",
     "TIMELINE_SIM_TIME",
     "TIMELINE_TICK",
     "RunRecorder",
@@ -91,12 +96,15 @@ TIMELINE_SIM_TIME = "sim_time"
 """Duration timeline: step time in s (simulated clock in lockstep, wall clock in realtime)."""
 
 DEFAULT_MU_SCALE_M = 0.01
+"""Default length (m) of the largest half-axis of the drawn manipulability ellipsoid."""
 
 FLUSH_S_FILE = 5.0
 """Default age (s) at which kept rows are sent when recording to a file alone."""
 FLUSH_S_VIEWER = 1.0
 """Default age (s) at which kept rows are sent when a live viewer is attached."""
-"""Default length (m) of the largest half-axis of the drawn manipulability ellipsoid."""
+SEGMENT_S_FILE = 120.0
+"""How often (s) a recorder writing to a file alone starts a new file: the SDK frees a file's
+chunk index when the file is closed."""
 
 _N_TUBES_DEFAULT = 3
 _DEFAULT_GRPC_URL = "rerun+http://127.0.0.1:9876/proxy"  # where spawn() puts the viewer
@@ -404,6 +412,11 @@ class RunRecorder:
     flush_budget_s:
         Time (s) one :meth:`log_step` may spend sending due entities; it always sends at least
         one when any is due.
+    segment_s:
+        Start a new file (``<stem>.part<k>.rrd`` beside ``path``) this often (s, > 0), so that
+        the SDK's per-file index stays bounded. None: :data:`SEGMENT_S_FILE` with a file
+        alone; no new files with a live viewer (whose link is one sink with the file's).
+        :attr:`paths` lists the files written.
 
     Use as a context manager or call :meth:`close`. The methods may be called from any thread;
     the recorder's own lock orders them. Bad items (non-finite or misshaped
@@ -424,7 +437,17 @@ class RunRecorder:
         camera_ids: Sequence[str] = (),
         flush_s: float | None = None,
         flush_budget_s: float = 0.001,
+        segment_s: float | None = None,
     ) -> None:
+        viewer = spawn_viewer or viewer_url is not None
+        if segment_s is None:
+            segment_s = math.inf if viewer else SEGMENT_S_FILE
+        if viewer and math.isfinite(segment_s):
+            raise ValueError("segment_s: new files are started only by a recorder without a "
+                             "live viewer")
+        if not (segment_s > 0.0):
+            raise ValueError(f"segment_s must be a positive number of seconds, got {segment_s}")
+        self.segment_s = float(segment_s)
         if flush_s is None:
             flush_s = FLUSH_S_VIEWER if (spawn_viewer or viewer_url is not None) else FLUSH_S_FILE
         if not (math.isfinite(flush_s) and flush_s > 0.0):
@@ -437,6 +460,8 @@ class RunRecorder:
         self._cursor: tuple[int, float | None] | None = None  # the step being logged
         self._lock = threading.RLock()
         self.path = Path(path)
+        self.paths: list[Path] = [self.path]   # the files written, in order
+        self._segment_since = time.monotonic()
         self.recording_id = str(recording_id)
         self.application_id = str(application_id)
         self.tube_radii_m: tuple[float, ...] = tuple(float(r) for r in tube_radii_m)
@@ -766,6 +791,21 @@ class RunRecorder:
                 for key in [k for k, r in self._rows.items()
                             if now - r.since >= 2.0 * self.flush_s]:
                     self._send(key)
+            if now - self._segment_since >= self.segment_s:
+                self._next_segment(now)
+
+    def _next_segment(self, now: float) -> None:
+        """Go on in a new file; the SDK closes the old one (its footer written, its chunk
+        index freed). In the sender thread, so the steps never wait for it."""
+        path = self.path.with_name(f"{self.path.stem}.part{len(self.paths)}.rrd")
+        try:
+            self.rec.set_sinks(rr.FileSink(str(path)))
+        except Exception as e:  # the old file goes on
+            _log.warning("telemetry: cannot start %s: %s", path, e)
+            self.segment_s = math.inf
+            return
+        self.paths.append(path)
+        self._segment_since = now
 
     # -- helpers ---------------------------------------------------------------------------
 
