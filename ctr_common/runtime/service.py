@@ -250,7 +250,7 @@ def main(service: str, run: Callable[[Context], int], argv: list[str] | None = N
         recorder = None
         try:
             if run_dir is not None and deploy.run.recording:
-                from ctr_common.runtime.telemetry import RunRecorder
+                from ctr_common.runtime.telemetry import SEGMENT_S_FILE, RunRecorder
 
                 run_dir.mkdir(parents=True, exist_ok=True)
                 recorder = RunRecorder(run_dir / f"{name}.rrd",
@@ -259,7 +259,8 @@ def main(service: str, run: Callable[[Context], int], argv: list[str] | None = N
                                        tube_radii_m=[t.outer_diameter_m / 2 for t in robot.tubes],
                                        send_blueprint=(service == "controller"),
                                        camera_ids=(deploy.cameras.ids if deploy.uses_cameras
-                                                   else ()))
+                                                   else ()),
+                                       segment_s=SEGMENT_S_FILE)  # merged by the launcher
                 ctx.recorder = recorder
             ctx.alive_key = alive_key
             try:

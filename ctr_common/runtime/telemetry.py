@@ -39,9 +39,10 @@ The SDK keeps about 1 kB per chunk sent until the file is closed (measured: a co
 twenty entities at 20 chunks a second grew 11 MB in 50 s, and 2.3 MB at 2 a second): the
 index of the file's chunks, which it writes as the file's footer. ``flush_s`` is therefore 5 s
 by default for a file alone, and 1 s when a live viewer is attached. Even so the controller
-grew 5 MB over a 10 min soak, so a recorder with a file alone also starts a new file every
+grew 5 MB over a 10 min soak, so the services' recorders also start a new file every
 ``segment_s`` (:data:`SEGMENT_S_FILE`, 120 s): ``<name>.rrd``, then ``<name>.part1.rrd``, ...,
-which the launcher merges with the rest (every ``*.rrd`` of the run folder). Closing a file
+which the launcher merges with the rest (every ``*.rrd`` of the run folder; an in-process
+run's single recording, such as ``ctr study``'s, stays one file). Closing a file
 frees its index (measured: 120 000 chunks grew a stream 26 MB in one file, and at most 9 MB,
 back to 0 at each new file, in files of 10 000).
 
@@ -414,9 +415,10 @@ class RunRecorder:
         one when any is due.
     segment_s:
         Start a new file (``<stem>.part<k>.rrd`` beside ``path``) this often (s, > 0), so that
-        the SDK's per-file index stays bounded. None: :data:`SEGMENT_S_FILE` with a file
-        alone; no new files with a live viewer (whose link is one sink with the file's).
-        :attr:`paths` lists the files written.
+        the SDK's per-file index stays bounded; the files are one recording only once merged
+        (the launcher merges every ``*.rrd`` of a run). None: one file. Not with a live
+        viewer (whose link is one sink with the file's). The services of a run use
+        :data:`SEGMENT_S_FILE`. :attr:`paths` lists the files written.
 
     Use as a context manager or call :meth:`close`. The methods may be called from any thread;
     the recorder's own lock orders them. Bad items (non-finite or misshaped
@@ -440,8 +442,7 @@ class RunRecorder:
         segment_s: float | None = None,
     ) -> None:
         viewer = spawn_viewer or viewer_url is not None
-        if segment_s is None:
-            segment_s = math.inf if viewer else SEGMENT_S_FILE
+        segment_s = math.inf if segment_s is None else segment_s
         if viewer and math.isfinite(segment_s):
             raise ValueError("segment_s: new files are started only by a recorder without a "
                              "live viewer")
