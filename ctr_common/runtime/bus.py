@@ -366,8 +366,8 @@ class Inbox:
         try:
             msg = decode(raw, self.kind)
             why = self.guard.check(msg) if self.guard is not None else ""
-            if not why and self.max_transit_s > 0 and msg.host == HOST:
-                late = time.monotonic() - msg.mono
+            if not why and self.max_transit_s > 0:
+                late = age_s(msg, time.monotonic())  # arriving now: its time in transit
                 if late > self.max_transit_s:
                     why = (f"{1e3 * late:.0f} ms in transit (more than "
                            f"{1e3 * self.max_transit_s:.0f} ms): too old to act on")
