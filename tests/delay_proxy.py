@@ -13,11 +13,11 @@ cable pulled, a switch restarting).
 from __future__ import annotations
 
 import contextlib
-import heapq
 import os
 import socket
 import threading
 import time
+from collections import deque
 
 
 def _network_priority() -> None:
@@ -80,7 +80,7 @@ class DelayProxy:
 
     def _pump(self, src: socket.socket, dst: socket.socket) -> None:
         """Read from src as it comes; a writer thread sends each chunk when it is due."""
-        queue: list[tuple[float, int, bytes]] = []
+        queue: deque[tuple[float, bytes]] = deque()  # (arrived at, bytes), in order
         cond = threading.Condition()
         done = [False]
 
@@ -93,12 +93,12 @@ class DelayProxy:
                         cond.wait(0.05)
                     if not queue and done[0]:
                         break
-                    due, _, chunk = queue[0]
+                    due, chunk = queue[0]
                     wait = due + self.delay_s - time.monotonic()
                     if wait > 0:
                         cond.wait(min(wait, 0.01))
                         continue
-                    heapq.heappop(queue)
+                    queue.popleft()
                 try:
                     dst.sendall(chunk)
                     n += len(chunk)
@@ -112,7 +112,6 @@ class DelayProxy:
         w = threading.Thread(target=writer, daemon=True, name="proxy-writer")
         w.start()
         _network_priority()
-        seq = 0
         while not self._stop.is_set():
             try:
                 chunk = src.recv(65536)
@@ -121,8 +120,7 @@ class DelayProxy:
             if not chunk:
                 break
             with cond:
-                heapq.heappush(queue, (time.monotonic(), seq, chunk))
-                seq += 1
+                queue.append((time.monotonic(), chunk))
                 cond.notify()
         with cond:
             done[0] = True

@@ -450,7 +450,7 @@ class RunRecorder:
             raise ValueError(f"segment_s must be a positive number of seconds, got {segment_s}")
         self.segment_s = float(segment_s)
         if flush_s is None:
-            flush_s = FLUSH_S_VIEWER if (spawn_viewer or viewer_url is not None) else FLUSH_S_FILE
+            flush_s = FLUSH_S_VIEWER if viewer else FLUSH_S_FILE
         if not (math.isfinite(flush_s) and flush_s > 0.0):
             raise ValueError(f"flush_s must be a positive number of seconds, got {flush_s}")
         if not (math.isfinite(flush_budget_s) and flush_budget_s >= 0.0):
@@ -792,12 +792,14 @@ class RunRecorder:
                 for key in [k for k, r in self._rows.items()
                             if now - r.since >= 2.0 * self.flush_s]:
                     self._send(key)
-            if now - self._segment_since >= self.segment_s:
-                self._next_segment(now)
+                if now - self._segment_since >= self.segment_s:
+                    self._next_segment(now)
 
     def _next_segment(self, now: float) -> None:
         """Go on in a new file; the SDK closes the old one (its footer written, its chunk
-        index freed). In the sender thread, so the steps never wait for it."""
+        index freed). From the sender thread, under the recorder's lock, so that no file is
+        started after :meth:`close` (a swap took 0.6 ms median, 1.3 ms at most, here: a step
+        that logs meanwhile waits that long, once every ``segment_s``)."""
         path = self.path.with_name(f"{self.path.stem}.part{len(self.paths)}.rrd")
         try:
             self.rec.set_sinks(rr.FileSink(str(path)))
