@@ -32,7 +32,7 @@ from ctr_common.runtime.bus import BusConfig, Sender, live_names, open_session, 
 from ctr_common.runtime.config import SERVICES, DeployConfig, check_against_robot, load_deploy
 from ctr_common.runtime.keys import Keys
 from ctr_common.runtime.messages import Message, RunControl
-from ctr_common.runtime.run_log import RunCollector, save_run_log, summarize
+from ctr_common.runtime.run_log import RunCollector, driver_faults, save_run_log, summarize
 from ctr_common.runtime.security import RunSecrets
 from ctr_common.runtime.service import with_tls
 
@@ -101,14 +101,16 @@ class Launcher:
 
     def _start_emulator(self) -> str | None:
         """With ``[motor_driver] backend = "serial"`` and ``port = "emulator"``: start the
-        firmware emulator on a pseudo-terminal and return its device path."""
+        firmware emulator on a pseudo-terminal and return its device's name, the symlink
+        ``<run dir>/board`` (it follows the device when the board is power-cycled)."""
         md = self.deploy.motor_driver
         if md.backend != "serial" or md.port != "emulator":
             return None
         logs = self.run_dir / "logs"
         logs.mkdir(parents=True, exist_ok=True)
+        link = str((self.run_dir / "board").resolve())
         cmd = [sys.executable, "-m", "services.firmware_emulator", "--baud", str(md.baud),
-               "--launcher-pid", str(os.getpid())]
+               "--link", link, "--launcher-pid", str(os.getpid())]
         if self.deploy_path:
             cmd += ["--deploy", self.deploy_path]
         err = (logs / "firmware_emulator.log").open("w")
@@ -118,7 +120,7 @@ class Launcher:
         self.children.append(Child("firmware_emulator", "firmware_emulator", proc,
                                    logs / "firmware_emulator.log"))
         line = proc.stdout.readline().strip() if proc.stdout else ""
-        if not line.startswith("/dev/"):
+        if line != link:
             raise RuntimeError(f"the firmware emulator did not start (said {line!r})")
         return line
 
@@ -393,9 +395,7 @@ class Launcher:
         final = col.final
         steps_run = (final.tick if final is not None
                      else (col.last_status.tick + 1 if col.last_status is not None else 0))
-        faults = [{"reason": d.reason, "hold_since_s": d.hold_since_s,
-                   "last_command_s": d.last_command_s}
-                  for d in col.driver if d.state == "FAULT"]
+        faults = driver_faults(col.driver)
         misses = summary["deadline_misses"]
         problems = []
         if rc == EXIT_OK:

@@ -339,6 +339,54 @@ def test_board_killed_and_back_stays_fault_not_enabled_until_reset():
             emu2.stop()
 
 
+def test_a_power_cycled_board_is_found_again_by_its_link_and_must_be_reset(tmp_path):
+    """The board reboots mid-motion (power off 0.3 s): its device goes, and comes back as
+    another pty behind the same name (the emulator's ``link``, as a udev by-id name). The
+    driver FAULTs, finds the board again by the name, and stays FAULT; the rebooted board is
+    neither enabled nor homed, and its absolute encoders report where the axes stopped. Only
+    reset() enables and homes it."""
+    link = tmp_path / "board"
+    emu = FirmwareEmulator(link=link).start()
+    assert link.is_symlink() and str(link.resolve()) == emu.device_path
+    axes = SerialAxes(SerialMotorBackend(KHADEM), str(link), 115200)
+    try:
+        d, joints, _ = _driver(axes, lockstep=False, watchdog_s=2.0)
+        with Running(d):
+            _wait(lambda: len(joints) > 0, what="the initial state")
+            d.on_command(JointCommand(q=Q0 + 0.3 * ALPHA1, tick=0))
+            _wait(lambda: emu.received_total > 0, what="a target on the board")
+            time.sleep(0.02)                                  # moving when the power goes
+            assert Flags.HOMED in emu.flags and Flags.ENABLED in emu.flags
+            asked = dict(emu.requests)                        # counted across the cycle
+            emu.power_cycle(off_s=0.3)
+            assert emu.power_cycles == 1                      # (the pty number may be reused)
+            assert str(link.resolve()) == emu.device_path
+            assert emu.flags == Flags(0)                      # forgot enable and homing
+            stood = emu.positions_q()
+            assert 0 < stood[3] - Q0[3] < 0.3                 # stopped part way
+            _wait(lambda: "axes reconnected after: " in d.safety.reason, what="reconnect")
+            assert d.safety.state == DriverState.FAULT
+            assert (emu.requests["Enable"], emu.requests["Home"]) == (asked["Enable"],
+                                                                      asked["Home"])
+            targets = emu.received_total
+            d.on_command(JointCommand(q=Q0 + 0.3 * ALPHA1, tick=1))   # does not re-enable
+            time.sleep(0.05)
+            assert d.safety.state == DriverState.FAULT and emu.received_total == targets
+            np.testing.assert_allclose(joints[-1].q, stood, atol=1e-4)  # same place
+            assert d.reset("test") == ""
+            assert emu.requests["Enable"] == asked["Enable"] + 1
+            assert emu.requests["Home"] == asked["Home"] + 1
+            assert Flags.HOMED in emu.flags and Flags.ENABLED in emu.flags
+            d.on_command(JointCommand(q=Q0 + 0.3 * ALPHA1, tick=2))
+            _wait(lambda: abs(emu.positions_q()[3] - Q0[3] - 0.3) < 1e-4,
+                  what="the move finished after the reset")
+        assert [why.split(":")[0] for _t, why in d.faults] == ["axes"]
+    finally:
+        axes.close()
+        emu.stop()
+    assert not link.exists() and not link.is_symlink()      # the name goes with the board
+
+
 @pytest.mark.parametrize("how", ["request", "input"])
 def test_reconnect_leaves_a_board_estop_latched_and_reset_reports_a_refusal(how):
     """ESTOP latched on the board while the driver moves: the next target is refused, FAULT;

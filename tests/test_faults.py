@@ -6,6 +6,7 @@ way to make a worker lie without changing the worker's code."""
 from __future__ import annotations
 
 import json
+import re
 import time
 
 import numpy as np
@@ -216,4 +217,60 @@ def test_the_board_killed_mid_run_latches_a_fault_and_the_run_says_so(tmp_path):
     assert res["controllers"]["reshaping"]["limit_violations"] == 0
     drv = (run_dir / "logs" / "motor_driver.log").read_text()
     assert "FAULT" in drv, drv
+    _no_process_left(run_dir)
+
+
+def test_the_board_power_cycled_mid_run_is_found_again_and_the_run_resumes_after_reset(
+        tmp_path):
+    """HIL in realtime: the emulated board reboots (SIGHUP: 1 s without power). The driver
+    loses the link and latches FAULT; the board comes back behind the same name
+    (``<run dir>/board``), and the driver finds it but stays FAULT, the controller holding
+    with it. ``ctr driver reset`` enables and homes the board, and the run goes on to its
+    end. The run says what happened (exit 1, the axes FAULT named), the joints measured across
+    the reboot do not jump, and no joint state was outside eq. 17."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    deploy, _ = _deploy(tmp_path, base="hil", duration_s=16.0)
+    run_dir = tmp_path / "board-rebooted"
+    proc = _launch(deploy, run_dir, "--mode", "realtime")
+    _started(run_dir)
+    time.sleep(3.0)
+    pids = json.loads((run_dir / "pids.json").read_text())
+    os.kill(pids["firmware_emulator"], signal.SIGHUP)
+    drv_log = run_dir / "logs" / "motor_driver.log"
+    deadline = time.monotonic() + 30
+    while "axes back" not in drv_log.read_text() and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert "axes back" in drv_log.read_text(), drv_log.read_text()
+    reset = subprocess.run([sys.executable, "-m", "services.cli", "driver", "reset",
+                            "--run-dir", str(run_dir)], capture_output=True, text=True,
+                           timeout=60)
+    assert reset.returncode == 0, reset.stdout + reset.stderr
+    rc, out, err = _finish(proc, timeout=120)
+    assert rc == 1, out + err
+    res = json.loads((run_dir / "results.json").read_text())
+    assert res["driver_faults"] == 1, res["driver_fault_list"]
+    assert res["driver_fault_list"][0]["reason"].startswith("axes: ")
+    assert "motor driver FAULT" in res["message"] and not res["completed"]
+    assert res["pause_reasons"].get("driver FAULT", 0) > 0
+    assert res["controllers"]["reshaping"]["limit_violations"] == 0
+    emu_log = (run_dir / "logs" / "firmware_emulator.log").read_text()
+    assert "power off for 1 s" in emu_log and "power on" in emu_log, emu_log
+    assert "FAULT cleared" in drv_log.read_text()
+    off = re.search(r"power off for 1 s at \[([^\]]*)\]", emu_log)
+    on = re.search(r"power on: .*positions \[([^\]]*)\]", emu_log)
+    assert off and on and off.group(1).split() == on.group(1).split(), emu_log  # encoders
+    log = np.load(run_dir / "run_log.npz")
+    assert log["t"][-1] > 14.0                       # commanded again after the reset
+    held = int(np.argmax(np.diff(log["t"])))          # the rows either side of the hold
+    gap_s = log["t"][held + 1] - log["t"][held]
+    dq = np.abs(log["q"][held + 1] - log["q"][held])
+    print(f"board rebooted: {res['pause_reasons']['driver FAULT']} ticks held over "
+          f"{gap_s:.2f} s; the joints across the hold moved beta {1e3 * dq[:3].max():.3f} mm, "
+          f"alpha {dq[3:].max():.4f} rad")
+    assert gap_s > 1.0                               # the hold: the board was off for 1 s
+    assert dq[:3].max() < 0.05 * 0.05 + 1e-4          # at most one tick at the speed limit
     _no_process_left(run_dir)

@@ -8,7 +8,11 @@ positions are integer counts), the board's link watchdog (no valid frame for 200
 axes stop, WATCHDOG is flagged, ENABLE re-arms), ESTOP (latched until ENABLE), and the
 board's emergency-stop input (:meth:`FirmwareEmulator.press_estop`: the operator's button,
 which latches ESTOP like the ESTOP request and, while it is held, makes the board NAK ENABLE
-with ESTOP_LATCHED, so no host can re-enable the axes).
+with ESTOP_LATCHED, so no host can re-enable the axes), and a power cycle
+(:meth:`FirmwareEmulator.power_cycle`: the board reboots; its device goes away and comes back,
+and it must be enabled and homed again, while the unpowered axes stay where they were).
+With ``link``, a symlink of that name always points at the current device, as a udev
+``/dev/serial/by-id/...`` name does for a USB board.
 
 Time is the emulator's own ``time.monotonic()``; the motion is integrated in sub-steps up to
 each event (a frame's arrival, the watchdog deadline), so event times in :attr:`events` and
@@ -90,7 +94,8 @@ class FirmwareEmulator:
     integration step (s); ``frame_gap_s``: a partial frame is dropped after this long without
     a byte (s); ``max_log``: most entries kept in :attr:`received` and :attr:`events` (the
     oldest half is dropped beyond it); ``baud``: set on the pty (the data rate of a pty is
-    not limited by it).
+    not limited by it); ``link``: a path kept as a symlink to the current device (replaced
+    on a power cycle, removed by :meth:`stop`).
     """
 
     def __init__(
@@ -112,6 +117,7 @@ class FirmwareEmulator:
         frame_gap_s: float = 0.01,
         max_log: int = 100_000,
         baud: int = 115200,
+        link: str | os.PathLike[str] | None = None,
     ) -> None:
         self.scales = scales or Scales()
         per = self.scales.per_unit
@@ -139,6 +145,8 @@ class FirmwareEmulator:
         self.substep_s = float(substep_s)
         self.frame_gap_s = float(frame_gap_s)
         self.baud = int(baud)
+        self.link = os.fspath(link) if link is not None else None
+        self.power_cycles = 0
 
         self.flags = Flags(0)
         self.window = SequenceWindow()
@@ -187,6 +195,14 @@ class FirmwareEmulator:
             os.close(slave)
             raise
         self._master, self._slave = master, slave
+        if self.link is not None:
+            try:
+                self._point_link()
+            except OSError:
+                self._master = self._slave = None
+                os.close(master)
+                os.close(slave)
+                raise
         self._t0 = time.monotonic()
         self._t_sim = self._t0
         self._next_state_s = self._t0
@@ -195,9 +211,53 @@ class FirmwareEmulator:
         self._thread.start()
         return self
 
+    def _point_link(self) -> None:
+        """``link`` -> the current device, replaced atomically (never a moment without it)."""
+        assert self.link is not None
+        tmp = f"{self.link}.{os.getpid()}.tmp"
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        os.symlink(self.device_path, tmp)
+        os.replace(tmp, self.link)
+
     def stop(self) -> None:
-        """Stop the thread and close both pty fds (idempotent). A driver that has the device
-        open sees the link go away (EIO), as when a USB board is unplugged."""
+        """Stop the thread, close both pty fds and remove ``link`` if it still points at this
+        device (idempotent). A driver that has the device open sees the link go away (EIO),
+        as when a USB board is unplugged."""
+        self._close_device()
+        if self.link is not None and self.device_path:
+            with contextlib.suppress(OSError):
+                if os.readlink(self.link) == self.device_path:
+                    os.unlink(self.link)
+
+    def power_cycle(self, off_s: float = 1.0) -> str:
+        """The board loses power for ``off_s`` seconds and boots again; returns the new device.
+
+        Off: the device goes away (a driver that has it open sees EIO) and the axes, unpowered,
+        stop where they are. On: a new device (``link`` follows it); the board forgets its
+        latches, its sequence window and its homing (flags all clear: ENABLE and HOME again),
+        and reports the same positions, since its encoders are absolute. Its clock (emulator
+        time, :meth:`now`) starts again at 0. Do not call it from :attr:`on_state`."""
+        if not math.isfinite(off_s) or off_s < 0:
+            raise ValueError(f"off_s must be a finite number >= 0, got {off_s!r}")
+        self._close_device()
+        with self._lock:
+            self._pos = np.rint(self._pos)
+            self._vel[:] = 0.0
+            self._target = self._pos.copy()
+            self._stopping = False
+            self.flags = Flags(0)
+            self.window = SequenceWindow()
+            self.parser = FrameParser()
+            self.last_valid_s = -math.inf
+            self.power_cycles += 1
+        time.sleep(off_s)
+        self.start()
+        with self._lock:
+            self._event(time.monotonic(), "power on")
+        return self.device_path
+
+    def _close_device(self) -> None:
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout=5.0)

@@ -47,7 +47,25 @@ from ctr_common.runtime.messages import (
 )
 from ctr_common.runtime.states import ControllerState
 
-__all__ = ["RunCollector", "new_run_log", "save_run_log", "summarize"]
+__all__ = ["RunCollector", "driver_faults", "new_run_log", "save_run_log", "summarize"]
+
+
+def driver_faults(changes: list[DriverStatus]) -> list[dict]:
+    """The driver's FAULTs from its statuses' changes of state or reason, one per FAULT: its
+    cause (the reason it latched with), its times (s, monotonic, the driver's), and ``then``,
+    what its reason said later while it stayed latched (e.g. "axes reconnected after: ...;
+    reset needed"): a FAULT whose reason changes is still one FAULT."""
+    faults: list[dict] = []
+    before = None
+    for d in changes:
+        if d.state == "FAULT":
+            if before != "FAULT":
+                faults.append({"reason": d.reason, "hold_since_s": d.hold_since_s,
+                               "last_command_s": d.last_command_s, "then": []})
+            else:
+                faults[-1]["then"].append(d.reason)
+        before = d.state
+    return faults
 
 
 def new_run_log(steps: int, n_joints: int) -> dict:
