@@ -23,6 +23,7 @@ import time
 import cv2
 import numpy as np
 
+from ctr_common.runtime.bus import age_s
 from ctr_common.runtime.messages import (
     CameraCentreline,
     CameraDetection,
@@ -110,14 +111,20 @@ def run(ctx: Context) -> int:
     # its announcement arrived (monotonic s, the clock of realtime capture times)
     pending: list[PoseReached | None] = [None]
     announced_at = [0.0]
+    held_until = [0.0]     # realtime: when the hold ends (monotonic s): the robot moves on
     background: list[np.ndarray | None] = [None]
+    period = ctx.deploy.run.control_period_s
 
     pending_lock = threading.Lock()
 
     def on_pose(msg: PoseReached) -> None:
         if msg.reached:
+            arrival = time.monotonic()
+            sent = arrival - age_s(msg, arrival, now=arrival)
             with pending_lock:
-                pending[0], announced_at[0] = msg, time.monotonic()
+                pending[0], announced_at[0] = msg, arrival
+                # commands of ticks tick..until_tick hold it, one period apart from its sending
+                held_until[0] = sent + (msg.until_tick - msg.tick + 1) * period
 
     poses = ctx.inbox(ctx.keys.pose_reached, PoseReached, single_source=True,
                       on_message=on_pose)
@@ -126,9 +133,10 @@ def run(ctx: Context) -> int:
     def take_shape(image: np.ndarray, frame_no: int, tick: int, t_capture: float) -> None:
         """The centreline for the pending pose, from a frame taken while it is held (lockstep:
         a tick after its announcement, up to its end; realtime: the first frame captured after
-        the announcement, within the hold as long as the loop keeps up with the frames)."""
+        the announcement arrived and before the hold ends; a pose with no such frame is
+        dropped, since a later frame would show the robot on its way to the next one)."""
         with pending_lock:
-            req, since = pending[0], announced_at[0]
+            req, since, until = pending[0], announced_at[0], held_until[0]
         if req is None:
             return
         # the commands of ticks tick..until_tick hold the pose: truth ticks tick+1..until+1
@@ -140,6 +148,14 @@ def run(ctx: Context) -> int:
                 ctx.log.warning("pose %d: no frame while it was held", req.pose)
             return
         if not lockstep and t_capture <= since:
+            return
+        if not lockstep and t_capture > until:
+            with pending_lock:
+                if pending[0] is req:
+                    pending[0] = None
+            ctx.log.warning("pose %d: no frame while it was held (the first after its "
+                            "announcement was captured %.0f ms after the hold ended)",
+                            req.pose, 1e3 * (t_capture - until))
             return
         with pending_lock:
             if pending[0] is req:  # not replaced by a newer pose meanwhile

@@ -206,6 +206,45 @@ def test_collect_through_the_system_equals_the_in_process_rig_and_the_fit_improv
     assert after < 0.7 * before
 
 
+def test_a_realtime_collection_takes_each_shape_while_its_pose_is_held(tmp_path: Path):
+    """Realtime, cameras at 2 fps (a frame every 0.5 s) and poses held 0.3 s: a camera whose
+    first frame after an announcement comes after the hold has ended drops that pose (the robot
+    is then on its way to the next), so every shape written is the robot at its pose: its tip
+    within 1 mm of the in-process rig's shape at the same configuration."""
+    from tests.test_system import _deploy
+
+    deploy, _ = _deploy(tmp_path, cameras=True, control_period_s=0.05, cameras__fps=2.0,
+                        poses__hold_s=0.3, poses__settle_s=0.2,
+                        controller__max_speed_beta_m_s=0.05,
+                        controller__max_speed_alpha_rad_s=3.0)
+    system, local = tmp_path / "system.json", tmp_path / "local.json"
+    run_dir = tmp_path / "collect"
+    p = _ctr("calibrate", "collect", "--deploy", str(deploy), "--configs", "16", "--mode",
+             "realtime", "--run-dir", str(run_dir), "--out", str(system))
+    q = _ctr("calibrate", "collect", "--in-process", "--deploy", str(deploy), "--configs", "16",
+             "--out", str(local))
+    assert q.returncode == 0, q.stderr
+    got, ref = json.loads(system.read_text()), json.loads(local.read_text())
+    late = sum((run_dir / "logs" / f"camera{i}.log").read_text().count(
+        "no frame while it was held") for i in (0, 1))
+    print(f"realtime collection: {len(got['samples'])} of 16 shapes kept "
+          f"(in process: {len(ref['samples'])}); {late} camera-poses without a frame in the "
+          f"hold; exit {p.returncode}")
+    assert p.returncode in (0, 3), p.stdout + p.stderr
+    assert got["samples"], got["skipped"]
+    ref_q = np.array([r["q"] for r in ref["samples"]])
+    errs = []
+    for s in got["samples"]:
+        dq = ref_q - np.array(s["q"])
+        dq[:, 3:] = (dq[:, 3:] + math.pi) % (2 * math.pi) - math.pi
+        j = int(np.argmin(np.abs(dq).max(axis=1)))
+        assert np.abs(dq[j]).max() < 2e-3, "a kept pose the in-process rig does not have"
+        errs.append(np.linalg.norm(np.array(s["backbone_m"][-1])
+                                   - np.array(ref["samples"][j]["backbone_m"][-1])))
+    print(f"kept shapes' tips off the in-process rig's by at most {1e3 * max(errs):.3f} mm")
+    assert max(errs) < 1e-3
+
+
 def test_a_plant_that_cannot_follow_ends_the_collection_and_keeps_its_shapes(tmp_path: Path):
     """A 3 N/m spring pulls the simulated robot across a fold on the way to the third pose,
     onto a branch with no spring equilibrium: the plant stops the run within 1 s of simulated

@@ -254,6 +254,7 @@ def test_the_board_power_cycled_mid_run_is_found_again_and_the_run_resumes_after
     res = json.loads((run_dir / "results.json").read_text())
     assert res["driver_faults"] == 1, res["driver_fault_list"]
     assert res["driver_fault_list"][0]["reason"].startswith("axes: ")
+    assert any("reconnected" in r for r in res["driver_fault_list"][0]["then"])  # same FAULT
     assert "motor driver FAULT" in res["message"] and not res["completed"]
     assert res["pause_reasons"].get("driver FAULT", 0) > 0
     assert res["controllers"]["reshaping"]["limit_violations"] == 0
