@@ -685,8 +685,12 @@ def _calibrate_collect(args: argparse.Namespace) -> int:
     print(f"wrote {args.out}: {len(doc['samples'])} shapes ({loaded} loaded), "
           f"{len(doc['skipped'])} configurations skipped"
           + (" (the run failed: these are the shapes taken before)"
-             if doc["source"].get("run_failed") else ""))
-    return 0 if doc["samples"] and not doc["source"].get("run_failed") else 1
+             if doc["source"].get("run_failed") else "")
+          + (" (the run was degraded: see its results.json)"
+             if doc["source"].get("run_degraded") else ""))
+    if not doc["samples"] or doc["source"].get("run_failed"):
+        return 1
+    return 3 if doc["source"].get("run_degraded") else 0
 
 
 def _collect_in_process(args: argparse.Namespace, deploy) -> dict:
@@ -721,16 +725,22 @@ def _collect_through_system(args: argparse.Namespace, deploy) -> dict | None:
     launcher = Launcher(load_deploy(path), run_dir, str(path), status_line=False)
     rc, res = launcher.run(spec.run.duration_s)
     shapes = run_dir / "shapes.json"
-    failed = rc not in (0, 3)
-    if failed:
-        print(f"ctr calibrate collect: the collection run failed (exit {rc}): "
-              f"{res.get('message', '')}", file=sys.stderr)
+    what = res.get("message", "") or f"exit {rc}"
+    if rc not in (0, 3):
+        print(f"ctr calibrate collect: the collection run failed (exit {rc}): {what}",
+              file=sys.stderr)
+    elif rc == 3:
+        print(f"ctr calibrate collect: the collection run was degraded (exit 3): {what}",
+              file=sys.stderr)
     if not shapes.exists():
         return None
     doc = json.loads(shapes.read_text())
     doc["source"]["run_dir"] = str(run_dir)
-    if failed:  # what was taken before the failure is kept, and the exit says it failed
-        doc["source"]["run_failed"] = res.get("message", f"exit {rc}")
+    # what was taken is kept either way, and the document and the exit say how the run went
+    if rc == 3:
+        doc["source"]["run_degraded"] = what
+    elif rc != 0:
+        doc["source"]["run_failed"] = what
     return doc
 
 

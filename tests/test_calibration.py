@@ -210,17 +210,39 @@ def test_a_realtime_collection_takes_each_shape_while_its_pose_is_held(tmp_path:
     """Realtime, cameras at 2 fps (a frame every 0.5 s) and poses held 0.3 s: a camera whose
     first frame after an announcement comes after the hold has ended drops that pose (the robot
     is then on its way to the next), so every shape written is the robot at its pose: its tip
-    within 1 mm of the in-process rig's shape at the same configuration."""
+    within 1 mm of the in-process rig's shape at the same configuration. The controller is
+    also stalled once for 0.15 s (SIGSTOP) with no deadline miss allowed: the run is degraded,
+    and the collection says so (exit 3, ``run_degraded``) while keeping its shapes."""
+    import os
+    import signal
+    import time
+
+    from tests.test_supervision import _started
     from tests.test_system import _deploy
 
     deploy, _ = _deploy(tmp_path, cameras=True, control_period_s=0.05, cameras__fps=2.0,
                         poses__hold_s=0.3, poses__settle_s=0.2,
                         controller__max_speed_beta_m_s=0.05,
-                        controller__max_speed_alpha_rad_s=3.0)
+                        controller__max_speed_alpha_rad_s=3.0,
+                        run__max_deadline_miss_fraction=0.0,
+                        motor_driver__watchdog_s=0.5)  # the stall must not trip it
     system, local = tmp_path / "system.json", tmp_path / "local.json"
     run_dir = tmp_path / "collect"
-    p = _ctr("calibrate", "collect", "--deploy", str(deploy), "--configs", "16", "--mode",
-             "realtime", "--run-dir", str(run_dir), "--out", str(system))
+    collect = subprocess.Popen(
+        [sys.executable, "-m", "services.cli", "calibrate", "collect", "--deploy", str(deploy),
+         "--configs", "16", "--mode", "realtime", "--run-dir", str(run_dir), "--out",
+         str(system)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        _started(run_dir)
+        time.sleep(3.0)
+        controller = json.loads((run_dir / "pids.json").read_text())["controller"]
+        os.kill(controller, signal.SIGSTOP)
+        time.sleep(0.15)
+        os.kill(controller, signal.SIGCONT)
+        out, err = collect.communicate(timeout=300)
+    finally:
+        if collect.poll() is None:
+            collect.kill()
     q = _ctr("calibrate", "collect", "--in-process", "--deploy", str(deploy), "--configs", "16",
              "--out", str(local))
     assert q.returncode == 0, q.stderr
@@ -229,8 +251,10 @@ def test_a_realtime_collection_takes_each_shape_while_its_pose_is_held(tmp_path:
         "no frame while it was held") for i in (0, 1))
     print(f"realtime collection: {len(got['samples'])} of 16 shapes kept "
           f"(in process: {len(ref['samples'])}); {late} camera-poses without a frame in the "
-          f"hold; exit {p.returncode}")
-    assert p.returncode in (0, 3), p.stdout + p.stderr
+          f"hold; exit {collect.returncode}")
+    assert collect.returncode == 3, out + err
+    assert "deadline misses" in got["source"]["run_degraded"], got["source"]
+    assert "run_failed" not in got["source"] and "was degraded" in err
     assert got["samples"], got["skipped"]
     ref_q = np.array([r["q"] for r in ref["samples"]])
     errs = []
