@@ -62,6 +62,8 @@ def run(ctx: Context) -> int:
         row_solver=pool)
     traj = ctx.deploy.desired_trajectory(ctx.robot, ctx.q0)
     poses = ctx.deploy.pose_schedule(ctx.robot, ctx.q0) if cfg.task == "poses" else None
+    for i, why in (poses.skipped.items() if poses is not None else ()):
+        ctx.log.warning("pose %d skipped: %s", i, why)
     guess = [None]  # the model's last solution, poses task (warm start)
     springs = tuple(ctx.deploy.plant.springs)  # known springs at the tip: part of the model
     tips = ctx.inbox(ctx.keys.measured_cp, TipMeasurement)
@@ -151,7 +153,8 @@ def run(ctx: Context) -> int:
     if not ctx.wait_for_start():
         return 0
     ctx.log.info("running %s for %d steps (%d model workers)",
-                 cfg.law if poses is None else f"{len(poses.targets)} poses", K,
+                 cfg.law if poses is None else
+                 f"{len(poses.targets) - len(poses.skipped)} poses", K,
                  len(pool.workers()))
     misses = 0
     lockstep = ctx.mode == "lockstep"

@@ -270,15 +270,16 @@ def test_a_realtime_collection_takes_each_shape_while_its_pose_is_held(tmp_path:
 
 
 def test_a_plant_that_cannot_follow_ends_the_collection_and_keeps_its_shapes(tmp_path: Path):
-    """A 3 N/m spring pulls the simulated robot across a fold on the way to the third pose,
-    onto a branch with no spring equilibrium: the plant stops the run within 1 s of simulated
-    time (exit 1, the plant named), and the shapes taken before are written, the run's failure
-    beside them."""
+    """Unguarded (``[controller] min_margin = 0``), a 3 N/m spring pulls the simulated robot
+    across a fold on the way to the third pose, onto a branch with no spring equilibrium: the
+    plant stops the run within 1 s of simulated time (exit 1, the plant named), and the shapes
+    taken before are written, the run's failure beside them."""
     from ctr_common.model.springs import Spring
     from tests.test_system import _deploy
 
     spring = Spring(anchor_m=(0.05, 0.0, 0.16), stiffness_n_per_m=3.0)
-    deploy, _ = _deploy(tmp_path, cameras=True, plant__springs=(spring,))
+    deploy, _ = _deploy(tmp_path, cameras=True, plant__springs=(spring,),
+                        controller__min_margin=0.0)
     out, run_dir = tmp_path / "shapes.json", tmp_path / "collect"
     p = _ctr("calibrate", "collect", "--deploy", str(deploy), "--configs", "6", "--run-dir",
              str(run_dir), "--out", str(out))
@@ -294,3 +295,32 @@ def test_a_plant_that_cannot_follow_ends_the_collection_and_keeps_its_shapes(tmp
     log = (run_dir / "logs" / "plant.log").read_text()
     fails = [ln for ln in log.splitlines() if "plant fault" in ln]
     assert 1 <= len(fails) <= 25  # stopped after 1 s of simulated time (20 ticks), not later
+
+
+def test_the_pose_guard_keeps_the_robot_off_the_fold_the_spring_would_pull_it_across(
+        tmp_path: Path):
+    """The same spring and poses with the shipped guard (``min_margin`` 0.1): the nominal
+    model, walked along the schedule with the known spring, finds the margin falling below
+    the floor on the way to poses 2 and 4, so the robot never goes there. The run completes
+    (exit 0), the plant never fails, and the two poses are listed as not visited, with the
+    margin the model predicted."""
+    from ctr_common.model.springs import Spring
+    from tests.test_system import _deploy
+
+    spring = Spring(anchor_m=(0.05, 0.0, 0.16), stiffness_n_per_m=3.0)
+    deploy, _ = _deploy(tmp_path, cameras=True, plant__springs=(spring,))
+    out, run_dir = tmp_path / "shapes.json", tmp_path / "collect"
+    p = _ctr("calibrate", "collect", "--deploy", str(deploy), "--configs", "6", "--run-dir",
+             str(run_dir), "--out", str(out))
+    assert p.returncode == 0, p.stdout + p.stderr
+    doc = json.loads(out.read_text())
+    guarded = [why for why in doc["skipped"] if "not visited" in why]
+    print(f"guarded collection: {len(doc['samples'])} shapes; {guarded}")
+    assert [why.split(":")[0] for why in guarded] == ["pose 2", "pose 4"], doc["skipped"]
+    assert all("stability margin falls to 0.0" in why for why in guarded)
+    assert doc["samples"] and "run_failed" not in doc["source"]
+    res = json.loads((run_dir / "results.json").read_text())
+    assert res["completed"] and res["controllers"]["poses"]["limit_violations"] == 0
+    assert "plant fault" not in (run_dir / "logs" / "plant.log").read_text()
+    ctl = (run_dir / "logs" / "controller.log").read_text()
+    assert "pose 2 skipped: the model's stability margin" in ctl

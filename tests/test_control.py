@@ -430,3 +430,43 @@ def test_a_pose_schedule_keeps_eq17_and_the_speeds_and_reaches_every_pose():
     with pytest.raises(ValueError, match="pose 2"):
         pose_schedule(robot, q0, bad, period_s=T, max_speed_beta_m_s=vb,
                       max_speed_alpha_rad_s=va, settle_s=0.3, hold_s=0.5)
+
+
+def _margins_along(model, rows) -> np.ndarray:
+    sol, out = model.solve(rows[0]), []
+    for q in rows:
+        sol = model.solve(q, guess=sol.guess)
+        assert sol.converged and not sol.snapped
+        out.append(sol.margin)
+    return np.array(out)
+
+
+def test_the_pose_guard_skips_a_pose_whose_path_the_model_finds_unstable():
+    """Two fully overlapping tubes just below their snapping threshold (lambda = 0.9 pi^2/4):
+    the margin falls towards 0 as their relative angle nears pi (0.057 at 3.1 rad). Asked for
+    relative angles 1.0, 3.1 and -1.0 rad, the unguarded schedule turns to 3.1 rad through
+    margins below the 0.1 floor; the guarded one skips that pose, names the margin it would
+    reach, and goes from the first pose straight to the third, never below the floor."""
+    from ctr_common.control.poses import pose_schedule
+    from ctr_common.model.mechanics import Model
+    from tests.builders import two_tube_robot
+
+    robot = two_tube_robot(0.9 * np.pi**2 / 4)
+    model = Model(robot)
+    q0 = np.zeros(4)
+    poses = np.array([[0, 0, 0, 1.0], [0, 0, 0, 3.1], [0, 0, 0, -1.0]])
+    kw = dict(period_s=0.05, max_speed_beta_m_s=0.02, max_speed_alpha_rad_s=2.0,
+              settle_s=0.1, hold_s=0.1)
+    free = pose_schedule(robot, q0, poses, **kw)
+    assert free.skipped == {} and _margins_along(model, free.q).min() < 0.06  # 0.057
+    s = pose_schedule(robot, q0, poses, model=model, min_margin=0.1, **kw)
+    assert list(s.skipped) == [1], s.skipped
+    assert "stability margin falls to 0.057 on its path (floor 0.1)" in s.skipped[1]
+    assert s.announce[1] == -1 and s.announce[0] >= 0 and s.announce[2] > s.announce[0]
+    assert s.pose_announced_at(-1) is None
+    assert _margins_along(model, s.q).min() >= 0.1
+    np.testing.assert_array_equal(s.targets[2], poses[2])
+    np.testing.assert_array_equal(s.targets[1], s.targets[0])  # where the robot stayed
+    assert len(s.q) < len(free.q)
+    with pytest.raises(ValueError, match="min_margin"):
+        pose_schedule(robot, q0, poses, model=model, min_margin=1.0, **kw)

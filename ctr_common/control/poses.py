@@ -16,18 +16,29 @@ straight line between two configurations that satisfy them satisfies them too. E
 takes as many control periods as its slowest joint needs at the given speeds. At ``q`` the
 robot waits ``settle_s`` and is then held ``hold_s`` with the pose announced.
 
+With a ``model``, the path is walked on it first (warm solves row by row from the start, the
+branch the robot follows, known tip ``springs`` included): a pose whose path makes the model
+snap, fail, or fall below the stability margin ``min_margin`` is skipped, the robot staying
+where it was, and the reason is kept in :attr:`PoseSchedule.skipped`. The same floor keeps the
+steering laws' steps (``[controller] min_margin``).
+
 Units: beta in m, alpha in rad, times in s; ``q = [beta_1..n, alpha_1..n]``.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from ctr_common.control.limits import eq17_violation_m
 from ctr_common.model.robot import Robot
+
+if TYPE_CHECKING:
+    from ctr_common.model.mechanics import Model, Solution
 
 __all__ = ["PoseSchedule", "pose_schedule", "spread_configurations"]
 
@@ -73,8 +84,10 @@ class PoseSchedule:
     """The joint command of every control tick of a pose sequence.
 
     ``q``: (K, 2n) command of tick k; ``targets``: (P, 2n) the poses as commanded (angles
-    continuous, equal to the requested ones modulo 2 pi); ``announce``: (P,) the tick from
-    which pose i is held and announced; ``hold_ticks``: how many ticks it is held from there.
+    continuous, equal to the requested ones modulo 2 pi; a skipped pose's row is where the
+    robot stayed); ``announce``: (P,) the tick from which pose i is held and announced (-1:
+    skipped); ``hold_ticks``: how many ticks it is held from there; ``skipped``: pose index
+    -> why the model guard left it out.
     """
 
     q: np.ndarray
@@ -82,6 +95,7 @@ class PoseSchedule:
     announce: np.ndarray
     hold_ticks: int
     period_s: float
+    skipped: dict[int, str] = field(default_factory=dict)
 
     @property
     def ticks(self) -> int:
@@ -97,16 +111,21 @@ class PoseSchedule:
 
     def pose_announced_at(self, k: int) -> int | None:
         """The index of the pose whose hold starts at tick ``k``, or None."""
+        if k < 0:
+            return None
         hit = np.nonzero(self.announce == int(k))[0]
         return int(hit[0]) if len(hit) else None
 
 
 def pose_schedule(robot: Robot, q_start: np.ndarray, poses: np.ndarray, *, period_s: float,
                   max_speed_beta_m_s: float, max_speed_alpha_rad_s: float,
-                  settle_s: float, hold_s: float) -> PoseSchedule:
+                  settle_s: float, hold_s: float, model: Model | None = None,
+                  min_margin: float = 0.1, springs: Sequence = ()) -> PoseSchedule:
     """The schedule that takes the robot from ``q_start`` through ``poses`` (P, 2n) in turn
-    (the module text says how). ValueError naming the pose when one is outside eq. 17 or
-    the tip order, or is not finite; the speeds and times must be > 0 (``settle_s`` >= 0)."""
+    (the module text says how; with ``model``, poses whose path the model finds unstable are
+    skipped). ValueError naming the pose when one is outside eq. 17 or the tip order, or is
+    not finite, or when the model cannot solve ``q_start``; the speeds and times must be > 0
+    (``settle_s`` >= 0), ``min_margin`` in [0, 1)."""
     n = robot.n
     q_start = np.asarray(q_start, dtype=float).reshape(-1)
     poses = np.asarray(poses, dtype=float)
@@ -123,6 +142,9 @@ def pose_schedule(robot: Robot, q_start: np.ndarray, poses: np.ndarray, *, perio
         if not robot.within_limits(p[:n]):
             raise ValueError(f"pose {i}: beta = {np.round(p[:n], 6).tolist()} m is outside "
                              "eq. 17 or the tip order")
+    if not 0.0 <= min_margin < 1.0:
+        raise ValueError(f"min_margin must be in [0, 1), got {min_margin}")
+    walk = None if model is None else _Walk(model, q_start, min_margin, springs)
     step = np.concatenate([np.full(n, max_speed_beta_m_s), np.full(n, max_speed_alpha_rad_s)])
     step = step * period_s
 
@@ -137,8 +159,9 @@ def pose_schedule(robot: Robot, q_start: np.ndarray, poses: np.ndarray, *, perio
     settle = math.ceil(settle_s / period_s - 1e-9)
     hold = max(1, math.ceil(hold_s / period_s - 1e-9))
     here = q_start.copy()
-    targets, announce = [], []
-    for p in poses:
+    targets, announce, skipped = [], [], {}
+    for i, p in enumerate(poses):
+        first, came_from = len(rows), here
         aligned = here.copy()
         aligned[n:] = here[n]
         here = line(here, aligned) if not np.array_equal(here, aligned) else here
@@ -148,10 +171,55 @@ def pose_schedule(robot: Robot, q_start: np.ndarray, poses: np.ndarray, *, perio
         target = moved.copy()
         target[n:] = common + _wrap(p[n:] - p[n])
         here = line(here, target)
+        why = walk.along(rows[first:]) if walk is not None else ""
+        if why:  # the robot stays where it was; the next pose starts from there
+            del rows[first:]
+            here = came_from
+            skipped[i] = why
+            targets.append(came_from.copy())
+            announce.append(-1)
+            continue
         rows.extend([target] * settle)
         announce.append(len(rows))
         rows.extend([target] * hold)
         targets.append(target)
+    if not rows:  # every pose skipped: the robot holds its start for one tick
+        rows.append(q_start.copy())
     return PoseSchedule(q=np.array(rows), targets=np.array(targets),
                         announce=np.array(announce, dtype=int), hold_ticks=hold,
-                        period_s=float(period_s))
+                        period_s=float(period_s), skipped=skipped)
+
+
+class _Walk:
+    """The model carried along the robot's path: warm solves from the last accepted row, so
+    it stays on the robot's branch; a path is accepted only whole."""
+
+    def __init__(self, model: Model, q_start: np.ndarray, min_margin: float,
+                 springs: Sequence) -> None:
+        from ctr_common.model.springs import solve_with_springs
+
+        self.model, self.floor, self.springs = model, float(min_margin), tuple(springs)
+        self._solve = solve_with_springs
+        sol = self._solve(model, q_start, self.springs)
+        if not sol.converged:
+            raise ValueError(f"the model cannot solve the start configuration: {sol.reason}")
+        self.sol: Solution = sol
+
+    def along(self, rows: list[np.ndarray]) -> str:
+        """Why the path through ``rows`` is not safe on the model ("" when it is; then the
+        walk moves to its end)."""
+        sol = self.sol
+        for k, q in enumerate(rows):
+            if k and np.array_equal(q, rows[k - 1]):
+                continue
+            sol = self._solve(self.model, q, self.springs, sol.guess)
+            if not sol.converged:
+                return f"the model cannot solve its path ({sol.reason})"
+            if sol.snapped:
+                return (f"the model snaps on its path (tip jump "
+                        f"{1e3 * float(sol.tip_jump):.1f} mm)")
+            if sol.margin < self.floor:
+                return (f"the model's stability margin falls to {sol.margin:.3f} on its path "
+                        f"(floor {self.floor:g})")
+        self.sol = sol
+        return ""

@@ -425,9 +425,11 @@ class DeployConfig:
 
     def pose_schedule(self, robot=None, q0=None):
         """The ``[poses]`` schedule from ``q0`` (default: the deploy's start) at the control
-        period and the controller's speed limits
-        (:class:`ctr_common.control.poses.PoseSchedule`)."""
+        period and the controller's speed limits, guarded by the nominal model with the known
+        springs at ``[controller] min_margin`` (0: unguarded)
+        (:class:`ctr_common.control.poses.PoseSchedule`; about 1 s of solves for 25 poses)."""
         from ctr_common.control.poses import pose_schedule, spread_configurations
+        from ctr_common.model.mechanics import Model
 
         robot = robot or self.robot_design()
         p, c = self.poses, self.controller
@@ -436,7 +438,9 @@ class DeployConfig:
                              period_s=self.run.control_period_s,
                              max_speed_beta_m_s=c.max_speed_beta_m_s,
                              max_speed_alpha_rad_s=c.max_speed_alpha_rad_s,
-                             settle_s=p.settle_s, hold_s=p.hold_s)
+                             settle_s=p.settle_s, hold_s=p.hold_s,
+                             model=Model(robot) if c.min_margin > 0 else None,
+                             min_margin=c.min_margin, springs=self.plant.springs)
 
     def start_q(self) -> np.ndarray:
         """Where the run starts, ``[beta (m), alpha (rad)]``: ``[robot] start_*`` if given,
