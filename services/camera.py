@@ -170,12 +170,14 @@ def run(ctx: Context) -> int:
             if background[0] is None:
                 background[0] = render_frame(true_cam, noise_std=cfg.noise_std_grey,
                                              rng=seed + 999_983)
-            line, marker = view_centreline(model, image, background[0], detector=detector)
-            msg.line_px = line.reshape(-1, 2)
-            if marker is not None:
-                msg.marker_px = marker
-            if len(line) < 2:
-                msg.status, msg.reason = "NO_LINE", f"{len(line)} centreline points found"
+            view = view_centreline(model, image, background[0], detector=detector)
+            msg.line_px = view.line_px.reshape(-1, 2)
+            if view.marker_px is not None:
+                msg.marker_px = view.marker_px
+            if len(view.line_px) < 2:
+                msg.status, msg.reason = "NO_LINE", view.reaches_marker()
+            elif view.marker_px is not None and view.reaches_marker():
+                msg.status, msg.reason = "SHORT_OF_MARKER", view.reaches_marker()
         ctx.publish(centreline_key, msg)
 
     recorded = [0, 0]  # JPEG bytes and frames recorded

@@ -82,9 +82,9 @@ def run(ctx: Context) -> int:
             return skip(req.pose, f"the cameras found {len(pts)} backbone points")
         marker = triangulate_points(cams, [a.marker_px[None], b.marker_px[None]])[0][0]
         gap = float(np.linalg.norm(pts[-1] - marker))
-        if gap > TIP_MATCH_M:
-            return skip(req.pose, f"the backbone found does not reach the tip marker "
-                                  f"({1e3 * gap:.1f} mm short)")
+        if gap > TIP_MATCH_M:  # the marker's pair was refused (its views disagree)
+            return skip(req.pose, f"the tip marker was not triangulated with the backbone "
+                                  f"(the backbone ends {1e3 * gap:.1f} mm from it)")
         force = spring_force(springs, marker)  # zero without springs
         samples.append({"q": req.q_measured.tolist(), "force_n": force.tolist(),
                         "backbone_m": pts.tolist()})

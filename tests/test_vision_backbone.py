@@ -10,9 +10,11 @@ from ctr_common.vision.backbone import (
     backbone_from_images,
     backbone_from_pairs,
     backbone_from_points_file,
+    backbone_from_views,
     base_frame_from_backbone,
     load_point_pairs,
     save_point_pairs,
+    view_centreline,
 )
 from ctr_common.vision.camera import default_grid_pose, two_orthogonal_cameras
 from ctr_common.vision.render import example_robot, render_frame
@@ -87,6 +89,34 @@ def test_backbone_found_automatically_in_rendered_frames():
     # no robot: nothing found
     none = backbone_from_images(CAMS[0], empty[0], empty[0], CAMS[1], empty[1], empty[1])
     assert none.shape == (0, 3)
+
+
+def test_a_view_whose_centreline_stops_short_of_the_marker_says_so():
+    """Whole robot: each view's line ends 1-2 px from the disc cut out around the marker. The
+    innermost tube's last 30 mm unseen (not rendered, as when it is lost against the
+    background) while the marker stays at the tip: the line ends far short of it, and the view
+    says so, where the old check (the backbone's last point against the marker it was given)
+    could not."""
+    kw = dict(grid_pose=default_grid_pose(), noise_std=2.0)
+    empty = [render_frame(c, rng=2, **kw) for c in CAMS]
+    whole = [view_centreline(c, render_frame(c, backbones=BACKBONES, tube_diameters_m=DIAMETERS,
+                                             tip_m=TIP, rng=1, **kw), e)
+             for c, e in zip(CAMS, empty, strict=True)]
+    inner = BACKBONES[0]                             # innermost first: it reaches the tip
+    to_tip = np.cumsum(np.linalg.norm(np.diff(inner, axis=0), axis=1)[::-1])[::-1]
+    lost = [inner[:-1][to_tip > 0.030], *BACKBONES[1:]]  # its last 30 mm unseen
+    cut = [view_centreline(c, render_frame(c, backbones=lost, tube_diameters_m=DIAMETERS,
+                                           tip_m=TIP, rng=1, **kw), e)
+           for c, e in zip(CAMS, empty, strict=True)]
+    print("short of the marker (px): whole", [round(v.short_px, 1) for v in whole],
+          "; 30 mm of the inner tube unseen", [round(v.short_px, 1) for v in cut])
+    assert all(v.reaches_marker() == "" and v.short_px < 4.0 for v in whole)
+    assert all(v.reaches_marker(max_short_px=4.0) == "" for v in whole)
+    assert any("short of the tip marker" in v.reaches_marker() for v in cut)
+    # the backbone built from the short lines still ends at the marker: no 3-D check sees it
+    pts = backbone_from_views(CAMS[0], cut[0].line_px, cut[0].marker_px, CAMS[1],
+                              cut[1].line_px, cut[1].marker_px)
+    assert np.linalg.norm(pts[-1] - TIP) < 0.3e-3
 
 
 def test_robot_base_relative_to_the_grid_from_clicked_points():

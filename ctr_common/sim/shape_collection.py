@@ -8,14 +8,17 @@ their angles in small steps, so that the plant and the fit land on the same bran
 configuration where the plant snaps on the way is skipped and named). Once there, both
 cameras of ``[cameras]`` render the robot and an empty scene (sensor noise and seeds from
 ``[cameras]``), and the backbone is triangulated automatically from the two frames
-(:func:`ctr_common.vision.backbone.backbone_from_images`) with the cameras as their start-up
-grid calibration finds them; a sample whose backbone does not end at the tip marker (seen
-by both cameras, within 1 mm) is skipped. Every ``loaded_every``-th sample carries a known
-tip load (a hanging weight; with ``[plant] springs`` the sample's ``force_n`` is the whole
-tip force, springs included, as a dead load for the fit). A loaded sample holds its load from
-the aligned configuration on, while the fit's cold solve ramps the load with the rotation:
-the two paths usually end on the same branch, which the fit's residual would show if they did
-not. The result is a ``ctr-shapes/1`` document.
+(:func:`ctr_common.vision.backbone.view_centreline` and ``backbone_from_views``) with the
+cameras as their start-up grid calibration finds them. A sample is skipped when a camera
+does not see the tip marker, when a view's centreline ends short of it (more than
+``MAX_SHORT_PX`` from the disc cut out around it: part of the robot unseen), or when the
+marker's two views disagree so that it is not triangulated with the backbone. Every
+``loaded_every``-th sample carries a known tip load (a hanging weight; with ``[plant]
+springs`` the sample's ``force_n`` is the whole tip force, springs included, as a dead load
+for the fit). A loaded sample holds its load from the aligned configuration on, while the
+fit's cold solve ramps the load with the rotation: the two paths usually end on the same
+branch, which the fit's residual would show if they did not. The result is a
+``ctr-shapes/1`` document.
 """
 
 from __future__ import annotations
@@ -39,7 +42,7 @@ def collect_shapes(deploy, count: int = 25, *, seed: int = 1, loaded_every: int 
     """A ``ctr-shapes/1`` document of ``count`` samples of the deploy's simulated rig (a
     :class:`ctr_common.runtime.config.DeployConfig`; rendered cameras only), and what was
     skipped under ``"skipped"``."""
-    from ctr_common.vision.backbone import backbone_from_images
+    from ctr_common.vision.backbone import backbone_from_views, view_centreline
     from ctr_common.vision.calibrate import startup_extrinsics
     from ctr_common.vision.camera import rig_camera
     from ctr_common.vision.detect import MarkerDetector
@@ -100,20 +103,27 @@ def collect_shapes(deploy, count: int = 25, *, seed: int = 1, loaded_every: int 
                   for i, c in enumerate(true_cams)]
         empty = [render_frame(c, noise_std=cams_cfg.noise_std_grey, rng=rng + 17 * i + 5)
                  for i, c in enumerate(true_cams)]
-        pts = backbone_from_images(seen_cams[0], frames[0], empty[0], seen_cams[1],
-                                   frames[1], empty[1], detector=detector)
+        views = [view_centreline(c, f, e, detector=detector)
+                 for c, f, e in zip(seen_cams, frames, empty, strict=True)]
+        # each view's line must end at the marker, and the marker be seen by both cameras
+        if not all(v.marker_px is not None for v in views):
+            skipped.append(f"configuration {k}: a camera does not see the tip marker")
+            continue
+        short = [f"camera {i}: {v.reaches_marker()}" for i, v in enumerate(views)
+                 if v.reaches_marker()]
+        if short:
+            skipped.append(f"configuration {k}: " + "; ".join(short))
+            continue
+        (la, ma, _), (lb, mb, _) = views
+        pts = backbone_from_views(seen_cams[0], la, ma, seen_cams[1], lb, mb)
         if len(pts) < 3:
             skipped.append(f"configuration {k}: the cameras found {len(pts)} backbone points")
             continue
-        # the last point must be the tip: the marker, seen by both cameras
-        dets = [detector.detect(f) for f in frames]
-        if not all(d.ok and d.centroid_px is not None for d in dets):
-            skipped.append(f"configuration {k}: a camera does not see the tip marker")
-            continue
-        marker_m = triangulate_points(seen_cams, [d.centroid_px[None] for d in dets])[0][0]
+        marker_m = triangulate_points(seen_cams, [ma[None], mb[None]])[0][0]
         if float(np.linalg.norm(pts[-1] - marker_m)) > 1e-3:
-            skipped.append(f"configuration {k}: the backbone found does not reach the tip "
-                           f"marker ({1e3 * np.linalg.norm(pts[-1] - marker_m):.1f} mm short)")
+            skipped.append(f"configuration {k}: the tip marker was not triangulated with the "
+                           f"backbone (the backbone ends "
+                           f"{1e3 * np.linalg.norm(pts[-1] - marker_m):.1f} mm from it)")
             continue
         samples.append({"q": st.q.tolist(), "force_n": st.force_n.tolist(),
                         "backbone_m": pts.tolist()})

@@ -14,8 +14,10 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 from collections.abc import Sequence
 from pathlib import Path
+from typing import NamedTuple
 
 import cv2
 import numpy as np
@@ -234,25 +236,58 @@ def match_epipolar(cam_a: CameraModel, line_a: np.ndarray, cam_b: CameraModel,
     return np.array(out_a).reshape(-1, 2), np.array(out_b).reshape(-1, 2)
 
 
+# A view's centreline must end at the tip marker: within this many pixels of the disc cut out
+# around it. A whole robot's line ends 0-6 px from it. One that ends farther misses part of
+# the robot (50 px: about 13 mm at the simulated rig's 3.9 px/mm), and its arc-length
+# fractions then match the other view's line at the wrong crossings of the epipolar lines:
+# on the simulated rig, 3 of the 4 views beyond 50 px gave points 2.8-5.9 mm from the
+# backbone on average, where whole views give about 1 mm (README, model calibration).
+MAX_SHORT_PX = 50.0
+
+
+class ViewCentreline(NamedTuple):
+    """One view's centreline (M, 2) px, ordered from the entry point; the tip marker's centre
+    (2,) px or None; and ``short_px``, how far the line ends from the disc cut out around the
+    marker (px; NaN without a marker or a line)."""
+
+    line_px: np.ndarray
+    marker_px: np.ndarray | None
+    short_px: float
+
+    def reaches_marker(self, max_short_px: float = MAX_SHORT_PX) -> str:
+        """"" when the line ends at the marker, else why not."""
+        if self.marker_px is None:
+            return "the tip marker is not seen"
+        if len(self.line_px) < 2:
+            return f"{len(self.line_px)} centreline points found"
+        if not self.short_px <= max_short_px:
+            return (f"the centreline ends {self.short_px:.1f} px short of the tip marker "
+                    f"(at most {max_short_px:g}): part of the robot is not seen")
+        return ""
+
+
 def view_centreline(cam: CameraModel, image: np.ndarray, background: np.ndarray,
                     base_m: Sequence[float] = (0.0, 0.0, 0.0), threshold: int = 20,
-                    detector: MarkerDetector | None = None
-                    ) -> tuple[np.ndarray, np.ndarray | None]:
-    """One view's part of :func:`backbone_from_images`: the robot's centreline (M, 2) px,
-    ordered from the projection of ``base_m`` (m, world; where the robot enters), and the tip
-    marker's centre (2,) px or None. The marker (found with ``detector``, default
-    :class:`MarkerDetector`) is cut out of the segment, so the line ends at the last tube."""
+                    detector: MarkerDetector | None = None) -> ViewCentreline:
+    """One view's part of :func:`backbone_from_images`: the robot's centreline ordered from the
+    projection of ``base_m`` (m, world; where the robot enters), the tip marker's centre, and
+    how far short of the marker the line ends (:class:`ViewCentreline`). The marker (found
+    with ``detector``, default :class:`MarkerDetector`) is cut out of the segment, so the line
+    ends at the last tube."""
     detector = detector or MarkerDetector()
     base = np.asarray(base_m, dtype=float).reshape(1, 3)
     mask = segment_robot(image, background, threshold)
     det = detector.detect(image)
-    marker = None
+    marker, r = None, 0
     if det.ok and det.centroid_px is not None:
         r = int(np.ceil(np.sqrt(det.area_px / np.pi))) + 3
         c = np.round(det.centroid_px).astype(int)
         cv2.circle(mask, (int(c[0]), int(c[1])), r, 0, -1)
         marker = np.asarray(det.centroid_px, dtype=float)
-    return centreline_2d(mask, cam.project(base)[0]), marker
+    line = centreline_2d(mask, cam.project(base)[0])
+    short = (float(np.linalg.norm(line[-1] - marker)) - r
+             if marker is not None and len(line) else math.nan)
+    return ViewCentreline(line, marker, short)
 
 
 def backbone_from_views(cam_a: CameraModel, line_a: np.ndarray, marker_a: np.ndarray | None,
@@ -284,7 +319,9 @@ def backbone_from_images(cam_a: CameraModel, image_a: np.ndarray, background_a: 
     segments and, when both views see it, its triangulated centre ends the backbone.
     """
     detector = detector or MarkerDetector()
-    line_a, mark_a = view_centreline(cam_a, image_a, background_a, base_m, threshold, detector)
-    line_b, mark_b = view_centreline(cam_b, image_b, background_b, base_m, threshold, detector)
+    line_a, mark_a, _ = view_centreline(cam_a, image_a, background_a, base_m, threshold,
+                                        detector)
+    line_b, mark_b, _ = view_centreline(cam_b, image_b, background_b, base_m, threshold,
+                                        detector)
     return backbone_from_views(cam_a, line_a, mark_a, cam_b, line_b, mark_b, n_points,
                                max_reprojection_px)
