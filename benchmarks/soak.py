@@ -6,8 +6,9 @@ latency look like over it? (issue target: < 5 MB growth per service over 10 min)
 Runs `ctr launch` in realtime with recording on (the default deploy, cameras optional),
 samples every process's resident memory (VmRSS, /proc) every 5 s by the PIDs the launcher
 writes, and reports per process: RSS after the first minute (warm-up: compilation, caches,
-first allocations), at the end, the growth between, and the slope (MB/min, least squares
-over the samples after warm-up). Then the run's deadline misses and the driver's messaging
+first allocations), at the run's end (the last sample while the controller lives: after it
+the launcher stops the services and merges the recordings, a peak printed apart), the growth
+between, and the slope (MB/min, least squares over the samples after warm-up). Then the run's deadline misses and the driver's messaging
 latency, and the machine's own stops (platform_stalls.py's SCHED_FIFO probes run beside it):
 the longest gaps between two published commands, each with how much of it the machine was
 stopped, so that a watchdog FAULT can be told apart from the system's own slowness. Run it
@@ -83,10 +84,13 @@ def main() -> int:
                 continue
             pids["launcher"] = proc.pid
             t = time.monotonic() - t_start
+            # "during the run": while the controller lives; the launcher then stops the
+            # services and merges the recordings, which is no growth of the run's
+            running = rss_mb(pids.get("controller", -1)) == rss_mb(pids.get("controller", -1))
             for name, pid in pids.items():
                 m = rss_mb(pid)
                 if m == m:
-                    samples.setdefault(name, []).append((t, m))
+                    samples.setdefault(name, []).append((t, m, running))
         proc.communicate()
     finally:
         if proc.poll() is None:
@@ -99,11 +103,11 @@ def main() -> int:
     print(f"{'process':<16}{'RSS @1 min':>12}{'RSS end':>10}{'growth':>9}{'MB/min':>9}")
     worst = 0.0
     for name, rows in sorted(samples.items()):
-        a = np.array(rows)
-        # after the first minute and until the run's end (the launcher then merges the
+        a = np.array(rows, dtype=float)
+        # after the first minute and while the controller runs (the launcher then merges the
         # recordings, which the run's growth is not; its peak is printed apart)
-        warm = a[(a[:, 0] >= 60.0) & (a[:, 0] <= duration + 1.0)]
-        after = a[a[:, 0] > duration + 1.0]
+        warm = a[(a[:, 0] >= 60.0) & (a[:, 2] > 0)]
+        after = a[(a[:, 0] >= 60.0) & (a[:, 2] == 0)]
         if len(warm) < 3:
             continue
         slope = np.polyfit(warm[:, 0] / 60.0, warm[:, 1], 1)[0]
