@@ -3,16 +3,16 @@ latency look like over it? (issue target: < 5 MB growth per service over 10 min)
 
     python benchmarks/soak.py [--minutes 10] [--cameras] [--period 0.05]
 
-Runs `ctr launch` in realtime with recording on (the default deploy, cameras optional),
-samples every process's resident memory (VmRSS, /proc) every 5 s by the PIDs the launcher
-writes, and reports per process: RSS after the first minute (warm-up: compilation, caches,
-first allocations), at the run's end (the last sample while the controller lives: after it
-the launcher stops the services and merges the recordings, a peak printed apart), the growth
-between, and the slope (MB/min, least squares over the samples after warm-up). Then the run's deadline misses and the driver's messaging
-latency, and the machine's own stops (platform_stalls.py's SCHED_FIFO probes run beside it):
-the longest gaps between two published commands, each with how much of it the machine was
-stopped, so that a watchdog FAULT can be told apart from the system's own slowness. Run it
-alone on the machine.
+Runs `ctr launch` in realtime with recording on (the default deploy, cameras optional), samples
+every process's resident memory (VmRSS, /proc) every 5 s by the PIDs the launcher writes, and
+reports per process: RSS after the first minute (warm-up: compilation, caches, first
+allocations), at the run's end (the last sample while the controller lives: after it the
+launcher stops the services and merges the recordings, a peak printed apart), the growth
+between, and the slope (MB/min, least squares over the samples after warm-up). Then the run's
+deadline misses and the driver's messaging latency, and the machine's own stops
+(platform_stalls.py's SCHED_FIFO probes run beside it): the longest gaps between two published
+commands, each with how much of it the machine was stopped, so that a watchdog FAULT can be
+told apart from the system's own slowness. Run it alone on the machine.
 """
 
 from __future__ import annotations
