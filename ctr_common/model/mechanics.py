@@ -9,9 +9,10 @@ Branches and snapping
 ---------------------
 The robot is multistable, so a solve is always *continued* from a known equilibrium:
 
-* warm (``guess=`` a previous solution's ``guess``): Newton from the previous unknowns; if that
-  fails, or converges with a non-positive margin, or jumps too far, the previous solution is
-  continued to the new configuration in adaptive steps;
+* warm (``guess=`` a previous solution's ``guess``): quasi-Newton from the previous unknowns and
+  residual Jacobian (docs/model.md §3.4; Newton if it does not converge); if that fails, or
+  converges with a non-positive margin, or jumps too far, the previous solution is continued
+  to the new configuration in adaptive steps;
 * cold (no guess): continued from the aligned, unloaded configuration of the same betas (all
   alpha equal, no twist: its equilibrium is known exactly) along the shortest rotation.
 
@@ -303,15 +304,21 @@ class Model:
         if len(guesses) != nb:
             raise ValueError(f"{len(guesses)} guesses for {nb} configurations")
         Z = np.array([self._z_from(gs) for gs in guesses])
-        out = self._run(Qv, Fs, Z.copy(), g)
-        sols = []
-        for b in range(nb):
-            if self._ok(out, b, Z[b], guesses[b].margin):
-                sol = self._make(out, b, Qv[b], Fs[b])
-            else:
-                self._calls = 0
-                sol = self._solve_warm(Qv[b], Fs[b], guesses[b], rec, g, skip_direct=True)
-            sols.append(sol)
+        # one compiled call per distinct guess: its B starts each row's quasi-Newton, as in solve
+        groups: dict[int, list[int]] = {}
+        for b, gs in enumerate(guesses):
+            groups.setdefault(id(gs), []).append(b)
+        sols: list[Solution | None] = [None] * nb
+        for rows in groups.values():
+            idx = np.array(rows)
+            out = self._run(Qv[idx], Fs[idx], Z[idx].copy(), g, chord=_quasi_from(guesses[rows[0]]))
+            for k, b in enumerate(rows):
+                if self._ok(out, k, Z[b], guesses[b].margin):
+                    sols[b] = self._make(out, k, Qv[b], Fs[b])
+                else:
+                    self._calls = 0
+                    sols[b] = self._solve_warm(Qv[b], Fs[b], guesses[b], rec, g,
+                                               skip_direct=True)
         return BatchSolution(sols)
 
     def solve_tips(self, Q, forces, guess: Guess, *, grid: np.ndarray | None = None,
@@ -696,7 +703,8 @@ class Model:
                     grid: np.ndarray, skip_direct: bool = False) -> Solution:
         z0 = self._z_from(guess)
         if not skip_direct:
-            out = self._run_one(q, f, z0, grid)
+            out = self._run(q[None, :], f[None, :], z0[None, :].copy(), grid,
+                            chord=_quasi_from(guess))
             if self._ok(out, 0, z0, guess.margin):
                 return self._make(out, 0, q, f)
         gq = np.asarray(guess.q, dtype=float)
@@ -718,6 +726,12 @@ class Model:
         return replace(landed, snapped=True, tip_jump=float(np.linalg.norm(landed.tip - before)),
                        details={**landed.details, "snap": reason,
                                 "tip_before": np.asarray(before).tolist()})
+
+
+def _quasi_from(guess: Guess) -> np.ndarray:
+    """The matrix a warm solve's quasi-Newton starts from: the guess's exact B (the kernel
+    uses it for the rows of its formulation, n or n + 2 unknowns, and Newton for the others)."""
+    return guess.B if guess.B is not None else _NO_B
 
 
 def _filled_b(Bb: np.ndarray, n: int) -> np.ndarray | None:

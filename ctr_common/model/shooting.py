@@ -616,17 +616,25 @@ def _det(A, M):
 @njit(cache=_CACHE, nogil=True)
 def _newton(tubes, alpha, beta, F, loaded, z, nz, ntan, Bfix, nseg, bounds, steps, present, keff,
             tol, max_iter, max_step, rec_s, rec_r, rec_x, ends, res, B, y, Y, KS, T, TY, TK,
-            out3):
-    """Damped Newton (ntan == nz: exact B each step) or chord (ntan == 0: fixed Bfix).
+            out3, want_b):
+    """Damped Newton (ntan == nz: exact B each step) or quasi-Newton from Bfix (ntan == 0).
 
-    z is updated in place to the last accepted iterate; out3 = (status, iterations, |res|);
-    returns the number of recorded nodes.
+    Quasi-Newton: residuals only, no tangents; the Jacobian starts as Bfix (a nearby
+    solution's exact B; not modified) and takes a Broyden rank-one update after each step.
+    With ``want_b`` (the caller needs B at the solution), a step that the last two residuals
+    predict to converge (the next max residual ~ mx^2 / mx_prev < tol) integrates the
+    tangents too: when it converges B is exact at the solution with no extra integration, and
+    when it does not the exact B replaces the updated one. z is updated in place to the last
+    accepted iterate; out3 = (status, iterations, |res|, 1.0 if B is exact at that iterate
+    else 0.0); returns the number of recorded nodes.
     """
     dz = np.empty(nz)
     zt = np.empty(nz)
     M = np.empty((nz, nz + 1))
     negres = np.empty(nz)
-    J = B if ntan == nz else Bfix
+    quasi = ntan == 0
+    J = Bfix.copy() if quasi else B
+    rprev = np.empty(nz)
     npts = integrate(tubes, alpha, beta, F, loaded, z, nz, ntan, nseg, bounds, steps, present,
                      keff, True, rec_s, rec_r, rec_x, ends, res, B, y, Y, KS, T, TY, TK, 0, NO_DH)
     nrm = 0.0
@@ -635,6 +643,8 @@ def _newton(tubes, alpha, beta, F, loaded, z, nz, ntan, Bfix, nseg, bounds, step
     nrm = math.sqrt(nrm)
     status = MAX_ITER
     it = 0
+    exact = ntan == nz
+    mx_prev = -1.0
     while True:
         if not math.isfinite(nrm):
             status = NONFINITE
@@ -649,6 +659,12 @@ def _newton(tubes, alpha, beta, F, loaded, z, nz, ntan, Bfix, nseg, bounds, step
             status = MAX_ITER
             break
         it += 1
+        tan = ntan
+        if quasi and want_b and mx_prev > 0.0 and mx * mx < 100.0 * tol * mx_prev:
+            tan = nz  # predicted to converge: B at the solution comes with it
+        mx_prev = mx
+        for j in range(nz):
+            rprev[j] = res[j]
         for j in range(nz):
             negres[j] = -res[j]
         d = lu_solve(J, negres, dz, M)
@@ -669,7 +685,7 @@ def _newton(tubes, alpha, beta, F, loaded, z, nz, ntan, Bfix, nseg, bounds, step
         for _ls in range(12 if ntan == nz else 1):
             for j in range(nz):
                 zt[j] = z[j] + t * dz[j]
-            npts = integrate(tubes, alpha, beta, F, loaded, zt, nz, ntan, nseg, bounds, steps,
+            npts = integrate(tubes, alpha, beta, F, loaded, zt, nz, tan, nseg, bounds, steps,
                              present, keff, True, rec_s, rec_r, rec_x, ends, res, B,
                              y, Y, KS, T, TY, TK, 0, NO_DH)
             nt = 0.0
@@ -678,7 +694,23 @@ def _newton(tubes, alpha, beta, F, loaded, z, nz, ntan, Bfix, nseg, bounds, step
             nt = math.sqrt(nt)
             if math.isfinite(nt) and nt < (1.0 - 1e-4 * t) * nrm:
                 accepted = True
+                exact = tan == nz
                 nrm = nt
+                if quasi and exact:
+                    for a in range(nz):
+                        for b in range(nz):
+                            J[a, b] = B[a, b]
+                elif quasi:  # Broyden: J += (dr - J s) s^T / (s^T s), s = t dz
+                    ss = 0.0
+                    for j in range(nz):
+                        ss += (t * dz[j]) ** 2
+                    if ss > 0.0:
+                        for a in range(nz):
+                            u = res[a] - rprev[a]
+                            for b in range(nz):
+                                u -= J[a, b] * t * dz[b]
+                            for b in range(nz):
+                                J[a, b] += u * t * dz[b] / ss
                 for j in range(nz):
                     z[j] = zt[j]
                 break
@@ -689,6 +721,7 @@ def _newton(tubes, alpha, beta, F, loaded, z, nz, ntan, Bfix, nseg, bounds, step
     out3[0] = status
     out3[1] = it
     out3[2] = nrm
+    out3[3] = 1.0 if exact else 0.0
     return npts
 
 
@@ -719,7 +752,7 @@ def solve_one(tubes, q, F, z, step_m, steps_override, tol, max_iter, max_step, f
     res = np.empty(nz)
     B = np.empty((nz, nz))
     ends = np.zeros(n, dtype=np.int64)
-    out3 = np.empty(3)
+    out3 = np.empty(4)
     have_B = False
     status = MAX_ITER
     npts = 0
@@ -727,8 +760,9 @@ def solve_one(tubes, q, F, z, step_m, steps_override, tol, max_iter, max_step, f
         z_keep = z[:nz].copy()
         npts = _newton(tubes, alpha, beta, F, loaded, z, nz, 0, Bchord, nseg, bounds, steps,
                        present, keff, tol, 8, max_step, rec_s, rec_r, rec_x, ends, res, B,
-                       y, Y, KS, T, TY, TK, out3)
+                       y, Y, KS, T, TY, TK, out3, want_margin)
         status = int(out3[0])
+        have_B = status == CONVERGED and out3[3] == 1.0
         if status != CONVERGED:
             for j in range(nz):
                 z[j] = z_keep[j]
@@ -736,7 +770,7 @@ def solve_one(tubes, q, F, z, step_m, steps_override, tol, max_iter, max_step, f
     if status != CONVERGED:
         npts = _newton(tubes, alpha, beta, F, loaded, z, nz, nz, B, nseg, bounds, steps,
                        present, keff, tol, max_iter, max_step, rec_s, rec_r, rec_x, ends, res,
-                       B, y, Y, KS, T, TY, TK, out3)
+                       B, y, Y, KS, T, TY, TK, out3, True)
         status = int(out3[0])
         have_B = True
     iters += int(out3[1])
