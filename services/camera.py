@@ -175,7 +175,7 @@ def run(ctx: Context) -> int:
             if view.marker_px is not None:
                 msg.marker_px = view.marker_px
             if len(view.line_px) < 2:
-                msg.status, msg.reason = "NO_LINE", view.reaches_marker()
+                msg.status, msg.reason = "NO_LINE", f"{len(view.line_px)} centreline points found"
             elif view.marker_px is not None and view.reaches_marker():
                 msg.status, msg.reason = "SHORT_OF_MARKER", view.reaches_marker()
         ctx.publish(centreline_key, msg)
