@@ -5,7 +5,8 @@ prints the device path on the first line of stdout (the launcher hands it to the
 driver), and runs until Ctrl-C or SIGTERM. With ``--link PATH`` the device is also reachable
 as the symlink PATH, and that name is printed instead: it stays valid across power cycles.
 SIGHUP power-cycles the board (``--off-s`` seconds without power; see
-``FirmwareEmulator.power_cycle``), the fault of a board that reboots mid-run. With
+``FirmwareEmulator.power_cycle``), the fault of a board that reboots mid-run; so, unlike most
+programs, it does not end when its terminal closes (stop it with Ctrl-C or SIGTERM). With
 ``--deploy``, the encoder scales are that deploy's ``[motor_driver] counts_per_m`` /
 ``counts_per_rad`` and the axes power up at its start configuration.
 """
@@ -86,11 +87,12 @@ def main(argv: Sequence[str] | None = None) -> int:
             wake.clear()
             if done_cycles < asked["cycles"] and not asked["stop"]:
                 done_cycles += 1
-                print(f"# power off for {args.off_s:g} s at {emu.positions_q().round(6)}",
-                      file=sys.stderr, flush=True)
+                print(f"# power off for {args.off_s:g} s", file=sys.stderr, flush=True)
                 device = emu.power_cycle(args.off_s)
-                print(f"# power on: {device}, flags clear, positions "
-                      f"{emu.positions_q().round(6)}", file=sys.stderr, flush=True)
+                off = emu.scales.to_q(emu.off_counts)
+                print(f"# power on: {device}, flags {emu.flags!r}; the axes stood at "
+                      f"{off.round(6)} at power off and read {emu.positions_q().round(6)}",
+                      file=sys.stderr, flush=True)
                 wake.set()  # another SIGHUP, or a stop, may have come meanwhile
         print(f"# served {sum(emu.requests.values())} requests, {emu.received_total} targets, "
               f"NAKs {dict(emu.naks)}, parser crc errors {emu.parser.crc_errors}",

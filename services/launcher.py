@@ -108,7 +108,8 @@ class Launcher:
             return None
         logs = self.run_dir / "logs"
         logs.mkdir(parents=True, exist_ok=True)
-        link = str((self.run_dir / "board").resolve())
+        # (not resolved: a leftover link of an earlier run in this folder would be followed)
+        link = str(self.run_dir.resolve() / "board")
         cmd = [sys.executable, "-m", "services.firmware_emulator", "--baud", str(md.baud),
                "--link", link, "--launcher-pid", str(os.getpid())]
         if self.deploy_path:

@@ -301,6 +301,14 @@ def test_watchdog_fault_is_latched_a_valid_command_does_not_re_enable_reset_does
 
 
 # ------------------------------------------------------------------ a board lost and back
+def _moving(d: MotorDriver, joints: list, emu: FirmwareEmulator, q: np.ndarray) -> None:
+    """Wait for the running driver's first joint state, command ``q`` (tick 0), and wait
+    until the board has a target."""
+    _wait(lambda: len(joints) > 0, what="the initial state")
+    d.on_command(JointCommand(q=q, tick=0))
+    _wait(lambda: emu.received_total > 0, what="a target on the board")
+
+
 def test_board_killed_and_back_stays_fault_not_enabled_until_reset():
     emu = FirmwareEmulator().start()
     axes = SerialAxes(SerialMotorBackend(KHADEM), emu.device_path, 115200)
@@ -308,9 +316,7 @@ def test_board_killed_and_back_stays_fault_not_enabled_until_reset():
     try:
         d, joints, _ = _driver(axes, lockstep=False, watchdog_s=2.0)
         with Running(d):
-            _wait(lambda: len(joints) > 0, what="the initial state")
-            d.on_command(JointCommand(q=Q0 + 0.2 * ALPHA1, tick=0))
-            _wait(lambda: emu.received_total > 0, what="a target on the board")
+            _moving(d, joints, emu, Q0 + 0.2 * ALPHA1)
             emu.stop()                                        # the board is gone
             _wait(lambda: d.safety.reason.startswith("axes: "), what="the link FAULT")
             assert d.safety.state == DriverState.FAULT
@@ -352,14 +358,16 @@ def test_a_power_cycled_board_is_found_again_by_its_link_and_must_be_reset(tmp_p
     try:
         d, joints, _ = _driver(axes, lockstep=False, watchdog_s=2.0)
         with Running(d):
-            _wait(lambda: len(joints) > 0, what="the initial state")
-            d.on_command(JointCommand(q=Q0 + 0.3 * ALPHA1, tick=0))
-            _wait(lambda: emu.received_total > 0, what="a target on the board")
+            _moving(d, joints, emu, Q0 + 0.3 * ALPHA1)
             time.sleep(0.02)                                  # moving when the power goes
             assert Flags.HOMED in emu.flags and Flags.ENABLED in emu.flags
             asked = dict(emu.requests)                        # counted across the cycle
-            emu.power_cycle(off_s=0.3)
-            assert emu.power_cycles == 1                      # (the pty number may be reused)
+            cycle = threading.Thread(target=emu.power_cycle, kwargs={"off_s": 0.3})
+            cycle.start()
+            _wait(lambda: emu.power_cycles == 1, what="the power off")
+            assert not link.is_symlink()                      # no name while it is off
+            cycle.join(timeout=5)
+            assert not cycle.is_alive()                       # (the pty number may be reused)
             assert str(link.resolve()) == emu.device_path
             assert emu.flags == Flags(0)                      # forgot enable and homing
             stood = emu.positions_q()
@@ -398,9 +406,7 @@ def test_reconnect_leaves_a_board_estop_latched_and_reset_reports_a_refusal(how)
     try:
         d, joints, _ = _driver(axes, lockstep=False, watchdog_s=2.0)
         with Running(d):
-            _wait(lambda: len(joints) > 0, what="the initial state")
-            d.on_command(JointCommand(q=Q0 + 0.2 * ALPHA1, tick=0))
-            _wait(lambda: emu.received_total > 0, what="a target on the board")
+            _moving(d, joints, emu, Q0 + 0.2 * ALPHA1)
             if how == "request":
                 axes.backend.estop()
             else:
@@ -490,3 +496,25 @@ def test_the_set_point_accelerates_and_stops_within_the_limits():
     step[2] = q0[2] + 0.05 * 0.05
     L.command(step, 0.0)
     assert np.array_equal(L.advance(0.05, 0.05), step)
+
+
+def test_results_count_one_fault_per_latch_whatever_its_reason_says_later():
+    """The statuses' changes as the launcher keeps them: a FAULT whose reason changes (the
+    board found again) is one FAULT with the later reason under ``then``; a new latch (its
+    hold starts anew) is another, even when the statuses of the reset between were lost."""
+    from ctr_common.runtime.messages import DriverStatus
+    from ctr_common.runtime.run_log import driver_faults
+
+    def st(state, reason, hold):
+        return DriverStatus(state=state, reason=reason, hold_since_s=hold)
+
+    changes = [st("DISABLED", "", -1.0), st("ENABLED", "", -1.0),
+               st("FAULT", "axes: link lost", 4.5),
+               st("FAULT", "axes reconnected after: axes: link lost; reset needed", 4.5),
+               st("FAULT", "watchdog: no command for 0.3 s", 9.0),    # the reset's were lost
+               st("ENABLED", "", -1.0), st("FAULT", "following error", 12.0)]
+    faults = driver_faults(changes)
+    assert [f["reason"] for f in faults] == ["axes: link lost", "watchdog: no command for 0.3 s",
+                                            "following error"]
+    assert faults[0]["then"] == ["axes reconnected after: axes: link lost; reset needed"]
+    assert [f["hold_since_s"] for f in faults] == [4.5, 9.0, 12.0]

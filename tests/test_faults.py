@@ -196,20 +196,28 @@ def test_a_tip_that_disagrees_with_the_encoders_holds_the_robot(tmp_path):
 
 
 
+def _signal_the_board(tmp_path, name: str, duration_s: float, after_s: float, sig):
+    """A realtime HIL run of ``duration_s`` whose emulated board process gets ``sig`` (SIGKILL:
+    it loses power for good; SIGHUP: it reboots) ``after_s`` into it: (launcher, run folder)."""
+    import os
+
+    deploy, _ = _deploy(tmp_path, base="hil", duration_s=duration_s)
+    run_dir = tmp_path / name
+    proc = _launch(deploy, run_dir, "--mode", "realtime")
+    _started(run_dir)
+    time.sleep(after_s)
+    pids = json.loads((run_dir / "pids.json").read_text())
+    os.kill(pids["firmware_emulator"], sig)
+    return proc, run_dir
+
+
 def test_the_board_killed_mid_run_latches_a_fault_and_the_run_says_so(tmp_path):
     """HIL in realtime: the emulated board's process is killed (a board that loses power).
     The driver loses the link and latches FAULT; the launcher stops the run naming the dead
     board; nothing is left running, and no joint state was outside eq. 17."""
-    import os
     import signal
 
-    deploy, _ = _deploy(tmp_path, base="hil", duration_s=20.0)
-    run_dir = tmp_path / "board-killed"
-    proc = _launch(deploy, run_dir, "--mode", "realtime")
-    _started(run_dir)
-    time.sleep(2.0)
-    pids = json.loads((run_dir / "pids.json").read_text())
-    os.kill(pids["firmware_emulator"], signal.SIGKILL)
+    proc, run_dir = _signal_the_board(tmp_path, "board-killed", 20.0, 2.0, signal.SIGKILL)
     rc, out, err = _finish(proc, timeout=120)
     assert rc == 1 and "firmware_emulator died" in out + err, out + err
     res = json.loads((run_dir / "results.json").read_text())
@@ -228,18 +236,11 @@ def test_the_board_power_cycled_mid_run_is_found_again_and_the_run_resumes_after
     with it. ``ctr driver reset`` enables and homes the board, and the run goes on to its
     end. The run says what happened (exit 1, the axes FAULT named), the joints measured across
     the reboot do not jump, and no joint state was outside eq. 17."""
-    import os
     import signal
     import subprocess
     import sys
 
-    deploy, _ = _deploy(tmp_path, base="hil", duration_s=16.0)
-    run_dir = tmp_path / "board-rebooted"
-    proc = _launch(deploy, run_dir, "--mode", "realtime")
-    _started(run_dir)
-    time.sleep(3.0)
-    pids = json.loads((run_dir / "pids.json").read_text())
-    os.kill(pids["firmware_emulator"], signal.SIGHUP)
+    proc, run_dir = _signal_the_board(tmp_path, "board-rebooted", 16.0, 3.0, signal.SIGHUP)
     drv_log = run_dir / "logs" / "motor_driver.log"
     deadline = time.monotonic() + 30
     while "axes back" not in drv_log.read_text() and time.monotonic() < deadline:
@@ -261,9 +262,8 @@ def test_the_board_power_cycled_mid_run_is_found_again_and_the_run_resumes_after
     emu_log = (run_dir / "logs" / "firmware_emulator.log").read_text()
     assert "power off for 1 s" in emu_log and "power on" in emu_log, emu_log
     assert "FAULT cleared" in drv_log.read_text()
-    off = re.search(r"power off for 1 s at \[([^\]]*)\]", emu_log)
-    on = re.search(r"power on: .*positions \[([^\]]*)\]", emu_log)
-    assert off and on and off.group(1).split() == on.group(1).split(), emu_log  # encoders
+    stood = re.search(r"stood at \[([^\]]*)\] at power off and read \[([^\]]*)\]", emu_log)
+    assert stood and stood.group(1).split() == stood.group(2).split(), emu_log  # encoders
     log = np.load(run_dir / "run_log.npz")
     assert log["t"][-1] > 14.0                       # commanded again after the reset
     held = int(np.argmax(np.diff(log["t"])))          # the rows either side of the hold

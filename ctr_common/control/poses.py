@@ -218,7 +218,7 @@ class _Walk:
             if sol.snapped:
                 return (f"the model snaps on its path (tip jump "
                         f"{1e3 * float(sol.tip_jump):.1f} mm)")
-            if sol.margin < self.floor:
+            if not sol.margin >= self.floor:  # (NaN: no usable margin, refused too)
                 return (f"the model's stability margin falls to {sol.margin:.3f} on its path "
                         f"(floor {self.floor:g})")
         self.sol = sol

@@ -147,6 +147,7 @@ class FirmwareEmulator:
         self.baud = int(baud)
         self.link = os.fspath(link) if link is not None else None
         self.power_cycles = 0
+        self.off_counts: tuple[int, ...] | None = None   # where the axes stood at power off
 
         self.flags = Flags(0)
         self.window = SequenceWindow()
@@ -212,7 +213,7 @@ class FirmwareEmulator:
         return self
 
     def _point_link(self) -> None:
-        """``link`` -> the current device, replaced atomically (never a moment without it)."""
+        """``link`` -> the current device, replaced atomically."""
         assert self.link is not None
         tmp = f"{self.link}.{os.getpid()}.tmp"
         with contextlib.suppress(FileNotFoundError):
@@ -225,6 +226,10 @@ class FirmwareEmulator:
         device (idempotent). A driver that has the device open sees the link go away (EIO),
         as when a USB board is unplugged."""
         self._close_device()
+        self._unlink()
+
+    def _unlink(self) -> None:
+        """Remove ``link`` if it still points at this emulator's device."""
         if self.link is not None and self.device_path:
             with contextlib.suppress(OSError):
                 if os.readlink(self.link) == self.device_path:
@@ -233,20 +238,24 @@ class FirmwareEmulator:
     def power_cycle(self, off_s: float = 1.0) -> str:
         """The board loses power for ``off_s`` seconds and boots again; returns the new device.
 
-        Off: the device goes away (a driver that has it open sees EIO) and the axes, unpowered,
-        stop where they are. On: a new device (``link`` follows it); the board forgets its
-        latches, its sequence window and its homing (flags all clear: ENABLE and HOME again),
-        and reports the same positions, since its encoders are absolute. Its clock (emulator
+        Off: the device goes away with ``link`` (a driver that has it open sees EIO; as a udev
+        by-id name, the link is gone while the board is), and the axes, unpowered, stop where
+        they are. On: a new device and ``link`` to it; the board forgets its latches, its
+        sequence window and its homing (ENABLE and HOME again; ESTOP stays flagged while the
+        emergency-stop input is held), and reports the same positions, since its encoders are
+        absolute. Its clock (emulator
         time, :meth:`now`) starts again at 0. Do not call it from :attr:`on_state`."""
         if not math.isfinite(off_s) or off_s < 0:
             raise ValueError(f"off_s must be a finite number >= 0, got {off_s!r}")
         self._close_device()
+        self._unlink()
         with self._lock:
             self._pos = np.rint(self._pos)
             self._vel[:] = 0.0
             self._target = self._pos.copy()
             self._stopping = False
-            self.flags = Flags(0)
+            self.off_counts = tuple(int(v) for v in self._pos)
+            self.flags = Flags.ESTOP | Flags.FAULT if self.estop_input else Flags(0)
             self.window = SequenceWindow()
             self.parser = FrameParser()
             self.last_valid_s = -math.inf

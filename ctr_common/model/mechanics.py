@@ -280,7 +280,8 @@ class Model:
                     recover: bool | None = None, grid: np.ndarray | None = None) -> BatchSolution:
         """Solve many configurations: Q (B, 2n) m/rad, forces None or (B, 3) N.
 
-        All are warm-started from ``guess`` (one shared, or one per row) in one compiled call;
+        All are warm-started from ``guess`` (one shared, or one per row) in one compiled call
+        per distinct guess;
         any row whose direct Newton solve does not stay on its branch is finished like
         :meth:`solve` (continuation, snap handling). Equal to solving the rows one by one.
         """
@@ -738,7 +739,8 @@ def _filled_b(Bb: np.ndarray, n: int) -> np.ndarray | None:
     """The filled block of a (n+2, n+2) B buffer: n+2 (loaded form), n, or None."""
     if math.isnan(Bb[0, 0]):
         return None
-    return Bb if not math.isnan(Bb[n + 1, n + 1]) else Bb[:n, :n]
+    # contiguous, as the kernel's other matrices: a view would compile a second solve_many
+    return Bb if not math.isnan(Bb[n + 1, n + 1]) else np.ascontiguousarray(Bb[:n, :n])
 
 
 def _wrap(a: float) -> float:

@@ -622,7 +622,8 @@ def _newton(tubes, alpha, beta, F, loaded, z, nz, ntan, Bfix, nseg, bounds, step
     Quasi-Newton: residuals only, no tangents; the Jacobian starts as Bfix (a nearby
     solution's exact B; not modified) and takes a Broyden rank-one update after each step.
     With ``want_b`` (the caller needs B at the solution), a step that the last two residuals
-    predict to converge (the next max residual ~ mx^2 / mx_prev < tol) integrates the
+    predict to converge (mx^2 / mx_prev < 100 tol: the linear estimate of the next residual,
+    which Broyden's superlinear steps beat) integrates the
     tangents too: when it converges B is exact at the solution with no extra integration, and
     when it does not the exact B replaces the updated one. z is updated in place to the last
     accepted iterate; out3 = (status, iterations, |res|, 1.0 if B is exact at that iterate

@@ -427,7 +427,8 @@ class DeployConfig:
         """The ``[poses]`` schedule from ``q0`` (default: the deploy's start) at the control
         period and the controller's speed limits, guarded by the nominal model with the known
         springs at ``[controller] min_margin`` (0: unguarded)
-        (:class:`ctr_common.control.poses.PoseSchedule`; about 1 s of solves for 25 poses)."""
+        (:class:`ctr_common.control.poses.PoseSchedule`; 0.6 s of solves for 25 poses, 1.7 s
+        with springs)."""
         from ctr_common.control.poses import pose_schedule, spread_configurations
         from ctr_common.model.mechanics import Model
 

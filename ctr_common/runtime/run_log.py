@@ -59,7 +59,9 @@ def driver_faults(changes: list[DriverStatus]) -> list[dict]:
     before = None
     for d in changes:
         if d.state == "FAULT":
-            if before != "FAULT":
+            # a new latch (its hold starts anew) is a new FAULT, even when the statuses of the
+            # reset between were lost on the way
+            if before != "FAULT" or d.hold_since_s != faults[-1]["hold_since_s"]:
                 faults.append({"reason": d.reason, "hold_since_s": d.hold_since_s,
                                "last_command_s": d.last_command_s, "then": []})
             else:
