@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import subprocess
 import sys
 import tempfile
@@ -86,7 +87,7 @@ def main() -> int:
             t = time.monotonic() - t_start
             # "during the run": while the controller lives; the launcher then stops the
             # services and merges the recordings, which is no growth of the run's
-            running = rss_mb(pids.get("controller", -1)) == rss_mb(pids.get("controller", -1))
+            running = not math.isnan(rss_mb(pids.get("controller", -1)))  # (a zombie: NaN)
             for name, pid in pids.items():
                 m = rss_mb(pid)
                 if m == m:

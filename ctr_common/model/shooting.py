@@ -664,8 +664,9 @@ def _newton(tubes, alpha, beta, F, loaded, z, nz, ntan, Bfix, nseg, bounds, step
         if quasi and want_b and mx_prev > 0.0 and mx * mx < 100.0 * tol * mx_prev:
             tan = nz  # predicted to converge: B at the solution comes with it
         mx_prev = mx
-        for j in range(nz):
-            rprev[j] = res[j]
+        if quasi:
+            for j in range(nz):
+                rprev[j] = res[j]
         for j in range(nz):
             negres[j] = -res[j]
         d = lu_solve(J, negres, dz, M)
