@@ -176,8 +176,8 @@ def run(ctx: Context) -> int:
                 msg.marker_px = view.marker_px
             if len(view.line_px) < 2:
                 msg.status, msg.reason = "NO_LINE", f"{len(view.line_px)} centreline points found"
-            elif view.marker_px is not None and view.reaches_marker():
-                msg.status, msg.reason = "SHORT_OF_MARKER", view.reaches_marker()
+            elif view.marker_px is not None and (why := view.reaches_marker()):
+                msg.status, msg.reason = "SHORT_OF_MARKER", why
         ctx.publish(centreline_key, msg)
 
     recorded = [0, 0]  # JPEG bytes and frames recorded

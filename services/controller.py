@@ -108,6 +108,11 @@ def run(ctx: Context) -> int:
         q_cmd, inside = clearance_limits(q_cmd, js.setpoint, ctx.robot,
                                          ctx.deploy.motor_driver.clearance_m)
         events = [*events, *inside]
+        if p == 0:  # the poses the schedule leaves out, announced as not reached, with why
+            for j, why in poses.skipped.items():
+                ctx.publish(ctx.keys.pose_reached, PoseReached(
+                    q=poses.targets[j], q_measured=js.q, pose=j, tick=k, until_tick=k, t_sim=t,
+                    reached=False, reason=f"not visited: {why}"))
         i = poses.pose_announced_at(p)
         if i is not None:
             n = ctx.robot.n

@@ -126,8 +126,6 @@ def run(ctx: Context) -> int:
     pose_box = ctx.inbox(ctx.keys.pose_reached, PoseReached, single_source=True,
                          on_message=on_pose)
     cams.extend(ctx.camera_models(ids))  # before the start: poses come after it
-    # the poses the controller's schedule leaves out (the same schedule, computed here too)
-    guarded = ctx.deploy.pose_schedule(ctx.robot, ctx.q0).skipped
     with lock:
         save()
     if not ctx.wait_for_start():
@@ -139,9 +137,7 @@ def run(ctx: Context) -> int:
         for pose in sorted(set(poses) - done):
             skip(pose, "the run ended before both cameras sent its centreline")
         for pose in range(ctx.deploy.poses.count):
-            if pose in guarded:
-                skip(pose, f"not visited: {guarded[pose]}")
-            elif pose not in poses:
+            if pose not in poses:
                 skip(pose, "never announced: the run ended before the robot got there")
         save()
         ctx.log.info("%d shapes, %d poses skipped", len(samples), len(skipped))
