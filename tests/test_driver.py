@@ -74,6 +74,8 @@ def test_realtime_motion_after_a_stall_is_capped_at_the_watchdog_time():
     assert d.safety.q[3] - Q0[3] == pytest.approx(3.0 * 0.05, abs=1e-12)
     q1 = d.safety.q.copy()
     d.on_command(JointCommand(q=q1 + np.array([0, 0, 0, 0.3 * 1.005, 0, 0]), tick=1))
-    d._period(k=210, k_last=10)  # 1 s of skipped periods: 0.1 s at 3 rad/s, not 1 s
-    assert d.safety.q[3] - q1[3] == pytest.approx(3.0 * 0.1, abs=1e-12)
+    d._period(k=210, k_last=10)  # 1 s of skipped periods: moved for 0.1 s, not 1 s
+    # ... and paced: the command came just now, so the 0.3 rad are to be covered by when the
+    # next is due (50 ms on), at one speed: 0.1 / 0.15 of the way this pass, 2 rad/s < 3
+    assert d.safety.q[3] - q1[3] == pytest.approx(0.3 * 1.005 * 0.1 / 0.15, abs=2e-3)
     assert d.safety.state == DriverState.ENABLED

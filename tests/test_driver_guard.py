@@ -7,6 +7,7 @@ SimAxes, and SerialAxes on the firmware emulator over a pseudo-terminal.
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 from dataclasses import fields
@@ -496,6 +497,90 @@ def test_the_set_point_accelerates_and_stops_within_the_limits():
     step[2] = q0[2] + 0.05 * 0.05
     L.command(step, 0.0)
     assert np.array_equal(L.advance(0.05, 0.05), step)
+
+
+def test_a_stream_of_commands_moves_the_set_point_at_its_own_speed():
+    """Commands every 50 ms along a ramp (10 mm/s in beta_3, 0.3 rad/s in alpha_2), 5 ms
+    passes: paced by the control period, the set-point moves at the stream's speed, within
+    4 % in every pass after the first period, and never stops at a target; unpaced (as in
+    lockstep, or before the pace), each target is reached at the acceleration limit and the
+    set-point stands still until the next: 4 passes in 10, between pulses of 3x the
+    commanded speed."""
+    q0 = np.array(KHADEM.start_q, float)
+    speed = np.array([0.0, 0.0, -0.01, 0.0, 0.3, 0.0])  # beta_3 back: away from the tip order
+    T, dt = 0.05, 0.005
+
+    def run(period_s: float) -> np.ndarray:
+        s = DriverSafety(KHADEM, q0, watchdog_s=0.25, clearance_m=0.0)
+        t, vs = 0.0, []
+        for k in range(1, 21):
+            s.command(q0 + speed * k * T, t, k, period_s)
+            for _ in range(round(T / dt)):
+                before = s.q.copy()
+                t += dt
+                s.advance(dt, t)
+                vs.append((s.q - before) / dt)
+        return np.array(vs)[round(T / dt):]  # after the first period (the start from rest)
+
+    paced, unpaced = run(T), run(0.0)
+    for v in (paced, unpaced):  # the same motion, every joint along the same segment
+        assert np.allclose(v[:, [0, 1, 3, 5]], 0.0)
+    ratio = paced[:, [2, 4]] / speed[[2, 4]]
+    assert np.all(np.abs(ratio - 1.0) < 0.04), ratio.min()
+    pulsed = unpaced[:, 2] / speed[2]
+    assert pulsed.max() > 2.5 and np.sum(pulsed < 0.01) > 0.35 * pulsed.size
+    # the pace never speeds the set-point up: a late command is reached as fast as before
+    late = DriverSafety(KHADEM, q0, watchdog_s=0.25, clearance_m=0.0)
+    late.command(q0 + speed * T, 0.0, 1, T)
+    late.advance(T + dt, T + dt)          # the period is up: no pace left
+    fast = DriverSafety(KHADEM, q0, watchdog_s=0.25, clearance_m=0.0)
+    fast.command(q0 + speed * T, 0.0, 1)
+    assert np.array_equal(late.q, fast.advance(T + dt, T + dt))
+    # a pace that is not a finite positive time is no pace (and never stalls the set-point)
+    for bad in (math.inf, math.nan, -1.0):
+        b = DriverSafety(KHADEM, q0, watchdog_s=0.25, clearance_m=0.0)
+        b.command(q0 + speed * T, 0.0, 1, bad)
+        b.advance(dt, dt)
+        assert b.q[2] < q0[2]
+
+
+def test_the_board_follows_a_command_stream_smoothly_in_realtime():
+    """HIL, realtime: the driver (5 ms passes) over the emulated board, sent a ramp every
+    50 ms (10 mm/s in beta_3, 0.3 rad/s in alpha_2). The board's own encoders, sampled every
+    5 ms, move at the stream's speed: the 5th to 95th percentiles of their speed over 10 ms
+    windows are 0.97-1.03x the commanded speed here (asserted: 0.8-1.25x), and no window
+    stands still (asserted: < 5 %). Before the pace, each command was reached at the
+    acceleration limit: 0-2.2x, with 19-25 % of the windows standing still."""
+    states: list[tuple[float, np.ndarray]] = []
+    emu = FirmwareEmulator(on_state=lambda q: states.append((time.monotonic(), q.copy())),
+                           watchdog_s=2.0).start()
+    axes = SerialAxes(SerialMotorBackend(KHADEM), emu.device_path, 115200)
+    speed = np.array([0.0, 0.0, -0.01, 0.0, 0.3, 0.0])
+    T = 0.05
+    try:
+        d, joints, _ = _driver(axes, lockstep=False, watchdog_s=0.25)
+        with Running(d):
+            _wait(lambda: len(joints) > 0, what="the first joint state")
+            q0 = joints[-1].setpoint.copy()
+            t0 = time.monotonic()
+            for k in range(1, 31):
+                time.sleep(max(0.0, t0 + k * T - time.monotonic()))
+                d.on_command(JointCommand(q=q0 + speed * k * T, tick=k, t_sim=k * T))
+            t_end = time.monotonic()
+            assert d.faults == [] and d.safety.state == DriverState.ENABLED
+        t = np.array([s[0] for s in states])
+        q = np.array([s[1] for s in states])
+        keep = (t > t0 + 0.3) & (t < t_end)     # the stream, after its start from rest
+        tw = np.arange(t[keep][0], t[keep][-1], 0.01)
+        b3 = np.interp(tw, t, q[:, 2])
+        ratio = np.diff(b3) / (0.01 * speed[2])
+        # (a late command, on a loaded machine, may hold or hurry a window or two)
+        lo, hi = np.percentile(ratio, [5, 95])
+        assert lo > 0.8 and hi < 1.25, (lo, hi)
+        assert np.mean(ratio < 0.1) < 0.05
+    finally:
+        axes.close()
+        emu.stop()
 
 
 def test_results_count_one_fault_per_latch_whatever_its_reason_says_later():

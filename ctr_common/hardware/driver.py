@@ -184,7 +184,9 @@ class MotorDriver:
             if self.lockstep:
                 self._sim_now = msg.t_sim
             latched = s.state == DriverState.FAULT
-            reasons = s.command(msg.q, self.now(), msg.tick)
+            # realtime: the set-point paces itself to reach each command when the next is due
+            reasons = s.command(msg.q, self.now(), msg.tick,
+                                0.0 if self.lockstep else self.control_period_s)
             if self.lockstep:
                 s.advance(self.control_period_s, self.now())
                 self._pending.append((msg.tick, msg.t_sim))

@@ -26,10 +26,16 @@ position in FAULT until it is explicitly reset. The rules, all in :class:`Driver
   comes first, so the acceleration limit bounds speeding up, not slowing down: the pass that
   lands on the target may slow by up to ``2 a dt``; a target that turns a joint back stops
   the whole motion at once (overshooting a target at the clearance could leave eq. 17); and
-  a new target that starts a joint from rest slows the others to that joint's pace. Each
-  command is a target to stop at, so a stream of commands moves the set-point in pulses, as
-  it did before the limit (then with instant jumps to the cap). In lockstep a pass covers a
-  whole control period, and a command within the controller's speeds is reached in it.
+  a new target that starts a joint from rest slows the others to that joint's pace.
+* **Pace.** Every command is a target the set-point can stop at, but it need not get there
+  before the next command is due: in realtime the driver gives each command the control
+  period, and the fraction is also at most what reaches the target when the period is up
+  (``dt / (due - now + dt)``). A stream of commands then moves the set-point at the
+  stream's own speed, with no stop at each target; without the pace, each command was
+  reached at the acceleration limit and the set-point stood still until the next (pulses of
+  3x the commanded speed at 20 Hz). A late command is reached as fast as the limits allow.
+  In lockstep a pass covers a whole control period (no pace), and a command within the
+  controller's speeds is reached in it.
 * **Reach.** A command farther from the current set-point, in any joint, than the speed limits
   cover in the watchdog time (``cap * watchdog_s``, 1 % tolerance) is no set-point a
   controller integrating from the driver's set-point can send: refused, FAULT. So are
@@ -108,6 +114,7 @@ class DriverSafety:
     v: np.ndarray = field(init=False)
     target_tick: int = field(init=False, default=-1)  # command tick of the target (-1: none)
     last_command_s: float = field(init=False, default=-1.0)
+    next_due_s: float = field(init=False, default=-1.0)  # when the next command is due (pace)
     hold_since_s: float = field(init=False, default=-1.0)
     rejected: int = field(init=False, default=0)
     faults: list[tuple[float, str]] = field(init=False, default_factory=list)
@@ -164,6 +171,7 @@ class DriverSafety:
         self.v = np.zeros(2 * n)  # the set-point's velocity (m/s, rad/s)
         self.state, self.reason = DriverState.DISABLED, reason
         self.target_tick, self.last_command_s, self.hold_since_s = -1, -1.0, -1.0
+        self.next_due_s = -1.0
 
     def reset(self, q: np.ndarray) -> None:
         """Clear a FAULT: restart at ``q`` (the measured joints, m, rad) in DISABLED; the next
@@ -184,9 +192,12 @@ class DriverSafety:
         return entered
 
     # ------------------------------------------------------------------ commands
-    def command(self, q_cmd: np.ndarray, now_s: float, tick: int = -1) -> list[LimitEvent]:
+    def command(self, q_cmd: np.ndarray, now_s: float, tick: int = -1,
+                period_s: float = 0.0) -> list[LimitEvent]:
         """Accept a set-point (of command tick ``tick``, at ``now_s`` s) as the target, made
         safe (eq. 17 and the tip order with the clearance); returns why it was changed.
+        ``period_s`` (s): when the next command is due after this one, the time the set-point
+        may take to reach it (the pace, see the module; 0: as fast as the limits allow).
 
         Refused (one ``REFUSED`` event, the target unchanged): every command while FAULT is
         latched; a command that is not 2n finite numbers, or is beyond the reach of the
@@ -218,6 +229,8 @@ class DriverSafety:
         self.target = safe
         self.target_tick = tick
         self.last_command_s = now_s
+        paced = isinstance(period_s, int | float) and math.isfinite(period_s) and period_s > 0
+        self.next_due_s = now_s + min(period_s, self.watchdog_s) if paced else -1.0
         if self.state == DriverState.DISABLED:
             self.state, self.reason, self.hold_since_s = DriverState.ENABLED, "", -1.0
         return reasons
@@ -247,7 +260,10 @@ class DriverSafety:
         k = np.sqrt(0.25 + 2.0 * d / (dv * dt_s)) - 0.5
         v_along = self.v[moving] * np.sign(delta[moving])  # its speed toward the target now
         bound = np.minimum(np.minimum(self.cap[moving], k * dv), v_along + dv) * dt_s / d
-        r = float(min(1.0, max(0.0, np.min(bound))))
+        r = float(np.min(bound))
+        if self.next_due_s > now_s:  # the pace: reach the target when the next command is due
+            r = min(r, dt_s / (self.next_due_s - now_s + dt_s))
+        r = min(1.0, max(0.0, r))
         q = self.target.copy() if r >= 1.0 else self.q + r * delta
         self.v = (q - self.q) / dt_s
         self.q = q
