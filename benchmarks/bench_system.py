@@ -34,8 +34,8 @@ def launch(period: float, duration: float, workers: int, tmp: Path, tag: str,
            law: str = "reshaping", bus: str | None = None, priority: int = 10,
            min_remote_rows: int | None = None) -> dict:
     cfg = load_deploy("sim")
-    bus = bus or cfg.bus.mode  # the shipped default (client mode, secured)
-    security = "none" if bus == "peer" else cfg.bus.security  # peers only on an open bus
+    bus = bus or cfg.bus.mode  # the shipped default (client mode); secured either way
+    security = cfg.bus.security
     # the plant's ideal sensor: the control path alone (the rendered cameras are measured apart)
     start = tuple(s for s in cfg.services.start if s not in ("camera", "triangulation")
                   and (workers or s != "model_worker"))
@@ -99,7 +99,7 @@ def launch(period: float, duration: float, workers: int, tmp: Path, tag: str,
 
 #: name -> (law, control period T (s), duration (s), model workers, min_remote_rows (None:
 #: the deploy's; 1 spreads every batch over the workers), bus mode (None: the deploy's,
-#: client and secured; "peer" runs on an open bus))
+#: client; "peer": services linked directly), secured as the deploy (password))
 CASES = {
     "reshaping-10ms": ("reshaping", 0.01, 20.0, 0, None, None),
     "reshaping-10ms-peer": ("reshaping", 0.01, 20.0, 0, None, "peer"),

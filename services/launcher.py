@@ -137,6 +137,8 @@ class Launcher:
                *service_bus(self.deploy.bus_config).to_args()]
         if self.secrets is not None:
             cmd += ["--secrets", str(self.secrets.folder)]
+        if self.deploy.bus.mode == "peer":  # each links to every other before it is ready
+            cmd += ["--peers", str(len(self._plan()) - 1)]
         if self.deploy_path:
             cmd += ["--deploy", self.deploy_path]
         fh = log_path.open("w")

@@ -3,8 +3,10 @@ with the run's credentials and access control, and the application-level sender 
 
 from __future__ import annotations
 
+import logging
 import socket
 import stat
+import threading
 import time
 from pathlib import Path
 
@@ -16,6 +18,7 @@ from ctr_common.runtime.bus import BusConfig, Inbox, SenderGuard, open_session
 from ctr_common.runtime.keys import Keys
 from ctr_common.runtime.messages import JointCommand, RunControl, encode
 from ctr_common.runtime.security import RunSecrets, SecretsError
+from ctr_common.runtime.service import Context
 
 RUN = "0123456789abcdef0123456789abcdef"
 MEMBERS = ["controller", "motor_driver", "plant", "camera0", "worker0"]
@@ -118,6 +121,35 @@ def test_the_bus_refuses_outsiders_and_keeps_members_to_their_keys(secrets, mode
         time.sleep(0.3)
         sub.undeclare()
     assert got == [b"from the controller"]
+
+
+def test_a_peer_is_announced_only_once_it_links_directly_to_the_others(secrets):
+    """Peer mode with the run's passwords: a service that expects one other peer waits
+    until that peer's session links to it (not merely to the router), and returns at once
+    when stopped while waiting."""
+    port = _port()
+    stop = threading.Event()
+    with _member(secrets, "launcher", port), _member(secrets, "controller", port) as ctl:
+        ctx = Context(name="controller", service="controller", deploy=None, robot=None,
+                      q0=None, session=ctl, keys=Keys("sec", RUN), stop=stop,
+                      log=logging.getLogger("test-peers"), mode="lockstep", run_dir=None,
+                      recording_id="", run_id=RUN, peers=1)
+        waiting = threading.Thread(target=ctx._wait_for_peers)
+        waiting.start()
+        time.sleep(0.5)
+        assert waiting.is_alive() and ctl.info.routers_zid()  # on the bus, not linked yet
+        with _member(secrets, "motor_driver", port):
+            waiting.join(5.0)
+            assert not waiting.is_alive()
+            assert len(ctl.info.peers_zid()) == 1
+        ctx.peers = 2                     # one more than there are: waits, until stopped
+        waiting = threading.Thread(target=ctx._wait_for_peers)
+        waiting.start()
+        time.sleep(0.2)
+        assert waiting.is_alive()
+        stop.set()
+        waiting.join(1.0)
+        assert not waiting.is_alive()
 
 
 def test_the_guard_refuses_other_runs_replays_and_a_second_source():

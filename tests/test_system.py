@@ -306,15 +306,24 @@ def test_hil_lockstep_through_the_emulator_matches_the_sim_backend(tmp_path, loc
 
 
 def test_lockstep_through_the_rendered_cameras(tmp_path, lockstep_runs):
-    """The default deploy: the loop closes through two rendered cameras and triangulation."""
+    """The default deploy: the loop closes through two rendered cameras and triangulation;
+    run again with the services as peers (same passwords and access rules), bit for bit the
+    same, each service announced once linked directly to the 7 others."""
     dirs = []
     for i in range(2):
-        deploy, _ = _deploy(tmp_path, cameras=True, duration_s=4.0)
+        deploy, _ = _deploy(tmp_path, cameras=True, duration_s=4.0,
+                            **({"bus__mode": "peer"} if i else {}))
         run_dir = tmp_path / f"cams{i}"
         rc, out, err = _finish(_launch(deploy, run_dir))
         assert rc == 0, out + err
         _no_process_left(run_dir)
         dirs.append(run_dir)
+    logs = sorted((dirs[1] / "logs").glob("*.log"))
+    assert len(logs) == 8
+    for log in logs:
+        assert re.search(r"alive as \S+ \(lockstep mode, linked to 7 peers\)",
+                         log.read_text()), log.name
+    assert "linked to" not in (dirs[0] / "logs" / "controller.log").read_text()  # client mode
     a, b = (np.load(d / "run_log.npz") for d in dirs)
     for key in ("x_true", "x_measured", "q"):
         assert np.array_equal(a[key], b[key]), key  # seeded rendering noise: bit for bit

@@ -121,6 +121,13 @@ class BusConfig:
             # the launcher's token to come back, supervision.LAUNCHER_GRACE_S)
             cfg.insert_json5("connect/retry", json.dumps(
                 {"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2}))
+        if self.mode == "peer":
+            # of two peers that learn of each other, only the one with the greater ZID dials:
+            # when both dialled, 22-28 handshakes of a run were refused ("close (INVALID) in
+            # response to an OpenSyn"), and a pair could stay unlinked for the whole run, its
+            # messages lost (docs/architecture.md, "Bus")
+            cfg.insert_json5("scouting/gossip/autoconnect_strategy", json.dumps(
+                {"peer": {"to_peer": "greater-zid", "to_router": "always"}}))
         for path, value in self.settings:
             cfg.insert_json5(path, json.dumps(value))
         return cfg

@@ -100,7 +100,7 @@ class BusTable:
     """``[bus]``: how the processes meet (the launcher's session is the router)."""
 
     mode: str = _key("client", "all through the router (client) or services link directly "
-                     "(peer; only with security = \"none\")", choices=("peer", "client"))
+                     "(peer)", choices=("peer", "client"))
     listen: tuple[str, ...] = _key(("tcp/127.0.0.1:7447",), "the launcher's router endpoints",
                                    item=str)
     connect: tuple[str, ...] = _key((), "endpoints the services dial (default: listen)",
@@ -656,10 +656,6 @@ def _check_across(cfg: DeployConfig) -> None:
             set(remote)) != len(remote):
         _fail(src, "services", "remote_workers", list(remote),
               "must be distinct names 'worker-<host>...' of letters, digits, '_' and '-'")
-    if cfg.bus.mode == "peer" and cfg.bus.security != "none":
-        _fail(src, "bus", "mode", "peer", "peer links with password authentication lost a "
-              "run's first messages (3 of 20 lockstep runs here, docs/security.md): use "
-              "mode = \"client\", or security = \"none\" on a bus you trust")
     endpoints = (*cfg.bus.listen, *cfg.bus.connect)
     tls_eps = [ep for ep in endpoints if ep.startswith("tls/")]
     if cfg.bus.tls_dir and len(tls_eps) != len(endpoints):

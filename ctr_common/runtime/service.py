@@ -68,6 +68,7 @@ class Context:
     run_id: str = ""
     started: threading.Event = field(default_factory=threading.Event)
     alive_key: str = ""
+    peers: int = 0  # peer mode: how many other services this one links to before ready()
     _pubs: dict = field(default_factory=dict)
     _token: object | None = None
 
@@ -134,15 +135,46 @@ class Context:
 
     def ready(self) -> None:
         """Announce this service (liveliness token): call once its subscriptions exist, so
-        that nothing published after the launcher's start is missed."""
+        that nothing published after the launcher's start is missed. In peer mode, first
+        wait until the session links directly to the run's ``peers`` other services (see
+        :meth:`_wait_for_peers`)."""
         if self._token is None:
+            self._wait_for_peers()
             # everything allocated so far lives for the whole run: freezing it keeps the
             # collector's full passes (tens of ms in a process with numba and numpy loaded)
             # out of the control loop
             gc.collect()
             gc.freeze()
             self._token = self.session.liveliness().declare_token(self.alive_key)
-            self.log.info("alive as %s (%s mode)", self.alive_key, self.mode)
+            linked = (f", linked to {len(self.session.info.peers_zid())} peers" if self.peers
+                      else "")
+            self.log.info("alive as %s (%s mode%s)", self.alive_key, self.mode, linked)
+
+    def _wait_for_peers(self) -> None:
+        """Peer mode: wait until this session has a direct link to each of the ``peers``
+        other services the launcher starts beside it (or the service is stopped). Two peers
+        that gossip says should link, and did not, lost the messages between them: tick 0's
+        tip in 1 of 16 lockstep runs with password authentication, whose crossing handshakes
+        were refused (docs/architecture.md, "Bus"). So a service is announced only once it
+        links to all the others; a pair that never links holds the start, and the launcher's
+        start timeout names the services still waiting, instead of a run losing messages.
+        Logs every 5 s while it waits."""
+        if self.peers <= 0:
+            return
+        t0 = t_note = time.monotonic()
+        while not self.stop.is_set():
+            linked = len(self.session.info.peers_zid())
+            if linked >= self.peers:
+                if time.monotonic() - t0 > 0.5:
+                    self.log.info("linked to %d peers after %.1f s", linked,
+                                  time.monotonic() - t0)
+                return
+            if time.monotonic() - t_note > 5.0:
+                t_note = time.monotonic()
+                self.log.warning("linked to %d of the %d other services after %.0f s; "
+                                 "waiting before announcing this one", linked, self.peers,
+                                 t_note - t0)
+            time.sleep(0.01)
 
 
 def with_tls(bus: BusConfig, deploy: DeployConfig, host: str | None = None) -> BusConfig:
@@ -170,12 +202,17 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--launcher-pid", type=int, default=None,
                    help="stop when this process (the launcher) dies")
     p.add_argument("--duration", type=float, default=None)
+    p.add_argument("--peers", type=int, default=0, metavar="N",
+                   help="peer mode: announce this service only once it links directly to N "
+                        "other services (the launcher passes those it starts beside it)")
     p.add_argument("--join-wait", type=float, default=30.0, metavar="SECONDS",
                    help="wait this long for the router to listen before joining the bus (a "
                         "remote worker started before its launcher); default 30")
     args = p.parse_args(argv)
     if not (args.join_wait >= 0.0 and args.join_wait < 3600.0):  # NaN fails both
         p.error(f"--join-wait {args.join_wait!r}: give seconds in [0, 3600)")
+    if not 0 <= args.peers <= 1000:
+        p.error(f"--peers {args.peers}: give the number of other services, 0 to 1000")
     return args
 
 
@@ -224,7 +261,8 @@ def main(service: str, run: Callable[[Context], int], argv: list[str] | None = N
     with session_cm as session:
         ctx = Context(name=name, service=service, deploy=deploy, robot=robot, q0=q0,
                       session=session, keys=keys, stop=stop, log=log, mode=deploy.mode,
-                      run_dir=run_dir, recording_id=args.recording_id, run_id=args.run_id)
+                      run_dir=run_dir, recording_id=args.recording_id, run_id=args.run_id,
+                      peers=args.peers if bus.mode == "peer" else 0)
         alive_key = (keys.worker_alive(name) if service == "model_worker"
                      else keys.alive(name if service == "camera" else service))
 
