@@ -138,7 +138,7 @@ class Launcher:
         if self.secrets is not None:
             cmd += ["--secrets", str(self.secrets.folder)]
         if self.deploy.bus.mode == "peer":  # each links to every other before it is ready
-            cmd += ["--peers", str(len(self._plan()) - 1)]
+            cmd += ["--peers", ",".join(n for n, _ in self._plan() if n != name)]
         if self.deploy_path:
             cmd += ["--deploy", self.deploy_path]
         fh = log_path.open("w")

@@ -211,6 +211,9 @@ def test_bus_config_is_checked():
     assert json.loads(z.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7447"]
     assert json.loads(z.get_json("connect/endpoints")) == []
     assert json.loads(z.get_json("scouting/multicast/enabled")) is False
+    # of two peers, only the greater id dials (docs/architecture.md, "Bus")
+    assert json.loads(z.get_json("scouting/gossip/autoconnect_strategy")) == {
+        "peer": {"to_peer": "greater-zid", "to_router": "always"}}
     z = BusConfig(mode="client", connect=("tcp/127.0.0.1:7448",), multicast=True).zenoh_config()
     assert json.loads(z.get_json("mode")) == "client"
     assert json.loads(z.get_json("scouting/multicast/enabled")) is True

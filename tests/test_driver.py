@@ -68,6 +68,7 @@ def test_realtime_motion_after_a_stall_is_capped_at_the_watchdog_time():
     longer than the watchdog: the set-point does not leap ahead after a stall. (Targets are
     never farther than the watchdog time's reach, 0.3 rad here, plus 1 %, or are refused.)"""
     d, _, _ = _driver(lockstep=False, watchdog_s=0.1)
+    d.now = lambda: 1.0  # the driver's clock stands still: no time passes between the calls
     target = Q0 + np.array([0.0, 0.0, 0.0, 0.3, 0.0, 0.0])
     d.on_command(JointCommand(q=target, tick=0))
     d._period(k=10, k_last=0)   # 50 ms of skipped periods: 0.15 rad at 3 rad/s
@@ -77,5 +78,5 @@ def test_realtime_motion_after_a_stall_is_capped_at_the_watchdog_time():
     d._period(k=210, k_last=10)  # 1 s of skipped periods: moved for 0.1 s, not 1 s
     # ... and paced: the command came just now, so the 0.3 rad are to be covered by when the
     # next is due (50 ms on), at one speed: 0.1 / 0.15 of the way this pass, 2 rad/s < 3
-    assert d.safety.q[3] - q1[3] == pytest.approx(0.3 * 1.005 * 0.1 / 0.15, abs=2e-3)
+    assert d.safety.q[3] - q1[3] == pytest.approx(0.3 * 1.005 * 0.1 / 0.15, abs=1e-12)
     assert d.safety.state == DriverState.ENABLED

@@ -124,32 +124,41 @@ def test_the_bus_refuses_outsiders_and_keeps_members_to_their_keys(secrets, mode
 
 
 def test_a_peer_is_announced_only_once_it_links_directly_to_the_others(secrets):
-    """Peer mode with the run's passwords: a service that expects one other peer waits
-    until that peer's session links to it (not merely to the router), and returns at once
-    when stopped while waiting."""
+    """Peer mode with the run's passwords: a service that expects the driver waits until
+    the driver's session links to it (not merely to the router; not any other session), and
+    returns at once when stopped while waiting."""
     port = _port()
     stop = threading.Event()
+    waiting = None
     with _member(secrets, "launcher", port), _member(secrets, "controller", port) as ctl:
-        ctx = Context(name="controller", service="controller", deploy=None, robot=None,
-                      q0=None, session=ctl, keys=Keys("sec", RUN), stop=stop,
-                      log=logging.getLogger("test-peers"), mode="lockstep", run_dir=None,
-                      recording_id="", run_id=RUN, peers=1)
-        waiting = threading.Thread(target=ctx._wait_for_peers)
-        waiting.start()
-        time.sleep(0.5)
-        assert waiting.is_alive() and ctl.info.routers_zid()  # on the bus, not linked yet
-        with _member(secrets, "motor_driver", port):
-            waiting.join(5.0)
-            assert not waiting.is_alive()
-            assert len(ctl.info.peers_zid()) == 1
-        ctx.peers = 2                     # one more than there are: waits, until stopped
-        waiting = threading.Thread(target=ctx._wait_for_peers)
-        waiting.start()
-        time.sleep(0.2)
-        assert waiting.is_alive()
-        stop.set()
-        waiting.join(1.0)
-        assert not waiting.is_alive()
+        try:
+            ctx = Context(name="controller", service="controller", deploy=None, robot=None,
+                          q0=None, session=ctl, keys=Keys("sec", RUN), stop=stop,
+                          log=logging.getLogger("test-peers"), mode="lockstep", run_dir=None,
+                          recording_id="", run_id=RUN,
+                          peers={"motor_driver": secrets.member("motor_driver").zid})
+            waiting = threading.Thread(target=ctx._wait_for_peers)
+            waiting.start()
+            time.sleep(0.5)
+            assert waiting.is_alive() and ctl.info.routers_zid()  # on the bus, not linked
+            with _member(secrets, "plant", port):   # another session links: still waiting
+                time.sleep(1.0)
+                assert len(ctl.info.peers_zid()) == 1 and waiting.is_alive()
+                assert ctx._unlinked()[0] == ["motor_driver"]
+                with _member(secrets, "motor_driver", port):
+                    waiting.join(5.0)
+                    assert not waiting.is_alive()
+                    assert ctx._unlinked()[0] == []
+            ctx.peers["worker0"] = secrets.member("worker0").zid   # never comes: waits,
+            waiting = threading.Thread(target=ctx._wait_for_peers)  # until stopped
+            waiting.start()
+            time.sleep(0.2)
+            assert waiting.is_alive()
+        finally:
+            stop.set()
+            if waiting is not None:
+                waiting.join(1.0)
+    assert waiting is not None and not waiting.is_alive()
 
 
 def test_the_guard_refuses_other_runs_replays_and_a_second_source():

@@ -361,14 +361,16 @@ class SerialMotorBackend:
 
     # ------------------------------------------------------------------ safe motion
     def command(self, q_cmd: Sequence[float] | np.ndarray, now_s: float,
-                safety: DriverSafety, dt_s: float | None = None) -> CommandResult:
-        """Accept a set-point: ``safety.command(q_cmd, now_s)`` (eq. 17, tip order), then
+                safety: DriverSafety, dt_s: float | None = None,
+                period_s: float = 0.0) -> CommandResult:
+        """Accept a set-point: ``safety.command(q_cmd, now_s, period_s=period_s)`` (eq. 17,
+        tip order; ``period_s``: when the next command is due, the pace, 0: none), then
         :meth:`step` (``safety.advance`` at the speed limits, send ``safety.q``).
 
         ``now_s``: the clock DriverSafety runs on (s); ``dt_s``: time since the last step (s;
         default: ``now_s`` minus the previous step's ``now_s``, at most ``safety.watchdog_s``,
         0 on the first)."""
-        reasons = safety.command(np.asarray(q_cmd, dtype=float), now_s)
+        reasons = safety.command(np.asarray(q_cmd, dtype=float), now_s, period_s=period_s)
         res = self.step(now_s, safety, dt_s)
         return CommandResult(res.state, reasons, res.sent_q)
 

@@ -68,7 +68,9 @@ class Context:
     run_id: str = ""
     started: threading.Event = field(default_factory=threading.Event)
     alive_key: str = ""
-    peers: int = 0  # peer mode: how many other services this one links to before ready()
+    # peer mode: the other services this one links to before ready(), name -> their Zenoh id
+    # (None on an open bus, where ids are drawn by each session: then they are counted)
+    peers: dict[str, str | None] = field(default_factory=dict)
     _pubs: dict = field(default_factory=dict)
     _token: object | None = None
 
@@ -136,7 +138,7 @@ class Context:
     def ready(self) -> None:
         """Announce this service (liveliness token): call once its subscriptions exist, so
         that nothing published after the launcher's start is missed. In peer mode, first
-        wait until the session links directly to the run's ``peers`` other services (see
+        wait until the session links directly to the run's other services, ``peers`` (see
         :meth:`_wait_for_peers`)."""
         if self._token is None:
             self._wait_for_peers()
@@ -146,34 +148,42 @@ class Context:
             gc.collect()
             gc.freeze()
             self._token = self.session.liveliness().declare_token(self.alive_key)
-            linked = (f", linked to {len(self.session.info.peers_zid())} peers" if self.peers
-                      else "")
+            linked = f", linked to {len(self._unlinked()[1])} peers" if self.peers else ""
             self.log.info("alive as %s (%s mode%s)", self.alive_key, self.mode, linked)
 
+    def _unlinked(self) -> tuple[list[str], set[str]]:
+        """The peers this session has no direct link to yet (names; on an open bus, where
+        ids are not known before, as many names as links are missing), and the ids of the
+        peers it links to."""
+        linked = {str(z) for z in self.session.info.peers_zid()}
+        if all(z is not None for z in self.peers.values()):
+            return [n for n, z in self.peers.items() if z not in linked], linked
+        return list(self.peers)[len(linked):], linked
+
     def _wait_for_peers(self) -> None:
-        """Peer mode: wait until this session has a direct link to each of the ``peers``
-        other services the launcher starts beside it (or the service is stopped). Two peers
+        """Peer mode: wait until this session has a direct link to each of the other
+        services the launcher starts beside it (``peers``; with the run's secrets, by their
+        Zenoh ids, so that no other session counts), or the service is stopped. Two peers
         that gossip says should link, and did not, lost the messages between them: tick 0's
         tip in 1 of 16 lockstep runs with password authentication, whose crossing handshakes
         were refused (docs/architecture.md, "Bus"). So a service is announced only once it
         links to all the others; a pair that never links holds the start, and the launcher's
         start timeout names the services still waiting, instead of a run losing messages.
-        Logs every 5 s while it waits."""
-        if self.peers <= 0:
+        Logs every 5 s while it waits, naming the peers it has no link to."""
+        if not self.peers:
             return
         t0 = t_note = time.monotonic()
         while not self.stop.is_set():
-            linked = len(self.session.info.peers_zid())
-            if linked >= self.peers:
+            missing, linked = self._unlinked()
+            if not missing:
                 if time.monotonic() - t0 > 0.5:
-                    self.log.info("linked to %d peers after %.1f s", linked,
+                    self.log.info("linked to %d peers after %.1f s", len(linked),
                                   time.monotonic() - t0)
                 return
             if time.monotonic() - t_note > 5.0:
                 t_note = time.monotonic()
-                self.log.warning("linked to %d of the %d other services after %.0f s; "
-                                 "waiting before announcing this one", linked, self.peers,
-                                 t_note - t0)
+                self.log.warning("no direct link to %s after %.0f s; waiting before "
+                                 "announcing this one", ", ".join(missing), t_note - t0)
             time.sleep(0.01)
 
 
@@ -202,17 +212,18 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--launcher-pid", type=int, default=None,
                    help="stop when this process (the launcher) dies")
     p.add_argument("--duration", type=float, default=None)
-    p.add_argument("--peers", type=int, default=0, metavar="N",
-                   help="peer mode: announce this service only once it links directly to N "
-                        "other services (the launcher passes those it starts beside it)")
+    p.add_argument("--peers", default="", metavar="NAME,...",
+                   help="peer mode: announce this service only once it links directly to "
+                        "these services (the launcher passes those it starts beside it)")
     p.add_argument("--join-wait", type=float, default=30.0, metavar="SECONDS",
                    help="wait this long for the router to listen before joining the bus (a "
                         "remote worker started before its launcher); default 30")
     args = p.parse_args(argv)
     if not (args.join_wait >= 0.0 and args.join_wait < 3600.0):  # NaN fails both
         p.error(f"--join-wait {args.join_wait!r}: give seconds in [0, 3600)")
-    if not 0 <= args.peers <= 1000:
-        p.error(f"--peers {args.peers}: give the number of other services, 0 to 1000")
+    args.peers = [n for n in args.peers.split(",") if n] if args.peers else []
+    if any(not n.replace("_", "").replace("-", "").isalnum() for n in args.peers):
+        p.error(f"--peers {','.join(args.peers)!r}: give service names separated by commas")
     return args
 
 
@@ -238,6 +249,7 @@ def main(service: str, run: Callable[[Context], int], argv: list[str] | None = N
         bus = (BusConfig.from_dict(json.loads(args.bus)) if args.bus
                else service_bus(deploy.bus_config))
         bus = with_tls(bus, deploy, args.tls_host)
+        peers: dict[str, str | None] = {n: None for n in args.peers}  # ids: with secrets
         if args.secrets:
             secrets = RunSecrets.load(Path(args.secrets))
             args.run_id = args.run_id or secrets.run_id  # a remote worker: the folder says
@@ -245,6 +257,7 @@ def main(service: str, run: Callable[[Context], int], argv: list[str] | None = N
                 raise SecretsError(f"{args.secrets} holds run {secrets.run_id}, not "
                                    f"{args.run_id}")
             bus = bus.with_settings(secrets.zenoh_settings(name))
+            peers = {n: secrets.member(n).zid for n in args.peers}
         elif deploy.bus.security != "none":
             raise SecretsError("[bus] security = \"password\" needs --secrets (the launcher "
                                "passes its run's)")
@@ -262,7 +275,7 @@ def main(service: str, run: Callable[[Context], int], argv: list[str] | None = N
         ctx = Context(name=name, service=service, deploy=deploy, robot=robot, q0=q0,
                       session=session, keys=keys, stop=stop, log=log, mode=deploy.mode,
                       run_dir=run_dir, recording_id=args.recording_id, run_id=args.run_id,
-                      peers=args.peers if bus.mode == "peer" else 0)
+                      peers=peers if bus.mode == "peer" else {})
         alive_key = (keys.worker_alive(name) if service == "model_worker"
                      else keys.alive(name if service == "camera" else service))
 
