@@ -8,6 +8,7 @@ import socket
 import stat
 import threading
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -149,6 +150,8 @@ def test_a_peer_is_announced_only_once_it_links_directly_to_the_others(secrets):
                     waiting.join(5.0)
                     assert not waiting.is_alive()
                     assert ctx._unlinked()[0] == []
+            open_bus = replace(ctx, peers={"a": None, "b": None})  # no ids: links counted
+            assert open_bus._unlinked()[0] == ["2 of the 2 others"]
             ctx.peers["worker0"] = secrets.member("worker0").zid   # never comes: waits,
             waiting = threading.Thread(target=ctx._wait_for_peers)  # until stopped
             waiting.start()

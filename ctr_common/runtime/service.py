@@ -152,13 +152,14 @@ class Context:
             self.log.info("alive as %s (%s mode%s)", self.alive_key, self.mode, linked)
 
     def _unlinked(self) -> tuple[list[str], set[str]]:
-        """The peers this session has no direct link to yet (names; on an open bus, where
-        ids are not known before, as many names as links are missing), and the ids of the
+        """The peers this session has no direct link to yet (their names; on an open bus,
+        where ids are not known before, how many: "k of the n others"), and the ids of the
         peers it links to."""
         linked = {str(z) for z in self.session.info.peers_zid()}
         if all(z is not None for z in self.peers.values()):
             return [n for n, z in self.peers.items() if z not in linked], linked
-        return list(self.peers)[len(linked):], linked
+        k = len(self.peers) - len(linked)
+        return ([f"{k} of the {len(self.peers)} others"] if k > 0 else []), linked
 
     def _wait_for_peers(self) -> None:
         """Peer mode: wait until this session has a direct link to each of the other
