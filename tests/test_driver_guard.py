@@ -529,7 +529,8 @@ def test_a_stream_of_commands_moves_the_set_point_at_its_own_speed():
     assert np.all(np.abs(ratio - 1.0) < 0.04), ratio.min()
     pulsed = unpaced[:, 2] / speed[2]
     assert pulsed.max() > 2.5 and np.sum(pulsed < 0.01) > 0.35 * pulsed.size
-    # the pace never speeds the set-point up: a late command is reached as fast as before
+    # the pace never holds a pass that comes after the next command was due: it moves as
+    # fast as without the pace
     late = DriverSafety(KHADEM, q0, watchdog_s=0.25, clearance_m=0.0)
     late.command(q0 + speed * T, 0.0, 1, T)
     late.advance(T + dt, T + dt)          # the period is up: no pace left
