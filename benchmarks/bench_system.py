@@ -35,11 +35,10 @@ def launch(period: float, duration: float, workers: int, tmp: Path, tag: str,
            min_remote_rows: int | None = None) -> dict:
     cfg = load_deploy("sim")
     bus = bus or cfg.bus.mode  # the shipped default (client mode); secured either way
-    security = cfg.bus.security
     # the plant's ideal sensor: the control path alone (the rendered cameras are measured apart)
     start = tuple(s for s in cfg.services.start if s not in ("camera", "triangulation")
                   and (workers or s != "model_worker"))
-    cfg = replace(cfg, bus=replace(cfg.bus, mode=bus, security=security),
+    cfg = replace(cfg, bus=replace(cfg.bus, mode=bus),
                   run=replace(cfg.run, realtime_priority=priority, recording=False,
                               control_period_s=period),
                   controller=replace(cfg.controller, law=law, min_remote_rows=(

@@ -504,8 +504,9 @@ class Model:
         return _Out(Z, *bufs)
 
     def _run_one(self, q: np.ndarray, f: np.ndarray, z: np.ndarray, grid: np.ndarray,
-                 max_iter: int | None = None) -> _Out:
-        return self._run(q[None, :], f[None, :], z[None, :].copy(), grid, max_iter)
+                 max_iter: int | None = None, chord: np.ndarray = _NO_B) -> _Out:
+        return self._run(q[None, :], f[None, :], z[None, :].copy(), grid, max_iter,
+                         chord=chord)
 
     def loaded_unknowns(self, guess: Guess) -> np.ndarray:
         """The guess's unknowns in the loaded (n+2) formulation (1/m; an unloaded guess's
@@ -704,8 +705,7 @@ class Model:
                     grid: np.ndarray, skip_direct: bool = False) -> Solution:
         z0 = self._z_from(guess)
         if not skip_direct:
-            out = self._run(q[None, :], f[None, :], z0[None, :].copy(), grid,
-                            chord=_quasi_from(guess))
+            out = self._run_one(q, f, z0, grid, chord=_quasi_from(guess))
             if self._ok(out, 0, z0, guess.margin):
                 return self._make(out, 0, q, f)
         gq = np.asarray(guess.q, dtype=float)
