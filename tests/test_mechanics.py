@@ -326,10 +326,49 @@ def test_aligned_reference_b_equals_the_integrated_one(model, loaded):
         k.integrate(model._tubes, np.full(n, q[n]), beta, np.zeros(3), loaded, np.zeros(nz),
                     nz, nz, nseg, bounds, steps, present, keff, False, *rec,
                     np.zeros(n, dtype=np.int64), np.empty(nz), ref_int, y, Y, KS, T, TY, TK, 0,
-                    k.NO_DH)
+                    k.NO_DH, k.NO_U)
         k.aligned_b(model._tubes, beta, loaded, nz, nseg, bounds, steps, present, keff,
                     ref_fast, T, TY, TK)
         scale = np.abs(ref_int).max()
         assert scale > 1e-3
         np.testing.assert_allclose(ref_fast, ref_int, rtol=0, atol=1e-12 * scale)
         assert math.isclose(np.linalg.det(ref_fast), np.linalg.det(ref_int), rel_tol=1e-11)
+
+
+@pytest.mark.parametrize("loaded", [False, True], ids=["unloaded", "tip_force"])
+def test_residuals_only_integration_and_its_shape_equal_the_full_one_bit_for_bit(model, loaded):
+    """Newton's integrations leave r, R and the energy out and keep each stage's curvature;
+    shooting.shape_from integrates those afterwards. Backbone, tip frame, energy, residuals
+    and B equal one integration with everything along, bit for bit, on 30 configurations with
+    unknowns off the solution (so that nothing is zero by accident)."""
+    from ctr_common.model import shooting as k
+
+    rng = np.random.default_rng(23)
+    n = model.n
+    nz = n + 2 if loaded else n
+    for q in [*random_valid_q(rng, KHADEM, 28), START, TWISTED]:
+        beta, alpha = q[:n].copy(), q[n:].copy()
+        F = rng.normal(0.0, 0.2, 3) if loaded else np.zeros(3)
+        z = rng.normal(0.0, 2.0, nz)
+        runs = []
+        for lean in (False, True):
+            y, Y, KS, T, TY, TK, bounds, steps, present, keff = k._scratch(n, nz, 2 * n + 6)
+            nseg = k.segments(model._tubes, beta, model.step_m, np.empty(0, dtype=np.int64),
+                              bounds, steps, present, keff)
+            mp = k.max_points(beta[0] + KHADEM.lengths[0], model.step_m, n)
+            rec = (np.zeros(mp), np.zeros((mp, 3)), np.zeros((mp, 2 * n + 3)))
+            ends, res, B = np.zeros(n, dtype=np.int64), np.empty(nz), np.empty((nz, nz))
+            U = np.empty((int(steps[:nseg].sum()), 4, 4)) if lean else k.NO_U
+            npts = k.integrate(model._tubes, alpha, beta, F, loaded, z, nz, nz, nseg, bounds,
+                               steps, present, keff, True, *rec, ends, res, B, y, Y, KS, T, TY,
+                               TK, 0, k.NO_DH, U)
+            if lean:
+                assert np.all(rec[1][1:npts] == 0.0)  # r was not integrated
+                assert k.shape_from(model._tubes, beta, nseg, bounds, steps, U, y, Y, KS, True,
+                                    rec[0], rec[1], ends) == npts
+            runs.append((npts, *(a[:npts].copy() for a in rec), ends.copy(), res.copy(),
+                         B.copy(), y[2 * n + 6:2 * n + 19].copy()))
+        full, lean_run = runs
+        assert full[0] > 20
+        for a, b in zip(full, lean_run, strict=True):
+            assert np.array_equal(a, b)

@@ -36,6 +36,7 @@ import math
 
 import numpy as np
 from numba import njit
+from numba import types as nbt
 
 # tube parameter columns
 KB, KT, KAPPA, LEN, LCURVED = 0, 1, 2, 3, 4
@@ -55,7 +56,11 @@ N_INFO = 11
 MIN_SEGMENT_M = 1e-9
 
 _CACHE = True
-NO_DH = np.empty((0, 0))  # integrate() without parameter rows
+# integrate() without parameter rows, and with r, R and the energy integrated (from Python: a
+# compiled caller passes its own empty arrays, as a global is a read-only constant there, which
+# integrate's signature does not take)
+NO_DH = np.empty((0, 0))
+NO_U = np.empty((0, 4, 4))
 
 
 def max_points(tip_m: float, step_m: float, n: int) -> int:
@@ -115,38 +120,32 @@ def segments(tubes, beta, step_m, steps_override, bounds, steps, present, keff):
     return nseg
 
 
+@njit(cache=_CACHE, nogil=True)
+def _b_from_tangents(T, n, nz, loaded, Ksc, B):
+    """The residual Jacobian B (nz, nz) from the tangent rows T at the tip: distal torsions
+    (columns n..2n-1) and, loaded, the tip moment over K (columns 2n, 2n+1)."""
+    MB = 2 * n
+    for i in range(n):
+        for k in range(nz):
+            B[i, k] = T[k, n + i]
+    if loaded:
+        for k in range(nz):
+            B[n, k] = T[k, MB] / Ksc
+            B[n + 1, k] = T[k, MB + 1] / Ksc
+
+
 @njit(cache=_CACHE, nogil=True, error_model="numpy")
-def integrate(tubes, alpha, beta, F, loaded, z, nres, nz, nseg, bounds, steps, present, keff,
-              record, rec_s, rec_r, rec_x, ends, res, B, y, Y, KS, T, TY, TK, npar, DH):
-    """Integrate one configuration from s = 0 to the tip; fills res (nres,) and B.
-
-    ``nres`` is the number of unknowns (n, or n + 2 when loaded); ``nz`` the number of tangent
-    rows integrated: nres for Newton (B filled), 0 for a chord step (residuals only).
-
-    ``npar`` > 0 (only with nz == nres, loaded) adds the 2n + 3 parameter directions
-    [beta_1..n, alpha_1..n, F_x, F_y, F_z] as tangent rows nz.. of T, and ``DH`` (nz + npar,
-    nseg) holds each row's derivative of every segment's RK4 step h: a beta moves segment
-    bounds, so it changes h, and the tangent of the discrete scheme picks up dh times the stage
-    slopes (docs/model.md §4.2). With T of width 2n + 18 the tangent rows also carry r and R,
-    so that the tip's sensitivity is integrated too; width 2n + 6 (Newton) carries psi, uz, mb,
-    fb only.
-
-    With ``record`` the grid nodes are written to rec_s (m), rec_r (world position, m) and rec_x
-    (psi, uz, mb per node) and ends[i] is the node of tube i's tip (0 for a tube that does not
-    reach past the entry point); returns the number of nodes written (or 0). The final state is left
-    in ``y``. Scratch: Y (D,), KS (4, D), T and TY (nz, TD), TK (4, nz, TD).
-
-    The right-hand side is written out inside the RK4 stage loop (no inner function call): a
-    numba call with array arguments costs a reference-count round trip per array, which was
-    three quarters of the run time when the right-hand side was a function.
-    """
-    n = tubes.shape[0]
+def _integrate_n(n, tubes, alpha, beta, F, loaded, z, nres, nz, nseg, bounds, steps,
+                 present, keff, record, rec_s, rec_r, rec_x, ends, res, B, y, Y, KS, T,
+                 TY, TK, npar, DH, U):
+    """:func:`integrate` for n tubes, compiled for each n as a constant (a literal argument)."""
     Ksc = 0.0
     for i in range(n):
         Ksc += tubes[i, KB]
     D = 4 * n + 19
     TD = T.shape[1]      # 2n + 6, or 2n + 18 with the r and R rows
     full = 2 * n + 6 < TD
+    lean = U.shape[0] > 0 and not full
     nt = nz + npar
     has_dh = npar > 0
     MB = 2 * n
@@ -155,6 +154,10 @@ def integrate(tubes, alpha, beta, F, loaded, z, nres, nz, nseg, bounds, steps, p
     RO = RP + 3
     EN = RO + 9
     CS = EN + 1
+    # the state entries integrated: [0, a1) and [b2, D); tangent entries [0, TDa)
+    a1 = FB + 3 if loaded else MB
+    b2 = CS if lean else RP
+    TDa = TD if (loaded or full) else MB
     for j in range(D):
         y[j] = 0.0
     for k in range(nt):
@@ -230,14 +233,16 @@ def integrate(tubes, alpha, beta, F, loaded, z, nres, nz, nseg, bounds, steps, p
     y[RO + 8] = 1.0
     npts = 0
     if record:
-        for i in range(n):
-            ends[i] = 0
-        rec_s[0] = 0.0
-        for j in range(3):
-            rec_r[0, j] = 0.0
+        if not lean:
+            for i in range(n):
+                ends[i] = 0
+            rec_s[0] = 0.0
+            for j in range(3):
+                rec_r[0, j] = 0.0
         for j in range(2 * n + 3):
             rec_x[0, j] = y[j]
         npts = 1
+    ustep = 0
     # per-segment constants (at most 3 tubes): w_i = kb_i kappa_i, g_i = kb_i kappa_i / kt_i
     w = np.zeros(3)
     gk = np.zeros(3)
@@ -268,17 +273,21 @@ def integrate(tubes, alpha, beta, F, loaded, z, nres, nz, nseg, bounds, steps, p
             for stage in range(4):
                 # stage input
                 if stage == 0:
-                    for j in range(D):
+                    for j in range(a1):
+                        Y[j] = y[j]
+                    for j in range(b2, D):
                         Y[j] = y[j]
                     for k in range(nt):
-                        for j in range(TD):
+                        for j in range(TDa):
                             TY[k, j] = T[k, j]
                 else:
                     a = h if stage == 3 else 0.5 * h
-                    for j in range(D):
+                    for j in range(a1):
+                        Y[j] = y[j] + a * KS[stage - 1, j]
+                    for j in range(b2, D):
                         Y[j] = y[j] + a * KS[stage - 1, j]
                     for k in range(nt):
-                        for j in range(TD):
+                        for j in range(TDa):
                             TY[k, j] = T[k, j] + a * TK[stage - 1, k, j]
                     if has_dh:
                         ca = 1.0 if stage == 3 else 0.5
@@ -323,13 +332,14 @@ def integrate(tubes, alpha, beta, F, loaded, z, nres, nz, nseg, bounds, steps, p
                         KS[stage, i] = 0.0
                         KS[stage, CS + 2 * i] = 0.0
                         KS[stage, CS + 2 * i + 1] = 0.0
-                mx = Y[MB]
-                my = Y[MB + 1]
-                mz = Y[MB + 2]
-                fx = Y[FB]
-                fy = Y[FB + 1]
-                fz = Y[FB + 2]
+                mx = my = mz = fx = fy = fz = 0.0
                 if loaded:
+                    mx = Y[MB]
+                    my = Y[MB + 1]
+                    mz = Y[MB + 2]
+                    fx = Y[FB]
+                    fy = Y[FB + 1]
+                    fz = Y[FB + 2]
                     # mb' = -u x mb - e3 x fb ;  fb' = -u x fb
                     KS[stage, MB] = -(uy * mz - uz * my) + fy
                     KS[stage, MB + 1] = -(uz * mx - ux * mz) - fx
@@ -337,21 +347,27 @@ def integrate(tubes, alpha, beta, F, loaded, z, nres, nz, nseg, bounds, steps, p
                     KS[stage, FB] = -(uy * fz - uz * fy)
                     KS[stage, FB + 1] = -(uz * fx - ux * fz)
                     KS[stage, FB + 2] = -(ux * fy - uy * fx)
-                else:
+                elif full:
                     for j in range(6):
                         KS[stage, MB + j] = 0.0
-                # r' = R e3 ;  R' = R [u]x
-                KS[stage, RP] = Y[RO + 2]
-                KS[stage, RP + 1] = Y[RO + 5]
-                KS[stage, RP + 2] = Y[RO + 8]
-                for r_ in range(3):
-                    r0 = Y[RO + 3 * r_]
-                    r1 = Y[RO + 3 * r_ + 1]
-                    r2 = Y[RO + 3 * r_ + 2]
-                    KS[stage, RO + 3 * r_] = r1 * uz - r2 * uy
-                    KS[stage, RO + 3 * r_ + 1] = r2 * ux - r0 * uz
-                    KS[stage, RO + 3 * r_ + 2] = r0 * uy - r1 * ux
-                KS[stage, EN] = e
+                if lean:
+                    U[ustep, stage, 0] = ux
+                    U[ustep, stage, 1] = uy
+                    U[ustep, stage, 2] = uz
+                    U[ustep, stage, 3] = e
+                else:
+                    # r' = R e3 ;  R' = R [u]x
+                    KS[stage, RP] = Y[RO + 2]
+                    KS[stage, RP + 1] = Y[RO + 5]
+                    KS[stage, RP + 2] = Y[RO + 8]
+                    for r_ in range(3):
+                        r0 = Y[RO + 3 * r_]
+                        r1 = Y[RO + 3 * r_ + 1]
+                        r2 = Y[RO + 3 * r_ + 2]
+                        KS[stage, RO + 3 * r_] = r1 * uz - r2 * uy
+                        KS[stage, RO + 3 * r_ + 1] = r2 * ux - r0 * uz
+                        KS[stage, RO + 3 * r_ + 2] = r0 * uy - r1 * ux
+                    KS[stage, EN] = e
                 # ---- tangent (variational) equations ----
                 for k in range(nt):
                     dux = 0.0
@@ -390,7 +406,7 @@ def integrate(tubes, alpha, beta, F, loaded, z, nres, nz, nseg, bounds, steps, p
                         TK[stage, k, FB] = -(duy * fz - duz * fy) - (uy * tfz - uz * tfy)
                         TK[stage, k, FB + 1] = -(duz * fx - dux * fz) - (uz * tfx - ux * tfz)
                         TK[stage, k, FB + 2] = -(dux * fy - duy * fx) - (ux * tfy - uy * tfx)
-                    else:
+                    elif full:
                         for j in range(6):
                             TK[stage, k, MB + j] = 0.0
                     if full:
@@ -409,10 +425,13 @@ def integrate(tubes, alpha, beta, F, loaded, z, nres, nz, nseg, bounds, steps, p
                             TK[stage, k, RO + 3 * r_ + 1] = t2 * ux - t0 * uz + r2 * dux - r0 * duz
                             TK[stage, k, RO + 3 * r_ + 2] = t0 * uy - t1 * ux + r0 * duy - r1 * dux
             h6 = h / 6.0
-            for j in range(D):
+            for j in range(a1):
                 y[j] += h6 * (KS[0, j] + 2.0 * KS[1, j] + 2.0 * KS[2, j] + KS[3, j])
+            for j in range(b2, D):
+                y[j] += h6 * (KS[0, j] + 2.0 * KS[1, j] + 2.0 * KS[2, j] + KS[3, j])
+            ustep += 1
             for k in range(nt):
-                for j in range(TD):
+                for j in range(TDa):
                     T[k, j] += h6 * (TK[0, k, j] + 2.0 * TK[1, k, j] + 2.0 * TK[2, k, j]
                                      + TK[3, k, j])
                 if has_dh:
@@ -421,14 +440,15 @@ def integrate(tubes, alpha, beta, F, loaded, z, nres, nz, nseg, bounds, steps, p
                         for j in range(TD):
                             T[k, j] += dh6 * (KS[0, j] + 2.0 * KS[1, j] + 2.0 * KS[2, j]
                                               + KS[3, j])
-            if record and npts < rec_s.shape[0]:
-                rec_s[npts] = bounds[g] + (st + 1) * h
-                for j in range(3):
-                    rec_r[npts, j] = y[RP + j]
+            if record and npts < rec_x.shape[0]:
+                if not lean:
+                    rec_s[npts] = bounds[g] + (st + 1) * h
+                    for j in range(3):
+                        rec_r[npts, j] = y[RP + j]
                 for j in range(2 * n + 3):
                     rec_x[npts, j] = y[j]
                 npts += 1
-        if record:
+        if record and not lean:
             for i in range(n):
                 if abs(beta[i] + tubes[i, LEN] - bounds[g + 1]) <= 2.0 * MIN_SEGMENT_M:
                     ends[i] = npts - 1
@@ -445,18 +465,124 @@ def integrate(tubes, alpha, beta, F, loaded, z, nres, nz, nseg, bounds, steps, p
     return npts
 
 
-@njit(cache=_CACHE, nogil=True)
-def _b_from_tangents(T, n, nz, loaded, Ksc, B):
-    """The residual Jacobian B (nz, nz) from the tangent rows T at the tip: distal torsions
-    (columns n..2n-1) and, loaded, the tip moment over K (columns 2n, 2n+1)."""
-    MB = 2 * n
-    for i in range(n):
-        for k in range(nz):
-            B[i, k] = T[k, n + i]
-    if loaded:
-        for k in range(nz):
-            B[n, k] = T[k, MB] / Ksc
-            B[n + 1, k] = T[k, MB + 1] / Ksc
+_F1, _F2, _F3 = nbt.float64[::1], nbt.float64[:, ::1], nbt.float64[:, :, ::1]
+_I1, _B2, _BOOL, _INT = nbt.int64[::1], nbt.boolean[:, ::1], nbt.boolean, nbt.int64
+# one signature, so that callers passing constants (record=True, nz=0, ...) do not compile more
+# versions: each holds a body per tube count (_integrate_n)
+_INTEGRATE_SIG = _INT(_F2, _F1, _F1, _F1, _BOOL, _F1, _INT, _INT, _INT, _F1, _I1, _B2, _F2, _BOOL,
+                      _F1, _F2, _F2, _I1, _F1, _F2, _F1, _F1, _F2, _F2, _F2, _F3, _INT, _F2, _F3)
+
+
+@njit(_INTEGRATE_SIG, cache=_CACHE, nogil=True, error_model="numpy")
+def integrate(tubes, alpha, beta, F, loaded, z, nres, nz, nseg, bounds, steps, present, keff,
+              record, rec_s, rec_r, rec_x, ends, res, B, y, Y, KS, T, TY, TK, npar, DH, U):
+    """Integrate one configuration from s = 0 to the tip; fills res (nres,) and B.
+
+    ``nres`` is the number of unknowns (n, or n + 2 when loaded); ``nz`` the number of tangent
+    rows integrated: nres for Newton (B filled), 0 for a chord step (residuals only).
+
+    ``npar`` > 0 (only with nz == nres, loaded) adds the 2n + 3 parameter directions
+    [beta_1..n, alpha_1..n, F_x, F_y, F_z] as tangent rows nz.. of T, and ``DH`` (nz + npar,
+    nseg) holds each row's derivative of every segment's RK4 step h: a beta moves segment
+    bounds, so it changes h, and the tangent of the discrete scheme picks up dh times the stage
+    slopes (docs/model.md §4.2). With T of width 2n + 18 the tangent rows also carry r and R,
+    so that the tip's sensitivity is integrated too; width 2n + 6 (Newton) carries psi, uz, mb,
+    fb only.
+
+    With ``record`` the grid nodes are written to rec_s (m), rec_r (world position, m) and rec_x
+    (psi, uz, mb per node) and ends[i] is the node of tube i's tip (0 for a tube that does not
+    reach past the entry point); returns the number of nodes written (or 0). The final state is left
+    in ``y``. Scratch: Y (D,), KS (4, D), T and TY (nz, TD), TK (4, nz, TD).
+
+    Residuals only (``U`` with one row per RK4 step, and T of width 2n + 6): r, R and the
+    energy do not enter the residuals or B, so they are not integrated; each stage's bundle
+    curvature and energy density are kept in U (steps, 4 stages, (u_x, u_y, u_z, e')) instead,
+    and :func:`shape_from` integrates them afterwards, for the iterate that is kept, by the
+    same RK4 arithmetic (so bit for bit as if integrated here). With ``record`` only rec_x is
+    written then. An unloaded robot integrates neither mb and fb (zero) nor their tangents.
+
+    The right-hand side is written out inside the RK4 stage loop (no inner function call): a
+    numba call with array arguments costs a reference-count round trip per array, which was
+    three quarters of the run time when the right-hand side was a function. The body,
+    :func:`_integrate_n`, is compiled once per tube count with n a constant, so that the
+    per-tube loops unroll (a third less time for tangent rows than with n read at run time).
+    """
+    n = tubes.shape[0]
+    if n == 3:
+        return _integrate_n(3, tubes, alpha, beta, F, loaded, z, nres, nz, nseg, bounds, steps,
+                             present, keff, record, rec_s, rec_r, rec_x, ends, res, B, y, Y,
+                             KS, T, TY, TK, npar, DH, U)
+    if n == 2:
+        return _integrate_n(2, tubes, alpha, beta, F, loaded, z, nres, nz, nseg, bounds, steps,
+                             present, keff, record, rec_s, rec_r, rec_x, ends, res, B, y, Y,
+                             KS, T, TY, TK, npar, DH, U)
+    return _integrate_n(1, tubes, alpha, beta, F, loaded, z, nres, nz, nseg, bounds, steps,
+                        present, keff, record, rec_s, rec_r, rec_x, ends, res, B, y, Y, KS, T, TY,
+                        TK, npar, DH, U)
+
+
+@njit(cache=_CACHE, nogil=True, error_model="numpy")
+def shape_from(tubes, beta, nseg, bounds, steps, U, y, Y, KS, record, rec_s, rec_r, ends):
+    """r, R and the energy of the last residuals-only :func:`integrate` (which left their
+    initial values in ``y``), from the stage curvatures and energy densities it kept in U.
+
+    The RK4 arithmetic is that of :func:`integrate` on these entries, which no other entry
+    depends on, so the result is the same bit for bit. With ``record`` writes rec_s, rec_r and
+    ends as :func:`integrate` does; returns the number of nodes (or 0). Scratch Y, KS.
+    """
+    n = tubes.shape[0]
+    RP = 2 * n + 6
+    RO = RP + 3
+    EN = RO + 9
+    npts = 0
+    if record:
+        for i in range(n):
+            ends[i] = 0
+        rec_s[0] = 0.0
+        for j in range(3):
+            rec_r[0, j] = 0.0
+        npts = 1
+    ustep = 0
+    for g in range(nseg):
+        ns = steps[g]
+        h = (bounds[g + 1] - bounds[g]) / ns
+        for st in range(ns):
+            for stage in range(4):
+                if stage == 0:
+                    for j in range(RP, EN + 1):
+                        Y[j] = y[j]
+                else:
+                    a = h if stage == 3 else 0.5 * h
+                    for j in range(RP, EN + 1):
+                        Y[j] = y[j] + a * KS[stage - 1, j]
+                ux = U[ustep, stage, 0]
+                uy = U[ustep, stage, 1]
+                uz = U[ustep, stage, 2]
+                KS[stage, RP] = Y[RO + 2]
+                KS[stage, RP + 1] = Y[RO + 5]
+                KS[stage, RP + 2] = Y[RO + 8]
+                for r_ in range(3):
+                    r0 = Y[RO + 3 * r_]
+                    r1 = Y[RO + 3 * r_ + 1]
+                    r2 = Y[RO + 3 * r_ + 2]
+                    KS[stage, RO + 3 * r_] = r1 * uz - r2 * uy
+                    KS[stage, RO + 3 * r_ + 1] = r2 * ux - r0 * uz
+                    KS[stage, RO + 3 * r_ + 2] = r0 * uy - r1 * ux
+                KS[stage, EN] = U[ustep, stage, 3]
+            h6 = h / 6.0
+            for j in range(RP, EN + 1):
+                y[j] += h6 * (KS[0, j] + 2.0 * KS[1, j] + 2.0 * KS[2, j] + KS[3, j])
+            ustep += 1
+            if record and npts < rec_s.shape[0]:
+                rec_s[npts] = bounds[g] + (st + 1) * h
+                for j in range(3):
+                    rec_r[npts, j] = y[RP + j]
+                npts += 1
+        if record:
+            for i in range(n):
+                if abs(beta[i] + tubes[i, LEN] - bounds[g + 1]) <= 2.0 * MIN_SEGMENT_M:
+                    ends[i] = npts - 1
+    return npts
 
 
 @njit(cache=_CACHE, nogil=True, error_model="numpy")
@@ -473,9 +599,23 @@ def aligned_b(tubes, beta, loaded, nz, nseg, bounds, steps, present, keff, B, T,
     (nz, 2n + 6), TK (4, nz, 2n + 6).
     """
     n = tubes.shape[0]
+    if n == 3:
+        return _aligned_b_n(3, tubes, beta, loaded, nz, nseg, bounds, steps, present, keff, B,
+                            T, TY, TK)
+    if n == 2:
+        return _aligned_b_n(2, tubes, beta, loaded, nz, nseg, bounds, steps, present, keff, B,
+                            T, TY, TK)
+    return _aligned_b_n(1, tubes, beta, loaded, nz, nseg, bounds, steps, present, keff, B, T,
+                        TY, TK)
+
+
+@njit(cache=_CACHE, nogil=True, error_model="numpy")
+def _aligned_b_n(n, tubes, beta, loaded, nz, nseg, bounds, steps, present, keff, B, T, TY, TK):
+    """:func:`aligned_b` for n tubes, compiled for each n as a constant (a literal argument)."""
     TD = 2 * n + 6
     MB = 2 * n
     FB = MB + 3
+    TDa = TD if loaded else MB  # unloaded, the moment and force rows stay zero
     Ksc = 0.0
     for i in range(n):
         Ksc += tubes[i, KB]
@@ -511,12 +651,12 @@ def aligned_b(tubes, beta, loaded, nz, nseg, bounds, steps, present, keff, B, T,
             for stage in range(4):
                 if stage == 0:
                     for k in range(nz):
-                        for j in range(TD):
+                        for j in range(TDa):
                             TY[k, j] = T[k, j]
                 else:
                     a = h if stage == 3 else 0.5 * h
                     for k in range(nz):
-                        for j in range(TD):
+                        for j in range(TDa):
                             TY[k, j] = T[k, j] + a * TK[stage - 1, k, j]
                 for k in range(nz):
                     d0 = TY[k, 0]
@@ -540,12 +680,9 @@ def aligned_b(tubes, beta, loaded, nz, nseg, bounds, steps, present, keff, B, T,
                         TK[stage, k, FB] = 0.0
                         TK[stage, k, FB + 1] = ux * TY[k, FB + 2]
                         TK[stage, k, FB + 2] = -ux * TY[k, FB + 1]
-                    else:
-                        for j in range(6):
-                            TK[stage, k, MB + j] = 0.0
             h6 = h / 6.0
             for k in range(nz):
-                for j in range(TD):
+                for j in range(TDa):
                     T[k, j] += h6 * (TK[0, k, j] + 2.0 * TK[1, k, j] + 2.0 * TK[2, k, j]
                                      + TK[3, k, j])
     _b_from_tangents(T, n, nz, loaded, Ksc, B)
@@ -616,7 +753,7 @@ def _det(A, M):
 @njit(cache=_CACHE, nogil=True)
 def _newton(tubes, alpha, beta, F, loaded, z, nz, ntan, Bfix, nseg, bounds, steps, present, keff,
             tol, max_iter, max_step, rec_s, rec_r, rec_x, ends, res, B, y, Y, KS, T, TY, TK,
-            out3, want_b):
+            out3, want_b, U):
     """Damped Newton (ntan == nz: exact B each step) or quasi-Newton from Bfix (ntan == 0).
 
     Quasi-Newton: residuals only, no tangents; the Jacobian starts as Bfix (a nearby
@@ -627,17 +764,20 @@ def _newton(tubes, alpha, beta, F, loaded, z, nz, ntan, Bfix, nseg, bounds, step
     tangents too: when it converges B is exact at the solution with no extra integration, and
     when it does not the exact B replaces the updated one. z is updated in place to the last
     accepted iterate; out3 = (status, iterations, |res|, 1.0 if B is exact at that iterate
-    else 0.0); returns the number of recorded nodes.
+    else 0.0); returns the number of recorded nodes. Integrations are residuals-only (see
+    :func:`integrate`; U holds the last one's stages for :func:`shape_from`).
     """
     dz = np.empty(nz)
     zt = np.empty(nz)
     M = np.empty((nz, nz + 1))
     negres = np.empty(nz)
+    no_dh = np.empty((0, 0))
     quasi = ntan == 0
     J = Bfix.copy() if quasi else B
     rprev = np.empty(nz)
     npts = integrate(tubes, alpha, beta, F, loaded, z, nz, ntan, nseg, bounds, steps, present,
-                     keff, True, rec_s, rec_r, rec_x, ends, res, B, y, Y, KS, T, TY, TK, 0, NO_DH)
+                     keff, True, rec_s, rec_r, rec_x, ends, res, B, y, Y, KS, T, TY, TK, 0, no_dh,
+                     U)
     nrm = 0.0
     for j in range(nz):
         nrm += res[j] * res[j]
@@ -689,7 +829,7 @@ def _newton(tubes, alpha, beta, F, loaded, z, nz, ntan, Bfix, nseg, bounds, step
                 zt[j] = z[j] + t * dz[j]
             npts = integrate(tubes, alpha, beta, F, loaded, zt, nz, tan, nseg, bounds, steps,
                              present, keff, True, rec_s, rec_r, rec_x, ends, res, B,
-                             y, Y, KS, T, TY, TK, 0, NO_DH)
+                             y, Y, KS, T, TY, TK, 0, no_dh, U)
             nt = 0.0
             for j in range(nz):
                 nt += res[j] * res[j]
@@ -749,8 +889,11 @@ def solve_one(tubes, q, F, z, step_m, steps_override, tol, max_iter, max_step, f
     y, Y, KS, T, TY, TK, bounds, steps, present, keff = _scratch(n, nz, TD)
     nseg = segments(tubes, beta, step_m, steps_override, bounds, steps, present, keff)
     info[I_NSEG] = nseg
+    nsteps = 0
     for g in range(nseg):
         steps_out[g] = steps[g]
+        nsteps += steps[g]
+    U = np.empty((max(nsteps, 1), 4, 4))
     res = np.empty(nz)
     B = np.empty((nz, nz))
     ends = np.zeros(n, dtype=np.int64)
@@ -762,7 +905,7 @@ def solve_one(tubes, q, F, z, step_m, steps_override, tol, max_iter, max_step, f
         z_keep = z[:nz].copy()
         npts = _newton(tubes, alpha, beta, F, loaded, z, nz, 0, Bchord, nseg, bounds, steps,
                        present, keff, tol, 8, max_step, rec_s, rec_r, rec_x, ends, res, B,
-                       y, Y, KS, T, TY, TK, out3, want_margin)
+                       y, Y, KS, T, TY, TK, out3, want_margin, U)
         status = int(out3[0])
         have_B = status == CONVERGED and out3[3] == 1.0
         if status != CONVERGED:
@@ -772,9 +915,10 @@ def solve_one(tubes, q, F, z, step_m, steps_override, tol, max_iter, max_step, f
     if status != CONVERGED:
         npts = _newton(tubes, alpha, beta, F, loaded, z, nz, nz, B, nseg, bounds, steps,
                        present, keff, tol, max_iter, max_step, rec_s, rec_r, rec_x, ends, res,
-                       B, y, Y, KS, T, TY, TK, out3, True)
+                       B, y, Y, KS, T, TY, TK, out3, True, U)
         status = int(out3[0])
         have_B = True
+    npts = shape_from(tubes, beta, nseg, bounds, steps, U, y, Y, KS, True, rec_s, rec_r, ends)
     iters += int(out3[1])
     info[I_STATUS] = status
     info[I_ITERS] = iters
@@ -799,7 +943,7 @@ def solve_one(tubes, q, F, z, step_m, steps_override, tol, max_iter, max_step, f
             # chord converged: one more integration for the exact B at the solution
             integrate(tubes, alpha, beta, F, loaded, z, nz, nz, nseg, bounds, steps, present,
                       keff, False, rec_s, rec_r, rec_x, ends, res, B, Y.copy(), Y, KS, T, TY,
-                      TK, 0, NO_DH)
+                      TK, 0, np.empty((0, 0)), U)
             for a in range(nz):
                 for b in range(nz):
                     B_out[a, b] = B[a, b]
@@ -837,13 +981,15 @@ def residuals_many(tubes, Q, Fs, Z, step_m, steps_override, res_out, tip_out):
     rs = np.empty(1)
     rr = np.empty((1, 3))
     rx = np.empty((1, 2 * n + 3))
+    no_u = np.empty((0, 4, 4))  # the tip is needed: r integrated with the state
+    no_dh = np.empty((0, 0))
     RP = 2 * n + 6
     for b in range(Q.shape[0]):
         beta = Q[b, :n]
         alpha = Q[b, n:]
         nseg = segments(tubes, beta, step_m, steps_override, bounds, steps, present, keff)
         integrate(tubes, alpha, beta, Fs[b], True, Z[b], nz, 0, nseg, bounds, steps, present,
-                  keff, False, rs, rr, rx, ends, res, B, y, Y, KS, T, TY, TK, 0, NO_DH)
+                  keff, False, rs, rr, rx, ends, res, B, y, Y, KS, T, TY, TK, 0, no_dh, no_u)
         for j in range(nz):
             res_out[b, j] = res[j]
         for j in range(3):
@@ -916,7 +1062,8 @@ def sensitivity_one(tubes, q, F, z, step_m, steps_override, tip, J, C, Bo, dz, i
         if owner[g] >= 0:
             DH[nz + owner[g], g] -= 1.0 / steps[g]
     integrate(tubes, alpha, beta, F, True, z, nz, nz, nseg, bounds, steps, present, keff,
-              False, rs, rr, rx, ends, res, B, y, Y, KS, T, TY, TK, npar, DH)
+              False, rs, rr, rx, ends, res, B, y, Y, KS, T, TY, TK, npar, DH,
+              np.empty((0, 4, 4)))  # the r and R tangent rows need r and R at every stage
     worst = 0.0
     for j in range(nz):
         worst = max(worst, abs(res[j]))
