@@ -159,8 +159,9 @@ class BatchSolution(Sequence):
 class Model:
     """Shooting solver of the tip-loaded CTR model for one robot design.
 
-    Parameters: ``step_m`` the longest RK4 step (m; the tip moves < 1e-5 mm when it is halved at
-    the default), ``tol`` the Newton tolerance on the residuals (1/m), ``max_iter`` the Newton
+    Parameters: ``step_m`` the longest RK4 step (m; at the default the tip is within 1e-4 mm of
+    a 0.25 mm grid's, 8.3e-5 mm at worst on 60 seeded configurations with and without tip
+    forces), ``tol`` the Newton tolerance on the residuals (1/m), ``max_iter`` the Newton
     iteration cap, ``recover`` whether a lost branch is followed to the equilibrium the robot
     snaps to (else the solve reports the loss).
     """
