@@ -133,6 +133,12 @@ def _each(rows: list[dict], key: str) -> str:
     return ", ".join(f"{r[key]:.1f}" for r in rows)
 
 
+def _pooled(rows: list[dict], key: str) -> float:
+    """Deadlines met (%) over all the runs' planned ticks together: the issue's "over 3 runs"."""
+    planned = np.array([r["steps_planned"] for r in rows], dtype=float)
+    return float(np.sum(planned * np.array([r[key] for r in rows])) / planned.sum())
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=3)
@@ -153,14 +159,15 @@ def main() -> None:
                            min_remote_rows=spread) for i in range(args.runs)]
             print(f"{name}: {law} T = {1e3 * period:.0f} ms, {workers} workers"
                   f"{' (every batch spread)' if spread == 1 else ''}, {args.runs} runs of "
-                  f"{duration:.0f} s (medians; each run in brackets); machine: a warm solve "
-                  f"takes {speed:.0f} us now:")
+                  f"{duration:.0f} s (medians unless said; each run in brackets); machine: a "
+                  f"warm solve takes {speed:.0f} us now:")
             for r in rows:
                 if r["exit"] != 0:
                     print(f"  a run exited {r['exit']}: {r['message'][:300]}")
-            print(f"  deadlines met {_med(rows, 'met'):.1f} % on the wall clock "
-                  f"[{_each(rows, 'met')}], {_med(rows, 'met_net'):.1f} % not counting machine "
-                  f"stops [{_each(rows, 'met_net')}]; the machine stopped "
+            print(f"  deadlines met {_pooled(rows, 'met'):.1f} % of all runs' ticks on the wall "
+                  f"clock (median run {_med(rows, 'met'):.1f} %) [{_each(rows, 'met')}], "
+                  f"{_pooled(rows, 'met_net'):.1f} % not counting machine stops "
+                  f"[{_each(rows, 'met_net')}]; the machine stopped "
                   f"{_med(rows, 'stopped_s'):.2f} s per run, "
                   f"{_med(rows, 'stops_over_T'):.0f} times longer than T")
             print(f"  rate {_med(rows, 'rate_hz'):.1f} Hz, step "
