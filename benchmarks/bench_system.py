@@ -133,10 +133,10 @@ def _each(rows: list[dict], key: str) -> str:
     return ", ".join(f"{r[key]:.1f}" for r in rows)
 
 
-def _pooled(rows: list[dict], key: str) -> float:
-    """Deadlines met (%) over all the runs' planned ticks together: the issue's "over 3 runs"."""
-    planned = np.array([r["steps_planned"] for r in rows], dtype=float)
-    return float(np.sum(planned * np.array([r[key] for r in rows])) / planned.sum())
+def _mean(rows: list[dict], key: str) -> float:
+    """Mean over the runs: for the wall-clock deadlines, whose runs all plan the same ticks,
+    the share of all the runs' ticks together (the issue's "over 3 runs")."""
+    return float(np.mean([r[key] for r in rows]))
 
 
 def main() -> None:
@@ -164,9 +164,9 @@ def main() -> None:
             for r in rows:
                 if r["exit"] != 0:
                     print(f"  a run exited {r['exit']}: {r['message'][:300]}")
-            print(f"  deadlines met {_pooled(rows, 'met'):.1f} % of all runs' ticks on the wall "
+            print(f"  deadlines met {_mean(rows, 'met'):.1f} % of all runs' ticks on the wall "
                   f"clock (median run {_med(rows, 'met'):.1f} %) [{_each(rows, 'met')}], "
-                  f"{_pooled(rows, 'met_net'):.1f} % not counting machine stops "
+                  f"{_mean(rows, 'met_net'):.1f} % not counting machine stops (mean of the runs) "
                   f"[{_each(rows, 'met_net')}]; the machine stopped "
                   f"{_med(rows, 'stopped_s'):.2f} s per run, "
                   f"{_med(rows, 'stops_over_T'):.0f} times longer than T")

@@ -335,12 +335,15 @@ def test_aligned_reference_b_equals_the_integrated_one(model, loaded):
         assert math.isclose(np.linalg.det(ref_fast), np.linalg.det(ref_int), rel_tol=1e-11)
 
 
+@pytest.mark.parametrize("tangents", [True, False], ids=["newton", "quasi_newton"])
 @pytest.mark.parametrize("loaded", [False, True], ids=["unloaded", "tip_force"])
-def test_residuals_only_integration_and_its_shape_equal_the_full_one_bit_for_bit(model, loaded):
+def test_residuals_only_integration_and_its_shape_equal_the_full_one_bit_for_bit(model, loaded,
+                                                                                 tangents):
     """Newton's integrations leave r, R and the energy out and keep each stage's curvature;
     shooting.shape_from integrates those afterwards. Backbone, tip frame, energy, residuals
-    and B equal one integration with everything along, bit for bit, on 30 configurations with
-    unknowns off the solution (so that nothing is zero by accident)."""
+    and B (with tangent rows; the quasi-Newton steps integrate none) equal one integration with
+    everything along, bit for bit, on 30 configurations with unknowns off the solution (so
+    that nothing is zero by accident)."""
     from ctr_common.model import shooting as k
 
     rng = np.random.default_rng(23)
@@ -357,9 +360,10 @@ def test_residuals_only_integration_and_its_shape_equal_the_full_one_bit_for_bit
                               bounds, steps, present, keff)
             mp = k.max_points(beta[0] + KHADEM.lengths[0], model.step_m, n)
             rec = (np.zeros(mp), np.zeros((mp, 3)), np.zeros((mp, 2 * n + 3)))
-            ends, res, B = np.zeros(n, dtype=np.int64), np.empty(nz), np.empty((nz, nz))
+            ends, res, B = np.zeros(n, dtype=np.int64), np.empty(nz), np.zeros((nz, nz))
             U = np.empty((int(steps[:nseg].sum()), 4, 4)) if lean else k.NO_U
-            npts = k.integrate(model._tubes, alpha, beta, F, loaded, z, nz, nz, nseg, bounds,
+            npts = k.integrate(model._tubes, alpha, beta, F, loaded, z, nz,
+                               nz if tangents else 0, nseg, bounds,
                                steps, present, keff, True, *rec, ends, res, B, y, Y, KS, T, TY,
                                TK, 0, k.NO_DH, U)
             if lean:
@@ -370,5 +374,20 @@ def test_residuals_only_integration_and_its_shape_equal_the_full_one_bit_for_bit
                          B.copy(), y[2 * n + 6:2 * n + 19].copy()))
         full, lean_run = runs
         assert full[0] > 20
+        assert (np.abs(full[6]).max() > 0.1) == tangents  # B is filled iff tangents ran
         for a, b in zip(full, lean_run, strict=True):
             assert np.array_equal(a, b)
+
+
+@pytest.mark.parametrize("grid", [[10, -1, 5, 4, 3], [10, 0, 5, 4, 3], [4.5, 3, 2, 2, 2],
+                                  [[4, 3]]], ids=["negative", "zero", "fraction", "2d"])
+def test_a_grid_that_is_not_steps_per_segment_is_refused_by_name(model, grid):
+    """A reused grid holds RK4 steps per segment, integers >= 1: anything else is a ValueError
+    naming the grid (a zero or negative entry would have skipped a segment)."""
+    sol = model.solve(START)
+    with pytest.raises(ValueError, match="grid must be the RK4 steps per segment"):
+        model.solve(START, grid=grid)
+    with pytest.raises(ValueError, match="grid must be"):
+        model.solve_tips(START[None, :], np.zeros((1, 3)), sol.guess, grid=grid)
+    again = model.solve(START, grid=sol.grid)
+    assert again.converged and np.array_equal(again.tip, sol.tip)

@@ -150,6 +150,11 @@ def test_a_peer_is_announced_only_once_it_links_directly_to_the_others(secrets):
                     waiting.join(5.0)
                     assert not waiting.is_alive()
                     assert ctx._unlinked()[0] == []
+            # the two peers have closed; their links go down asynchronously (a CI run saw one
+            # still listed right after the close)
+            deadline = time.monotonic() + 5.0
+            while ctl.info.peers_zid() and time.monotonic() < deadline:
+                time.sleep(0.05)
             open_bus = replace(ctx, peers={"a": None, "b": None})  # no ids: links counted
             assert open_bus._unlinked()[0] == ["2 of the 2 others"]
             ctx.peers["worker0"] = secrets.member("worker0").zid   # never comes: waits,

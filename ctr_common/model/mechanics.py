@@ -262,7 +262,7 @@ class Model:
         qa = self.check_q(q)
         f = self.check_force(force)
         rec = self.recover if recover is None else bool(recover)
-        g = _NO_GRID if grid is None else np.ascontiguousarray(grid, dtype=np.int64)
+        g = _grid(grid)
         self._calls = 0
         if newton_only:
             if guess is None:
@@ -299,7 +299,7 @@ class Model:
                 raise ValueError(f"forces must have shape ({nb}, 3), got {Fs.shape}")
             Fs = np.array([self.check_force(f) for f in Fs]).reshape(nb, 3)
         rec = self.recover if recover is None else bool(recover)
-        g = _NO_GRID if grid is None else np.ascontiguousarray(grid, dtype=np.int64)
+        g = _grid(grid)
         if guess is None or nb == 0:
             return BatchSolution([self.solve(Qv[b], Fs[b], None, grid=grid) for b in range(nb)])
         guesses = [guess] * nb if isinstance(guess, Guess) else list(guess)
@@ -366,7 +366,7 @@ class Model:
                              f"{Q.shape}, {Fs.shape}, {Zs.shape}")
         tips, J, C, Bo, dz, info = self._sens_buffers(nb)
         _k.sensitivities_many(self._tubes, Q, Fs, Zs, self.step_m,
-                              np.ascontiguousarray(grid, dtype=np.int64), tips, J, C, Bo, dz,
+                              _grid(grid), tips, J, C, Bo, dz,
                               info)
         return Sensitivities(tips, J, C, self._sens_ok(J, C, info), Bo, dz)
 
@@ -428,7 +428,7 @@ class Model:
         res = np.empty((nb, self.n + 2))
         tips = np.empty((nb, 3))
         _k.residuals_many(self._tubes, Q, Fs, Zs, self.step_m,
-                          np.ascontiguousarray(grid, dtype=np.int64), res, tips)
+                          _grid(grid), res, tips)
         return res, tips
 
     def _row_batch(self, Q, forces, guess: Guess, grid, starts):
@@ -442,7 +442,7 @@ class Model:
                              f"{Fs.shape}")
         if not (np.isfinite(Q).all() and np.isfinite(Fs).all()):
             raise ValueError("Q and forces must be finite")
-        g = _NO_GRID if grid is None else np.ascontiguousarray(grid, dtype=np.int64)
+        g = _grid(grid)
         guess = self.chord_guess(guess, grid)
         z0 = self._z_from(guess)
         Bc = np.ascontiguousarray(guess.B) if guess.B is not None else _NO_B
@@ -462,7 +462,7 @@ class Model:
         one control step share it."""
         if guess.B is not None and guess.B.shape == (self.n + 2, self.n + 2):
             return guess
-        g = _NO_GRID if grid is None else np.ascontiguousarray(grid, dtype=np.int64)
+        g = _grid(grid)
         memo = self._chord_memo
         if memo is not None and memo[0] is guess and np.array_equal(memo[1], g):
             return memo[2]
@@ -728,6 +728,18 @@ class Model:
         return replace(landed, snapped=True, tip_jump=float(np.linalg.norm(landed.tip - before)),
                        details={**landed.details, "snap": reason,
                                 "tip_before": np.asarray(before).tolist()})
+
+
+def _grid(grid) -> np.ndarray:
+    """A grid to reuse (RK4 steps per segment, as ``Solution.grid``) as the kernels take it;
+    None means none. ValueError unless it is a 1-D sequence of integers >= 1."""
+    if grid is None:
+        return _NO_GRID
+    g = np.ascontiguousarray(grid)
+    if g.ndim != 1 or (g.size and (g.dtype.kind not in "iu" or int(g.min()) < 1)):
+        raise ValueError("grid must be the RK4 steps per segment, integers >= 1 (a "
+                         f"Solution.grid); got {np.asarray(grid).tolist()!r}")
+    return g.astype(np.int64, copy=False)
 
 
 def _quasi_from(guess: Guess) -> np.ndarray:

@@ -16,8 +16,9 @@ the residuals need neither r nor R: with ``mb = R^T m`` (internal moment) and ``
     psi_i' = uz_i
     mb'    = -u x mb - e3 x fb,      fb' = -u x fb,      u = (u_x, u_y, uz_1)
 
-which is docs/model.md's ``m' = -(R e3) x F`` written in the moving frame. r and R are integrated
-alongside (``r' = R e3``, ``R' = R [u]x``) for the shape only. With F = 0 the moment is zero
+which is docs/model.md's ``m' = -(R e3) x F`` written in the moving frame. r and R
+(``r' = R e3``, ``R' = R [u]x``) and the energy serve the shape only: Newton's integrations
+leave them out and :func:`shape_from` integrates them afterwards. With F = 0 the moment is zero
 everywhere (docs/model.md), mb and fb are not integrated and the unknowns are the n base torsions;
 with F != 0 the unknowns are ``uz_1..n(0)`` and ``mb_xy(0) / K`` (K = sum kb, so every unknown and
 residual is a curvature in 1/m) and ``mb_z(0) = sum kt_i uz_i(0)``.
@@ -108,7 +109,7 @@ def segments(tubes, beta, step_m, steps_override, bounds, steps, present, keff):
         a = bounds[k]
         b = bounds[k + 1]
         if use_override:
-            steps[k] = steps_override[k]
+            steps[k] = max(1, steps_override[k])  # (Model refuses a grid entry < 1)
         else:
             steps[k] = max(2, int(math.ceil((b - a) / step_m - 1e-9)))  # noqa: RUF046
         mid = 0.5 * (a + b)
@@ -243,6 +244,7 @@ def _integrate_n(n, tubes, alpha, beta, F, loaded, z, nres, nz, nseg, bounds, st
             rec_x[0, j] = y[j]
         npts = 1
     ustep = 0
+    cap = min(rec_s.shape[0], rec_r.shape[0], rec_x.shape[0])  # nodes the buffers hold
     # per-segment constants (at most 3 tubes): w_i = kb_i kappa_i, g_i = kb_i kappa_i / kt_i
     w = np.zeros(3)
     gk = np.zeros(3)
@@ -440,7 +442,7 @@ def _integrate_n(n, tubes, alpha, beta, F, loaded, z, nres, nz, nseg, bounds, st
                         for j in range(TD):
                             T[k, j] += dh6 * (KS[0, j] + 2.0 * KS[1, j] + 2.0 * KS[2, j]
                                               + KS[3, j])
-            if record and npts < rec_x.shape[0]:
+            if record and npts < cap:
                 if not lean:
                     rec_s[npts] = bounds[g] + (st + 1) * h
                     for j in range(3):
@@ -497,7 +499,8 @@ def integrate(tubes, alpha, beta, F, loaded, z, nres, nz, nseg, bounds, steps, p
     Residuals only (``U`` with one row per RK4 step, and T of width 2n + 6): r, R and the
     energy do not enter the residuals or B, so they are not integrated; each stage's bundle
     curvature and energy density are kept in U (steps, 4 stages, (u_x, u_y, u_z, e')) instead,
-    and :func:`shape_from` integrates them afterwards, for the iterate that is kept, by the
+    and :func:`shape_from` integrates them afterwards, for the last integration (the iterate
+    kept, when Newton converges), by the
     same RK4 arithmetic (so bit for bit as if integrated here). With ``record`` only rec_x is
     written then. An unloaded robot integrates neither mb and fb (zero) nor their tangents.
 
@@ -516,9 +519,11 @@ def integrate(tubes, alpha, beta, F, loaded, z, nres, nz, nseg, bounds, steps, p
         return _integrate_n(2, tubes, alpha, beta, F, loaded, z, nres, nz, nseg, bounds, steps,
                              present, keff, record, rec_s, rec_r, rec_x, ends, res, B, y, Y,
                              KS, T, TY, TK, npar, DH, U)
-    return _integrate_n(1, tubes, alpha, beta, F, loaded, z, nres, nz, nseg, bounds, steps,
-                        present, keff, record, rec_s, rec_r, rec_x, ends, res, B, y, Y, KS, T, TY,
-                        TK, npar, DH, U)
+    if n == 1:
+        return _integrate_n(1, tubes, alpha, beta, F, loaded, z, nres, nz, nseg, bounds, steps,
+                             present, keff, record, rec_s, rec_r, rec_x, ends, res, B, y, Y,
+                             KS, T, TY, TK, npar, DH, U)
+    raise ValueError("integrate: a design has 1 to 3 tubes")
 
 
 @njit(cache=_CACHE, nogil=True, error_model="numpy")
@@ -543,6 +548,7 @@ def shape_from(tubes, beta, nseg, bounds, steps, U, y, Y, KS, record, rec_s, rec
             rec_r[0, j] = 0.0
         npts = 1
     ustep = 0
+    cap = min(rec_s.shape[0], rec_r.shape[0])  # as integrate's, whose rec_x is as long
     for g in range(nseg):
         ns = steps[g]
         h = (bounds[g + 1] - bounds[g]) / ns
@@ -573,7 +579,7 @@ def shape_from(tubes, beta, nseg, bounds, steps, U, y, Y, KS, record, rec_s, rec
             for j in range(RP, EN + 1):
                 y[j] += h6 * (KS[0, j] + 2.0 * KS[1, j] + 2.0 * KS[2, j] + KS[3, j])
             ustep += 1
-            if record and npts < rec_s.shape[0]:
+            if record and npts < cap:
                 rec_s[npts] = bounds[g] + (st + 1) * h
                 for j in range(3):
                     rec_r[npts, j] = y[RP + j]
@@ -605,8 +611,10 @@ def aligned_b(tubes, beta, loaded, nz, nseg, bounds, steps, present, keff, B, T,
     if n == 2:
         return _aligned_b_n(2, tubes, beta, loaded, nz, nseg, bounds, steps, present, keff, B,
                             T, TY, TK)
-    return _aligned_b_n(1, tubes, beta, loaded, nz, nseg, bounds, steps, present, keff, B, T,
-                        TY, TK)
+    if n == 1:
+        return _aligned_b_n(1, tubes, beta, loaded, nz, nseg, bounds, steps, present, keff, B,
+                            T, TY, TK)
+    raise ValueError("aligned_b: a design has 1 to 3 tubes")
 
 
 @njit(cache=_CACHE, nogil=True, error_model="numpy")
