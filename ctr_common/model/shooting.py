@@ -121,6 +121,24 @@ def segments(tubes, beta, step_m, steps_override, bounds, steps, present, keff):
     return nseg
 
 
+@njit(nogil=True, inline="always")
+def _frame_rates(Y, KS, stage, RP, ux, uy, uz):
+    """r' = R e3 and R' = R [u]x at the stage input Y (r at RP, R row-major after it) into
+    KS[stage]: the one place both :func:`integrate` and :func:`shape_from` take them from
+    (inlined, so that it costs no call)."""
+    RO = RP + 3
+    KS[stage, RP] = Y[RO + 2]
+    KS[stage, RP + 1] = Y[RO + 5]
+    KS[stage, RP + 2] = Y[RO + 8]
+    for r_ in range(3):
+        r0 = Y[RO + 3 * r_]
+        r1 = Y[RO + 3 * r_ + 1]
+        r2 = Y[RO + 3 * r_ + 2]
+        KS[stage, RO + 3 * r_] = r1 * uz - r2 * uy
+        KS[stage, RO + 3 * r_ + 1] = r2 * ux - r0 * uz
+        KS[stage, RO + 3 * r_ + 2] = r0 * uy - r1 * ux
+
+
 @njit(cache=_CACHE, nogil=True)
 def _b_from_tangents(T, n, nz, loaded, Ksc, B):
     """The residual Jacobian B (nz, nz) from the tangent rows T at the tip: distal torsions
@@ -358,17 +376,7 @@ def _integrate_n(n, tubes, alpha, beta, F, loaded, z, nres, nz, nseg, bounds, st
                     U[ustep, stage, 2] = uz
                     U[ustep, stage, 3] = e
                 else:
-                    # r' = R e3 ;  R' = R [u]x
-                    KS[stage, RP] = Y[RO + 2]
-                    KS[stage, RP + 1] = Y[RO + 5]
-                    KS[stage, RP + 2] = Y[RO + 8]
-                    for r_ in range(3):
-                        r0 = Y[RO + 3 * r_]
-                        r1 = Y[RO + 3 * r_ + 1]
-                        r2 = Y[RO + 3 * r_ + 2]
-                        KS[stage, RO + 3 * r_] = r1 * uz - r2 * uy
-                        KS[stage, RO + 3 * r_ + 1] = r2 * ux - r0 * uz
-                        KS[stage, RO + 3 * r_ + 2] = r0 * uy - r1 * ux
+                    _frame_rates(Y, KS, stage, RP, ux, uy, uz)
                     KS[stage, EN] = e
                 # ---- tangent (variational) equations ----
                 for k in range(nt):
@@ -561,19 +569,8 @@ def shape_from(tubes, beta, nseg, bounds, steps, U, y, Y, KS, record, rec_s, rec
                     a = h if stage == 3 else 0.5 * h
                     for j in range(RP, EN + 1):
                         Y[j] = y[j] + a * KS[stage - 1, j]
-                ux = U[ustep, stage, 0]
-                uy = U[ustep, stage, 1]
-                uz = U[ustep, stage, 2]
-                KS[stage, RP] = Y[RO + 2]
-                KS[stage, RP + 1] = Y[RO + 5]
-                KS[stage, RP + 2] = Y[RO + 8]
-                for r_ in range(3):
-                    r0 = Y[RO + 3 * r_]
-                    r1 = Y[RO + 3 * r_ + 1]
-                    r2 = Y[RO + 3 * r_ + 2]
-                    KS[stage, RO + 3 * r_] = r1 * uz - r2 * uy
-                    KS[stage, RO + 3 * r_ + 1] = r2 * ux - r0 * uz
-                    KS[stage, RO + 3 * r_ + 2] = r0 * uy - r1 * ux
+                _frame_rates(Y, KS, stage, RP, U[ustep, stage, 0], U[ustep, stage, 1],
+                             U[ustep, stage, 2])
                 KS[stage, EN] = U[ustep, stage, 3]
             h6 = h / 6.0
             for j in range(RP, EN + 1):
