@@ -508,15 +508,16 @@ def integrate(tubes, alpha, beta, F, loaded, z, nres, nz, nseg, bounds, steps, p
     energy do not enter the residuals or B, so they are not integrated; each stage's bundle
     curvature and energy density are kept in U (steps, 4 stages, (u_x, u_y, u_z, e')) instead,
     and :func:`shape_from` integrates them afterwards, for the last integration (the iterate
-    kept, when Newton converges), by the
-    same RK4 arithmetic (so bit for bit as if integrated here). With ``record`` only rec_x is
-    written then. An unloaded robot integrates neither mb and fb (zero) nor their tangents.
+    kept, when Newton converges), by the same RK4 arithmetic (so bit for bit as if integrated
+    here). With ``record`` only rec_x is written then. An unloaded robot integrates neither mb
+    and fb (zero) nor their tangents.
 
-    The right-hand side is written out inside the RK4 stage loop (no inner function call): a
-    numba call with array arguments costs a reference-count round trip per array, which was
-    three quarters of the run time when the right-hand side was a function. The body,
-    :func:`_integrate_n`, is compiled once per tube count with n a constant, so that the
-    per-tube loops unroll (a third less time for tangent rows than with n read at run time).
+    The right-hand side is written out inside the RK4 stage loop (no inner function call but
+    the inlined :func:`_frame_rates`): a numba call with array arguments costs a
+    reference-count round trip per array, which was three quarters of the run time when the
+    right-hand side was a function. The body, :func:`_integrate_n`, is compiled once per tube
+    count with n a constant, so that the per-tube loops unroll (a tangent integration takes
+    0.56x the time it took with n read at run time).
     """
     n = tubes.shape[0]
     if n == 3:
