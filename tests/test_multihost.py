@@ -71,7 +71,10 @@ def _in(ns: str, *cmd: str) -> list[str]:
 def test_a_worker_on_another_host_serves_the_run_and_strangers_are_refused(tmp_path,
                                                                           two_hosts):
     robot_ns, worker_ns = two_hosts
-    deploy, port = _deploy(tmp_path, duration_s=15.0, services__model_workers=1,
+    # 60 s of trajectory (1200 lockstep steps): the run must outlast the remote worker's start
+    # (a 15 s run, 300 steps, once ended before the worker joined, with the faster kernel; it
+    # joins near step 300 on an idle machine)
+    deploy, port = _deploy(tmp_path, duration_s=60.0, services__model_workers=1,
                            services__remote_workers=("worker-box1",),
                            controller__min_remote_rows=1)  # every batch to the workers
     certs, foreign = tmp_path / "certs", tmp_path / "foreign-certs"
