@@ -300,6 +300,7 @@ class Launcher:
             drainer.start()
             # services stop when this token goes (this process died, or its session ended)
             token = session.liveliness().declare_token(self.keys.launcher_alive)
+            started = None
             try:
                 warm_compiled_code(self.robot, self.q0)
                 port = self._start_emulator()
@@ -327,6 +328,8 @@ class Launcher:
                 self._send(session, self.keys.run_control, RunControl(
                     command="start", mode=self.deploy.mode, run_dir=str(self.run_dir),
                     recording_id=self.recording_id))
+                # the start as a state, for a service that missed the message
+                started = session.liveliness().declare_token(self.keys.run_started)
                 t0 = time.monotonic()
                 limit = duration_s * (40.0 if self.deploy.mode == "lockstep" else 1.0) + 60.0
                 while not collector.done.wait(0.25):
@@ -362,6 +365,8 @@ class Launcher:
                 with contextlib.suppress(Exception):  # the stop is also sent by signals below
                     self._send(session, self.keys.run_control, RunControl(command="stop"))
                 self.stop_all()
+                if started is not None:
+                    started.undeclare()
                 token.undeclare()
                 time.sleep(0.05)
                 draining.set()

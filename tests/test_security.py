@@ -3,6 +3,7 @@ with the run's credentials and access control, and the application-level sender 
 
 from __future__ import annotations
 
+import gc
 import logging
 import socket
 import stat
@@ -15,11 +16,11 @@ import numpy as np
 import pytest
 import zenoh
 
-from ctr_common.runtime.bus import BusConfig, Inbox, SenderGuard, open_session
+from ctr_common.runtime.bus import BusConfig, Inbox, SenderGuard, live_names, open_session
 from ctr_common.runtime.keys import Keys
 from ctr_common.runtime.messages import JointCommand, RunControl, encode
 from ctr_common.runtime.security import RunSecrets, SecretsError
-from ctr_common.runtime.service import Context
+from ctr_common.runtime.service import START_POLL_S, Context
 
 RUN = "0123456789abcdef0123456789abcdef"
 MEMBERS = ["controller", "motor_driver", "plant", "camera0", "worker0"]
@@ -78,6 +79,7 @@ def test_only_the_controller_may_put_commands(secrets):
     assert who_may("put", keys.servo_jp) == {"controller"}
     assert who_may("put", keys.measured_js) == {"motor_driver"}
     assert who_may("put", keys.run_control) == {"launcher"}
+    assert who_may("liveliness_token", keys.run_started) == {"launcher"}
     assert who_may("put", keys.driver_reset) == {"launcher", "operator"}
     assert who_may("reply", keys.solve("worker0")) == {"worker0"}
     assert who_may("put", keys.detection("0")) == {"camera0"}
@@ -167,6 +169,49 @@ def test_a_peer_is_announced_only_once_it_links_directly_to_the_others(secrets):
             if waiting is not None:
                 waiting.join(1.0)
     assert waiting is not None and not waiting.is_alive()
+
+
+def test_a_service_that_missed_the_start_message_starts_from_the_launchers_token(
+        secrets, caplog):
+    """The start is one run/control message. A service that did not get it (in one CI run
+    the plant, while the four others did: the run stood still until the launcher's time
+    limit) asks for the launcher's run/started token while it waits. Real secured sessions,
+    and no start message is ever sent: the same token declared by another member is refused
+    by the access rules and starts nothing; the launcher's starts the service within
+    START_POLL_S, with a warning saying how it started."""
+    port = _port()
+    keys = Keys("sec", RUN)
+    stop = threading.Event()
+    result: list[bool] = []
+    waiting = None
+    with _member(secrets, "launcher", port) as launcher, \
+            _member(secrets, "plant", port, "client") as plant, \
+            _member(secrets, "controller", port, "client") as ctl:
+        ctx = Context(name="plant", service="plant", deploy=None, robot=None, q0=None,
+                      session=plant, keys=keys, stop=stop, log=logging.getLogger("test-start"),
+                      mode="realtime", run_dir=None, recording_id="", run_id=RUN)
+        ctx.alive_key = keys.alive("plant")
+        waiting = threading.Thread(target=lambda: result.append(ctx.wait_for_start()))
+        try:
+            forged = ctl.liveliness().declare_token(keys.run_started)
+            waiting.start()
+            time.sleep(3 * START_POLL_S + 0.5)  # three polls: the forged token is not seen
+            assert waiting.is_alive() and not ctx.started.is_set()
+            assert live_names(launcher, keys.alive_prefix) == ["plant"]  # announced, waiting
+            t0 = time.monotonic()
+            token = launcher.liveliness().declare_token(keys.run_started)
+            waiting.join(5.0)
+            took = time.monotonic() - t0
+            assert not waiting.is_alive() and result == [True]
+            assert took < START_POLL_S + 1.0, took
+            token.undeclare()
+            forged.undeclare()
+        finally:
+            stop.set()
+            if waiting.is_alive():
+                waiting.join(2.0)
+            gc.unfreeze()  # ready() froze this process's objects, as a service's
+    assert "start message did not arrive" in caplog.text
 
 
 def test_the_guard_refuses_other_runs_replays_and_a_second_source():

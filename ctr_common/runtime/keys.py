@@ -71,6 +71,12 @@ class Keys:
         return self._k("run", "control")
 
     @property
+    def run_started(self) -> str:
+        """The launcher's token once it has sent the start: the start as a state, which a
+        service that missed the ``run_control`` message asks for (``Context.wait_for_start``)."""
+        return self._k("run", "started", *((self.run_id,) if self.run_id else ()))
+
+    @property
     def driver_reset(self) -> str:
         return self._k("driver", "reset")
 

@@ -84,7 +84,8 @@ def grants(member: Member, keys: Keys, plant_measures: bool) -> Grants:
     """The keys ``member`` may write, by its role (the table in docs/security.md)."""
     r, n = member.role, member.name
     if r == "launcher":
-        return Grants(put=(keys.run_control, keys.driver_reset), token=(keys.launcher_alive,))
+        return Grants(put=(keys.run_control, keys.driver_reset),
+                      token=(keys.launcher_alive, keys.run_started))
     if r == "operator":
         return Grants(put=(keys.driver_reset,))
     if r == "controller":

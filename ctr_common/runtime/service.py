@@ -49,6 +49,8 @@ from ctr_common.runtime.supervision import (
 )
 from ctr_common.runtime.tls import tls_settings
 
+START_POLL_S = 0.5  # s: how often a service waiting for the start asks for run/started
+
 
 @dataclass
 class Context:
@@ -128,12 +130,38 @@ class Context:
         return [models[i] for i in ids]
 
     def wait_for_start(self) -> bool:
-        """Announce the service, then wait for the launcher's start; False if stopped first."""
+        """Announce the service, then wait for the launcher's start; False if stopped first.
+
+        The start is one ``run/control`` message. Should it not arrive (in one CI run the plant
+        never had it while the other four services did, and the run stood still for 68 s until
+        the launcher's time limit), the launcher's ``run/started`` token, which it declares
+        with the message and only it may declare (docs/security.md), says the same: it is
+        asked for every :data:`START_POLL_S` while waiting, and a start taken from it is
+        logged as a warning."""
         self.ready()
+        t_ready = time.monotonic()
+        next_poll = t_ready + START_POLL_S
         while not self.started.wait(0.05):
             if self.stop.is_set():
                 return False
+            if time.monotonic() >= next_poll:
+                if self._launcher_started():
+                    self.log.warning("the launcher's start message did not arrive; started "
+                                     "from its run/started token %.2f s after announcing",
+                                     time.monotonic() - t_ready)
+                    self.started.set()
+                    break
+                next_poll = time.monotonic() + START_POLL_S
         return True
+
+    def _launcher_started(self) -> bool:
+        """Whether the launcher's ``run/started`` token is live (a liveliness query)."""
+        try:
+            replies = self.session.liveliness().get(self.keys.run_started, timeout=0.25)
+            return any(r.ok is not None for r in replies)
+        except zenoh.ZError as exc:
+            self.log.warning("cannot ask for the launcher's run/started token: %s", exc)
+            return False
 
     def ready(self) -> None:
         """Announce this service (liveliness token): call once its subscriptions exist, so
