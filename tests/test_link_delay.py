@@ -86,13 +86,13 @@ def test_a_short_link_delay_changes_only_the_latency(tmp_path):
     driver) crosses it four times. The run completes with no FAULT, and the driver's measured
     loop latency is about the 60 ms the proxy adds, which shows the delay was really there."""
     run_dir, rc, out, err, res, _fwd = _run_through_proxy(tmp_path, "short-delay", 0.015, 0.0)
+    assert rc in (0, 3), out + err  # complete; degraded only if misses pass the allowance
+    assert res["completed"] and res["steps_run"] == res["steps_planned"], res["message"]
     r = res["controllers"]["reshaping"]
     lat = np.load(run_dir / "loop_latency.npy")[:, 1]
     med = float(np.median(lat[len(lat) // 4:]))
     print(f"15 ms link: exit {rc}, {res['steps_run']} steps, misses {res['deadline_misses']}, "
           f"RMSE {r['rmse_mm']:.3f} mm, loop latency median {med:.1f} ms")
-    assert rc in (0, 3), out + err  # complete; degraded only if misses pass the allowance
-    assert res["completed"] and res["steps_run"] == res["steps_planned"]
     assert res["driver_faults"] == 0, res["driver_fault_list"]
     assert 55.0 < med < 120.0
     assert r["rmse_mm"] < 4.0 and r["limit_violations"] == 0
