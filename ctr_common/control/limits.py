@@ -76,32 +76,60 @@ def beta_constraints(robot: Robot, margin: float) -> tuple[np.ndarray, np.ndarra
     return np.array(rows), np.array(b), labels
 
 
+def _faces(A: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The affine projections of every linearly independent set S of rows of ``A`` (at most
+    ``dim`` rows, the empty set included): ``x_S = M_S c + P_S b`` is the projection of ``c``
+    onto ``{A_S x = b_S}``, with ``P_S`` zero outside the columns S. Returns M (K, dim, dim)
+    and P (K, dim, rows). They depend on ``A`` only, which is fixed per robot: kept in
+    ``_FACES`` by its bytes."""
+    key = (A.shape, A.tobytes())
+    hit = _FACES.get(key)
+    if hit is not None:
+        return hit
+    rows, dim = A.shape
+    Ms, Ps = [], []
+    for k in range(dim + 1):
+        for S in itertools.combinations(range(rows), k):
+            P = np.zeros((dim, rows))
+            if k == 0:
+                M = np.eye(dim)
+            else:
+                As = A[list(S)]
+                try:
+                    Ps_ = As.T @ np.linalg.inv(As @ As.T)
+                except np.linalg.LinAlgError:
+                    continue  # dependent rows; an independent subset gives the same face
+                M = np.eye(dim) - Ps_ @ As
+                P[:, list(S)] = Ps_
+            Ms.append(M)
+            Ps.append(P)
+    out = (np.array(Ms), np.array(Ps))
+    _FACES[key] = out
+    return out
+
+
+_FACES: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
+
+
 def _project_polytope(c: np.ndarray, A: np.ndarray, b: np.ndarray) -> np.ndarray | None:
     """Exact Euclidean projection of ``c`` onto ``{A x <= b}`` (small dimension).
 
     The projection is the projection onto the affine face of some linearly independent set of
-    active constraints (at most ``dim`` of them); enumerate those sets and keep the nearest
-    feasible candidate (every candidate is a feasible point no nearer than the projection, so
-    the nearest is the projection). ``None`` if none is feasible (empty polytope).
+    active constraints (at most ``dim`` of them); project onto all those faces at once
+    (:func:`_faces`) and keep the nearest feasible candidate (every candidate is a feasible
+    point no nearer than the projection, so the nearest is the projection). ``None`` if none
+    is feasible (empty polytope). (Enumerated one solve at a time, this took ~2 ms, in 1 of 5
+    steps of the study's circle.)
     """
-    dim = c.size
     tol = 1e-14
-    best, best_d2 = None, math.inf
-    for k in range(dim + 1):
-        for S in itertools.combinations(range(A.shape[0]), k):
-            if k == 0:
-                x = c
-            else:
-                As, bs = A[list(S)], b[list(S)]
-                try:
-                    x = c - As.T @ np.linalg.solve(As @ As.T, As @ c - bs)
-                except np.linalg.LinAlgError:
-                    continue  # dependent rows; an independent subset gives the same face
-            if np.all(A @ x <= b + tol):
-                d2 = float(np.sum((x - c) ** 2))
-                if d2 < best_d2:
-                    best, best_d2 = x, d2
-    return best
+    M, P = _faces(A)
+    X = M @ c + P @ b                       # (K, dim): every face's projection of c
+    feasible = np.all(X @ A.T - b <= tol, axis=1)
+    if not feasible.any():
+        return None
+    d2 = np.sum((X - c) ** 2, axis=1)
+    d2[~feasible] = math.inf
+    return X[int(np.argmin(d2))].copy()
 
 
 def _sequential_clamp(c: np.ndarray, robot: Robot, margin: float) -> np.ndarray:
