@@ -65,6 +65,44 @@ def test_analytic_matches_differences_on_50_configurations(model, loaded):
     assert worst_C < 1e-6, worst_C
 
 
+@pytest.mark.parametrize("offset", [2e-5, 5e-3], ids=["first_order_starts", "far_rows"])
+def test_rows_solved_with_their_sensitivities_equal_a_solve_then_the_sensitivities(model,
+                                                                                   offset):
+    """``solve_sensitivities`` takes a row that converges in one chord step in two
+    integrations (the step, and the sensitivities whose integration gives the residual
+    there) and any other row through the full Newton: both give, bit for bit, what solving
+    the rows (``solve_tips``) and then integrating their sensitivities gives. Rows 2e-5 from
+    the solution started from its first-order prediction (a reshaping step's rows: about one
+    chord step each) and rows 5e-3 away started from the solution's unknowns (several
+    steps), with and without tip forces."""
+    from dataclasses import replace
+
+    rng = np.random.default_rng(5)
+    moved = 0
+    for k, q in enumerate(configurations(model, 12, seed=21)):
+        f = rng.normal(0.0, 0.15, 3) if k % 2 else np.zeros(3)
+        sol = model.solve(q, f)
+        assert sol.converged, sol.reason
+        sens = model.solution_sensitivities(sol)
+        guess = replace(sol.guess, B=sens.B[0], z=model.loaded_unknowns(sol.guess))
+        D = rng.normal(size=(6, 6))
+        Q = q[None, :] + offset * D / np.linalg.norm(D, axis=1)[:, None]
+        F = np.tile(f, (6, 1))
+        starts = (guess.z[None, :] + (Q - q[None, :]) @ sens.dz[0][:, :6].T
+                  if offset < 1e-3 else None)
+        tips, J, C, ok, z_out = model.solve_sensitivities(Q, F, guess, grid=sol.grid,
+                                                          starts=starts)
+        _, ok_r, Z_r = model.solve_tips(Q, F, guess, grid=sol.grid, starts=starts)
+        ref = model.sensitivities(Q, F, Z_r, sol.grid)
+        assert ok.all() and ok_r.all()
+        assert np.array_equal(z_out, Z_r)
+        assert np.array_equal(tips, ref.tips) and np.array_equal(J, ref.J)
+        assert np.array_equal(C, ref.C)
+        z0 = starts if starts is not None else np.tile(guess.z, (6, 1))
+        moved += int((z_out != z0).any(axis=1).sum())
+    assert moved >= 60  # rows took steps (of the near ones, 4 of 72 converge where they start)
+
+
 def test_beta_columns_across_a_segment_bound(model):
     """Moving tube 3 so that its curved part's start crosses tube 2's changes the segments'
     order; the analytic beta columns follow the differences on both sides."""

@@ -1024,7 +1024,7 @@ def bound_owners(tubes, beta, bounds, nseg, owner):
 
 
 @njit(cache=_CACHE, nogil=True)
-def sensitivity_one(tubes, q, F, z, step_m, steps_override, tip, J, C, Bo, dz, info):
+def sensitivity_one(tubes, q, F, z, step_m, steps_override, tip, J, C, Bo, dz, info, res):
     """Tip sensitivities of one solved configuration, one integration (docs/model.md §4.2).
 
     q (2n,) m/rad, F (3,) N, z (n + 2,) the *converged* unknowns in the loaded formulation, on
@@ -1033,8 +1033,9 @@ def sensitivity_one(tubes, q, F, z, step_m, steps_override, tip, J, C, Bo, dz, i
     dx/dp = dx/dp|_z - dx/dz (dr/dz)^-1 dr/dp; every factor comes from the tangent rows of one
     integration, exact for the discrete scheme. Fills tip (3,) m, J (3, 2n) m/m | m/rad,
     C (3, 3) m/N, Bo (n + 2, n + 2) = dr/dz, dz (n + 2, 2n + 3) = dz/dp (how the unknowns
-    move with the parameters: a start for nearby rows) and info (3,): the largest residual
-    (1/m), 1.0 where the row is usable (finite, dr/dz regular), and det(dr/dz).
+    move with the parameters: a start for nearby rows), info (3,): the largest residual
+    (1/m), 1.0 where the row is usable (finite, dr/dz regular), and det(dr/dz), and res
+    (n + 2,) the residuals at z (1/m).
     """
     n = tubes.shape[0]
     nz = n + 2
@@ -1046,7 +1047,6 @@ def sensitivity_one(tubes, q, F, z, step_m, steps_override, tip, J, C, Bo, dz, i
     alpha = q[n:]
     y, Y, KS, T, TY, TK, bounds, steps, present, keff = _scratch(n, nt, TD)
     owner = np.empty(2 * n + 2, dtype=np.int64)
-    res = np.empty(nz)
     B = np.empty((nz, nz))
     ends = np.zeros(n, dtype=np.int64)
     rs = np.empty(1)
@@ -1110,9 +1110,81 @@ def sensitivities_many(tubes, Q, Fs, Z, step_m, steps_override, tips, J, C, Bo, 
     """sensitivity_one over a batch: Q (B, 2n), Fs (B, 3), Z (B, n + 2) converged unknowns;
     fills tips (B, 3), J (B, 3, 2n), C (B, 3, 3), Bo (B, n + 2, n + 2), dz (B, n + 2, 2n + 3),
     info (B, 3)."""
+    res = np.empty(tubes.shape[0] + 2)
     for b in range(Q.shape[0]):
         sensitivity_one(tubes, Q[b], Fs[b], Z[b], step_m, steps_override, tips[b], J[b], C[b],
-                        Bo[b], dz[b], info[b])
+                        Bo[b], dz[b], info[b], res)
+
+
+@njit(cache=_CACHE, nogil=True)
+def _chord_sensitivities(tubes, q, F, z, step_m, steps_override, tol, max_step, Bchord, tip,
+                         J, C, Bo, dz, info, res):
+    """The usual row of :func:`solve_sensitivities_many` in two integrations: the residual at
+    z, one chord step on ``Bchord``, and :func:`sensitivity_one` at the new iterate, whose
+    integration also gives the residual there. True (z updated, the outputs filled) when that
+    is what :func:`solve_one` would have converged to: the step accepted and the new residual
+    below ``tol`` (or z converged as it was), bit for bit, without solve_one's integration
+    that checks the step and its backbone. False otherwise (z unchanged; the caller solves the
+    row in full)."""
+    n = tubes.shape[0]
+    nz = n + 2
+    beta = q[:n]
+    alpha = q[n:]
+    y, Y, KS, T, TY, TK, bounds, steps, present, keff = _scratch(n, nz, 2 * n + 6)
+    nseg = segments(tubes, beta, step_m, steps_override, bounds, steps, present, keff)
+    nsteps = 0
+    for g in range(nseg):
+        nsteps += steps[g]
+    U = np.empty((max(nsteps, 1), 4, 4))
+    B = np.empty((nz, nz))
+    ends = np.zeros(n, dtype=np.int64)
+    rs = np.empty(1)
+    rr = np.empty((1, 3))
+    rx = np.empty((1, 2 * n + 3))
+    integrate(tubes, alpha, beta, F, True, z, nz, 0, nseg, bounds, steps, present, keff,
+              False, rs, rr, rx, ends, res, B, y, Y, KS, T, TY, TK, 0, np.empty((0, 0)), U)
+    nrm = 0.0
+    mx = 0.0
+    for j in range(nz):
+        nrm += res[j] * res[j]
+        mx = max(mx, abs(res[j]))
+    nrm = math.sqrt(nrm)
+    if not math.isfinite(nrm):
+        return False
+    if mx < tol:  # converged where it starts
+        sensitivity_one(tubes, q, F, z, step_m, steps_override, tip, J, C, Bo, dz, info, res)
+        return True
+    negres = np.empty(nz)
+    step = np.empty(nz)
+    M = np.empty((nz, nz + 1))
+    for j in range(nz):
+        negres[j] = -res[j]
+    d = lu_solve(Bchord, negres, step, M)
+    if d == 0.0 or not math.isfinite(d):
+        return False
+    big = 0.0
+    for j in range(nz):
+        big = max(big, abs(step[j]))
+    if not math.isfinite(big):
+        return False
+    if big > max_step:
+        for j in range(nz):
+            step[j] *= max_step / big
+    zt = np.empty(nz)
+    for j in range(nz):
+        zt[j] = z[j] + 1.0 * step[j]  # as _newton's first trial (t = 1)
+    sensitivity_one(tubes, q, F, zt, step_m, steps_override, tip, J, C, Bo, dz, info, res)
+    nt = 0.0
+    mt = 0.0
+    for j in range(nz):
+        nt += res[j] * res[j]
+        mt = max(mt, abs(res[j]))
+    nt = math.sqrt(nt)
+    if not (math.isfinite(nt) and nt < (1.0 - 1e-4) * nrm and mt < tol):
+        return False
+    for j in range(nz):
+        z[j] = zt[j]
+    return True
 
 
 @njit(cache=_CACHE, nogil=True)
@@ -1120,8 +1192,14 @@ def solve_sensitivities_many(tubes, Q, Fs, Z, step_m, steps_override, tol, max_i
                              Bchord, tips, J, C, Bo, dz, info, status):
     """Per row: Newton in the loaded formulation from Z[b] (chord steps on ``Bchord`` first,
     as :func:`solve_one`; Z updated in place), nothing recorded, then
-    :func:`sensitivity_one` at the solution. status (B,) holds solve_one's status code."""
+    :func:`sensitivity_one` at the solution. status (B,) holds solve_one's status code.
+
+    A row that converges in one chord step, as rows started from a first-order prediction
+    do, is solved by :func:`_chord_sensitivities` with the same result bit for bit and one
+    integration fewer; any other row by solve_one."""
     n = tubes.shape[0]
+    nz = n + 2
+    chord = Bchord.shape[0] == nz and Bchord.shape[1] == nz
     rs = np.empty(1)
     rr = np.empty((1, 3))
     rx = np.empty((1, 2 * n + 3))
@@ -1129,13 +1207,19 @@ def solve_sensitivities_many(tubes, Q, Fs, Z, step_m, steps_override, tol, max_i
     tip_R = np.empty((3, 3))
     B_out = np.empty((n + 2, n + 2))
     sinfo = np.empty(N_INFO)
+    res = np.empty(nz)
     for b in range(Q.shape[0]):
+        if chord and _chord_sensitivities(tubes, Q[b], Fs[b], Z[b], step_m, steps_override,
+                                          tol, max_step, Bchord, tips[b], J[b], C[b], Bo[b],
+                                          dz[b], info[b], res):
+            status[b] = CONVERGED
+            continue
         solve_one(tubes, Q[b], Fs[b], Z[b], step_m, steps_override, tol, max_iter, max_step,
                   True, Bchord, False, rs, rr, rx, steps_out, tip_R, B_out, sinfo)
         status[b] = int(sinfo[I_STATUS])
         if status[b] == CONVERGED:
             sensitivity_one(tubes, Q[b], Fs[b], Z[b], step_m, steps_override, tips[b], J[b],
-                            C[b], Bo[b], dz[b], info[b])
+                            C[b], Bo[b], dz[b], info[b], res)
         else:
             info[b, 0] = math.nan
             info[b, 1] = 0.0
