@@ -334,6 +334,18 @@ def isotropy_ume(Jc: np.ndarray, C: np.ndarray) -> float:
     return isotropy(C.T @ Jc)
 
 
+def isotropies(J: np.ndarray, Jc: np.ndarray, C: np.ndarray) -> tuple[float, float, float]:
+    """(:func:`isotropy` (J), :func:`isotropy_mm` (J), :func:`isotropy_ume` (Jc, C)) from one
+    stacked SVD: what a control step reports."""
+    J = _array("J", J, (3, None))
+    Jc = _array("Jc", Jc, (3, J.shape[1]))
+    C = _array("C", C, (3, 3))
+    n = _n_tubes(np.zeros(J.shape[1]))
+    Jmm = np.concatenate([J[:, :n], 1e3 * J[:, n:]], axis=1)
+    s = np.linalg.svd(np.stack([J, Jmm, C.T @ Jc]), compute_uv=False)
+    return tuple(float(r[-1] / r[0]) if r[0] > 0 else 0.0 for r in s)  # type: ignore[return-value]
+
+
 # ------------------------------------------------------------------------------- cost
 def logdet_spd(A: np.ndarray) -> float:
     """``log det A`` of a symmetric positive definite matrix via Cholesky.
@@ -481,6 +493,8 @@ def ume_derivative(
     Lam: float | np.ndarray = PAPER_LAMBDA,
     k_c: float = DEFAULT_K_C,
     directions: np.ndarray | None = None,
+    *,
+    check: bool = True,
 ) -> np.ndarray:
     """Central-difference derivative of mu along m directions ``d_k``, shape (m, 3, 3).
 
@@ -495,8 +509,15 @@ def ume_derivative(
         D_k mu = (mu(q + dq_k d_k) - mu(q - dq_k d_k)) / (2 dq_k)     (= d mu / d q_k for e_k)
 
     ``dq`` is a scalar or shape (m,), in m for beta and rad for alpha (along e_k); a row pair
-    that is not ``2 dq_k d_k`` apart raises ValueError.
+    that is not ``2 dq_k d_k`` apart raises ValueError. ``check=False`` skips these checks
+    (shapes, finiteness, the pairs' spacing) for a caller that built the inputs itself from
+    checked ones, as a control step does (they cost ~50 us, 20x the arithmetic); ``dq`` must
+    then have shape (m,).
     """
+    if not check:
+        m = q_plus.shape[0]
+        return _ume_derivative(J_plus, C_plus, J_minus, C_minus, q_plus, q_minus, dq, limits,
+                               _lambda_matrix(Lam), float(k_c), m)
     q_plus = _array("q_plus", q_plus, (None, None))
     m, nq = q_plus.shape
     q_minus = _array("q_minus", q_minus, (m, nq))
@@ -519,10 +540,14 @@ def ume_derivative(
             f"q_plus[{k}] - q_minus[{k}] = {diff[k].tolist()} is not 2 dq_{k} d_{k} "
             f"(dq_{k} = {dq[k]:g})"
         )
-    k_c = _check_k_c(k_c)
-    Lm = _lambda_matrix(Lam)
-    # mu at every perturbed configuration at once: the same kernels as constrained_jacobian
-    # and ume, over the stacks
+    return _ume_derivative(J_plus, C_plus, J_minus, C_minus, q_plus, q_minus, dq, limits,
+                           _lambda_matrix(Lam), _check_k_c(k_c), m)
+
+
+def _ume_derivative(J_plus, C_plus, J_minus, C_minus, q_plus, q_minus, dq, limits, Lm, k_c,
+                    m) -> np.ndarray:
+    """:func:`ume_derivative`'s arithmetic, unchecked: mu at every perturbed configuration
+    at once (the same kernels as constrained_jacobian and ume, over the stacks)."""
     P = _penalties(np.concatenate([q_plus, q_minus]), k_c, limits)
     mus = np.empty((2 * m, 3, 3))
     _ume_kernel(np.ascontiguousarray(np.concatenate([J_plus, J_minus])),

@@ -20,7 +20,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from ctr_common.control import manipulability as um
-from ctr_common.control.laws import LAWS, ControlGains, ControlStop
+from ctr_common.control.laws import LAWS, ControlGains, ControlStop, reshaping_parts
 from ctr_common.control.limits import (
     LimitEvent,
     LimitKind,
@@ -393,7 +393,8 @@ class Steering:
             else:
                 Jp, Cp, Jm, Cm, qp, qm, dq, D = grad_in
                 dmu = um.ume_derivative(Jp, Cp, Jm, Cm, qp, qm, dq, limits,
-                                        cfg.stiffness_n_per_m, cfg.k_c, directions=D)
+                                        cfg.stiffness_n_per_m, cfg.k_c, directions=D,
+                                        check=False)  # built here from the model's rows
                 tr = np.trace(dmu, axis1=1, axis2=2)
                 dmu_r = dmu + (MU_FLOOR / 3.0) * tr[:, None, None] * np.eye(3)
                 cost, g = um.cost_and_gradient(mu_r, mu_d, dmu_r)
@@ -402,11 +403,14 @@ class Steering:
             raise ControlStop(f"manipulability cost undefined: {exc}") from exc
         t3 = time.perf_counter()
         xd_a, xd_dot_a = np.asarray(xd, float), np.asarray(xd_dot, float)
-        q_dot = self.law(J, x, xd_a, xd_dot_a, self.gains, grad)
-        # task priority under the speed limits: the null-space part of eq. 7 is scaled first
-        q_task = LAWS["jacobian"](J, x, xd_a, xd_dot_a, self.gains) if reshaping else q_dot
+        if reshaping:  # task priority under the speed limits: the null-space part goes first
+            q_task, q_null = reshaping_parts(J, x, xd_a, xd_dot_a, self.gains, grad)
+            q_dot = q_task + q_null
+        else:
+            q_dot = self.law(J, x, xd_a, xd_dot_a, self.gains, grad)
+            q_task, q_null = q_dot, np.zeros_like(q_dot)
         if cfg.safe:
-            q_dot_safe, speed = self._speed_limited(q_task, q_dot - q_task)
+            q_dot_safe, speed = self._speed_limited(q_task, q_null)
         else:  # literal: the law's velocity as it is
             q_dot_safe, speed = q_dot, []
         q_cmd, clamped = enforce_limits(q_set + dt * q_dot_safe, q_set, self._command_robot)
@@ -419,6 +423,7 @@ class Steering:
         if cfg.safe and cfg.min_margin > 0:
             q_cmd, predicted, stability = self._stability_filter(sol, q_set, q_cmd)
         t5 = time.perf_counter()
+        iso, iso_mm, iso_ume = um.isotropies(J, Jc, C)  # reported, not used: not timed
         timings = {"model": 1e3 * (t1 - t0), "kinematics": 1e3 * (t2 - t1),
                    "manipulability": 1e3 * (t3 - t2), "law": 1e3 * (t4 - t3),
                    "stability": 1e3 * (t5 - t4), "total": 1e3 * (t5 - t0)}
@@ -426,8 +431,8 @@ class Steering:
         return StepReport(
             q_cmd=q_cmd, q_dot=q_dot, x_model=sol.tip.copy(),
             error_m=float(np.linalg.norm(np.asarray(xd, float) - x)), J=J, C=C, mu=mu,
-            mu_desired=mu_d, cost=cost, isotropy=um.isotropy(J), isotropy_mm=um.isotropy_mm(J),
-            isotropy_ume=um.isotropy_ume(Jc, C), margin=sol.margin,
+            mu_desired=mu_d, cost=cost, isotropy=iso, isotropy_mm=iso_mm, isotropy_ume=iso_ume,
+            margin=sol.margin,
             cost_grad=grad, clamped=clamped, speed_limited=speed, stability=stability,
             predicted_margin=predicted,
             timings_ms=timings,

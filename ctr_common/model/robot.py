@@ -261,10 +261,25 @@ class Robot:
         L_{i+1}``, with exact float comparisons. This is the project's one limit check: the
         controller's clamp, the driver and the serial backend all ask it."""
         beta = np.asarray(beta, dtype=float)
+        if beta.shape == (self.n,):  # one configuration (every command): the same test on
+            return np.bool_(self._within(beta.tolist()))  # floats, 10x faster than arrays
         lo, hi = self.limits.bounds(beta)
         tips = beta + self.lengths
         return (np.all(lo <= beta, axis=-1) & np.all(beta <= hi, axis=-1)
                 & np.all(tips[..., :-1] >= tips[..., 1:], axis=-1))
+
+    def _within(self, b: list[float]) -> bool:
+        """:meth:`within_limits` of one configuration as Python floats: the same IEEE sums
+        and comparisons (a NaN fails them all)."""
+        eps, n = self.limits.eps_m, len(b)
+        if not -self.limits.beta_min_m <= b[0] or not b[n - 1] <= 0.0:
+            return False
+        L = [t.length_m for t in self.tubes]
+        for i in range(n - 1):
+            if not (b[i] + eps <= b[i + 1] and b[i] <= b[i + 1] - eps
+                    and b[i] + L[i] >= b[i + 1] + L[i + 1]):
+                return False
+        return True
 
     @property
     def lengths(self) -> np.ndarray:
