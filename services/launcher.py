@@ -362,11 +362,11 @@ class Launcher:
             finally:
                 if self.status_line:
                     sys.stderr.write("\n")
+                if started is not None:  # before the stop: nobody starts from it after
+                    started.undeclare()
                 with contextlib.suppress(Exception):  # the stop is also sent by signals below
                     self._send(session, self.keys.run_control, RunControl(command="stop"))
                 self.stop_all()
-                if started is not None:
-                    started.undeclare()
                 token.undeclare()
                 time.sleep(0.05)
                 draining.set()

@@ -239,6 +239,28 @@ def test_enforce_limits_is_the_nearest_safe_configuration() -> None:
         assert np.all(np.linalg.norm(feasible - c, axis=1) >= d - 1e-9)
 
 
+def test_the_projection_ignores_a_bound_at_infinity_and_limits_must_be_finite() -> None:
+    """A constraint bounded by +inf is never active: the projection onto the others is the
+    projection (0 * inf gave NaN on every face that leaves that row out, and no result). The
+    robot's own limits must be finite numbers >= 0, named when they are not."""
+    from ctr_common.control.limits import _project_polytope, beta_constraints
+    from ctr_common.model.robot import JointLimits
+
+    A, b, _ = beta_constraints(ROBOT, 1e-12)
+    rng = np.random.default_rng(3)
+    for _ in range(200):
+        c = rng.uniform(-0.35, 0.02, 3)
+        k = int(rng.integers(len(b)))
+        b_inf, b_big = b.copy(), b.copy()
+        b_inf[k], b_big[k] = math.inf, 1e3  # 1 km: never active either
+        x_inf, x_big = _project_polytope(c, A, b_inf), _project_polytope(c, A, b_big)
+        assert x_inf is not None and x_big is not None
+        np.testing.assert_allclose(x_inf, x_big, rtol=0, atol=1e-15)
+    for bad in (math.inf, math.nan, -0.1):
+        with pytest.raises(ValueError, match="beta_min_m must be a finite number"):
+            JointLimits(beta_min_m=bad, eps_m=0.01)
+
+
 def test_enforce_limits_reasons_name_joint_values_and_constraint() -> None:
     q_now = np.r_[-0.2, -0.15, -0.01, 0.0, 0.0, 0.0]
     q = q_now.copy()

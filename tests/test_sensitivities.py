@@ -65,16 +65,19 @@ def test_analytic_matches_differences_on_50_configurations(model, loaded):
     assert worst_C < 1e-6, worst_C
 
 
-@pytest.mark.parametrize("offset", [2e-5, 5e-3], ids=["first_order_starts", "far_rows"])
-def test_rows_solved_with_their_sensitivities_equal_a_solve_then_the_sensitivities(model,
-                                                                                   offset):
+@pytest.mark.parametrize(("offset", "chord_scale"), [(2e-5, 1.0), (5e-3, 1.0), (2e-5, 1.5)],
+                         ids=["first_order_starts", "far_rows", "inexact_chord"])
+def test_rows_solved_with_their_sensitivities_equal_a_solve_then_the_sensitivities(
+        model, offset, chord_scale):
     """``solve_sensitivities`` takes a row that converges in one chord step in two
     integrations (the step, and the sensitivities whose integration gives the residual
-    there) and any other row through the full Newton: both give, bit for bit, what solving
-    the rows (``solve_tips``) and then integrating their sensitivities gives. Rows 2e-5 from
-    the solution started from its first-order prediction (a reshaping step's rows: about one
-    chord step each) and rows 5e-3 away started from the solution's unknowns (several
-    steps), with and without tip forces."""
+    there) and any other row through ``solve_one``: both give, bit for bit, what solving the
+    rows (``solve_tips``) and then integrating their sensitivities gives. Rows 2e-5 from the
+    solution started from its first-order prediction (a reshaping step's rows: about one
+    chord step each), rows 5e-3 away started from the solution's unknowns (several steps,
+    never tried in two integrations), and near rows whose chord matrix is 1.5 times the exact
+    one (the two-integration attempt is made, rejected, and its outputs overwritten), with
+    and without tip forces."""
     from dataclasses import replace
 
     rng = np.random.default_rng(5)
@@ -84,7 +87,8 @@ def test_rows_solved_with_their_sensitivities_equal_a_solve_then_the_sensitiviti
         sol = model.solve(q, f)
         assert sol.converged, sol.reason
         sens = model.solution_sensitivities(sol)
-        guess = replace(sol.guess, B=sens.B[0], z=model.loaded_unknowns(sol.guess))
+        guess = replace(sol.guess, B=chord_scale * sens.B[0],
+                        z=model.loaded_unknowns(sol.guess))
         D = rng.normal(size=(6, 6))
         Q = q[None, :] + offset * D / np.linalg.norm(D, axis=1)[:, None]
         F = np.tile(f, (6, 1))

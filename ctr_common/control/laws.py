@@ -36,7 +36,7 @@ __all__ = [
     "get_law",
     "jacobian_law",
     "reshaping_law",
-    "reshaping_parts",
+    "reshaping_with_task",
 ]
 
 
@@ -210,11 +210,10 @@ def reshaping_law(
     the gradient's projection on the null space of J (``gradient = "null_space"``): the null
     space of ``J_s`` is ``D^-1`` times that of J, and a derivative along it sees no other part.
     """
-    q_task, q_null = reshaping_parts(J, x, xd, xd_dot, gains, cost_grad)
-    return q_task + q_null
+    return reshaping_with_task(J, x, xd, xd_dot, gains, cost_grad)[0]
 
 
-def reshaping_parts(
+def reshaping_with_task(
     J: np.ndarray,
     x: np.ndarray,
     xd: np.ndarray,
@@ -222,10 +221,9 @@ def reshaping_parts(
     gains: ControlGains,
     cost_grad: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`reshaping_law` in its two parts, from one pseudo-inverse: the task velocity,
-    which is :func:`jacobian_law`'s (eq. 6), and the null-space motion (rad/s | m/s); their
-    sum is the law. A controller that scales them apart (task priority under speed limits)
-    needs both."""
+    """:func:`reshaping_law` and its task part, which is :func:`jacobian_law`'s (eq. 6), from
+    one pseudo-inverse (m/s | rad/s): a controller that scales the null-space motion apart
+    (task priority under speed limits) needs both. The same numbers as the two laws."""
     J, v, grad = _task_velocity(J, x, xd, xd_dot, gains, cost_grad)
     if grad is None:
         raise ControlStop("reshaping law needs cost_grad (d cost / d q), got None")
@@ -233,16 +231,18 @@ def reshaping_parts(
     if D is not None:
         Js = J * D
         Js_pinv = np.linalg.pinv(Js)
+        task = Js_pinv @ v
         g = D * grad
         g = g - Js_pinv @ (Js @ g)  # P g_s
         k = float(np.trace(gains.K)) / 3.0
         s0 = -gains.upsilon * g / max(float(np.max(np.abs(g))), k)
-        return (_checked_command(D * (Js_pinv @ v), "reshaping"),
-                _checked_command(D * s0, "reshaping"))
+        return (_checked_command(D * (task + s0), "reshaping"),
+                _checked_command(D * task, "reshaping"))
     J_pinv = np.linalg.pinv(J)
+    task = J_pinv @ v
     q0_dot = -gains.upsilon * grad
-    return (_checked_command(J_pinv @ v, "reshaping"),
-            _checked_command(q0_dot - J_pinv @ (J @ q0_dot), "reshaping"))
+    return (_checked_command(task + (q0_dot - J_pinv @ (J @ q0_dot)), "reshaping"),
+            _checked_command(task, "reshaping"))
 
 
 def dls_law(

@@ -20,7 +20,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from ctr_common.control import manipulability as um
-from ctr_common.control.laws import LAWS, ControlGains, ControlStop, reshaping_parts
+from ctr_common.control.laws import LAWS, ControlGains, ControlStop, reshaping_with_task
 from ctr_common.control.limits import (
     LimitEvent,
     LimitKind,
@@ -404,13 +404,11 @@ class Steering:
         t3 = time.perf_counter()
         xd_a, xd_dot_a = np.asarray(xd, float), np.asarray(xd_dot, float)
         if reshaping:  # task priority under the speed limits: the null-space part goes first
-            q_task, q_null = reshaping_parts(J, x, xd_a, xd_dot_a, self.gains, grad)
-            q_dot = q_task + q_null
+            q_dot, q_task = reshaping_with_task(J, x, xd_a, xd_dot_a, self.gains, grad)
         else:
-            q_dot = self.law(J, x, xd_a, xd_dot_a, self.gains, grad)
-            q_task, q_null = q_dot, np.zeros_like(q_dot)
+            q_dot = q_task = self.law(J, x, xd_a, xd_dot_a, self.gains, grad)
         if cfg.safe:
-            q_dot_safe, speed = self._speed_limited(q_task, q_null)
+            q_dot_safe, speed = self._speed_limited(q_task, q_dot - q_task)
         else:  # literal: the law's velocity as it is
             q_dot_safe, speed = q_dot, []
         q_cmd, clamped = enforce_limits(q_set + dt * q_dot_safe, q_set, self._command_robot)

@@ -87,6 +87,12 @@ class JointLimits:
     beta_min_m: float
     eps_m: float
 
+    def __post_init__(self) -> None:
+        for name in ("beta_min_m", "eps_m"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0.0):
+                raise ValueError(f"joint limit {name} must be a finite number >= 0 (m), got {v!r}")
+
     def bounds(self, beta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Lower and upper bounds (m) of each ``beta_i`` given the others (eq. 17); ``beta``
         has shape (n,) or a stack of them (..., n)."""

@@ -1124,8 +1124,10 @@ def _chord_sensitivities(tubes, q, F, z, step_m, steps_override, tol, max_step, 
     integration also gives the residual there. True (z updated, the outputs filled) when that
     is what :func:`solve_one` would have converged to: the step accepted and the new residual
     below ``tol`` (or z converged as it was), bit for bit, without solve_one's integration
-    that checks the step and its backbone. False otherwise (z unchanged; the caller solves the
-    row in full)."""
+    that checks the step and its backbone. False otherwise (z unchanged, the outputs possibly
+    written by the rejected attempt; the caller solves the row in full). A row whose residual
+    at the start is 1e3 tol or more is not tried (False after that first integration): one
+    chord step contracts the residual by about 1e-3."""
     n = tubes.shape[0]
     nz = n + 2
     beta = q[:n]
@@ -1154,6 +1156,8 @@ def _chord_sensitivities(tubes, q, F, z, step_m, steps_override, tol, max_step, 
     if mx < tol:  # converged where it starts
         sensitivity_one(tubes, q, F, z, step_m, steps_override, tip, J, C, Bo, dz, info, res)
         return True
+    if not mx < 1e3 * tol:  # a chord step contracts ~1e-3: this row needs more than one
+        return False
     negres = np.empty(nz)
     step = np.empty(nz)
     M = np.empty((nz, nz + 1))
@@ -1196,7 +1200,10 @@ def solve_sensitivities_many(tubes, Q, Fs, Z, step_m, steps_override, tol, max_i
 
     A row that converges in one chord step, as rows started from a first-order prediction
     do, is solved by :func:`_chord_sensitivities` with the same result bit for bit and one
-    integration fewer; any other row by solve_one."""
+    integration fewer; any other row by solve_one, after its outputs are set to NaN again,
+    as they were before the attempt (a row that fails keeps no value of it). Such a row
+    costs one residual integration more than before, and one sensitivity integration more
+    when its start was near enough to be tried."""
     n = tubes.shape[0]
     nz = n + 2
     chord = Bchord.shape[0] == nz and Bchord.shape[1] == nz
@@ -1214,6 +1221,12 @@ def solve_sensitivities_many(tubes, Q, Fs, Z, step_m, steps_override, tol, max_i
                                           dz[b], info[b], res):
             status[b] = CONVERGED
             continue
+        if chord:  # the attempt may have written them: NaN, as the caller's buffers start
+            tips[b, :] = math.nan
+            J[b, :, :] = math.nan
+            C[b, :, :] = math.nan
+            Bo[b, :, :] = math.nan
+            dz[b, :, :] = math.nan
         solve_one(tubes, Q[b], Fs[b], Z[b], step_m, steps_override, tol, max_iter, max_step,
                   True, Bchord, False, rs, rr, rx, steps_out, tip_R, B_out, sinfo)
         status[b] = int(sinfo[I_STATUS])

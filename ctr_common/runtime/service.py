@@ -135,9 +135,10 @@ class Context:
         The start is one ``run/control`` message. Should it not arrive (in one CI run the plant
         never had it while the other four services did, and the run stood still for 68 s until
         the launcher's time limit), the launcher's ``run/started`` token, which it declares
-        with the message and only it may declare (docs/security.md), says the same: it is
-        asked for every :data:`START_POLL_S` while waiting, and a start taken from it is
-        logged as a warning."""
+        with the message (and, on a secured bus, only it may declare: docs/security.md) and
+        withdraws before the stop, says the same: it is asked for every
+        :data:`START_POLL_S` while waiting, and a start taken from it is logged as a
+        warning."""
         self.ready()
         t_ready = time.monotonic()
         next_poll = t_ready + START_POLL_S
