@@ -1116,6 +1116,17 @@ def sensitivities_many(tubes, Q, Fs, Z, step_m, steps_override, tips, J, C, Bo, 
                         Bo[b], dz[b], info[b], res)
 
 
+@njit(nogil=True, inline="always")
+def _norm_and_max(res, nz):
+    """(Euclidean norm, largest magnitude) of res[:nz], summed in _newton's order."""
+    nrm = 0.0
+    mx = 0.0
+    for j in range(nz):
+        nrm += res[j] * res[j]
+        mx = max(mx, abs(res[j]))
+    return math.sqrt(nrm), mx
+
+
 @njit(cache=_CACHE, nogil=True)
 def _chord_sensitivities(tubes, q, F, z, step_m, steps_override, tol, max_step, Bchord, tip,
                          J, C, Bo, dz, info, res):
@@ -1145,12 +1156,7 @@ def _chord_sensitivities(tubes, q, F, z, step_m, steps_override, tol, max_step, 
     rx = np.empty((1, 2 * n + 3))
     integrate(tubes, alpha, beta, F, True, z, nz, 0, nseg, bounds, steps, present, keff,
               False, rs, rr, rx, ends, res, B, y, Y, KS, T, TY, TK, 0, np.empty((0, 0)), U)
-    nrm = 0.0
-    mx = 0.0
-    for j in range(nz):
-        nrm += res[j] * res[j]
-        mx = max(mx, abs(res[j]))
-    nrm = math.sqrt(nrm)
+    nrm, mx = _norm_and_max(res, nz)
     if not math.isfinite(nrm):
         return False
     if mx < tol:  # converged where it starts
@@ -1178,12 +1184,7 @@ def _chord_sensitivities(tubes, q, F, z, step_m, steps_override, tol, max_step, 
     for j in range(nz):
         zt[j] = z[j] + 1.0 * step[j]  # as _newton's first trial (t = 1)
     sensitivity_one(tubes, q, F, zt, step_m, steps_override, tip, J, C, Bo, dz, info, res)
-    nt = 0.0
-    mt = 0.0
-    for j in range(nz):
-        nt += res[j] * res[j]
-        mt = max(mt, abs(res[j]))
-    nt = math.sqrt(nt)
+    nt, mt = _norm_and_max(res, nz)
     if not (math.isfinite(nt) and nt < (1.0 - 1e-4) * nrm and mt < tol):
         return False
     for j in range(nz):
