@@ -248,6 +248,65 @@ def test_a_flood_does_not_delay_the_newest_command():
     assert seen == [*sorted(seen[:-1]), -7]  # never an older one after a newer one
 
 
+def test_a_valid_payload_pushed_out_while_the_inbox_thread_waits_is_acted_on():
+    """A newest-only inbox keeps the newest 4 payloads; one pushed out before the inbox's
+    thread saw it is checked as it leaves and, if valid, set aside. Had the thread meanwhile
+    emptied the kept ones and gone back to waiting, the payload set aside waited for the next
+    arrival: in a lockstep run flooded with garbage (test_system's garbage test, in CI) the
+    driver's command for tick 7 was never acted on and the run stood still. Thread
+    interleavings cannot be caused from outside, so this one is forced: the inbox's thread is
+    held on the first payload, the valid command is pushed out by four garbage ones, and its
+    check is held until the thread waits again."""
+    port = _port()
+    valid = encode(_cmd(1, tick=5))
+    held_drain, held_feed = threading.Event(), threading.Event()
+    acted: list[int] = []
+
+    class Held(Inbox):
+        def _checked(self, raw):
+            if raw == b"\x00g1":
+                held_drain.wait(5.0)          # the inbox's thread, on the first payload
+            elif raw == valid and threading.current_thread().name == "feeder":
+                held_feed.wait(5.0)           # the check of the pushed-out command
+            return super()._checked(raw)
+
+    class Sample:
+        def __init__(self, raw: bytes):
+            self.payload = self
+            self._raw = raw
+
+        def to_bytes(self) -> bytes:
+            return self._raw
+
+    with open_session(BusConfig(mode="peer", listen=(f"tcp/127.0.0.1:{port}",))) as rx:
+        inbox = Held(rx, "ctr/held/joints/servo_jp", JointCommand, newest_only=True,
+                     guard=SenderGuard(RUN, single_source=True),
+                     on_message=lambda m: acted.append(m.tick))
+        try:
+            inbox._keep_newest(Sample(b"\x00g1"))
+            time.sleep(0.2)                   # the thread took g1 and is held on it
+            for raw in (valid, b"\x00g2", b"\x00g3", b"\x00g4"):
+                inbox._keep_newest(Sample(raw))
+            feeder = threading.Thread(target=inbox._keep_newest, args=(Sample(b"\x00g5"),),
+                                      name="feeder")
+            feeder.start()                    # pushes the command out, held in its check
+            time.sleep(0.2)
+            held_drain.set()                  # the thread rejects g1 .. g5 and waits again
+            time.sleep(0.3)
+            assert acted == []
+            held_feed.set()                   # the command is set aside
+            feeder.join(5.0)
+            deadline = time.monotonic() + 2.0
+            while not acted and time.monotonic() < deadline:
+                time.sleep(0.01)
+        finally:
+            held_drain.set()
+            held_feed.set()
+            inbox.close()
+    assert acted == [5]
+    assert inbox.rejected == 5
+
+
 def test_run_control_of_another_run_is_refused(tmp_path):
     port = _port()
     key = "ctr/other/run/control"

@@ -324,6 +324,10 @@ class Inbox:
                 if self._aside is not None:
                     self.dropped += 1
                 self._aside = (out[0], msg)
+                # the inbox's thread may have emptied the kept ones and gone back to waiting
+                # since the notify above: without this one, the valid payload set aside
+                # waited for the next arrival (a lockstep command in a flood, for ever)
+                self._raw_cond.notify()
             else:
                 self.dropped += 1
 
