@@ -123,14 +123,11 @@ def _project_polytope(c: np.ndarray, A: np.ndarray, b: np.ndarray) -> np.ndarray
     """
     tol = 1e-14
     M, P = _faces(A)
+    # a row bounded by +inf is never active: no face through it (and 0 * inf would be NaN)
     finite = np.isfinite(b)
-    if finite.all():
-        X = M @ c + P @ b                   # (K, dim): every face's projection of c
-        feasible = np.all(X @ A.T - b <= tol, axis=1)
-    else:  # a row bounded by +inf is never active: no face through it (0 * inf is NaN)
-        X = M @ c + P @ np.where(finite, b, 0.0)
-        feasible = (np.all(X @ A.T - b <= tol, axis=1)
-                    & ~np.any(P[:, :, ~finite] != 0.0, axis=(1, 2)))
+    X = M @ c + P @ np.where(finite, b, 0.0)  # (K, dim): every face's projection of c
+    feasible = (np.all(X @ A.T - b <= tol, axis=1)
+                & ~np.any(P[:, :, ~finite] != 0.0, axis=(1, 2)))
     if not feasible.any():
         return None
     d2 = np.sum((X - c) ** 2, axis=1)

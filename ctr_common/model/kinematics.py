@@ -214,11 +214,9 @@ def jacobians_at(model: Model, sol: Solution, Q, *, method: Method = "analytic",
         else:
             guess = model.chord_guess(sol.guess, sol.grid)
         _, J, C, ok, _ = rows.solve_sensitivities(Q, F, guess, grid=sol.grid, starts=starts)
+        # a row is ok only with finite J and C (Model._sens_ok here, SolveReply.validate
+        # for a worker's rows)
         _solved(ok, "J and C")
-        # rows may come from other processes (a worker pool): what they call solved must be
-        # finite, or a NaN would surface far downstream (the step trusts these rows)
-        if not (np.isfinite(J.sum()) and np.isfinite(C.sum())):
-            raise KinematicsError("rows reported as solved carry non-finite J or C")
         return J, C
     guess = model.chord_guess(sol.guess, sol.grid)
     _, okc, Zc = rows.solve_tips(Q, F, guess, grid=sol.grid)

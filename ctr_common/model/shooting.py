@@ -756,6 +756,27 @@ def _det(A, M):
     return lu_solve(A, b, x, M)
 
 
+@njit(nogil=True, inline="always")
+def _newton_step(J, res, nz, max_step, negres, dz, M):
+    """The step dz = -J^-1 res, its largest entry capped at ``max_step``; False (dz not
+    usable) when J is singular or the step not finite. One definition for :func:`_newton`
+    and :func:`_chord_sensitivities`, whose results must agree bit for bit."""
+    for j in range(nz):
+        negres[j] = -res[j]
+    d = lu_solve(J, negres, dz, M)
+    if d == 0.0 or not math.isfinite(d):
+        return False
+    big = 0.0
+    for j in range(nz):
+        big = max(big, abs(dz[j]))
+    if not math.isfinite(big):
+        return False
+    if big > max_step:
+        for j in range(nz):
+            dz[j] *= max_step / big
+    return True
+
+
 @njit(cache=_CACHE, nogil=True)
 def _newton(tubes, alpha, beta, F, loaded, z, nz, ntan, Bfix, nseg, bounds, steps, present, keff,
             tol, max_iter, max_step, rec_s, rec_r, rec_x, ends, res, B, y, Y, KS, T, TY, TK,
@@ -813,21 +834,9 @@ def _newton(tubes, alpha, beta, F, loaded, z, nz, ntan, Bfix, nseg, bounds, step
         if quasi:
             for j in range(nz):
                 rprev[j] = res[j]
-        for j in range(nz):
-            negres[j] = -res[j]
-        d = lu_solve(J, negres, dz, M)
-        if d == 0.0 or not math.isfinite(d):
+        if not _newton_step(J, res, nz, max_step, negres, dz, M):
             status = SINGULAR
             break
-        big = 0.0
-        for j in range(nz):
-            big = max(big, abs(dz[j]))
-        if not math.isfinite(big):
-            status = SINGULAR
-            break
-        if big > max_step:
-            for j in range(nz):
-                dz[j] *= max_step / big
         t = 1.0
         accepted = False
         for _ls in range(12 if ntan == nz else 1):
@@ -1167,19 +1176,8 @@ def _chord_sensitivities(tubes, q, F, z, step_m, steps_override, tol, max_step, 
     negres = np.empty(nz)
     step = np.empty(nz)
     M = np.empty((nz, nz + 1))
-    for j in range(nz):
-        negres[j] = -res[j]
-    d = lu_solve(Bchord, negres, step, M)
-    if d == 0.0 or not math.isfinite(d):
+    if not _newton_step(Bchord, res, nz, max_step, negres, step, M):
         return False
-    big = 0.0
-    for j in range(nz):
-        big = max(big, abs(step[j]))
-    if not math.isfinite(big):
-        return False
-    if big > max_step:
-        for j in range(nz):
-            step[j] *= max_step / big
     zt = np.empty(nz)
     for j in range(nz):
         zt[j] = z[j] + 1.0 * step[j]  # as _newton's first trial (t = 1)
