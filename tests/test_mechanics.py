@@ -335,21 +335,29 @@ def test_aligned_reference_b_equals_the_integrated_one(model, loaded):
         assert math.isclose(np.linalg.det(ref_fast), np.linalg.det(ref_int), rel_tol=1e-11)
 
 
+@pytest.mark.parametrize("tubes", [3, 2, 1])
 @pytest.mark.parametrize("tangents", [True, False], ids=["newton", "quasi_newton"])
 @pytest.mark.parametrize("loaded", [False, True], ids=["unloaded", "tip_force"])
-def test_residuals_only_integration_and_its_shape_equal_the_full_one_bit_for_bit(model, loaded,
-                                                                                 tangents):
+def test_residuals_only_integration_and_its_shape_equal_the_full_one_bit_for_bit(loaded,
+                                                                                 tangents, tubes):
     """Newton's integrations leave r, R and the energy out and keep each stage's curvature;
-    shooting.shape_from integrates those afterwards. Backbone, tip frame, energy, residuals
-    and B (with tangent rows; the quasi-Newton steps integrate none) equal one integration with
+    shooting.shape_from integrates those afterwards. Backbone, tip frame, residuals and B
+    (with tangent rows; the quasi-Newton steps integrate none) equal one integration with
     everything along, bit for bit, on 30 configurations with unknowns off the solution (so
-    that nothing is zero by accident)."""
+    that nothing is zero by accident), for robots of 3, 2 and 1 of the default's tubes. So
+    does the energy with tangent rows; without (the residuals-only pass that holds the state
+    in registers, shooting._lean_residuals) it is left out, NaN. The psi, uz and mb recorded
+    at the nodes are the full integration's, bit for bit, either way."""
     from ctr_common.model import shooting as k
 
+    robot = KHADEM if tubes == 3 else robot_from_tubes(
+        [tube_dict(t) for t in KHADEM.tubes[:tubes]])
+    model = Model(robot)
     rng = np.random.default_rng(23)
     n = model.n
     nz = n + 2 if loaded else n
-    for q in [*random_valid_q(rng, KHADEM, 28), START, TWISTED]:
+    for q3 in [*random_valid_q(rng, KHADEM, 28), START, TWISTED]:
+        q = np.r_[q3[:n], q3[3:3 + n]]
         beta, alpha = q[:n].copy(), q[n:].copy()
         F = rng.normal(0.0, 0.2, 3) if loaded else np.zeros(3)
         z = rng.normal(0.0, 2.0, nz)
@@ -358,7 +366,7 @@ def test_residuals_only_integration_and_its_shape_equal_the_full_one_bit_for_bit
             y, Y, KS, T, TY, TK, bounds, steps, present, keff = k._scratch(n, nz, 2 * n + 6)
             nseg = k.segments(model._tubes, beta, model.step_m, np.empty(0, dtype=np.int64),
                               bounds, steps, present, keff)
-            mp = k.max_points(beta[0] + KHADEM.lengths[0], model.step_m, n)
+            mp = k.max_points(beta[0] + robot.lengths[0], model.step_m, n)
             rec = (np.zeros(mp), np.zeros((mp, 3)), np.zeros((mp, 2 * n + 3)))
             ends, res, B = np.zeros(n, dtype=np.int64), np.empty(nz), np.zeros((nz, nz))
             U = np.empty((int(steps[:nseg].sum()), 4, 4)) if lean else k.NO_U
@@ -371,10 +379,15 @@ def test_residuals_only_integration_and_its_shape_equal_the_full_one_bit_for_bit
                 assert k.shape_from(model._tubes, beta, nseg, bounds, steps, U, y, Y, KS, True,
                                     rec[0], rec[1], ends) == npts
             runs.append((npts, *(a[:npts].copy() for a in rec), ends.copy(), res.copy(),
-                         B.copy(), y[2 * n + 6:2 * n + 19].copy()))
+                         B.copy(), y[2 * n + 6:2 * n + 18].copy(), y[2 * n + 18]))
         full, lean_run = runs
         assert full[0] > 20
         assert (np.abs(full[6]).max() > 0.1) == tangents  # B is filled iff tangents ran
+        assert np.abs(full[3][:, :2 * n]).max() > 0.1  # psi, uz recorded
+        assert math.isfinite(full[8]) and full[8] > 0.0
+        if not tangents:
+            assert math.isnan(lean_run[8])  # the energy is left out of Newton's iterates
+            full, lean_run = full[:8], lean_run[:8]
         for a, b in zip(full, lean_run, strict=True):
             assert np.array_equal(a, b)
 

@@ -51,9 +51,9 @@ STATUS_TEXT = {
     NONFINITE: "non-finite residual",
 }
 # info vector of solve_one()
-I_STATUS, I_ITERS, I_RESID, I_DET, I_DETREF, I_ENERGY, I_NPTS, I_NSEG = range(8)
-I_END0 = 8  # I_END0 + i: index of tube i's tip in the recorded grid
-N_INFO = 11
+I_STATUS, I_ITERS, I_RESID, I_DET, I_DETREF, I_ENERGY, I_NPTS, I_NSEG, I_JUMP = range(9)
+I_END0 = 9  # I_END0 + i: index of tube i's tip in the recorded grid
+N_INFO = 12
 MIN_SEGMENT_M = 1e-9
 
 _CACHE = True
@@ -64,6 +64,7 @@ NO_DH = np.empty((0, 0))
 NO_U = np.empty((0, 4, 4))
 
 
+@njit(cache=_CACHE, nogil=True)
 def max_points(tip_m: float, step_m: float, n: int) -> int:
     """Upper bound on the number of grid nodes of one integration (see ``segments``)."""
     return int(tip_m / step_m) + 4 * n + 4
@@ -153,6 +154,287 @@ def _b_from_tangents(T, n, nz, loaded, Ksc, B):
             B[n + 1, k] = T[k, MB + 1] / Ksc
 
 
+@njit(nogil=True, inline="always")
+def _energy_behind(tubes, beta, z):
+    """Elastic energy stored behind the entry point (J): torsion of the straight transmission
+    and the curved parts held straight by the guide. z (>= n,) the base torsions (1/m)."""
+    e0 = 0.0
+    for i in range(tubes.shape[0]):
+        tip_i = beta[i] + tubes[i, LEN]
+        behind = min(max(-(tip_i - tubes[i, LCURVED]), 0.0), tubes[i, LCURVED], -beta[i])
+        e0 += 0.5 * tubes[i, KT] * z[i] * z[i] * (-beta[i])
+        e0 += 0.5 * tubes[i, KB] * tubes[i, KAPPA] * tubes[i, KAPPA] * behind
+    return e0
+
+
+@njit(nogil=True, inline="always")
+def _lean_rhs(loaded, p0, p1, p2, u0, u1, u2, c0, s0, c1, s1, c2, s2, mx, my, mz, fx, fy, fz,
+              on0, on1, on2, w0, w1, w2, g0, g1, g2, invK):
+    """:func:`_integrate_n`'s state right-hand side at one stage input, in scalars, for
+    :func:`_lean_residuals`: the slopes of (psi, uz, cos psi, sin psi) of 3 tubes and of mb, fb,
+    then the bundle curvature (u_x, u_y). Same operations in the same order."""
+    ct0 = c0 * c0 + s0 * s0
+    st0 = s0 * c0 - c0 * s0
+    ct1 = c1 * c0 + s1 * s0
+    st1 = s1 * c0 - c1 * s0
+    ct2 = c2 * c0 + s2 * s0
+    st2 = s2 * c0 - c2 * s0
+    ux = 0.0
+    uy = 0.0
+    ux += w0 * ct0
+    uy += w0 * st0
+    ux += w1 * ct1
+    uy += w1 * st1
+    ux += w2 * ct2
+    uy += w2 * st2
+    if loaded:
+        ux += mx
+        uy += my
+    ux *= invK
+    uy *= invK
+    uz = u0
+    dp0 = dv0 = dc0 = ds0 = dp1 = dv1 = dc1 = ds1 = dp2 = dv2 = dc2 = ds2 = 0.0
+    if on0:
+        dv0 = -g0 * (-st0 * ux + ct0 * uy)
+        dp0 = u0
+        dc0 = -s0 * u0
+        ds0 = c0 * u0
+    if on1:
+        dv1 = -g1 * (-st1 * ux + ct1 * uy)
+        dp1 = u1
+        dc1 = -s1 * u1
+        ds1 = c1 * u1
+    if on2:
+        dv2 = -g2 * (-st2 * ux + ct2 * uy)
+        dp2 = u2
+        dc2 = -s2 * u2
+        ds2 = c2 * u2
+    dmx = dmy = dmz = dfx = dfy = dfz = 0.0
+    if loaded:  # mb' = -u x mb - e3 x fb ;  fb' = -u x fb
+        dmx = -(uy * mz - uz * my) + fy
+        dmy = -(uz * mx - ux * mz) - fx
+        dmz = -(ux * my - uy * mx)
+        dfx = -(uy * fz - uz * fy)
+        dfy = -(uz * fx - ux * fz)
+        dfz = -(ux * fy - uy * fx)
+    return (dp0, dp1, dp2, dv0, dv1, dv2, dc0, ds0, dc1, ds1, dc2, ds2,
+            dmx, dmy, dmz, dfx, dfy, dfz, ux, uy)
+
+
+@njit(nogil=True, inline="always")
+def _record_state(rec_x, k, n, p0, p1, p2, u0, u1, u2, mx, my, mz):
+    """rec_x[k] = (psi_1..n, uz_1..n, mb), as :func:`_integrate_n` records a node."""
+    rec_x[k, 0] = p0
+    rec_x[k, n] = u0
+    if n > 1:
+        rec_x[k, 1] = p1
+        rec_x[k, n + 1] = u1
+    if n > 2:
+        rec_x[k, 2] = p2
+        rec_x[k, n + 2] = u2
+    rec_x[k, 2 * n] = mx
+    rec_x[k, 2 * n + 1] = my
+    rec_x[k, 2 * n + 2] = mz
+
+
+@njit(cache=_CACHE, nogil=True, error_model="numpy")
+def _lean_residuals(tubes, alpha, beta, F, loaded, z, nseg, bounds, steps, present, keff,
+                    record, rec_s, rec_r, rec_x, res, y, U):
+    """:func:`integrate`'s residuals-only pass (no tangent rows, r, R and the energy left to
+    :func:`shape_from`) with the state in registers: the arithmetic of :func:`_integrate_n`
+    operation for operation, so the same residuals, rec_x, U and final ``y`` bit for bit
+    (test_mechanics), in 0.4x its time. integrate's arrays force every stage value through
+    memory; here each of at most 3 tubes' psi, uz, cos psi and sin psi, and mb and fb, are
+    scalars (a tube past n is absent: it adds exact zeros, as an absent tube does in
+    integrate). Newton's iterates are most of a warm solve's integrations."""
+    n = tubes.shape[0]
+    Ksc = 0.0
+    for i in range(n):
+        Ksc += tubes[i, KB]
+    MB = 2 * n
+    FB = MB + 3
+    RP = FB + 3
+    RO = RP + 3
+    EN = RO + 9
+    CS = EN + 1
+    D = 4 * n + 19
+    for j in range(D):
+        y[j] = 0.0
+    for i in range(n):
+        y[i] = alpha[i] - beta[i] * z[i]
+        y[n + i] = z[i]
+        y[CS + 2 * i] = math.cos(y[i])
+        y[CS + 2 * i + 1] = math.sin(y[i])
+    c = y[CS]
+    s = y[CS + 1]
+    if loaded:
+        y[MB] = Ksc * z[n]
+        y[MB + 1] = Ksc * z[n + 1]
+        mz = 0.0
+        for i in range(n):
+            mz += tubes[i, KT] * z[i]
+        y[MB + 2] = mz
+        y[FB] = c * F[0] + s * F[1]
+        y[FB + 1] = -s * F[0] + c * F[1]
+        y[FB + 2] = F[2]
+    y[EN] = _energy_behind(tubes, beta, z)
+    y[RO] = c
+    y[RO + 1] = -s
+    y[RO + 3] = s
+    y[RO + 4] = c
+    y[RO + 8] = 1.0
+    # the state in scalars: tube i's psi p_i, uz u_i, (cos, sin) psi (c_i, s_i); mb, fb
+    p0 = y[0]
+    u0 = y[n]
+    c0 = y[CS]
+    s0 = y[CS + 1]
+    p1 = u1 = p2 = u2 = s1 = s2 = 0.0
+    c1 = c2 = 1.0
+    if n > 1:
+        p1 = y[1]
+        u1 = y[n + 1]
+        c1 = y[CS + 2]
+        s1 = y[CS + 3]
+    if n > 2:
+        p2 = y[2]
+        u2 = y[n + 2]
+        c2 = y[CS + 4]
+        s2 = y[CS + 5]
+    mx = y[MB]
+    my = y[MB + 1]
+    mz = y[MB + 2]
+    fx = y[FB]
+    fy = y[FB + 1]
+    fz = y[FB + 2]
+    npts = 0
+    if record:
+        _record_state(rec_x, 0, n, p0, p1, p2, u0, u1, u2, mx, my, mz)
+        npts = 1
+    cap = min(rec_s.shape[0], rec_r.shape[0], rec_x.shape[0])  # as integrate's
+    ustep = 0
+    for g in range(nseg):
+        # integrate's segment constants: kbp (kb if present), w = kbp keff, g = w / kt
+        pr0 = present[g, 0]
+        pr1 = n > 1 and present[g, 1]
+        pr2 = n > 2 and present[g, 2]
+        K = 0.0
+        if pr0:
+            K += tubes[0, KB]
+        if pr1:
+            K += tubes[1, KB]
+        if pr2:
+            K += tubes[2, KB]
+        kbp0 = tubes[0, KB] if pr0 else 0.0
+        kbp1 = tubes[1, KB] if pr1 else 0.0
+        kbp2 = tubes[2, KB] if pr2 else 0.0
+        w0 = kbp0 * (keff[g, 0] if pr0 else 0.0)
+        w1 = kbp1 * (keff[g, 1] if pr1 else 0.0)
+        w2 = kbp2 * (keff[g, 2] if pr2 else 0.0)
+        g0 = w0 / tubes[0, KT]
+        g1 = w1 / tubes[1, KT] if n > 1 else 0.0
+        g2 = w2 / tubes[2, KT] if n > 2 else 0.0
+        on0 = kbp0 != 0.0
+        on1 = kbp1 != 0.0
+        on2 = kbp2 != 0.0
+        invK = 1.0 / K
+        ns = steps[g]
+        h = (bounds[g + 1] - bounds[g]) / ns
+        for _st in range(ns):
+            # the four stages, each a call of the same inlined right-hand side
+            q1 = _lean_rhs(loaded, p0, p1, p2, u0, u1, u2, c0, s0, c1, s1, c2, s2,
+                           mx, my, mz, fx, fy, fz, on0, on1, on2, w0, w1, w2, g0, g1, g2, invK)
+            U[ustep, 0, 0] = q1[18]
+            U[ustep, 0, 1] = q1[19]
+            U[ustep, 0, 2] = u0
+            U[ustep, 0, 3] = math.nan
+            a = 0.5 * h
+            q2 = _lean_rhs(loaded, p0 + a * q1[0], p1 + a * q1[1], p2 + a * q1[2],
+                           u0 + a * q1[3], u1 + a * q1[4], u2 + a * q1[5],
+                           c0 + a * q1[6], s0 + a * q1[7], c1 + a * q1[8], s1 + a * q1[9],
+                           c2 + a * q1[10], s2 + a * q1[11],
+                           mx + a * q1[12], my + a * q1[13], mz + a * q1[14],
+                           fx + a * q1[15], fy + a * q1[16], fz + a * q1[17],
+                           on0, on1, on2, w0, w1, w2, g0, g1, g2, invK)
+            U[ustep, 1, 0] = q2[18]
+            U[ustep, 1, 1] = q2[19]
+            U[ustep, 1, 2] = u0 + a * q1[3]
+            U[ustep, 1, 3] = math.nan
+            q3 = _lean_rhs(loaded, p0 + a * q2[0], p1 + a * q2[1], p2 + a * q2[2],
+                           u0 + a * q2[3], u1 + a * q2[4], u2 + a * q2[5],
+                           c0 + a * q2[6], s0 + a * q2[7], c1 + a * q2[8], s1 + a * q2[9],
+                           c2 + a * q2[10], s2 + a * q2[11],
+                           mx + a * q2[12], my + a * q2[13], mz + a * q2[14],
+                           fx + a * q2[15], fy + a * q2[16], fz + a * q2[17],
+                           on0, on1, on2, w0, w1, w2, g0, g1, g2, invK)
+            U[ustep, 2, 0] = q3[18]
+            U[ustep, 2, 1] = q3[19]
+            U[ustep, 2, 2] = u0 + a * q2[3]
+            U[ustep, 2, 3] = math.nan
+            q4 = _lean_rhs(loaded, p0 + h * q3[0], p1 + h * q3[1], p2 + h * q3[2],
+                           u0 + h * q3[3], u1 + h * q3[4], u2 + h * q3[5],
+                           c0 + h * q3[6], s0 + h * q3[7], c1 + h * q3[8], s1 + h * q3[9],
+                           c2 + h * q3[10], s2 + h * q3[11],
+                           mx + h * q3[12], my + h * q3[13], mz + h * q3[14],
+                           fx + h * q3[15], fy + h * q3[16], fz + h * q3[17],
+                           on0, on1, on2, w0, w1, w2, g0, g1, g2, invK)
+            U[ustep, 3, 0] = q4[18]
+            U[ustep, 3, 1] = q4[19]
+            U[ustep, 3, 2] = u0 + h * q3[3]
+            U[ustep, 3, 3] = math.nan
+            h6 = h / 6.0
+            p0 += h6 * (q1[0] + 2.0 * q2[0] + 2.0 * q3[0] + q4[0])
+            p1 += h6 * (q1[1] + 2.0 * q2[1] + 2.0 * q3[1] + q4[1])
+            p2 += h6 * (q1[2] + 2.0 * q2[2] + 2.0 * q3[2] + q4[2])
+            u0 += h6 * (q1[3] + 2.0 * q2[3] + 2.0 * q3[3] + q4[3])
+            u1 += h6 * (q1[4] + 2.0 * q2[4] + 2.0 * q3[4] + q4[4])
+            u2 += h6 * (q1[5] + 2.0 * q2[5] + 2.0 * q3[5] + q4[5])
+            c0 += h6 * (q1[6] + 2.0 * q2[6] + 2.0 * q3[6] + q4[6])
+            s0 += h6 * (q1[7] + 2.0 * q2[7] + 2.0 * q3[7] + q4[7])
+            c1 += h6 * (q1[8] + 2.0 * q2[8] + 2.0 * q3[8] + q4[8])
+            s1 += h6 * (q1[9] + 2.0 * q2[9] + 2.0 * q3[9] + q4[9])
+            c2 += h6 * (q1[10] + 2.0 * q2[10] + 2.0 * q3[10] + q4[10])
+            s2 += h6 * (q1[11] + 2.0 * q2[11] + 2.0 * q3[11] + q4[11])
+            if loaded:
+                mx += h6 * (q1[12] + 2.0 * q2[12] + 2.0 * q3[12] + q4[12])
+                my += h6 * (q1[13] + 2.0 * q2[13] + 2.0 * q3[13] + q4[13])
+                mz += h6 * (q1[14] + 2.0 * q2[14] + 2.0 * q3[14] + q4[14])
+                fx += h6 * (q1[15] + 2.0 * q2[15] + 2.0 * q3[15] + q4[15])
+                fy += h6 * (q1[16] + 2.0 * q2[16] + 2.0 * q3[16] + q4[16])
+                fz += h6 * (q1[17] + 2.0 * q2[17] + 2.0 * q3[17] + q4[17])
+            ustep += 1
+            if record and npts < cap:
+                _record_state(rec_x, npts, n, p0, p1, p2, u0, u1, u2, mx, my, mz)
+                npts += 1
+    # the final state where integrate leaves it, and the residuals
+    y[0] = p0
+    y[n] = u0
+    y[CS] = c0
+    y[CS + 1] = s0
+    if n > 1:
+        y[1] = p1
+        y[n + 1] = u1
+        y[CS + 2] = c1
+        y[CS + 3] = s1
+    if n > 2:
+        y[2] = p2
+        y[n + 2] = u2
+        y[CS + 4] = c2
+        y[CS + 5] = s2
+    if loaded:
+        y[MB] = mx
+        y[MB + 1] = my
+        y[MB + 2] = mz
+        y[FB] = fx
+        y[FB + 1] = fy
+        y[FB + 2] = fz
+    for i in range(n):
+        res[i] = y[n + i]
+    if loaded:
+        res[n] = y[MB] / Ksc
+        res[n + 1] = y[MB + 1] / Ksc
+    return npts
+
+
 @njit(cache=_CACHE, nogil=True, error_model="numpy")
 def _integrate_n(n, tubes, alpha, beta, F, loaded, z, nres, nz, nseg, bounds, steps,
                  present, keff, record, rec_s, rec_r, rec_x, ends, res, B, y, Y, KS, T,
@@ -165,6 +447,9 @@ def _integrate_n(n, tubes, alpha, beta, F, loaded, z, nres, nz, nseg, bounds, st
     TD = T.shape[1]      # 2n + 6, or 2n + 18 with the r and R rows
     full = 2 * n + 6 < TD
     lean = U.shape[0] > 0 and not full
+    # the energy density: in U (lean) only with tangent rows; a residuals-only integration is
+    # one of Newton's iterates, and solve_one integrates the tangents at any it keeps
+    want_e = nz > 0 or not lean
     nt = nz + npar
     has_dh = npar > 0
     MB = 2 * n
@@ -235,15 +520,7 @@ def _integrate_n(n, tubes, alpha, beta, F, loaded, z, nres, nz, nseg, bounds, st
                 T[k, RO + 1] = -c * d1
                 T[k, RO + 3] = c * d1
                 T[k, RO + 4] = -s * d1
-    # energy stored behind the entry point: torsion of the straight transmission and the
-    # curved parts held straight by the guide
-    e0 = 0.0
-    for i in range(n):
-        tip_i = beta[i] + tubes[i, LEN]
-        behind = min(max(-(tip_i - tubes[i, LCURVED]), 0.0), tubes[i, LCURVED], -beta[i])
-        e0 += 0.5 * tubes[i, KT] * z[i] * z[i] * (-beta[i])
-        e0 += 0.5 * tubes[i, KB] * tubes[i, KAPPA] * tubes[i, KAPPA] * behind
-    y[EN] = e0
+    y[EN] = _energy_behind(tubes, beta, z)
     # R(0) = Rz(psi_1(0))
     y[RO] = c
     y[RO + 1] = -s
@@ -338,15 +615,15 @@ def _integrate_n(n, tubes, alpha, beta, F, loaded, z, nres, nz, nseg, bounds, st
                 for i in range(n):
                     uzi = Y[n + i]
                     if kbp[i] != 0.0:
-                        uix = cth[i] * ux + sth[i] * uy
                         uiy = -sth[i] * ux + cth[i] * uy
                         KS[stage, n + i] = -gk[i] * uiy
                         KS[stage, i] = uzi
                         # (cos psi_i, sin psi_i)' = uz_i (-sin, cos): no trigonometry in the loop
                         KS[stage, CS + 2 * i] = -Y[CS + 2 * i + 1] * uzi
                         KS[stage, CS + 2 * i + 1] = Y[CS + 2 * i] * uzi
-                        dx = uix - ke[i]
-                        e += 0.5 * (kbp[i] * (dx * dx + uiy * uiy) + ktp[i] * uzi * uzi)
+                        if want_e:
+                            dx = cth[i] * ux + sth[i] * uy - ke[i]
+                            e += 0.5 * (kbp[i] * (dx * dx + uiy * uiy) + ktp[i] * uzi * uzi)
                     else:
                         KS[stage, n + i] = 0.0
                         KS[stage, i] = 0.0
@@ -374,7 +651,7 @@ def _integrate_n(n, tubes, alpha, beta, F, loaded, z, nres, nz, nseg, bounds, st
                     U[ustep, stage, 0] = ux
                     U[ustep, stage, 1] = uy
                     U[ustep, stage, 2] = uz
-                    U[ustep, stage, 3] = e
+                    U[ustep, stage, 3] = e if want_e else math.nan
                 else:
                     _frame_rates(Y, KS, stage, RP, ux, uy, uz)
                     KS[stage, EN] = e
@@ -506,7 +783,9 @@ def integrate(tubes, alpha, beta, F, loaded, z, nres, nz, nseg, bounds, steps, p
 
     Residuals only (``U`` with one row per RK4 step, and T of width 2n + 6): r, R and the
     energy do not enter the residuals or B, so they are not integrated; each stage's bundle
-    curvature and energy density are kept in U (steps, 4 stages, (u_x, u_y, u_z, e')) instead,
+    curvature and energy density are kept in U (steps, 4 stages, (u_x, u_y, u_z, e')) instead
+    (e' only with tangent rows, NaN without: a residuals-only integration is one of Newton's
+    iterates, and the solve that keeps one integrates the tangents there, for B),
     and :func:`shape_from` integrates them afterwards, for the last integration (the iterate
     kept, when Newton converges), by the same RK4 arithmetic (so bit for bit as if integrated
     here). With ``record`` only rec_x is written then. An unloaded robot integrates neither mb
@@ -520,6 +799,10 @@ def integrate(tubes, alpha, beta, F, loaded, z, nres, nz, nseg, bounds, steps, p
     0.56x the time it took with n read at run time).
     """
     n = tubes.shape[0]
+    if nz == 0 and npar == 0 and U.shape[0] > 0 and T.shape[1] == 2 * n + 6 and 1 <= n <= 3:
+        # residuals only, lean: a Newton iterate, with the state in registers
+        return _lean_residuals(tubes, alpha, beta, F, loaded, z, nseg, bounds, steps, present,
+                               keff, record, rec_s, rec_r, rec_x, res, y, U)
     if n == 3:
         return _integrate_n(3, tubes, alpha, beta, F, loaded, z, nres, nz, nseg, bounds, steps,
                              present, keff, record, rec_s, rec_r, rec_x, ends, res, B, y, Y,
@@ -894,6 +1177,8 @@ def solve_one(tubes, q, F, z, step_m, steps_override, tol, max_iter, max_step, f
     (rec_*), the per-segment step counts, the tip frame, B_out (the exact residual Jacobian at
     the solution, when computed) and, with ``want_margin``, the margin ingredients det(B) and
     det(B) at the aligned, unloaded configuration of the same betas (same formulation, grid).
+    The energy (info[I_ENERGY]) comes with B: without ``want_margin`` it is NaN when no
+    tangents were integrated at the solution.
     """
     n = tubes.shape[0]
     beta = q[:n]
@@ -916,8 +1201,8 @@ def solve_one(tubes, q, F, z, step_m, steps_override, tol, max_iter, max_step, f
     have_B = False
     status = MAX_ITER
     npts = 0
+    z_keep = z[:nz].copy()
     if Bchord.shape[0] == nz and Bchord.shape[1] == nz:
-        z_keep = z[:nz].copy()
         npts = _newton(tubes, alpha, beta, F, loaded, z, nz, 0, Bchord, nseg, bounds, steps,
                        present, keff, tol, 8, max_step, rec_s, rec_r, rec_x, ends, res, B,
                        y, Y, KS, T, TY, TK, out3, want_margin, U)
@@ -933,10 +1218,23 @@ def solve_one(tubes, q, F, z, step_m, steps_override, tol, max_iter, max_step, f
                        B, y, Y, KS, T, TY, TK, out3, True, U)
         status = int(out3[0])
         have_B = True
+    if status == CONVERGED and want_margin and not have_B:
+        # converged by a step without tangents: one more integration for the exact B at the
+        # solution (and the energy density, which residuals-only integrations leave out)
+        integrate(tubes, alpha, beta, F, loaded, z, nz, nz, nseg, bounds, steps, present, keff,
+                  False, rec_s, rec_r, rec_x, ends, res, B, Y.copy(), Y, KS, T, TY, TK, 0,
+                  np.empty((0, 0)), U)
+        have_B = True
     npts = shape_from(tubes, beta, nseg, bounds, steps, U, y, Y, KS, True, rec_s, rec_r, ends)
     iters += int(out3[1])
     info[I_STATUS] = status
     info[I_ITERS] = iters
+    jump = 0.0
+    for j in range(nz):
+        jump = max(jump, abs(z[j] - z_keep[j]))
+    info[I_JUMP] = jump
+    for j in range(nz, z.shape[0]):
+        z[j] = 0.0  # unloaded: no tip moment (whatever the start held there)
     info[I_RESID] = out3[2]
     info[I_NPTS] = npts
     for i in range(n):
@@ -954,20 +1252,57 @@ def solve_one(tubes, q, F, z, step_m, steps_override, tol, max_iter, max_step, f
                 B_out[a, b] = B[a, b]
     if status == CONVERGED and want_margin:
         M = np.empty((nz, nz + 1))
-        if not have_B:
-            # chord converged: one more integration for the exact B at the solution
-            integrate(tubes, alpha, beta, F, loaded, z, nz, nz, nseg, bounds, steps, present,
-                      keff, False, rec_s, rec_r, rec_x, ends, res, B, Y.copy(), Y, KS, T, TY,
-                      TK, 0, np.empty((0, 0)), U)
-            for a in range(nz):
-                for b in range(nz):
-                    B_out[a, b] = B[a, b]
         info[I_DET] = _det(B, M)
         # reference: aligned (all alpha = alpha_1), zero twist, zero load, same grid and form
         Bref = np.empty((nz, nz))
         aligned_b(tubes, beta, loaded, nz, nseg, bounds, steps, present, keff, Bref, T, TY, TK)
         info[I_DETREF] = _det(Bref, M)
     return npts
+
+
+@njit(cache=_CACHE, nogil=True)
+def row_layout(n, mp):
+    """Offsets in :func:`solve_row`'s buffer for n tubes and mp recorded nodes: z (n + 2),
+    info (N_INFO), the tip frame (9), B ((n + 2)^2; the formulation's nz x nz block first), s
+    (mp), r (3 mp), x ((2n + 3) mp); returns the (z, info, R, B, s, r, x) offsets and the
+    buffer's size."""
+    nz = n + 2
+    o_info = nz
+    o_R = o_info + N_INFO
+    o_B = o_R + 9
+    o_s = o_B + nz * nz
+    o_r = o_s + mp
+    o_x = o_r + 3 * mp
+    return 0, o_info, o_R, o_B, o_s, o_r, o_x, o_x + (2 * n + 3) * mp
+
+
+@njit(cache=_CACHE, nogil=True)
+def solve_row(tubes, q, F, z0, step_m, steps_override, tol, max_iter, max_step, form_loaded,
+              Bchord, want_margin, mp, buf, steps_out):
+    """:func:`solve_one` for one configuration into one buffer, laid out by
+    :func:`row_layout` for mp recorded nodes, so that one solve's results are views of one
+    array (every array a compiled call returns costs about a microsecond to box). z0 holds
+    the n or n + 2 starting unknowns (not modified); B's block is the formulation's
+    (nz, nz), contiguous, NaN when not computed; steps_out (3n + 1,) int64: the RK4 steps
+    per segment (2n + 1) and each tube's tip node (n, as info[I_END0:])."""
+    n = tubes.shape[0]
+    nz = n + 2
+    loaded = form_loaded or F[0] != 0.0 or F[1] != 0.0 or F[2] != 0.0
+    kz = nz if loaded else n
+    _o, o_info, o_R, o_B, o_s, o_r, o_x, size = row_layout(n, mp)
+    z = buf[:nz]
+    for j in range(nz):
+        z[j] = z0[j] if j < z0.shape[0] else 0.0
+    B = buf[o_B:o_B + kz * kz].reshape((kz, kz))
+    for j in range(o_B, o_s):
+        buf[j] = math.nan
+    info = buf[o_info:o_R]
+    solve_one(tubes, q, F, z, step_m, steps_override, tol, max_iter, max_step, form_loaded,
+              Bchord, want_margin, buf[o_s:o_r], buf[o_r:o_x].reshape((mp, 3)),
+              buf[o_x:size].reshape((mp, 2 * n + 3)), steps_out[:2 * n + 1],
+              buf[o_R:o_B].reshape((3, 3)), B, info)
+    for i in range(n):
+        steps_out[2 * n + 1 + i] = int(info[I_END0 + i])
 
 
 @njit(cache=_CACHE, nogil=True)
