@@ -44,6 +44,20 @@ _NO_GRID = np.empty(0, dtype=np.int64)
 _NO_B = np.empty((0, 0))
 
 
+class _Row(NamedTuple):
+    """One configuration's result of a compiled solve: arrays of its own, cut to size."""
+
+    z: np.ndarray          # (n+2,) unknowns
+    s: np.ndarray          # (N,) arc length of the recorded nodes
+    r: np.ndarray          # (N, 3) backbone
+    x: np.ndarray          # (N, 2n+3) psi, uz, mb at the nodes
+    steps: np.ndarray      # (nseg,) RK4 steps per segment
+    R: np.ndarray          # (3, 3) tip frame
+    B: np.ndarray | None   # residual Jacobian at the solution (n or n+2 square; None: not computed)
+    info: list             # see shooting.I_*
+    ends: tuple[int, ...]  # node of each tube's tip
+
+
 class _Out(NamedTuple):
     """Buffers of one compiled batch call (row b is configuration b)."""
 
@@ -56,10 +70,21 @@ class _Out(NamedTuple):
     B: np.ndarray      # (B, n+2, n+2) residual Jacobian at the solution (NaN if not computed)
     info: np.ndarray   # (B, N_INFO)
 
+    def row(self, b: int, n: int) -> _Row:
+        """Row b as a :class:`_Row` (views)."""
+        info = self.info[b].tolist()
+        npts = int(info[_k.I_NPTS])
+        return _Row(self.Z[b], self.s[b, :npts], self.r[b, :npts], self.x[b, :npts],
+                    self.steps[b, :int(info[_k.I_NSEG])], self.R[b], _filled_b(self.B[b], n),
+                    info, tuple([int(v) for v in info[_k.I_END0:_k.I_END0 + n]]))
 
-@dataclass(frozen=True, slots=True)
+
+# Guess and Solution are read-only by convention, not frozen: a frozen dataclass's constructor
+# sets every field through object.__setattr__, 4 us per warm solve (docs/model.md §3.4), and
+# the arrays in them could be written to anyway.
+@dataclass(slots=True, eq=False)
 class Guess:
-    """Warm-start state: shooting unknowns and the configuration they solve.
+    """Warm-start state: shooting unknowns and the configuration they solve (read-only).
 
     ``z`` holds ``uz_1..n(0)`` (1/m) and ``(R^T m)_xy(0) / sum kb`` (1/m; zero when unloaded).
     """
@@ -72,9 +97,9 @@ class Guess:
     B: np.ndarray | None = None   # residual Jacobian at the solution (chord steps reuse it)
 
 
-@dataclass(frozen=True, slots=True, eq=False)
+@dataclass(slots=True, eq=False)
 class Solution:
-    """An equilibrium of the robot (or the reason none was found).
+    """An equilibrium of the robot (or the reason none was found); read-only.
 
     Frames and units: world frame (origin at the entry point, z along insertion), metres,
     radians, newtons, joules. ``backbone[k]`` is the centreline at arc length ``s[k]``; tube i's
@@ -193,53 +218,60 @@ class Model:
         self._kappa = r.kappa
         self._lc = r.curved_lengths
         self._chord_memo: tuple[Guess, np.ndarray, Guess] | None = None
+        self._layouts: dict[int, tuple[int, ...]] = {}  # shooting.row_layout per node count
 
     # ------------------------------------------------------------------ validation
     def check_q(self, q) -> np.ndarray:
         """Validate joint values; returns them as a float array or raises ValueError."""
         n = self.n
         try:
-            qa = np.array(q, dtype=float).reshape(-1)
+            qa = np.array(q, dtype=float)
         except (TypeError, ValueError) as exc:
             raise ValueError(f"q must be {2 * n} numbers [beta_1..{n}, alpha_1..{n}]") from exc
+        if qa.ndim != 1:
+            qa = qa.reshape(-1)
         if qa.shape[0] != 2 * n:
             raise ValueError(
                 f"q has {qa.shape[0]} values; this {n}-tube robot needs {2 * n} "
                 f"[beta_1..{n} (m), alpha_1..{n} (rad)]"
             )
         vals = qa.tolist()
-        bad = [] if math.isfinite(sum(vals)) else [
-            f"q[{i}]" for i in range(2 * n) if not math.isfinite(vals[i])]
-        if bad:  # (a finite sum has only finite terms; an overflowed one is checked term-wise)
-            raise ValueError(f"q has non-finite values: {', '.join(bad)}")
-        lengths = self._lengths_list
-        tips = [vals[i] + lengths[i] for i in range(n)]
-        for i in range(n):
-            if vals[i] > 0.0:
-                raise ValueError(
-                    f"beta_{i + 1} = {vals[i]:.6g} m > 0: tube {i + 1}'s base would be past the "
-                    "entry point"
-                )
-        if tips[0] <= 0.0:
+        if not math.isfinite(sum(vals)):  # (a finite sum has only finite terms)
+            bad = [f"q[{i}]" for i in range(2 * n) if not math.isfinite(vals[i])]
+            if bad:
+                raise ValueError(f"q has non-finite values: {', '.join(bad)}")
+        if max(vals[:n]) > 0.0:
+            i = next(i for i in range(n) if vals[i] > 0.0)
             raise ValueError(
-                f"tube 1's tip is at s = {tips[0]:.6g} m, behind the entry point: "
-                "nothing is exposed"
+                f"beta_{i + 1} = {vals[i]:.6g} m > 0: tube {i + 1}'s base would be past the "
+                "entry point"
             )
-        for i in range(n - 1):
-            if tips[i + 1] > tips[i] + 1e-12:
+        lengths = self._lengths_list
+        before = math.inf  # the previous tube's tip, s (m)
+        for i in range(n):
+            tip = vals[i] + lengths[i]
+            if i == 0 and tip <= 0.0:
                 raise ValueError(
-                    f"tips out of order: tube {i + 2}'s tip at s = {tips[i + 1]:.6g} m is beyond "
-                    f"tube {i + 1}'s tip at s = {tips[i]:.6g} m (need beta_i + L_i non-increasing)"
+                    f"tube 1's tip is at s = {tip:.6g} m, behind the entry point: "
+                    "nothing is exposed"
                 )
+            if tip > before + 1e-12:
+                raise ValueError(
+                    f"tips out of order: tube {i + 1}'s tip at s = {tip:.6g} m is beyond "
+                    f"tube {i}'s tip at s = {before:.6g} m (need beta_i + L_i non-increasing)"
+                )
+            before = tip
         return qa
 
     @staticmethod
     def check_force(force) -> np.ndarray:
         """Validate a tip force (N, world frame); returns a float array or raises ValueError."""
         try:
-            f = np.array(force, dtype=float).reshape(-1)
+            f = np.array(force, dtype=float)
         except (TypeError, ValueError) as exc:
             raise ValueError("force must be 3 numbers (N, world frame)") from exc
+        if f.ndim != 1:
+            f = f.reshape(-1)
         if f.shape[0] != 3:
             raise ValueError(f"force has {f.shape[0]} values; it must be (Fx, Fy, Fz) in N")
         fl = f.tolist()
@@ -267,12 +299,12 @@ class Model:
         if newton_only:
             if guess is None:
                 raise ValueError("newton_only needs a guess")
-            out = self._run_one(qa, f, self._z_from(guess), g)
-            info = out.info[0]
+            row = self._run_one(qa, f, self._z_from(guess), g)
+            info = row.info
             if int(info[_k.I_STATUS]) != _k.CONVERGED:
                 return self._failed(qa, f, _k.STATUS_TEXT[int(info[_k.I_STATUS])], guess,
                                     int(info[_k.I_ITERS]), float(info[_k.I_RESID]))
-            return self._make(out, 0, qa, f)
+            return self._make(row, qa, f)
         if guess is not None:
             return self._solve_warm(qa, f, guess, rec, g)
         return self._solve_cold(qa, f, g)
@@ -315,8 +347,9 @@ class Model:
             idx = np.array(rows)
             out = self._run(Qv[idx], Fs[idx], Z[idx].copy(), g, chord=_quasi_from(guesses[rows[0]]))
             for k, b in enumerate(rows):
-                if self._ok(out, k, Z[b], guesses[b].margin):
-                    sols[b] = self._make(out, k, Qv[b], Fs[b])
+                row = out.row(k, self.n)
+                if self._ok(row, guesses[b].margin):
+                    sols[b] = self._make(row, Qv[b], Fs[b])
                 else:
                     self._calls = 0
                     sols[b] = self._solve_warm(Qv[b], Fs[b], guesses[b], rec, g,
@@ -505,19 +538,46 @@ class Model:
         return _Out(Z, *bufs)
 
     def _run_one(self, q: np.ndarray, f: np.ndarray, z: np.ndarray, grid: np.ndarray,
-                 max_iter: int | None = None, chord: np.ndarray = _NO_B) -> _Out:
-        return self._run(q[None, :], f[None, :], z[None, :].copy(), grid, max_iter,
-                         chord=chord)
+                 max_iter: int | None = None, chord: np.ndarray = _NO_B) -> _Row:
+        """One compiled solve of one configuration from the unknowns z (not modified), its
+        results views of one buffer of its own (shooting.solve_row)."""
+        n = self.n
+        mp = _k.max_points(float(q[0]) + self._lengths_list[0], self.step_m, n)
+        if grid.shape[0]:
+            mp = max(mp, sum(grid.tolist()) + 1)
+        lay = self._layouts.get(mp)
+        if lay is None:
+            lay = self._layouts[mp] = _k.row_layout(n, mp)
+        _o, o_info, o_R, o_B, o_s, o_r, o_x, size = lay
+        buf = np.empty(size)
+        steps = np.zeros(3 * n + 1, dtype=np.int64)  # RK4 steps per segment, tube tip nodes
+        _k.solve_row(self._tubes, q, f, z, self.step_m, grid, self.tol,
+                     self.max_iter if max_iter is None else max_iter, self.max_step, False,
+                     chord, True, mp, buf, steps)
+        self._calls += 1
+        info = buf[o_info:o_R].tolist()
+        npts = int(info[_k.I_NPTS])
+        fx, fy, fz = f.tolist()
+        kz = n if fx == 0.0 and fy == 0.0 and fz == 0.0 else n + 2
+        B = None if math.isnan(buf[o_B]) else buf[o_B:o_B + kz * kz].reshape(kz, kz)
+        return _Row(buf[:n + 2], buf[o_s:o_s + npts], buf[o_r:o_r + 3 * npts].reshape(npts, 3),
+                    buf[o_x:o_x + (2 * n + 3) * npts].reshape(npts, 2 * n + 3),
+                    steps[:int(info[_k.I_NSEG])], buf[o_R:o_B].reshape(3, 3), B, info,
+                    tuple(steps[2 * n + 1:].tolist()))
 
     def loaded_unknowns(self, guess: Guess) -> np.ndarray:
         """The guess's unknowns in the loaded (n+2) formulation (1/m; an unloaded guess's
-        n torsions with a zero tip moment)."""
-        return self._z_from(guess)
+        n torsions with a zero tip moment), a new array."""
+        return self._z_from(guess).copy()
 
     def _z_from(self, guess: Guess) -> np.ndarray:
-        gz = np.asarray(guess.z, dtype=float).reshape(-1)
+        """The guess's n+2 unknowns, checked (the guess's own array when it holds n+2 floats:
+        callers that write to it copy it)."""
+        gz = np.asarray(guess.z, dtype=float)
+        if gz.ndim != 1:
+            gz = gz.reshape(-1)
         if gz.shape[0] == self.n + 2:
-            z = gz.copy()
+            z = gz
         elif gz.shape[0] == self.n:
             z = np.zeros(self.n + 2)
             z[: self.n] = gz
@@ -536,52 +596,46 @@ class Model:
             return math.nan
         return det / ref
 
-    def _ok(self, out, b: int, z_start: np.ndarray, margin_start: float) -> bool:
+    def _ok(self, row: _Row, margin_start: float) -> bool:
         """Converged, on a stable branch (margin > 0), and continuous with the start.
 
         Continuity: the unknowns move by at most ``max_jump`` (1/m) and the margin by at most a
         factor 4, so that a step cannot hop to another branch or across two folds at once.
         """
-        row = out.info[b].tolist()
-        if int(row[_k.I_STATUS]) != _k.CONVERGED:
+        info = row.info
+        if info[_k.I_STATUS] != _k.CONVERGED:
             return False
-        m = self._margin(row)
+        m = self._margin(info)
         if not (m > 0.0):
             return False
         if math.isfinite(margin_start) and margin_start > 0.0 and not (
             0.25 * margin_start <= m <= 4.0 * margin_start
         ):
             return False
-        return max(abs(a - c) for a, c in zip(out.Z[b].tolist(), z_start.tolist(),
-                                                strict=True)) <= self.max_jump
+        return info[_k.I_JUMP] <= self.max_jump  # max |z - z_start|, from the kernel
 
-    def _make(self, out, b: int, q: np.ndarray, f: np.ndarray, *, snapped: bool = False,
+    def _make(self, row: _Row, q: np.ndarray, f: np.ndarray, *, snapped: bool = False,
               tip_jump: float = 0.0, details: dict | None = None) -> Solution:
-        # views into buffers allocated for this call only: nothing else writes to them
-        Z, rs, rr, rx, steps, R, Bs, info = out
+        # the row's arrays belong to this solve only: nothing else writes to them
         n = self.n
-        row = info[b].tolist()
-        npts = int(row[_k.I_NPTS])
-        backbone = rr[b, :npts]
-        x = rx[b, :npts]
+        info = row.info
+        backbone = row.r
+        x = row.x
         tip = backbone[-1]
-        energy = row[_k.I_ENERGY]
-        margin = self._margin(row)
-        z = Z[b]
+        energy = info[_k.I_ENERGY]
+        margin = self._margin(info)
+        z = row.z  # (unloaded, the kernel left the tip moment entries zero)
         fx, fy, fz = f.tolist()
         tx, ty, tz = tip.tolist()
-        if fx == 0.0 and fy == 0.0 and fz == 0.0:
-            z[n:] = 0.0
         return Solution(
             converged=True, reason="converged", q=q, force=f, tip=tip,
-            tip_rotation=R[b], s=rs[b, :npts], backbone=backbone,
+            tip_rotation=row.R, s=row.s, backbone=backbone,
             twist=x[:, :n], torsion=x[:, n:2 * n], moment_body=x[:, 2 * n:2 * n + 3],
-            tube_end_index=tuple([int(v) for v in row[_k.I_END0:_k.I_END0 + n]]),
+            tube_end_index=row.ends,
             margin=margin, energy=energy,
             potential=energy - (fx * tx + fy * ty + fz * tz),
-            iterations=int(row[_k.I_ITERS]), residual=row[_k.I_RESID],
-            grid=steps[b, :int(row[_k.I_NSEG])],
-            guess=Guess(z=z, q=q, force=f, tip=tip, margin=margin, B=_filled_b(Bs[b], n)),
+            iterations=int(info[_k.I_ITERS]), residual=info[_k.I_RESID], grid=row.steps,
+            guess=Guess(z=z, q=q, force=f, tip=tip, margin=margin, B=row.B),
             snapped=snapped, tip_jump=tip_jump, details=details or {},
         )
 
@@ -626,14 +680,14 @@ class Model:
             qt = q0 + tn * (q1 - q0)
             ft = f0 + tn * (f1 - f0)
             out = self._run_one(qt, ft, z, grid, self.cont_iter)
-            if self._ok(out, 0, z, last_margin):
+            if self._ok(out, last_margin):
                 t = tn
-                z = out.Z[0].copy()
+                z = out.z.copy()
                 last_out = out
-                last_margin = self._margin(out.info[0])
+                last_margin = self._margin(out.info)
                 dt = min(2.0 * dt, 0.5)
                 continue
-            info = out.info[0]
+            info = out.info
             st = int(info[_k.I_STATUS])
             m = self._margin(info)
             if st != _k.CONVERGED:
@@ -649,8 +703,7 @@ class Model:
                 break
         else:
             return last_out, None
-        tip = (None if last_out is None
-               else last_out.r[0, int(last_out.info[0, _k.I_NPTS]) - 1])
+        tip = None if last_out is None else last_out.r[-1]
         return None, {"reached": t, "why": why, "last_tip": tip, "last_margin": last_margin}
 
     def _aligned_start(self, q: np.ndarray, f: np.ndarray, winding: Sequence[int]):
@@ -686,7 +739,7 @@ class Model:
                 continue
             out, _fail = self._from_aligned(q, f, w, grid)
             if out is not None:
-                sol = self._make(out, 0, q, f, details={"winding": list(w)})
+                sol = self._make(out, q, f, details={"winding": list(w)})
                 if best is None or sol.potential < best.potential:
                     best = sol
         return best
@@ -695,7 +748,7 @@ class Model:
         w0 = (0,) * (self.n - 1)
         out, fail = self._from_aligned(q, f, w0, grid)
         if out is not None:
-            return self._make(out, 0, q, f, details={"winding": list(w0)})
+            return self._make(out, q, f, details={"winding": list(w0)})
         best = self._least_energy_stable(q, f, grid, skip=(w0,))
         if best is not None:
             return best
@@ -707,15 +760,15 @@ class Model:
         z0 = self._z_from(guess)
         if not skip_direct:
             out = self._run_one(q, f, z0, grid, chord=_quasi_from(guess))
-            if self._ok(out, 0, z0, guess.margin):
-                return self._make(out, 0, q, f)
+            if self._ok(out, guess.margin):
+                return self._make(out, q, f)
         gq = np.asarray(guess.q, dtype=float)
         gf = np.asarray(guess.force, dtype=float)
         if gq.shape != q.shape or gf.shape != (3,):
             return self._solve_cold(q, f, grid)
         out, fail = self._continue(z0, gq, gf, q, f, grid, dt0=0.5, margin0=guess.margin)
         if out is not None:
-            return self._make(out, 0, q, f)
+            return self._make(out, q, f)
         reason = (f"lost the stable branch at {100 * fail['reached']:.1f} % of the step from the "
                   f"previous configuration: {fail['why']} (last margin {fail['last_margin']:.3g})")
         if not recover:
