@@ -123,21 +123,25 @@ def segments(tubes, beta, step_m, steps_override, bounds, steps, present, keff):
 
 
 @njit(nogil=True, inline="always")
+def _frame_slopes(R0, R1, R2, R3, R4, R5, R6, R7, R8, ux, uy, uz):
+    """r' = R e3 and R' = R [u]x for R row-major (R0..R8) and the curvature u: the slopes of
+    r (3) and R (9, row-major). The one definition :func:`integrate` (full state) and
+    :func:`shape_from` take them from (inlined, so that it costs no call)."""
+    return (R2, R5, R8,
+            R1 * uz - R2 * uy, R2 * ux - R0 * uz, R0 * uy - R1 * ux,
+            R4 * uz - R5 * uy, R5 * ux - R3 * uz, R3 * uy - R4 * ux,
+            R7 * uz - R8 * uy, R8 * ux - R6 * uz, R6 * uy - R7 * ux)
+
+
+@njit(nogil=True, inline="always")
 def _frame_rates(Y, KS, stage, RP, ux, uy, uz):
-    """r' = R e3 and R' = R [u]x at the stage input Y (r at RP, R row-major after it) into
-    KS[stage]: the one place both :func:`integrate` and :func:`shape_from` take them from
-    (inlined, so that it costs no call)."""
+    """:func:`_frame_slopes` at the stage input Y (r at RP, R row-major after it) into
+    KS[stage]."""
     RO = RP + 3
-    KS[stage, RP] = Y[RO + 2]
-    KS[stage, RP + 1] = Y[RO + 5]
-    KS[stage, RP + 2] = Y[RO + 8]
-    for r_ in range(3):
-        r0 = Y[RO + 3 * r_]
-        r1 = Y[RO + 3 * r_ + 1]
-        r2 = Y[RO + 3 * r_ + 2]
-        KS[stage, RO + 3 * r_] = r1 * uz - r2 * uy
-        KS[stage, RO + 3 * r_ + 1] = r2 * ux - r0 * uz
-        KS[stage, RO + 3 * r_ + 2] = r0 * uy - r1 * ux
+    d = _frame_slopes(Y[RO], Y[RO + 1], Y[RO + 2], Y[RO + 3], Y[RO + 4], Y[RO + 5],
+                      Y[RO + 6], Y[RO + 7], Y[RO + 8], ux, uy, uz)
+    for j in range(12):
+        KS[stage, RP + j] = d[j]
 
 
 @njit(cache=_CACHE, nogil=True)
@@ -824,8 +828,9 @@ def shape_from(tubes, beta, nseg, bounds, steps, U, y, Y, KS, record, rec_s, rec
     initial values in ``y``), from the stage curvatures and energy densities it kept in U.
 
     The RK4 arithmetic is that of :func:`integrate` on these entries, which no other entry
-    depends on, so the result is the same bit for bit. With ``record`` writes rec_s, rec_r and
-    ends as :func:`integrate` does; returns the number of nodes (or 0). Scratch Y, KS.
+    depends on, so the result is the same bit for bit; the 13 numbers are held in registers.
+    With ``record`` writes rec_s, rec_r and ends as :func:`integrate` does; returns the
+    number of nodes (or 0). Y and KS are not used (kept for the callers' signature).
     """
     n = tubes.shape[0]
     RP = 2 * n + 6
@@ -839,36 +844,63 @@ def shape_from(tubes, beta, nseg, bounds, steps, U, y, Y, KS, record, rec_s, rec
         for j in range(3):
             rec_r[0, j] = 0.0
         npts = 1
+    x0, x1, x2 = y[RP], y[RP + 1], y[RP + 2]
+    R0, R1, R2 = y[RO], y[RO + 1], y[RO + 2]
+    R3, R4, R5 = y[RO + 3], y[RO + 4], y[RO + 5]
+    R6, R7, R8 = y[RO + 6], y[RO + 7], y[RO + 8]
+    e = y[EN]
     ustep = 0
     cap = min(rec_s.shape[0], rec_r.shape[0])  # as integrate's, whose rec_x is as long
     for g in range(nseg):
         ns = steps[g]
         h = (bounds[g + 1] - bounds[g]) / ns
+        a = 0.5 * h
         for st in range(ns):
-            for stage in range(4):
-                if stage == 0:
-                    for j in range(RP, EN + 1):
-                        Y[j] = y[j]
-                else:
-                    a = h if stage == 3 else 0.5 * h
-                    for j in range(RP, EN + 1):
-                        Y[j] = y[j] + a * KS[stage - 1, j]
-                _frame_rates(Y, KS, stage, RP, U[ustep, stage, 0], U[ustep, stage, 1],
-                             U[ustep, stage, 2])
-                KS[stage, EN] = U[ustep, stage, 3]
+            k1 = _frame_slopes(R0, R1, R2, R3, R4, R5, R6, R7, R8,
+                               U[ustep, 0, 0], U[ustep, 0, 1], U[ustep, 0, 2])
+            k2 = _frame_slopes(R0 + a * k1[3], R1 + a * k1[4], R2 + a * k1[5],
+                               R3 + a * k1[6], R4 + a * k1[7], R5 + a * k1[8],
+                               R6 + a * k1[9], R7 + a * k1[10], R8 + a * k1[11],
+                               U[ustep, 1, 0], U[ustep, 1, 1], U[ustep, 1, 2])
+            k3 = _frame_slopes(R0 + a * k2[3], R1 + a * k2[4], R2 + a * k2[5],
+                               R3 + a * k2[6], R4 + a * k2[7], R5 + a * k2[8],
+                               R6 + a * k2[9], R7 + a * k2[10], R8 + a * k2[11],
+                               U[ustep, 2, 0], U[ustep, 2, 1], U[ustep, 2, 2])
+            k4 = _frame_slopes(R0 + h * k3[3], R1 + h * k3[4], R2 + h * k3[5],
+                               R3 + h * k3[6], R4 + h * k3[7], R5 + h * k3[8],
+                               R6 + h * k3[9], R7 + h * k3[10], R8 + h * k3[11],
+                               U[ustep, 3, 0], U[ustep, 3, 1], U[ustep, 3, 2])
             h6 = h / 6.0
-            for j in range(RP, EN + 1):
-                y[j] += h6 * (KS[0, j] + 2.0 * KS[1, j] + 2.0 * KS[2, j] + KS[3, j])
+            x0 += h6 * (k1[0] + 2.0 * k2[0] + 2.0 * k3[0] + k4[0])
+            x1 += h6 * (k1[1] + 2.0 * k2[1] + 2.0 * k3[1] + k4[1])
+            x2 += h6 * (k1[2] + 2.0 * k2[2] + 2.0 * k3[2] + k4[2])
+            R0 += h6 * (k1[3] + 2.0 * k2[3] + 2.0 * k3[3] + k4[3])
+            R1 += h6 * (k1[4] + 2.0 * k2[4] + 2.0 * k3[4] + k4[4])
+            R2 += h6 * (k1[5] + 2.0 * k2[5] + 2.0 * k3[5] + k4[5])
+            R3 += h6 * (k1[6] + 2.0 * k2[6] + 2.0 * k3[6] + k4[6])
+            R4 += h6 * (k1[7] + 2.0 * k2[7] + 2.0 * k3[7] + k4[7])
+            R5 += h6 * (k1[8] + 2.0 * k2[8] + 2.0 * k3[8] + k4[8])
+            R6 += h6 * (k1[9] + 2.0 * k2[9] + 2.0 * k3[9] + k4[9])
+            R7 += h6 * (k1[10] + 2.0 * k2[10] + 2.0 * k3[10] + k4[10])
+            R8 += h6 * (k1[11] + 2.0 * k2[11] + 2.0 * k3[11] + k4[11])
+            e += h6 * (U[ustep, 0, 3] + 2.0 * U[ustep, 1, 3] + 2.0 * U[ustep, 2, 3]
+                       + U[ustep, 3, 3])
             ustep += 1
             if record and npts < cap:
                 rec_s[npts] = bounds[g] + (st + 1) * h
-                for j in range(3):
-                    rec_r[npts, j] = y[RP + j]
+                rec_r[npts, 0] = x0
+                rec_r[npts, 1] = x1
+                rec_r[npts, 2] = x2
                 npts += 1
         if record:
             for i in range(n):
                 if abs(beta[i] + tubes[i, LEN] - bounds[g + 1]) <= 2.0 * MIN_SEGMENT_M:
                     ends[i] = npts - 1
+    y[RP], y[RP + 1], y[RP + 2] = x0, x1, x2
+    y[RO], y[RO + 1], y[RO + 2] = R0, R1, R2
+    y[RO + 3], y[RO + 4], y[RO + 5] = R3, R4, R5
+    y[RO + 6], y[RO + 7], y[RO + 8] = R6, R7, R8
+    y[EN] = e
     return npts
 
 
@@ -882,8 +914,9 @@ def aligned_b(tubes, beta, loaded, nz, nseg, bounds, steps, present, keff, B, T,
     stays so exactly under RK4; r, R and the energy do not enter the tangent rows. So only the
     nz tangent rows are integrated, by the same RK4 steps as :func:`integrate`, with its
     right-hand side linearised at that state: the same B up to round-off (test_mechanics),
-    without the state's cost (a third of a warm solve's integrations). Scratch T, TY
-    (nz, 2n + 6), TK (4, nz, 2n + 6).
+    without the state's cost (a third of a warm solve's integrations). The rows are
+    independent, so each is integrated on its own with its entries in registers (T, TY, TK
+    are not used).
     """
     n = tubes.shape[0]
     if n == 3:
@@ -898,83 +931,136 @@ def aligned_b(tubes, beta, loaded, nz, nseg, bounds, steps, present, keff, B, T,
     raise ValueError("aligned_b: a design has 1 to 3 tubes")
 
 
+@njit(nogil=True, inline="always")
+def _aligned_rhs(loaded, p0, p1, p2, v0, v1, v2, m0, m1, m2, f0, f1, f2, on0, on1, on2,
+                 w0, w1, w2, g0, g1, g2, invK, ux):
+    """One tangent row's slopes at the aligned state (see :func:`aligned_b`): of d psi and
+    d uz of 3 tubes (a tube past n is absent) and, loaded, of d mb and d fb."""
+    d0 = p0
+    duy = 0.0
+    duy += w0 * (p0 - d0)
+    duy += w1 * (p1 - d0)
+    duy += w2 * (p2 - d0)
+    if loaded:
+        duy += m1
+    duy *= invK
+    dp0 = dv0 = dp1 = dv1 = dp2 = dv2 = 0.0
+    if on0:
+        dv0 = -g0 * (duy - (p0 - d0) * ux)
+        dp0 = v0
+    if on1:
+        dv1 = -g1 * (duy - (p1 - d0) * ux)
+        dp1 = v1
+    if on2:
+        dv2 = -g2 * (duy - (p2 - d0) * ux)
+        dp2 = v2
+    dm0 = dm1 = dm2 = df0 = df1 = df2 = 0.0
+    if loaded:  # m = f = 0, u = (ux, 0, 0): the moment and force rows
+        dm0 = f1
+        dm1 = ux * m2 - f0
+        dm2 = -ux * m1
+        df1 = ux * f2
+        df2 = -ux * f1
+    return (dp0, dp1, dp2, dv0, dv1, dv2, dm0, dm1, dm2, df0, df1, df2)
+
+
 @njit(cache=_CACHE, nogil=True, error_model="numpy")
 def _aligned_b_n(n, tubes, beta, loaded, nz, nseg, bounds, steps, present, keff, B, T, TY, TK):
-    """:func:`aligned_b` for n tubes, compiled for each n as a constant (a literal argument)."""
-    TD = 2 * n + 6
-    MB = 2 * n
-    FB = MB + 3
-    TDa = TD if loaded else MB  # unloaded, the moment and force rows stay zero
+    """:func:`aligned_b` for n tubes. The rows are independent (the aligned state is
+    uniform, so each row's equations are linear with per-segment constants): each row is
+    integrated on its own through the whole grid with its entries in registers, by the RK4
+    arithmetic the rows had together. T, TY and TK are not used."""
     Ksc = 0.0
     for i in range(n):
         Ksc += tubes[i, KB]
-    for k in range(nz):
-        for j in range(TD):
-            T[k, j] = 0.0
-    for i in range(n):
-        T[i, i] = -beta[i]
-        T[i, n + i] = 1.0
-        if loaded:
-            T[i, MB + 2] = tubes[i, KT]
-    if loaded and nz == n + 2:
-        T[n, MB] = Ksc
-        T[n + 1, MB + 1] = Ksc
-    w = np.zeros(3)
-    gk = np.zeros(3)
-    on = np.zeros(3, dtype=np.bool_)
+    # per-segment constants: present, w = kb keff, g = w / kt, 1 / K, u_x
+    on = np.zeros((nseg, 3), dtype=np.bool_)
+    wg = np.zeros((nseg, 6))
+    kx = np.zeros((nseg, 2))
     for g in range(nseg):
         K = 0.0
         ux = 0.0
         for i in range(n):
-            on[i] = present[g, i]
-            w[i] = tubes[i, KB] * keff[g, i] if on[i] else 0.0
-            gk[i] = w[i] / tubes[i, KT]
-            if on[i]:
+            on[g, i] = present[g, i]
+            w = tubes[i, KB] * keff[g, i] if on[g, i] else 0.0
+            wg[g, i] = w
+            wg[g, 3 + i] = w / tubes[i, KT]
+            if on[g, i]:
                 K += tubes[i, KB]
-            ux += w[i]
+            ux += w
         invK = 1.0 / K
-        ux *= invK
-        ns = steps[g]
-        h = (bounds[g + 1] - bounds[g]) / ns
-        for _st in range(ns):
-            for stage in range(4):
-                if stage == 0:
-                    for k in range(nz):
-                        for j in range(TDa):
-                            TY[k, j] = T[k, j]
-                else:
-                    a = h if stage == 3 else 0.5 * h
-                    for k in range(nz):
-                        for j in range(TDa):
-                            TY[k, j] = T[k, j] + a * TK[stage - 1, k, j]
-                for k in range(nz):
-                    d0 = TY[k, 0]
-                    duy = 0.0
-                    for i in range(n):
-                        duy += w[i] * (TY[k, i] - d0)
-                    if loaded:
-                        duy += TY[k, MB + 1]
-                    duy *= invK
-                    for i in range(n):
-                        if on[i]:
-                            TK[stage, k, n + i] = -gk[i] * (duy - (TY[k, i] - d0) * ux)
-                            TK[stage, k, i] = TY[k, n + i]
-                        else:
-                            TK[stage, k, n + i] = 0.0
-                            TK[stage, k, i] = 0.0
-                    if loaded:  # m = f = 0, u = (ux, 0, 0): the moment and force rows
-                        TK[stage, k, MB] = TY[k, FB + 1]
-                        TK[stage, k, MB + 1] = ux * TY[k, MB + 2] - TY[k, FB]
-                        TK[stage, k, MB + 2] = -ux * TY[k, MB + 1]
-                        TK[stage, k, FB] = 0.0
-                        TK[stage, k, FB + 1] = ux * TY[k, FB + 2]
-                        TK[stage, k, FB + 2] = -ux * TY[k, FB + 1]
-            h6 = h / 6.0
-            for k in range(nz):
-                for j in range(TDa):
-                    T[k, j] += h6 * (TK[0, k, j] + 2.0 * TK[1, k, j] + 2.0 * TK[2, k, j]
-                                     + TK[3, k, j])
-    _b_from_tangents(T, n, nz, loaded, Ksc, B)
+        kx[g, 0] = invK
+        kx[g, 1] = ux * invK
+    for k in range(nz):
+        # the row's start: d psi_i(0)/d z_k = -beta_k, d uz_k(0)/d z_k = 1, d mb(0)/d z_k
+        p0 = p1 = p2 = v0 = v1 = v2 = m0 = m1 = m2 = f0 = f1 = f2 = 0.0
+        if k < n:
+            if k == 0:
+                p0 = -beta[0]
+                v0 = 1.0
+            elif k == 1:
+                p1 = -beta[1]
+                v1 = 1.0
+            else:
+                p2 = -beta[2]
+                v2 = 1.0
+            if loaded:
+                m2 = tubes[k, KT]
+        elif loaded and nz == n + 2:
+            if k == n:
+                m0 = Ksc
+            else:
+                m1 = Ksc
+        for g in range(nseg):
+            on0, on1, on2 = on[g, 0], on[g, 1], on[g, 2]
+            w0, w1, w2 = wg[g, 0], wg[g, 1], wg[g, 2]
+            g0, g1, g2 = wg[g, 3], wg[g, 4], wg[g, 5]
+            invK = kx[g, 0]
+            ux = kx[g, 1]
+            ns = steps[g]
+            h = (bounds[g + 1] - bounds[g]) / ns
+            a = 0.5 * h
+            for _st in range(ns):
+                q1 = _aligned_rhs(loaded, p0, p1, p2, v0, v1, v2, m0, m1, m2, f0, f1, f2,
+                                  on0, on1, on2, w0, w1, w2, g0, g1, g2, invK, ux)
+                q2 = _aligned_rhs(loaded, p0 + a * q1[0], p1 + a * q1[1], p2 + a * q1[2],
+                                  v0 + a * q1[3], v1 + a * q1[4], v2 + a * q1[5],
+                                  m0 + a * q1[6], m1 + a * q1[7], m2 + a * q1[8],
+                                  f0 + a * q1[9], f1 + a * q1[10], f2 + a * q1[11],
+                                  on0, on1, on2, w0, w1, w2, g0, g1, g2, invK, ux)
+                q3 = _aligned_rhs(loaded, p0 + a * q2[0], p1 + a * q2[1], p2 + a * q2[2],
+                                  v0 + a * q2[3], v1 + a * q2[4], v2 + a * q2[5],
+                                  m0 + a * q2[6], m1 + a * q2[7], m2 + a * q2[8],
+                                  f0 + a * q2[9], f1 + a * q2[10], f2 + a * q2[11],
+                                  on0, on1, on2, w0, w1, w2, g0, g1, g2, invK, ux)
+                q4 = _aligned_rhs(loaded, p0 + h * q3[0], p1 + h * q3[1], p2 + h * q3[2],
+                                  v0 + h * q3[3], v1 + h * q3[4], v2 + h * q3[5],
+                                  m0 + h * q3[6], m1 + h * q3[7], m2 + h * q3[8],
+                                  f0 + h * q3[9], f1 + h * q3[10], f2 + h * q3[11],
+                                  on0, on1, on2, w0, w1, w2, g0, g1, g2, invK, ux)
+                h6 = h / 6.0
+                p0 += h6 * (q1[0] + 2.0 * q2[0] + 2.0 * q3[0] + q4[0])
+                p1 += h6 * (q1[1] + 2.0 * q2[1] + 2.0 * q3[1] + q4[1])
+                p2 += h6 * (q1[2] + 2.0 * q2[2] + 2.0 * q3[2] + q4[2])
+                v0 += h6 * (q1[3] + 2.0 * q2[3] + 2.0 * q3[3] + q4[3])
+                v1 += h6 * (q1[4] + 2.0 * q2[4] + 2.0 * q3[4] + q4[4])
+                v2 += h6 * (q1[5] + 2.0 * q2[5] + 2.0 * q3[5] + q4[5])
+                if loaded:
+                    m0 += h6 * (q1[6] + 2.0 * q2[6] + 2.0 * q3[6] + q4[6])
+                    m1 += h6 * (q1[7] + 2.0 * q2[7] + 2.0 * q3[7] + q4[7])
+                    m2 += h6 * (q1[8] + 2.0 * q2[8] + 2.0 * q3[8] + q4[8])
+                    f0 += h6 * (q1[9] + 2.0 * q2[9] + 2.0 * q3[9] + q4[9])
+                    f1 += h6 * (q1[10] + 2.0 * q2[10] + 2.0 * q3[10] + q4[10])
+                    f2 += h6 * (q1[11] + 2.0 * q2[11] + 2.0 * q3[11] + q4[11])
+        # B's column k: the distal torsions and, loaded, the tip moment over K
+        B[0, k] = v0
+        if n > 1:
+            B[1, k] = v1
+        if n > 2:
+            B[2, k] = v2
+        if loaded:
+            B[n, k] = m0 / Ksc
+            B[n + 1, k] = m1 / Ksc
 
 
 @njit(cache=_CACHE, nogil=True)
