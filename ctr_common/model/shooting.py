@@ -1155,11 +1155,13 @@ def _newton(tubes, alpha, beta, F, loaded, z, nz, ntan, Bfix, nseg, bounds, step
     Quasi-Newton: residuals only, no tangents; the Jacobian starts as Bfix (a nearby
     solution's exact B; not modified) and takes a Broyden rank-one update after each step.
     With ``want_b`` (the caller needs B at the solution), a step that the last two residuals
-    predict to converge (mx^2 / mx_prev < 100 tol: the linear estimate of the next residual,
-    which Broyden's superlinear steps beat) integrates the
-    tangents too: when it converges B is exact at the solution with no extra integration, and
-    when it does not the exact B replaces the updated one. z is updated in place to the last
-    accepted iterate; out3 = (status, iterations, |res|, 1.0 if B is exact at that iterate
+    predict to converge (mx^2 / mx_prev < tol: the linear estimate of the next residual is
+    below the tolerance) integrates the tangents too: when it converges B is exact at the
+    solution with no extra integration, and when it does not the exact B replaces the updated
+    one. (A tangent integration costs 4-5 residuals-only ones: with 100 tol, 59 % of the
+    bench's warm solves mispredicted once and paid two; with tol, 8.5 % do, and 17 % converge
+    unpredicted and pay the tangents at the solution in solve_one.) z is updated in place to
+    the last accepted iterate; out3 = (status, iterations, |res|, 1.0 if B is exact at that iterate
     else 0.0); returns the number of recorded nodes. Integrations are residuals-only (see
     :func:`integrate`; U holds the last one's stages for :func:`shape_from`).
     """
@@ -1197,7 +1199,7 @@ def _newton(tubes, alpha, beta, F, loaded, z, nz, ntan, Bfix, nseg, bounds, step
             break
         it += 1
         tan = ntan
-        if quasi and want_b and mx_prev > 0.0 and mx * mx < 100.0 * tol * mx_prev:
+        if quasi and want_b and mx_prev > 0.0 and mx * mx < tol * mx_prev:
             tan = nz  # predicted to converge: B at the solution comes with it
         mx_prev = mx
         if quasi:
