@@ -914,9 +914,8 @@ def aligned_b(tubes, beta, loaded, nz, nseg, bounds, steps, present, keff, B, T,
     stays so exactly under RK4; r, R and the energy do not enter the tangent rows. So only the
     nz tangent rows are integrated, by the same RK4 steps as :func:`integrate`, with its
     right-hand side linearised at that state: the same B up to round-off (test_mechanics),
-    without the state's cost (a third of a warm solve's integrations). The rows are
-    independent, so each is integrated on its own with its entries in registers (T, TY, TK
-    are not used).
+    without the state's cost (a third of a warm solve's integrations). Scratch T, TY
+    (nz, 2n + 6), TK (4, nz, 2n + 6).
     """
     n = tubes.shape[0]
     if n == 3:
@@ -931,136 +930,83 @@ def aligned_b(tubes, beta, loaded, nz, nseg, bounds, steps, present, keff, B, T,
     raise ValueError("aligned_b: a design has 1 to 3 tubes")
 
 
-@njit(nogil=True, inline="always")
-def _aligned_rhs(loaded, p0, p1, p2, v0, v1, v2, m0, m1, m2, f0, f1, f2, on0, on1, on2,
-                 w0, w1, w2, g0, g1, g2, invK, ux):
-    """One tangent row's slopes at the aligned state (see :func:`aligned_b`): of d psi and
-    d uz of 3 tubes (a tube past n is absent) and, loaded, of d mb and d fb."""
-    d0 = p0
-    duy = 0.0
-    duy += w0 * (p0 - d0)
-    duy += w1 * (p1 - d0)
-    duy += w2 * (p2 - d0)
-    if loaded:
-        duy += m1
-    duy *= invK
-    dp0 = dv0 = dp1 = dv1 = dp2 = dv2 = 0.0
-    if on0:
-        dv0 = -g0 * (duy - (p0 - d0) * ux)
-        dp0 = v0
-    if on1:
-        dv1 = -g1 * (duy - (p1 - d0) * ux)
-        dp1 = v1
-    if on2:
-        dv2 = -g2 * (duy - (p2 - d0) * ux)
-        dp2 = v2
-    dm0 = dm1 = dm2 = df0 = df1 = df2 = 0.0
-    if loaded:  # m = f = 0, u = (ux, 0, 0): the moment and force rows
-        dm0 = f1
-        dm1 = ux * m2 - f0
-        dm2 = -ux * m1
-        df1 = ux * f2
-        df2 = -ux * f1
-    return (dp0, dp1, dp2, dv0, dv1, dv2, dm0, dm1, dm2, df0, df1, df2)
-
-
 @njit(cache=_CACHE, nogil=True, error_model="numpy")
 def _aligned_b_n(n, tubes, beta, loaded, nz, nseg, bounds, steps, present, keff, B, T, TY, TK):
-    """:func:`aligned_b` for n tubes. The rows are independent (the aligned state is
-    uniform, so each row's equations are linear with per-segment constants): each row is
-    integrated on its own through the whole grid with its entries in registers, by the RK4
-    arithmetic the rows had together. T, TY and TK are not used."""
+    """:func:`aligned_b` for n tubes, compiled for each n as a constant (a literal argument)."""
+    TD = 2 * n + 6
+    MB = 2 * n
+    FB = MB + 3
+    TDa = TD if loaded else MB  # unloaded, the moment and force rows stay zero
     Ksc = 0.0
     for i in range(n):
         Ksc += tubes[i, KB]
-    # per-segment constants: present, w = kb keff, g = w / kt, 1 / K, u_x
-    on = np.zeros((nseg, 3), dtype=np.bool_)
-    wg = np.zeros((nseg, 6))
-    kx = np.zeros((nseg, 2))
+    for k in range(nz):
+        for j in range(TD):
+            T[k, j] = 0.0
+    for i in range(n):
+        T[i, i] = -beta[i]
+        T[i, n + i] = 1.0
+        if loaded:
+            T[i, MB + 2] = tubes[i, KT]
+    if loaded and nz == n + 2:
+        T[n, MB] = Ksc
+        T[n + 1, MB + 1] = Ksc
+    w = np.zeros(3)
+    gk = np.zeros(3)
+    on = np.zeros(3, dtype=np.bool_)
     for g in range(nseg):
         K = 0.0
         ux = 0.0
         for i in range(n):
-            on[g, i] = present[g, i]
-            w = tubes[i, KB] * keff[g, i] if on[g, i] else 0.0
-            wg[g, i] = w
-            wg[g, 3 + i] = w / tubes[i, KT]
-            if on[g, i]:
+            on[i] = present[g, i]
+            w[i] = tubes[i, KB] * keff[g, i] if on[i] else 0.0
+            gk[i] = w[i] / tubes[i, KT]
+            if on[i]:
                 K += tubes[i, KB]
-            ux += w
+            ux += w[i]
         invK = 1.0 / K
-        kx[g, 0] = invK
-        kx[g, 1] = ux * invK
-    for k in range(nz):
-        # the row's start: d psi_i(0)/d z_k = -beta_k, d uz_k(0)/d z_k = 1, d mb(0)/d z_k
-        p0 = p1 = p2 = v0 = v1 = v2 = m0 = m1 = m2 = f0 = f1 = f2 = 0.0
-        if k < n:
-            if k == 0:
-                p0 = -beta[0]
-                v0 = 1.0
-            elif k == 1:
-                p1 = -beta[1]
-                v1 = 1.0
-            else:
-                p2 = -beta[2]
-                v2 = 1.0
-            if loaded:
-                m2 = tubes[k, KT]
-        elif loaded and nz == n + 2:
-            if k == n:
-                m0 = Ksc
-            else:
-                m1 = Ksc
-        for g in range(nseg):
-            on0, on1, on2 = on[g, 0], on[g, 1], on[g, 2]
-            w0, w1, w2 = wg[g, 0], wg[g, 1], wg[g, 2]
-            g0, g1, g2 = wg[g, 3], wg[g, 4], wg[g, 5]
-            invK = kx[g, 0]
-            ux = kx[g, 1]
-            ns = steps[g]
-            h = (bounds[g + 1] - bounds[g]) / ns
-            a = 0.5 * h
-            for _st in range(ns):
-                q1 = _aligned_rhs(loaded, p0, p1, p2, v0, v1, v2, m0, m1, m2, f0, f1, f2,
-                                  on0, on1, on2, w0, w1, w2, g0, g1, g2, invK, ux)
-                q2 = _aligned_rhs(loaded, p0 + a * q1[0], p1 + a * q1[1], p2 + a * q1[2],
-                                  v0 + a * q1[3], v1 + a * q1[4], v2 + a * q1[5],
-                                  m0 + a * q1[6], m1 + a * q1[7], m2 + a * q1[8],
-                                  f0 + a * q1[9], f1 + a * q1[10], f2 + a * q1[11],
-                                  on0, on1, on2, w0, w1, w2, g0, g1, g2, invK, ux)
-                q3 = _aligned_rhs(loaded, p0 + a * q2[0], p1 + a * q2[1], p2 + a * q2[2],
-                                  v0 + a * q2[3], v1 + a * q2[4], v2 + a * q2[5],
-                                  m0 + a * q2[6], m1 + a * q2[7], m2 + a * q2[8],
-                                  f0 + a * q2[9], f1 + a * q2[10], f2 + a * q2[11],
-                                  on0, on1, on2, w0, w1, w2, g0, g1, g2, invK, ux)
-                q4 = _aligned_rhs(loaded, p0 + h * q3[0], p1 + h * q3[1], p2 + h * q3[2],
-                                  v0 + h * q3[3], v1 + h * q3[4], v2 + h * q3[5],
-                                  m0 + h * q3[6], m1 + h * q3[7], m2 + h * q3[8],
-                                  f0 + h * q3[9], f1 + h * q3[10], f2 + h * q3[11],
-                                  on0, on1, on2, w0, w1, w2, g0, g1, g2, invK, ux)
-                h6 = h / 6.0
-                p0 += h6 * (q1[0] + 2.0 * q2[0] + 2.0 * q3[0] + q4[0])
-                p1 += h6 * (q1[1] + 2.0 * q2[1] + 2.0 * q3[1] + q4[1])
-                p2 += h6 * (q1[2] + 2.0 * q2[2] + 2.0 * q3[2] + q4[2])
-                v0 += h6 * (q1[3] + 2.0 * q2[3] + 2.0 * q3[3] + q4[3])
-                v1 += h6 * (q1[4] + 2.0 * q2[4] + 2.0 * q3[4] + q4[4])
-                v2 += h6 * (q1[5] + 2.0 * q2[5] + 2.0 * q3[5] + q4[5])
-                if loaded:
-                    m0 += h6 * (q1[6] + 2.0 * q2[6] + 2.0 * q3[6] + q4[6])
-                    m1 += h6 * (q1[7] + 2.0 * q2[7] + 2.0 * q3[7] + q4[7])
-                    m2 += h6 * (q1[8] + 2.0 * q2[8] + 2.0 * q3[8] + q4[8])
-                    f0 += h6 * (q1[9] + 2.0 * q2[9] + 2.0 * q3[9] + q4[9])
-                    f1 += h6 * (q1[10] + 2.0 * q2[10] + 2.0 * q3[10] + q4[10])
-                    f2 += h6 * (q1[11] + 2.0 * q2[11] + 2.0 * q3[11] + q4[11])
-        # B's column k: the distal torsions and, loaded, the tip moment over K
-        B[0, k] = v0
-        if n > 1:
-            B[1, k] = v1
-        if n > 2:
-            B[2, k] = v2
-        if loaded:
-            B[n, k] = m0 / Ksc
-            B[n + 1, k] = m1 / Ksc
+        ux *= invK
+        ns = steps[g]
+        h = (bounds[g + 1] - bounds[g]) / ns
+        for _st in range(ns):
+            for stage in range(4):
+                if stage == 0:
+                    for k in range(nz):
+                        for j in range(TDa):
+                            TY[k, j] = T[k, j]
+                else:
+                    a = h if stage == 3 else 0.5 * h
+                    for k in range(nz):
+                        for j in range(TDa):
+                            TY[k, j] = T[k, j] + a * TK[stage - 1, k, j]
+                for k in range(nz):
+                    d0 = TY[k, 0]
+                    duy = 0.0
+                    for i in range(n):
+                        duy += w[i] * (TY[k, i] - d0)
+                    if loaded:
+                        duy += TY[k, MB + 1]
+                    duy *= invK
+                    for i in range(n):
+                        if on[i]:
+                            TK[stage, k, n + i] = -gk[i] * (duy - (TY[k, i] - d0) * ux)
+                            TK[stage, k, i] = TY[k, n + i]
+                        else:
+                            TK[stage, k, n + i] = 0.0
+                            TK[stage, k, i] = 0.0
+                    if loaded:  # m = f = 0, u = (ux, 0, 0): the moment and force rows
+                        TK[stage, k, MB] = TY[k, FB + 1]
+                        TK[stage, k, MB + 1] = ux * TY[k, MB + 2] - TY[k, FB]
+                        TK[stage, k, MB + 2] = -ux * TY[k, MB + 1]
+                        TK[stage, k, FB] = 0.0
+                        TK[stage, k, FB + 1] = ux * TY[k, FB + 2]
+                        TK[stage, k, FB + 2] = -ux * TY[k, FB + 1]
+            h6 = h / 6.0
+            for k in range(nz):
+                for j in range(TDa):
+                    T[k, j] += h6 * (TK[0, k, j] + 2.0 * TK[1, k, j] + 2.0 * TK[2, k, j]
+                                     + TK[3, k, j])
+    _b_from_tangents(T, n, nz, loaded, Ksc, B)
 
 
 @njit(cache=_CACHE, nogil=True)
