@@ -247,10 +247,12 @@ def _lean_residuals(tubes, alpha, beta, F, loaded, z, nseg, bounds, steps, prese
     """:func:`integrate`'s residuals-only pass (no tangent rows, r, R and the energy left to
     :func:`shape_from`) with the state in registers: the arithmetic of :func:`_integrate_n`
     operation for operation, so the same residuals, rec_x, U and final ``y`` bit for bit
-    (test_mechanics), in 0.4x its time. integrate's arrays force every stage value through
-    memory; here each of at most 3 tubes' psi, uz, cos psi and sin psi, and mb and fb, are
-    scalars (a tube past n is absent: it adds exact zeros, as an absent tube does in
-    integrate). Newton's iterates are most of a warm solve's integrations."""
+    (test_mechanics), in 0.55x its time (2.9 against 5.1 us on the default grid).
+    integrate's arrays force every stage value through memory; here each of at most 3 tubes'
+    psi, uz, cos psi and sin psi, and mb and fb, are scalars (a tube past n is absent: it
+    adds exact zeros, as an absent tube does in integrate). Newton's iterates are most of a
+    warm solve's integrations. The four stages are written out: each stage's input is the
+    state plus a multiple of the previous stage's slopes, as in integrate."""
     n = tubes.shape[0]
     Ksc = 0.0
     for i in range(n):
