@@ -178,29 +178,34 @@ def test_a_run_folder_in_use_is_refused_and_outsiders_cannot_join(tmp_path):
 
 def test_a_remote_worker_joins_with_the_runs_secrets_and_not_without(tmp_path):
     """A worker started by hand (as on another host) with the run's copied secrets serves the
-    controller; the same worker with the secrets of another run is refused at connect."""
+    controller; the same worker with the secrets of another run is refused at connect.
+
+    The run does not wait for remote workers, so it runs on the wall clock (20 s, deadlines
+    not judged): a lockstep run of 400 steps ends in about 4 s, before a worker started by hand
+    has imported and loaded the model."""
     import subprocess
     import sys
 
     deploy, port = _deploy(tmp_path, duration_s=20.0, services__model_workers=1,
                            services__remote_workers=("worker-box1",),
+                           max_deadline_miss_fraction=1.0,
                            controller__min_remote_rows=1)  # every batch to the workers
     run_dir = tmp_path / "remote"
-    proc = _launch(deploy, run_dir)
+    proc = _launch(deploy, run_dir, "--mode", "realtime")
     _started(run_dir)
     bus = ["--bus", json.dumps({"mode": "client", "connect": [f"tcp/127.0.0.1:{port}"]})]
     base = [sys.executable, "-m", "services.cli", "service", "model_worker",
             "--name", "worker-box1", "--deploy", str(deploy), *bus]
-    other = tmp_path / "other-run"
-    from ctr_common.runtime.security import RunSecrets
-
-    RunSecrets.generate(other / "secrets", "9" * 32, "ctr1", ["worker-box1"], True)
-    refused = subprocess.run([*base, "--secrets", str(other / "secrets")], capture_output=True,
-                             text=True, timeout=120)
-    assert refused.returncode == 1 and "cannot join the run's bus" in refused.stderr
     remote = subprocess.Popen([*base, "--secrets", str(run_dir / "secrets")],
                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
+        other = tmp_path / "other-run"
+        from ctr_common.runtime.security import RunSecrets
+
+        RunSecrets.generate(other / "secrets", "9" * 32, "ctr1", ["worker-box1"], True)
+        refused = subprocess.run([*base, "--secrets", str(other / "secrets")],
+                                 capture_output=True, text=True, timeout=120)
+        assert refused.returncode == 1 and "cannot join the run's bus" in refused.stderr
         rc, out, err = _finish(proc, timeout=300)
     finally:
         remote.terminate()
