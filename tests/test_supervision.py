@@ -159,9 +159,11 @@ def test_a_failed_spawn_stops_what_it_started(tmp_path):
 
 
 def test_a_run_folder_in_use_is_refused_and_outsiders_cannot_join(tmp_path):
-    deploy, port = _deploy(tmp_path, duration_s=15.0)
+    # on the wall clock, so that the run is still going when the second launch and the
+    # outsider try (a lockstep run of 300 steps ends in about 3 s)
+    deploy, port = _deploy(tmp_path, duration_s=15.0, max_deadline_miss_fraction=1.0)
     run_dir = tmp_path / "busy"
-    first = _launch(deploy, run_dir)
+    first = _launch(deploy, run_dir, "--mode", "realtime")
     _started(run_dir)
     other, _ = _deploy(tmp_path, duration_s=1.0)
     rc, out, err = _finish(_launch(other, run_dir), timeout=60)
