@@ -42,6 +42,9 @@ __all__ = ["BatchSolution", "Guess", "Model", "Sensitivities", "Solution"]
 
 _NO_GRID = np.empty(0, dtype=np.int64)
 _NO_B = np.empty((0, 0))
+# the node bound as plain Python (the compiled one's own body: a compiled call from Python
+# costs 0.4 us, its arithmetic 0.05 us)
+_max_points = _k.max_points.py_func
 
 
 class _Row(NamedTuple):
@@ -56,6 +59,7 @@ class _Row(NamedTuple):
     B: np.ndarray | None   # residual Jacobian at the solution (n or n+2 square; None: not computed)
     info: list             # see shooting.I_*
     ends: tuple[int, ...]  # node of each tube's tip
+    margin: float          # det B / det B_aligned (_margin of info)
 
 
 class _Out(NamedTuple):
@@ -76,7 +80,8 @@ class _Out(NamedTuple):
         npts = int(info[_k.I_NPTS])
         return _Row(self.Z[b], self.s[b, :npts], self.r[b, :npts], self.x[b, :npts],
                     self.steps[b, :int(info[_k.I_NSEG])], self.R[b], _filled_b(self.B[b], n),
-                    info, tuple([int(v) for v in info[_k.I_END0:_k.I_END0 + n]]))
+                    info, tuple([int(v) for v in info[_k.I_END0:_k.I_END0 + n]]),
+                    _margin(info))
 
 
 # Guess and Solution are read-only by convention, not frozen: a frozen dataclass's constructor
@@ -224,10 +229,14 @@ class Model:
     def check_q(self, q) -> np.ndarray:
         """Validate joint values; returns them as a float array or raises ValueError."""
         n = self.n
-        try:
-            qa = np.array(q, dtype=float)
-        except (TypeError, ValueError) as exc:
-            raise ValueError(f"q must be {2 * n} numbers [beta_1..{n}, alpha_1..{n}]") from exc
+        if type(q) is np.ndarray and q.dtype.char == "d":
+            qa = q.copy()  # (the common case; np.array(q, dtype=float) takes 1.7x as long)
+        else:
+            try:
+                qa = np.array(q, dtype=float)
+            except (TypeError, ValueError) as exc:
+                raise ValueError(f"q must be {2 * n} numbers [beta_1..{n}, alpha_1..{n}]"
+                                 ) from exc
         if qa.ndim != 1:
             qa = qa.reshape(-1)
         if qa.shape[0] != 2 * n:
@@ -266,10 +275,13 @@ class Model:
     @staticmethod
     def check_force(force) -> np.ndarray:
         """Validate a tip force (N, world frame); returns a float array or raises ValueError."""
-        try:
-            f = np.array(force, dtype=float)
-        except (TypeError, ValueError) as exc:
-            raise ValueError("force must be 3 numbers (N, world frame)") from exc
+        if type(force) is np.ndarray and force.dtype.char == "d":
+            f = force.copy()
+        else:
+            try:
+                f = np.array(force, dtype=float)
+            except (TypeError, ValueError) as exc:
+                raise ValueError("force must be 3 numbers (N, world frame)") from exc
         if f.ndim != 1:
             f = f.reshape(-1)
         if f.shape[0] != 3:
@@ -542,7 +554,7 @@ class Model:
         """One compiled solve of one configuration from the unknowns z (not modified), its
         results views of one buffer of its own (shooting.solve_row)."""
         n = self.n
-        mp = _k.max_points(float(q[0]) + self._lengths_list[0], self.step_m, n)
+        mp = _max_points(float(q[0]) + self._lengths_list[0], self.step_m, n)
         if grid.shape[0]:
             mp = max(mp, sum(grid.tolist()) + 1)
         lay = self._layouts.get(mp)
@@ -563,7 +575,7 @@ class Model:
         return _Row(buf[:n + 2], buf[o_s:o_s + npts], buf[o_r:o_r + 3 * npts].reshape(npts, 3),
                     buf[o_x:o_x + (2 * n + 3) * npts].reshape(npts, 2 * n + 3),
                     steps[:int(info[_k.I_NSEG])], buf[o_R:o_B].reshape(3, 3), B, info,
-                    tuple(steps[2 * n + 1:].tolist()))
+                    tuple(steps[2 * n + 1:].tolist()), _margin(info))
 
     def loaded_unknowns(self, guess: Guess) -> np.ndarray:
         """The guess's unknowns in the loaded (n+2) formulation (1/m; an unloaded guess's
@@ -573,7 +585,9 @@ class Model:
     def _z_from(self, guess: Guess) -> np.ndarray:
         """The guess's n+2 unknowns, checked (the guess's own array when it holds n+2 floats:
         callers that write to it copy it)."""
-        gz = np.asarray(guess.z, dtype=float)
+        gz = guess.z
+        if not (type(gz) is np.ndarray and gz.dtype.char == "d"):
+            gz = np.asarray(gz, dtype=float)
         if gz.ndim != 1:
             gz = gz.reshape(-1)
         if gz.shape[0] == self.n + 2:
@@ -587,15 +601,6 @@ class Model:
             raise ValueError("guess.z has non-finite values")
         return z
 
-    @staticmethod
-    def _margin(info) -> float:
-        """det B / det B_aligned from one row of a kernel's info (array or list); NaN when it
-        cannot be formed."""
-        det, ref = float(info[_k.I_DET]), float(info[_k.I_DETREF])
-        if not (math.isfinite(det) and math.isfinite(ref)) or ref == 0.0:
-            return math.nan
-        return det / ref
-
     def _ok(self, row: _Row, margin_start: float) -> bool:
         """Converged, on a stable branch (margin > 0), and continuous with the start.
 
@@ -605,7 +610,7 @@ class Model:
         info = row.info
         if info[_k.I_STATUS] != _k.CONVERGED:
             return False
-        m = self._margin(info)
+        m = row.margin
         if not (m > 0.0):
             return False
         if math.isfinite(margin_start) and margin_start > 0.0 and not (
@@ -623,7 +628,7 @@ class Model:
         x = row.x
         tip = backbone[-1]
         energy = info[_k.I_ENERGY]
-        margin = self._margin(info)
+        margin = row.margin
         z = row.z  # (unloaded, the kernel left the tip moment entries zero)
         fx, fy, fz = f.tolist()
         tx, ty, tz = tip.tolist()
@@ -684,12 +689,12 @@ class Model:
                 t = tn
                 z = out.z.copy()
                 last_out = out
-                last_margin = self._margin(out.info)
+                last_margin = out.margin
                 dt = min(2.0 * dt, 0.5)
                 continue
             info = out.info
             st = int(info[_k.I_STATUS])
-            m = self._margin(info)
+            m = out.margin
             if st != _k.CONVERGED:
                 why = _k.STATUS_TEXT[st]
             elif not (m > 0.0):
@@ -799,6 +804,15 @@ def _quasi_from(guess: Guess) -> np.ndarray:
     """The matrix a warm solve's quasi-Newton starts from: the guess's exact B (the kernel
     uses it for the rows of its formulation, n or n + 2 unknowns, and Newton for the others)."""
     return guess.B if guess.B is not None else _NO_B
+
+
+def _margin(info) -> float:
+    """det B / det B_aligned from one row of a kernel's info (array or list); NaN when it
+    cannot be formed."""
+    det, ref = float(info[_k.I_DET]), float(info[_k.I_DETREF])
+    if not (math.isfinite(det) and math.isfinite(ref)) or ref == 0.0:
+        return math.nan
+    return det / ref
 
 
 def _filled_b(Bb: np.ndarray, n: int) -> np.ndarray | None:
