@@ -28,6 +28,14 @@ def _alive(pid: int) -> bool:
         return False
 
 
+def _end(proc) -> None:
+    """Stop a launcher that a failed assertion left running (SIGTERM: it stops its
+    services)."""
+    if proc.poll() is None:
+        proc.terminate()
+        _finish(proc, timeout=60)
+
+
 def _started(run_dir) -> None:
     log = run_dir / "logs" / "controller.log"
     _wait_for(lambda: log.exists() and "running" in log.read_text(), 180, "the run to start")
@@ -164,14 +172,17 @@ def test_a_run_folder_in_use_is_refused_and_outsiders_cannot_join(tmp_path):
     deploy, port = _deploy(tmp_path, duration_s=15.0, max_deadline_miss_fraction=1.0)
     run_dir = tmp_path / "busy"
     first = _launch(deploy, run_dir, "--mode", "realtime")
-    _started(run_dir)
-    other, _ = _deploy(tmp_path, duration_s=1.0)
-    rc, out, err = _finish(_launch(other, run_dir), timeout=60)
-    assert rc == 1 and "still running" in err, out + err
-    # an anonymous session cannot join the running run's bus
-    with pytest.raises(zenoh.ZError):
-        open_session(BusConfig(mode="client", connect=(f"tcp/127.0.0.1:{port}",)))
-    rc, out, err = _finish(first)
+    try:
+        _started(run_dir)
+        other, _ = _deploy(tmp_path, duration_s=1.0)
+        rc, out, err = _finish(_launch(other, run_dir), timeout=60)
+        assert rc == 1 and "still running" in err, out + err
+        # an anonymous session cannot join the running run's bus
+        with pytest.raises(zenoh.ZError):
+            open_session(BusConfig(mode="client", connect=(f"tcp/127.0.0.1:{port}",)))
+        rc, out, err = _finish(first)
+    finally:
+        _end(first)
     assert rc == 0, out + err
     res = json.loads((run_dir / "results.json").read_text())
     assert res["completed"] and res["steps_run"] == res["steps_planned"] == 300
@@ -194,24 +205,27 @@ def test_a_remote_worker_joins_with_the_runs_secrets_and_not_without(tmp_path):
                            controller__min_remote_rows=1)  # every batch to the workers
     run_dir = tmp_path / "remote"
     proc = _launch(deploy, run_dir, "--mode", "realtime")
-    _started(run_dir)
-    bus = ["--bus", json.dumps({"mode": "client", "connect": [f"tcp/127.0.0.1:{port}"]})]
-    base = [sys.executable, "-m", "services.cli", "service", "model_worker",
-            "--name", "worker-box1", "--deploy", str(deploy), *bus]
-    remote = subprocess.Popen([*base, "--secrets", str(run_dir / "secrets")],
-                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
-        other = tmp_path / "other-run"
-        from ctr_common.runtime.security import RunSecrets
+        _started(run_dir)
+        bus = ["--bus", json.dumps({"mode": "client", "connect": [f"tcp/127.0.0.1:{port}"]})]
+        base = [sys.executable, "-m", "services.cli", "service", "model_worker",
+                "--name", "worker-box1", "--deploy", str(deploy), *bus]
+        remote = subprocess.Popen([*base, "--secrets", str(run_dir / "secrets")],
+                                  stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        try:
+            other = tmp_path / "other-run"
+            from ctr_common.runtime.security import RunSecrets
 
-        RunSecrets.generate(other / "secrets", "9" * 32, "ctr1", ["worker-box1"], True)
-        refused = subprocess.run([*base, "--secrets", str(other / "secrets")],
-                                 capture_output=True, text=True, timeout=120)
-        assert refused.returncode == 1 and "cannot join the run's bus" in refused.stderr
-        rc, out, err = _finish(proc, timeout=300)
+            RunSecrets.generate(other / "secrets", "9" * 32, "ctr1", ["worker-box1"], True)
+            refused = subprocess.run([*base, "--secrets", str(other / "secrets")],
+                                     capture_output=True, text=True, timeout=120)
+            assert refused.returncode == 1 and "cannot join the run's bus" in refused.stderr
+            rc, out, err = _finish(proc, timeout=300)
+        finally:
+            remote.terminate()
+            text, _ = remote.communicate(timeout=30)
     finally:
-        remote.terminate()
-        text, _ = remote.communicate(timeout=30)
+        _end(proc)
     assert rc == 0, out + err
     served = int(re.search(r"served (\d+) batches", text).group(1))
     assert served > 0, text
