@@ -376,7 +376,7 @@ def test_residuals_only_integration_and_its_shape_equal_the_full_one_bit_for_bit
                                TK, 0, k.NO_DH, U)
             if lean:
                 assert np.all(rec[1][1:npts] == 0.0)  # r was not integrated
-                assert k.shape_from(model._tubes, beta, nseg, bounds, steps, U, y, Y, KS, True,
+                assert k.shape_from(model._tubes, beta, nseg, bounds, steps, U, y, True,
                                     rec[0], rec[1], ends) == npts
             runs.append((npts, *(a[:npts].copy() for a in rec), ends.copy(), res.copy(),
                          B.copy(), y[2 * n + 6:2 * n + 18].copy(), y[2 * n + 18]))

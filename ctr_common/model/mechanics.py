@@ -569,9 +569,10 @@ class Model:
         self._calls += 1
         info = buf[o_info:o_R].tolist()
         npts = int(info[_k.I_NPTS])
-        fx, fy, fz = f.tolist()
-        kz = n if fx == 0.0 and fy == 0.0 and fz == 0.0 else n + 2
-        B = None if math.isnan(buf[o_B]) else buf[o_B:o_B + kz * kz].reshape(kz, kz)
+        B = None
+        if not math.isnan(buf[o_B]):  # the block the kernel filled, NaN after it
+            kz = n if math.isnan(buf[o_B + n * n]) else n + 2
+            B = buf[o_B:o_B + kz * kz].reshape(kz, kz)
         return _Row(buf[:n + 2], buf[o_s:o_s + npts], buf[o_r:o_r + 3 * npts].reshape(npts, 3),
                     buf[o_x:o_x + (2 * n + 3) * npts].reshape(npts, 2 * n + 3),
                     steps[:int(info[_k.I_NSEG])], buf[o_R:o_B].reshape(3, 3), B, info,

@@ -172,11 +172,55 @@ def _energy_behind(tubes, beta, z):
 
 
 @njit(nogil=True, inline="always")
-def _lean_rhs(loaded, p0, p1, p2, u0, u1, u2, c0, s0, c1, s1, c2, s2, mx, my, mz, fx, fy, fz,
-              on0, on1, on2, w0, w1, w2, g0, g1, g2, invK):
+def _base_state(tubes, alpha, beta, F, loaded, z, y):
+    """The state at s = 0 into y (D,): psi_i(0) = alpha_i - beta_i uz_i(0), uz_i(0) = z_i,
+    their cosines and sines, loaded mb(0) = (sum kb z_n, sum kb z_n+1, sum kt_i z_i) and
+    fb(0) = Rz(psi_1(0))^T F, r(0) = 0, R(0) = Rz(psi_1(0)) and the energy stored behind the
+    entry point; every other entry 0. The one definition :func:`_integrate_n` and
+    :func:`_lean_residuals` start from."""
+    n = tubes.shape[0]
+    MB = 2 * n
+    FB = MB + 3
+    RO = FB + 6
+    EN = RO + 9
+    CS = EN + 1
+    for j in range(4 * n + 19):
+        y[j] = 0.0
+    for i in range(n):
+        y[i] = alpha[i] - beta[i] * z[i]
+        y[n + i] = z[i]
+        y[CS + 2 * i] = math.cos(y[i])
+        y[CS + 2 * i + 1] = math.sin(y[i])
+    c = y[CS]
+    s = y[CS + 1]
+    if loaded:
+        Ksc = 0.0
+        for i in range(n):
+            Ksc += tubes[i, KB]
+        y[MB] = Ksc * z[n]
+        y[MB + 1] = Ksc * z[n + 1]
+        mz = 0.0
+        for i in range(n):
+            mz += tubes[i, KT] * z[i]
+        y[MB + 2] = mz
+        y[FB] = c * F[0] + s * F[1]
+        y[FB + 1] = -s * F[0] + c * F[1]
+        y[FB + 2] = F[2]
+    y[EN] = _energy_behind(tubes, beta, z)
+    y[RO] = c
+    y[RO + 1] = -s
+    y[RO + 3] = s
+    y[RO + 4] = c
+    y[RO + 8] = 1.0
+
+
+@njit(nogil=True, inline="always")
+def _lean_rhs(loaded, x, on0, on1, on2, w0, w1, w2, g0, g1, g2, invK):
     """:func:`_integrate_n`'s state right-hand side at one stage input, in scalars, for
-    :func:`_lean_residuals`: the slopes of (psi, uz, cos psi, sin psi) of 3 tubes and of mb, fb,
-    then the bundle curvature (u_x, u_y). Same operations in the same order."""
+    :func:`_lean_residuals`. x is the state (psi 3, uz 3, (cos, sin) psi 3 x 2, mb, fb: 18
+    scalars, the order of :func:`_lean_residuals`); returns its 18 slopes, then the bundle
+    curvature (u_x, u_y). Same operations in the same order."""
+    u0, u1, u2, c0, s0, c1, s1, c2, s2, mx, my, mz, fx, fy, fz = x[3:]  # (psi: by cos, sin)
     ct0 = c0 * c0 + s0 * s0
     st0 = s0 * c0 - c0 * s0
     ct1 = c1 * c0 + s1 * s0
@@ -226,19 +270,59 @@ def _lean_rhs(loaded, p0, p1, p2, u0, u1, u2, c0, s0, c1, s1, c2, s2, mx, my, mz
 
 
 @njit(nogil=True, inline="always")
-def _record_state(rec_x, k, n, p0, p1, p2, u0, u1, u2, mx, my, mz):
-    """rec_x[k] = (psi_1..n, uz_1..n, mb), as :func:`_integrate_n` records a node."""
-    rec_x[k, 0] = p0
-    rec_x[k, n] = u0
+def _stage_input(x, a, q):
+    """x + a q over the 18 state scalars of :func:`_lean_residuals` (q may be longer): one RK4
+    stage's input, as :func:`_integrate_n` forms it."""
+    return (x[0] + a * q[0], x[1] + a * q[1], x[2] + a * q[2],
+            x[3] + a * q[3], x[4] + a * q[4], x[5] + a * q[5],
+            x[6] + a * q[6], x[7] + a * q[7], x[8] + a * q[8],
+            x[9] + a * q[9], x[10] + a * q[10], x[11] + a * q[11],
+            x[12] + a * q[12], x[13] + a * q[13], x[14] + a * q[14],
+            x[15] + a * q[15], x[16] + a * q[16], x[17] + a * q[17])
+
+
+@njit(nogil=True, inline="always")
+def _rk4_update(x, h6, q1, q2, q3, q4, loaded):
+    """x + h/6 (q1 + 2 q2 + 2 q3 + q4) over the 18 state scalars; mb and fb (the last 6)
+    only when loaded (unloaded they stay zero, as in :func:`_integrate_n`)."""
+    m0, m1, m2, f0, f1, f2 = x[12], x[13], x[14], x[15], x[16], x[17]
+    if loaded:
+        m0 += h6 * (q1[12] + 2.0 * q2[12] + 2.0 * q3[12] + q4[12])
+        m1 += h6 * (q1[13] + 2.0 * q2[13] + 2.0 * q3[13] + q4[13])
+        m2 += h6 * (q1[14] + 2.0 * q2[14] + 2.0 * q3[14] + q4[14])
+        f0 += h6 * (q1[15] + 2.0 * q2[15] + 2.0 * q3[15] + q4[15])
+        f1 += h6 * (q1[16] + 2.0 * q2[16] + 2.0 * q3[16] + q4[16])
+        f2 += h6 * (q1[17] + 2.0 * q2[17] + 2.0 * q3[17] + q4[17])
+    return (x[0] + h6 * (q1[0] + 2.0 * q2[0] + 2.0 * q3[0] + q4[0]),
+            x[1] + h6 * (q1[1] + 2.0 * q2[1] + 2.0 * q3[1] + q4[1]),
+            x[2] + h6 * (q1[2] + 2.0 * q2[2] + 2.0 * q3[2] + q4[2]),
+            x[3] + h6 * (q1[3] + 2.0 * q2[3] + 2.0 * q3[3] + q4[3]),
+            x[4] + h6 * (q1[4] + 2.0 * q2[4] + 2.0 * q3[4] + q4[4]),
+            x[5] + h6 * (q1[5] + 2.0 * q2[5] + 2.0 * q3[5] + q4[5]),
+            x[6] + h6 * (q1[6] + 2.0 * q2[6] + 2.0 * q3[6] + q4[6]),
+            x[7] + h6 * (q1[7] + 2.0 * q2[7] + 2.0 * q3[7] + q4[7]),
+            x[8] + h6 * (q1[8] + 2.0 * q2[8] + 2.0 * q3[8] + q4[8]),
+            x[9] + h6 * (q1[9] + 2.0 * q2[9] + 2.0 * q3[9] + q4[9]),
+            x[10] + h6 * (q1[10] + 2.0 * q2[10] + 2.0 * q3[10] + q4[10]),
+            x[11] + h6 * (q1[11] + 2.0 * q2[11] + 2.0 * q3[11] + q4[11]),
+            m0, m1, m2, f0, f1, f2)
+
+
+@njit(nogil=True, inline="always")
+def _record_state(rec_x, k, n, x):
+    """rec_x[k] = (psi_1..n, uz_1..n, mb) of :func:`_lean_residuals`' state x, as
+    :func:`_integrate_n` records a node."""
+    rec_x[k, 0] = x[0]
+    rec_x[k, n] = x[3]
     if n > 1:
-        rec_x[k, 1] = p1
-        rec_x[k, n + 1] = u1
+        rec_x[k, 1] = x[1]
+        rec_x[k, n + 1] = x[4]
     if n > 2:
-        rec_x[k, 2] = p2
-        rec_x[k, n + 2] = u2
-    rec_x[k, 2 * n] = mx
-    rec_x[k, 2 * n + 1] = my
-    rec_x[k, 2 * n + 2] = mz
+        rec_x[k, 2] = x[2]
+        rec_x[k, n + 2] = x[5]
+    rec_x[k, 2 * n] = x[12]
+    rec_x[k, 2 * n + 1] = x[13]
+    rec_x[k, 2 * n + 2] = x[14]
 
 
 @njit(cache=_CACHE, nogil=True, error_model="numpy")
@@ -251,44 +335,18 @@ def _lean_residuals(tubes, alpha, beta, F, loaded, z, nseg, bounds, steps, prese
     integrate's arrays force every stage value through memory; here each of at most 3 tubes'
     psi, uz, cos psi and sin psi, and mb and fb, are scalars (a tube past n is absent: it
     adds exact zeros, as an absent tube does in integrate). Newton's iterates are most of a
-    warm solve's integrations. The four stages are written out: each stage's input is the
-    state plus a multiple of the previous stage's slopes, as in integrate."""
+    warm solve's integrations. The state is one 18-tuple (:func:`_lean_rhs`' order), which
+    the compiler keeps in registers once the helpers are inlined: each stage's input is
+    :func:`_stage_input` (the state plus a multiple of the previous stage's slopes) and the
+    step :func:`_rk4_update`, as in integrate."""
     n = tubes.shape[0]
     Ksc = 0.0
     for i in range(n):
         Ksc += tubes[i, KB]
     MB = 2 * n
     FB = MB + 3
-    RP = FB + 3
-    RO = RP + 3
-    EN = RO + 9
-    CS = EN + 1
-    D = 4 * n + 19
-    for j in range(D):
-        y[j] = 0.0
-    for i in range(n):
-        y[i] = alpha[i] - beta[i] * z[i]
-        y[n + i] = z[i]
-        y[CS + 2 * i] = math.cos(y[i])
-        y[CS + 2 * i + 1] = math.sin(y[i])
-    c = y[CS]
-    s = y[CS + 1]
-    if loaded:
-        y[MB] = Ksc * z[n]
-        y[MB + 1] = Ksc * z[n + 1]
-        mz = 0.0
-        for i in range(n):
-            mz += tubes[i, KT] * z[i]
-        y[MB + 2] = mz
-        y[FB] = c * F[0] + s * F[1]
-        y[FB + 1] = -s * F[0] + c * F[1]
-        y[FB + 2] = F[2]
-    y[EN] = _energy_behind(tubes, beta, z)
-    y[RO] = c
-    y[RO + 1] = -s
-    y[RO + 3] = s
-    y[RO + 4] = c
-    y[RO + 8] = 1.0
+    CS = 2 * n + 19  # (cos, sin) psi, after psi, uz, mb, fb, r, R and the energy
+    _base_state(tubes, alpha, beta, F, loaded, z, y)
     # the state in scalars: tube i's psi p_i, uz u_i, (cos, sin) psi (c_i, s_i); mb, fb
     p0 = y[0]
     u0 = y[n]
@@ -306,15 +364,11 @@ def _lean_residuals(tubes, alpha, beta, F, loaded, z, nseg, bounds, steps, prese
         u2 = y[n + 2]
         c2 = y[CS + 4]
         s2 = y[CS + 5]
-    mx = y[MB]
-    my = y[MB + 1]
-    mz = y[MB + 2]
-    fx = y[FB]
-    fy = y[FB + 1]
-    fz = y[FB + 2]
+    x = (p0, p1, p2, u0, u1, u2, c0, s0, c1, s1, c2, s2,
+         y[MB], y[MB + 1], y[MB + 2], y[FB], y[FB + 1], y[FB + 2])
     npts = 0
     if record:
-        _record_state(rec_x, 0, n, p0, p1, p2, u0, u1, u2, mx, my, mz)
+        _record_state(rec_x, 0, n, x)
         npts = 1
     cap = min(rec_s.shape[0], rec_r.shape[0], rec_x.shape[0])  # as integrate's
     ustep = 0
@@ -345,94 +399,39 @@ def _lean_residuals(tubes, alpha, beta, F, loaded, z, nseg, bounds, steps, prese
         invK = 1.0 / K
         ns = steps[g]
         h = (bounds[g + 1] - bounds[g]) / ns
+        a = 0.5 * h
+        h6 = h / 6.0
         for _st in range(ns):
-            # the four stages, each a call of the same inlined right-hand side
-            q1 = _lean_rhs(loaded, p0, p1, p2, u0, u1, u2, c0, s0, c1, s1, c2, s2,
-                           mx, my, mz, fx, fy, fz, on0, on1, on2, w0, w1, w2, g0, g1, g2, invK)
-            U[ustep, 0, 0] = q1[18]
-            U[ustep, 0, 1] = q1[19]
-            U[ustep, 0, 2] = u0
-            U[ustep, 0, 3] = math.nan
-            a = 0.5 * h
-            q2 = _lean_rhs(loaded, p0 + a * q1[0], p1 + a * q1[1], p2 + a * q1[2],
-                           u0 + a * q1[3], u1 + a * q1[4], u2 + a * q1[5],
-                           c0 + a * q1[6], s0 + a * q1[7], c1 + a * q1[8], s1 + a * q1[9],
-                           c2 + a * q1[10], s2 + a * q1[11],
-                           mx + a * q1[12], my + a * q1[13], mz + a * q1[14],
-                           fx + a * q1[15], fy + a * q1[16], fz + a * q1[17],
-                           on0, on1, on2, w0, w1, w2, g0, g1, g2, invK)
-            U[ustep, 1, 0] = q2[18]
-            U[ustep, 1, 1] = q2[19]
-            U[ustep, 1, 2] = u0 + a * q1[3]
-            U[ustep, 1, 3] = math.nan
-            q3 = _lean_rhs(loaded, p0 + a * q2[0], p1 + a * q2[1], p2 + a * q2[2],
-                           u0 + a * q2[3], u1 + a * q2[4], u2 + a * q2[5],
-                           c0 + a * q2[6], s0 + a * q2[7], c1 + a * q2[8], s1 + a * q2[9],
-                           c2 + a * q2[10], s2 + a * q2[11],
-                           mx + a * q2[12], my + a * q2[13], mz + a * q2[14],
-                           fx + a * q2[15], fy + a * q2[16], fz + a * q2[17],
-                           on0, on1, on2, w0, w1, w2, g0, g1, g2, invK)
-            U[ustep, 2, 0] = q3[18]
-            U[ustep, 2, 1] = q3[19]
-            U[ustep, 2, 2] = u0 + a * q2[3]
-            U[ustep, 2, 3] = math.nan
-            q4 = _lean_rhs(loaded, p0 + h * q3[0], p1 + h * q3[1], p2 + h * q3[2],
-                           u0 + h * q3[3], u1 + h * q3[4], u2 + h * q3[5],
-                           c0 + h * q3[6], s0 + h * q3[7], c1 + h * q3[8], s1 + h * q3[9],
-                           c2 + h * q3[10], s2 + h * q3[11],
-                           mx + h * q3[12], my + h * q3[13], mz + h * q3[14],
-                           fx + h * q3[15], fy + h * q3[16], fz + h * q3[17],
-                           on0, on1, on2, w0, w1, w2, g0, g1, g2, invK)
-            U[ustep, 3, 0] = q4[18]
-            U[ustep, 3, 1] = q4[19]
-            U[ustep, 3, 2] = u0 + h * q3[3]
-            U[ustep, 3, 3] = math.nan
-            h6 = h / 6.0
-            p0 += h6 * (q1[0] + 2.0 * q2[0] + 2.0 * q3[0] + q4[0])
-            p1 += h6 * (q1[1] + 2.0 * q2[1] + 2.0 * q3[1] + q4[1])
-            p2 += h6 * (q1[2] + 2.0 * q2[2] + 2.0 * q3[2] + q4[2])
-            u0 += h6 * (q1[3] + 2.0 * q2[3] + 2.0 * q3[3] + q4[3])
-            u1 += h6 * (q1[4] + 2.0 * q2[4] + 2.0 * q3[4] + q4[4])
-            u2 += h6 * (q1[5] + 2.0 * q2[5] + 2.0 * q3[5] + q4[5])
-            c0 += h6 * (q1[6] + 2.0 * q2[6] + 2.0 * q3[6] + q4[6])
-            s0 += h6 * (q1[7] + 2.0 * q2[7] + 2.0 * q3[7] + q4[7])
-            c1 += h6 * (q1[8] + 2.0 * q2[8] + 2.0 * q3[8] + q4[8])
-            s1 += h6 * (q1[9] + 2.0 * q2[9] + 2.0 * q3[9] + q4[9])
-            c2 += h6 * (q1[10] + 2.0 * q2[10] + 2.0 * q3[10] + q4[10])
-            s2 += h6 * (q1[11] + 2.0 * q2[11] + 2.0 * q3[11] + q4[11])
-            if loaded:
-                mx += h6 * (q1[12] + 2.0 * q2[12] + 2.0 * q3[12] + q4[12])
-                my += h6 * (q1[13] + 2.0 * q2[13] + 2.0 * q3[13] + q4[13])
-                mz += h6 * (q1[14] + 2.0 * q2[14] + 2.0 * q3[14] + q4[14])
-                fx += h6 * (q1[15] + 2.0 * q2[15] + 2.0 * q3[15] + q4[15])
-                fy += h6 * (q1[16] + 2.0 * q2[16] + 2.0 * q3[16] + q4[16])
-                fz += h6 * (q1[17] + 2.0 * q2[17] + 2.0 * q3[17] + q4[17])
+            # the four stages, each a call of the same inlined right-hand side; U keeps each
+            # stage's (u_x, u_y, u_z(tube 1)) for shape_from (no energy without tangent rows)
+            q1 = _lean_rhs(loaded, x, on0, on1, on2, w0, w1, w2, g0, g1, g2, invK)
+            U[ustep, 0, 0], U[ustep, 0, 1], U[ustep, 0, 2] = q1[18], q1[19], x[3]
+            x2 = _stage_input(x, a, q1)
+            q2 = _lean_rhs(loaded, x2, on0, on1, on2, w0, w1, w2, g0, g1, g2, invK)
+            U[ustep, 1, 0], U[ustep, 1, 1], U[ustep, 1, 2] = q2[18], q2[19], x2[3]
+            x3 = _stage_input(x, a, q2)
+            q3 = _lean_rhs(loaded, x3, on0, on1, on2, w0, w1, w2, g0, g1, g2, invK)
+            U[ustep, 2, 0], U[ustep, 2, 1], U[ustep, 2, 2] = q3[18], q3[19], x3[3]
+            x4 = _stage_input(x, h, q3)
+            q4 = _lean_rhs(loaded, x4, on0, on1, on2, w0, w1, w2, g0, g1, g2, invK)
+            U[ustep, 3, 0], U[ustep, 3, 1], U[ustep, 3, 2] = q4[18], q4[19], x4[3]
+            for stage in range(4):
+                U[ustep, stage, 3] = math.nan
+            x = _rk4_update(x, h6, q1, q2, q3, q4, loaded)
             ustep += 1
             if record and npts < cap:
-                _record_state(rec_x, npts, n, p0, p1, p2, u0, u1, u2, mx, my, mz)
+                _record_state(rec_x, npts, n, x)
                 npts += 1
     # the final state where integrate leaves it, and the residuals
-    y[0] = p0
-    y[n] = u0
-    y[CS] = c0
-    y[CS + 1] = s0
-    if n > 1:
-        y[1] = p1
-        y[n + 1] = u1
-        y[CS + 2] = c1
-        y[CS + 3] = s1
-    if n > 2:
-        y[2] = p2
-        y[n + 2] = u2
-        y[CS + 4] = c2
-        y[CS + 5] = s2
+    for i in range(n):
+        y[i] = x[i]
+        y[n + i] = x[3 + i]
+        y[CS + 2 * i] = x[6 + 2 * i]
+        y[CS + 2 * i + 1] = x[7 + 2 * i]
     if loaded:
-        y[MB] = mx
-        y[MB + 1] = my
-        y[MB + 2] = mz
-        y[FB] = fx
-        y[FB + 1] = fy
-        y[FB + 2] = fz
+        for j in range(3):
+            y[MB + j] = x[12 + j]
+            y[FB + j] = x[15 + j]
     for i in range(n):
         res[i] = y[n + i]
     if loaded:
@@ -468,36 +467,23 @@ def _integrate_n(n, tubes, alpha, beta, F, loaded, z, nres, nz, nseg, bounds, st
     a1 = FB + 3 if loaded else MB
     b2 = CS if lean else RP
     TDa = TD if (loaded or full) else MB
-    for j in range(D):
-        y[j] = 0.0
+    _base_state(tubes, alpha, beta, F, loaded, z, y)
+    c = y[CS]
+    s = y[CS + 1]
+    # the unknowns' tangent seeds: d psi_i(0) / d z_i = -beta_i, d uz_i(0) / d z_i = 1,
+    # loaded d mb(0) / dz as mb(0) above
     for k in range(nt):
         for j in range(TD):
             T[k, j] = 0.0
-    for i in range(n):
-        y[i] = alpha[i] - beta[i] * z[i]
-        y[n + i] = z[i]
-        if i < nz:
-            T[i, i] = -beta[i]
-            T[i, n + i] = 1.0
-        y[CS + 2 * i] = math.cos(y[i])
-        y[CS + 2 * i + 1] = math.sin(y[i])
-    c = y[CS]
-    s = y[CS + 1]
+    for i in range(min(nz, n)):
+        T[i, i] = -beta[i]
+        T[i, n + i] = 1.0
+        if loaded:
+            T[i, MB + 2] = tubes[i, KT]
     if loaded:
-        y[MB] = Ksc * z[n]
-        y[MB + 1] = Ksc * z[n + 1]
-        mz = 0.0
-        for i in range(n):
-            mz += tubes[i, KT] * z[i]
-            if i < nz:
-                T[i, MB + 2] = tubes[i, KT]
-        y[MB + 2] = mz
         if nz == n + 2:
             T[n, MB] = Ksc
             T[n + 1, MB + 1] = Ksc
-        y[FB] = c * F[0] + s * F[1]
-        y[FB + 1] = -s * F[0] + c * F[1]
-        y[FB + 2] = F[2]
         # d fb(0) / d psi_1(0) = (fb_y, -fb_x, 0), and d psi_1(0) / d z_0 = -beta_1
         if nz > 0:
             T[0, FB] = y[FB + 1] * (-beta[0])
@@ -526,13 +512,6 @@ def _integrate_n(n, tubes, alpha, beta, F, loaded, z, nres, nz, nseg, bounds, st
                 T[k, RO + 1] = -c * d1
                 T[k, RO + 3] = c * d1
                 T[k, RO + 4] = -s * d1
-    y[EN] = _energy_behind(tubes, beta, z)
-    # R(0) = Rz(psi_1(0))
-    y[RO] = c
-    y[RO + 1] = -s
-    y[RO + 3] = s
-    y[RO + 4] = c
-    y[RO + 8] = 1.0
     npts = 0
     if record:
         if not lean:
@@ -825,14 +804,14 @@ def integrate(tubes, alpha, beta, F, loaded, z, nres, nz, nseg, bounds, steps, p
 
 
 @njit(cache=_CACHE, nogil=True, error_model="numpy")
-def shape_from(tubes, beta, nseg, bounds, steps, U, y, Y, KS, record, rec_s, rec_r, ends):
+def shape_from(tubes, beta, nseg, bounds, steps, U, y, record, rec_s, rec_r, ends):
     """r, R and the energy of the last residuals-only :func:`integrate` (which left their
     initial values in ``y``), from the stage curvatures and energy densities it kept in U.
 
     The RK4 arithmetic is that of :func:`integrate` on these entries, which no other entry
     depends on, so the result is the same bit for bit; the 13 numbers are held in registers.
     With ``record`` writes rec_s, rec_r and ends as :func:`integrate` does; returns the
-    number of nodes (or 0). Y and KS are not used (kept for the callers' signature).
+    number of nodes (or 0).
     """
     n = tubes.shape[0]
     RP = 2 * n + 6
@@ -1261,7 +1240,7 @@ def solve_one(tubes, q, F, z, step_m, steps_override, tol, max_iter, max_step, f
                   False, rec_s, rec_r, rec_x, ends, res, B, Y.copy(), Y, KS, T, TY, TK, 0,
                   np.empty((0, 0)), U)
         have_B = True
-    npts = shape_from(tubes, beta, nseg, bounds, steps, U, y, Y, KS, True, rec_s, rec_r, ends)
+    npts = shape_from(tubes, beta, nseg, bounds, steps, U, y, True, rec_s, rec_r, ends)
     iters += int(out3[1])
     info[I_STATUS] = status
     info[I_ITERS] = iters
