@@ -318,11 +318,12 @@ def _experiment(args: argparse.Namespace) -> int:
             from dataclasses import replace as dc_replace
             from functools import partial
 
-            from ctr_common.runtime.config import check_against_robot, load_deploy
+            from ctr_common.app.compose import check_deploy
+            from ctr_common.runtime.config import load_deploy
             from services.launcher import run_trials_through
 
             deploy = load_deploy(args.deploy)
-            design, q0 = check_against_robot(deploy)
+            design, q0 = check_deploy(deploy)
             # the trials start where the deploy's robot starts
             robot = dc_replace(design, start_q=tuple(float(v) for v in q0))
             runner = partial(run_trials_through, deploy, mode=args.mode)
@@ -351,12 +352,14 @@ def _launch_args(p: argparse.ArgumentParser) -> None:
 
 @command("launch", "run the multiprocess system of a deploy file", _launch_args)
 def _launch(args: argparse.Namespace) -> int:
+    from ctr_common.app.compose import check_deploy
     from ctr_common.runtime.config import load_deploy
     from services.launcher import Launcher, merge_run_recordings
 
     if args.duration is not None and not args.duration > 0:
         raise ValueError("--duration must be > 0")
     spec = load_deploy(args.deploy).with_run(mode=args.mode, duration_s=args.duration)
+    check_deploy(spec)
     run_dir = run_folder(args.run_dir or time.strftime("runs/%Y%m%d-%H%M%S"))
     deploy_arg = (str(Path(args.deploy).resolve())
                   if args.deploy and not spec.source.startswith("<") else args.deploy)

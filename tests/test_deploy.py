@@ -1,5 +1,6 @@
 """Deploy files: typed, one set of defaults, every key checked at load with an error that names
-the file, the table, the key and what it allows."""
+the file, the table, the key and what it allows; what needs the layers above the runtime (the
+trajectory's params) checked by ctr_common.app.compose.check_deploy."""
 
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from ctr_common.app.compose import check_deploy, desired_trajectory
 from ctr_common.runtime.config import (
     BUILTIN_DEPLOYS,
     DeployConfig,
@@ -177,3 +179,24 @@ def test_names_on_the_bus_and_new_keys_are_checked(tmp_path, text, why):
     p.write_text(text)
     with pytest.raises(DeployError, match=why):
         load_deploy(p)
+
+
+def test_trajectory_params_are_checked_with_the_layers_above(tmp_path):
+    """load_deploy checks the keys; check_deploy (launcher, CLI) also builds the trajectory
+    that params give, and names the key when it cannot."""
+    p = tmp_path / "line.toml"
+    p.write_text('[trajectory]\ntype = "line"\n'
+                 "params = {start = [0, 0, 0.1], end = [0, 0], duration_s = 2.0}\n")
+    deploy = load_deploy(p)
+    with pytest.raises(DeployError, match=rf"^{p}: \[trajectory\] params: trajectory 'line'"):
+        check_deploy(deploy)
+    r = subprocess.run([sys.executable, "-m", "services.cli", "launch", str(p)],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and r.stderr.strip().startswith(
+        f"ctr launch: error: {p}: [trajectory] params: "), r.stderr
+    p.write_text('[trajectory]\ntype = "line"\n'
+                 "params = {start = [0, 0, 0.1], end = [0.01, 0, 0.1], duration_s = 2.0}\n")
+    good = load_deploy(p)
+    robot, q0 = check_deploy(good)
+    assert robot.name == "khadem2019" and np.array_equal(q0, KHADEM.start_q)
+    np.testing.assert_array_equal(desired_trajectory(good).at(2.0)[0], [0.01, 0.0, 0.1])
