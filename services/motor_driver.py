@@ -13,6 +13,7 @@ import os
 import sys
 
 from ctr_common.hardware.driver import AxesError, MotorDriver
+from ctr_common.hardware.safety import DriverSafety
 from ctr_common.runtime.messages import DriverReset, JointCommand, TipMeasurement
 from ctr_common.runtime.service import Context, main
 
@@ -42,12 +43,8 @@ def run(ctx: Context) -> int:
 
     driver = MotorDriver(
         ctx.robot, axes, control_period_s=ctx.deploy.run.control_period_s,
-        loop_period_s=cfg.loop_period_s, max_speed_beta_m_s=cfg.max_speed_beta_m_s,
-        max_speed_alpha_rad_s=cfg.max_speed_alpha_rad_s,
-        max_accel_beta_m_s2=cfg.max_accel_beta_m_s2,
-        max_accel_alpha_rad_s2=cfg.max_accel_alpha_rad_s2, watchdog_s=cfg.watchdog_s,
-        clearance_m=cfg.clearance_m, following_error_m=cfg.following_error_m,
-        following_error_rad=cfg.following_error_rad, lockstep=ctx.mode == "lockstep",
+        loop_period_s=cfg.loop_period_s, **DriverSafety.settings_from_table(cfg),
+        lockstep=ctx.mode == "lockstep",
         publish_joints=lambda m: ctx.publish(ctx.keys.measured_js, m),
         publish_status=lambda m: ctx.publish(ctx.keys.status("motor_driver"), m),
         log=ctx.log, on_event=on_event)

@@ -39,7 +39,7 @@ def test_never_moves_outside_the_limits(steps, clearance_m):
 def test_speed_limit_and_exact_arrival():
     """At the speed caps alone (accelerations far above them), every joint moves the same
     fraction of the way a pass, the one the slowest allows: the rotation's 0.03 of 0.3 rad."""
-    d = DriverSafety(KHADEM, Q0, max_speed_beta_m_s=0.05, max_speed_alpha_rad_s=3.0,
+    d = DriverSafety(KHADEM, Q0, max_speed_beta_m_s=0.05, max_speed_alpha_rad_s=3.0, watchdog_s=0.1,
                      max_accel_beta_m_s2=1e6, max_accel_alpha_rad_s2=1e6)
     target = Q0 + np.array([0.0, 0.0, 0.004, 0.0, 0.0, 0.3])   # reach: 5 mm, 0.3 rad
     d.command(target, 0.0)

@@ -26,6 +26,8 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from ctr_common.runtime.settings import LAW_CHOICES, ControllerConfig, mirror
+
 __all__ = [
     "LAWS",
     "ControlGains",
@@ -69,9 +71,9 @@ class ControlGains:
     largest singular value of ``J_s``.
     """
 
-    K: float | np.ndarray = 5.0
-    upsilon: float = 0.05
-    dls_lambda: float = 0.5
+    K: float | np.ndarray = mirror(ControllerConfig, "K")  # noqa: RUF009 (a field())
+    upsilon: float = mirror(ControllerConfig, "upsilon")
+    dls_lambda: float = mirror(ControllerConfig, "dls_lambda")
     joint_scale: tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
@@ -273,10 +275,13 @@ def dls_law(
     return _checked_command(J.T @ np.linalg.solve(J @ J.T + lam2 * np.eye(3), v), "dls")
 
 
-#: The control laws by name (the ``law`` field of a controller configuration).
+#: The control laws by name (the ``law`` field of a controller configuration), in the order of
+#: the deploy's declared choices (:data:`ctr_common.runtime.settings.LAW_CHOICES`).
 LAWS: Mapping[str, ControlLaw] = MappingProxyType(
     {"reshaping": reshaping_law, "jacobian": jacobian_law, "dls": dls_law}
 )
+if tuple(LAWS) != LAW_CHOICES:  # one list of names: the registry is the declaration's
+    raise ImportError(f"control laws {tuple(LAWS)} differ from the declared {LAW_CHOICES}")
 
 
 def get_law(name: str) -> ControlLaw:

@@ -23,6 +23,7 @@ import numpy as np
 from numba import njit
 
 from ctr_common.model.robot import JointLimits
+from ctr_common.runtime.settings import ControllerConfig, declared_default
 
 __all__ = [
     "DEFAULT_K_C",
@@ -55,11 +56,13 @@ __all__ = [
 #: thinner, steeper boundary layer; k_c -> 0 gives the parabola 4 (q - q_min)(q_max - q) / range^2.
 DEFAULT_K_C: float = 5.0
 
-#: Desired tip stiffness Lambda of eq. 10 used in the paper (N/m, times the 3x3 identity).
-PAPER_LAMBDA: float = 0.0015
+#: Desired tip stiffness Lambda of eq. 10 used in the paper (N/m, times the 3x3 identity): the
+#: deploy's ``[controller] stiffness_n_per_m`` default, declared once there.
+PAPER_LAMBDA: float = declared_default(ControllerConfig, "stiffness_n_per_m")
 
-#: Minor-axis ratio nu of the force-task ellipsoid of eq. 13 used in the paper (dimensionless).
-PAPER_NU: float = 0.15
+#: Minor-axis ratio nu of the force-task ellipsoid of eq. 13 used in the paper (dimensionless):
+#: the deploy's ``[controller] nu`` default, declared once there.
+PAPER_NU: float = declared_default(ControllerConfig, "nu")
 
 # Relative asymmetry tolerated in a matrix handed to a Cholesky-based routine.
 _SYM_RTOL = 1e-8

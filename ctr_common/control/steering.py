@@ -41,17 +41,25 @@ from ctr_common.model.kinematics import (
 )
 from ctr_common.model.mechanics import Model, Solution
 from ctr_common.runtime.buffers import FloatRing
+from ctr_common.runtime.settings import (
+    GRADIENT_CHOICES,
+    METRIC_CHOICES,
+    ControllerConfig,
+    RunConfig,
+    mirror,
+    table_values,
+)
 
 __all__ = ["GRADIENTS", "METRICS", "PAPER_METRIC", "RowSolver", "Steering", "SteeringConfig",
            "StepReport"]
 
 #: the derivatives of the cost a reshaping step computes (SteeringConfig.gradient)
-GRADIENTS: tuple[str, ...] = ("null_space", "joints")
+GRADIENTS: tuple[str, ...] = GRADIENT_CHOICES
 #: the parts of a step's time (ms) in ``StepReport.timings_ms`` and the timing summary
 TIMING_PARTS: tuple[str, ...] = ("model", "kinematics", "manipulability", "law", "stability",
                                  "total")
 #: the laws' metrics (SteeringConfig.metric)
-METRICS: tuple[str, ...] = ("si", "speed")
+METRICS: tuple[str, ...] = METRIC_CHOICES
 #: the paper's metric: the literal laws (the paper's, as published) run in it
 PAPER_METRIC = "si"
 #: the cost is evaluated at mu + MU_FLOOR (tr(mu) / 3) I (docs/model.md §5)
@@ -92,9 +100,8 @@ class SteeringConfig:
     ``joint_scale``), where ``upsilon`` is the largest share of a joint's speed limit the
     null-space motion takes and ``dls_lambda`` is relative to J's largest singular value.
     "si" (the paper, :data:`PAPER_METRIC`): 1 m counts as 1 rad, and the gains have the units of
-    that choice (docs/model.md §6.2). The default ``min_margin`` 0.1 sits below the least
-    margin the nominal model predicts on the snap experiment's circle in this metric (0.19),
-    which the robot follows without snapping.
+    that choice (docs/model.md §6.2). Why the default ``min_margin`` is 0.1: docs/benchmarks.md,
+    "Settings".
     ``kinematics``: how J, C and the derivative of mu are computed, "analytic" (the shooting
     sensitivities, docs/model.md §4.2) or "differences" (central differences, the reference).
     ``gradient``: which derivatives of the cost the reshaping law gets. Eq. 7 uses the gradient
@@ -103,27 +110,57 @@ class SteeringConfig:
     directions: J and C at 2 (2n - 3) more configurations) and gives that projection;
     "joints" differentiates centrally along every joint (4n configurations) and gives the
     whole gradient. The commands agree (docs/model.md §5).
+
+    The defaults of the fields a deploy's ``[controller]`` (and ``[run] control_period_s``)
+    feeds are the declared ones (:mod:`ctr_common.runtime.settings`); :meth:`from_table` builds
+    the configuration from such a table.
     """
 
-    law: str = "reshaping"
+    law: str = mirror(ControllerConfig, "law")
     gains: ControlGains = field(default_factory=ControlGains)
-    period_s: float = 0.05
-    stiffness_n_per_m: float = um.PAPER_LAMBDA
+    period_s: float = mirror(RunConfig, "control_period_s")
+    stiffness_n_per_m: float = mirror(ControllerConfig, "stiffness_n_per_m")
     k_c: float = um.DEFAULT_K_C
     force_direction: tuple[float, float, float] | None = None
-    nu: float = um.PAPER_NU
+    nu: float = mirror(ControllerConfig, "nu")
     mu_scale: float | None = None
     steps: Steps = DEFAULT_STEPS
     outer: Steps = DEFAULT_OUTER
     penalise_tip_order: bool = True
-    max_speed_beta_m_s: float = 0.025
-    max_speed_alpha_rad_s: float = 1.5
+    max_speed_beta_m_s: float = mirror(ControllerConfig, "max_speed_beta_m_s")
+    max_speed_alpha_rad_s: float = mirror(ControllerConfig, "max_speed_alpha_rad_s")
     safe: bool = True
-    min_margin: float = 0.1
-    clearance_m: float = 0.0
-    metric: str = "speed"
-    kinematics: str = "analytic"
-    gradient: str = "null_space"
+    min_margin: float = mirror(ControllerConfig, "min_margin")
+    clearance_m: float = 0.0  # none; the controller service passes the driver's
+    metric: str = mirror(ControllerConfig, "metric")
+    kinematics: str = mirror(ControllerConfig, "kinematics")
+    gradient: str = mirror(ControllerConfig, "gradient")
+
+    @classmethod
+    def from_table(cls, table: ControllerConfig, *, period_s: float,
+                   clearance_m: float = 0.0) -> SteeringConfig:
+        """The steering a deploy's ``[controller]`` table sets, the rest at their defaults.
+
+        Parameters
+        ----------
+        table : ControllerConfig
+            The deploy's ``[controller]``: law, gains, speed limits (m/s, rad/s), margin,
+            metric, kinematics, gradient and force task (``force_direction`` in the world
+            frame; empty: the isotropic ellipsoid).
+        period_s : float
+            The control period T (s), ``[run] control_period_s``.
+        clearance_m : float
+            How far commands stay inside eq. 17 and the tip order (m); the controller service
+            passes ``[motor_driver] clearance_m``, so that the driver never clamps.
+
+        Returns
+        -------
+        SteeringConfig
+        """
+        gains = ControlGains(**table_values(ControlGains, table))
+        force = tuple(table.force_direction) if table.force_direction else None
+        return cls(**table_values(cls, table), gains=gains, period_s=period_s,
+                   clearance_m=clearance_m, force_direction=force)
 
     def __post_init__(self) -> None:
         if self.law not in LAWS:

@@ -39,7 +39,7 @@ from typing import Protocol
 import numpy as np
 
 from ctr_common.control.limits import LimitEvent
-from ctr_common.hardware.safety import DriverSafety
+from ctr_common.hardware.safety import SAFETY_SETTINGS, DriverSafety
 from ctr_common.model.robot import Robot
 from ctr_common.runtime.buffers import FloatRing
 from ctr_common.runtime.clock import make_clock
@@ -115,33 +115,48 @@ class LoopLatency:
 
 class MotorDriver:
     """Commands -> :class:`DriverSafety` -> an :class:`AxesBackend`, one loop for every
-    backend. ``publish_joints`` / ``publish_status`` put the driver's messages on the bus;
-    ``on_event(k, t, text)`` (optional) records each FAULT cause.
+    backend. ``faults`` lists ``(time s, reason)`` of every FAULT cause of the run (driver
+    clock, :meth:`now`), across resets.
 
-    Speed limits (m/s, rad/s), ``watchdog_s`` (s), ``clearance_m`` (m), ``following_error_m``
-    (m) and ``following_error_rad`` (rad) are those of :class:`DriverSafety`. ``faults`` lists
-    ``(time s, reason)`` of every FAULT cause of the run (driver clock, :meth:`now`), across
-    resets.
+    Parameters
+    ----------
+    robot : Robot
+        The robot whose limits (eq. 17, tip order) the set-points keep.
+    axes : AxesBackend
+        The axes (``sim`` or ``serial``).
+    control_period_s : float
+        The control period T (s): a lockstep command advances the axes by it; realtime, the
+        pace each command is given.
+    loop_period_s : float
+        The realtime loop's period (s).
+    lockstep : bool
+        Simulated time, one period per command (else the monotonic clock).
+    publish_joints, publish_status : callable
+        Put the driver's ``JointState`` and ``DriverStatus`` on the bus.
+    log : logging.Logger
+    on_event : callable, optional
+        ``on_event(k, t, text)`` records each FAULT cause.
+    **limits : float
+        The safety settings, keywords of :class:`DriverSafety` (speed limits m/s and rad/s,
+        acceleration limits m/s^2 and rad/s^2, ``watchdog_s`` s, ``clearance_m`` m, following
+        errors m and rad; :meth:`DriverSafety.settings_from_table` gives them from a deploy's
+        ``[motor_driver]``); the ones not given take the deploy's declared defaults.
     """
 
     def __init__(self, robot: Robot, axes: AxesBackend, *, control_period_s: float,
-                 loop_period_s: float, max_speed_beta_m_s: float, max_speed_alpha_rad_s: float,
-                 watchdog_s: float, lockstep: bool,
+                 loop_period_s: float, lockstep: bool,
                  publish_joints: Callable[[JointState], None],
                  publish_status: Callable[[DriverStatus], None],
                  log: logging.Logger,
                  on_event: Callable[[int, float, str], None] | None = None,
-                 clearance_m: float = 0.0005, following_error_m: float = 0.002,
-                 following_error_rad: float = 0.1, max_accel_beta_m_s2: float = 2.0,
-                 max_accel_alpha_rad_s2: float = 100.0) -> None:
+                 **limits: float) -> None:
+        unknown = sorted(set(limits) - set(SAFETY_SETTINGS))
+        if unknown:
+            raise TypeError(f"MotorDriver got unknown safety settings {unknown}; valid: "
+                            f"{', '.join(SAFETY_SETTINGS)}")
         self.robot, self.axes, self.log = robot, axes, log
         self.control_period_s, self.loop_period_s = control_period_s, loop_period_s
-        self._safety_args = dict(
-            max_speed_beta_m_s=max_speed_beta_m_s, max_speed_alpha_rad_s=max_speed_alpha_rad_s,
-            max_accel_beta_m_s2=max_accel_beta_m_s2,
-            max_accel_alpha_rad_s2=max_accel_alpha_rad_s2, watchdog_s=watchdog_s,
-            clearance_m=clearance_m,
-            following_error_m=following_error_m, following_error_rad=following_error_rad)
+        self._safety_args = dict(limits)
         self.lockstep = lockstep
         self._publish_joints, self._publish_status = publish_joints, publish_status
         self._on_event = on_event

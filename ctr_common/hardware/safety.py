@@ -56,7 +56,7 @@ position in FAULT until it is explicitly reset. The rules, all in :class:`Driver
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 
@@ -68,9 +68,10 @@ from ctr_common.control.limits import (
     clearance_limits,
 )
 from ctr_common.model.robot import Robot
+from ctr_common.runtime.settings import MotorDriverConfig, mirror, mirrored_key, table_values
 from ctr_common.runtime.states import DriverState
 
-__all__ = ["DriverSafety"]
+__all__ = ["SAFETY_SETTINGS", "DriverSafety"]
 
 #: a command may be this fraction beyond the reach of the watchdog time (round-off, jitter)
 REACH_TOLERANCE = 0.01
@@ -96,18 +97,21 @@ class DriverSafety:
     FAULT cause, in order (the one that latched it, and a lost link while latched); it and
     ``rejected`` (commands refused for what they were, not for the latch) survive
     :meth:`reset`.
+
+    The settings' defaults are the deploy's ``[motor_driver]`` ones, declared once
+    (:mod:`ctr_common.runtime.settings`); :meth:`from_table` takes them from such a table.
     """
 
     robot: Robot
     q0: np.ndarray
-    max_speed_beta_m_s: float = 0.05
-    max_speed_alpha_rad_s: float = 3.0
-    max_accel_beta_m_s2: float = 2.0
-    max_accel_alpha_rad_s2: float = 100.0
-    watchdog_s: float = 0.1
-    clearance_m: float = 0.0005
-    following_error_m: float = 0.002
-    following_error_rad: float = 0.1
+    max_speed_beta_m_s: float = mirror(MotorDriverConfig, "max_speed_beta_m_s")
+    max_speed_alpha_rad_s: float = mirror(MotorDriverConfig, "max_speed_alpha_rad_s")
+    max_accel_beta_m_s2: float = mirror(MotorDriverConfig, "max_accel_beta_m_s2")
+    max_accel_alpha_rad_s2: float = mirror(MotorDriverConfig, "max_accel_alpha_rad_s2")
+    watchdog_s: float = mirror(MotorDriverConfig, "watchdog_s")
+    clearance_m: float = mirror(MotorDriverConfig, "clearance_m")
+    following_error_m: float = mirror(MotorDriverConfig, "following_error_m")
+    following_error_rad: float = mirror(MotorDriverConfig, "following_error_rad")
     state: str = field(init=False, default=DriverState.DISABLED)  # DISABLED / ENABLED / FAULT
     reason: str = field(init=False, default="")
     q: np.ndarray = field(init=False)
@@ -132,6 +136,44 @@ class DriverSafety:
         if not (isinstance(c, int | float) and math.isfinite(c) and c >= 0):
             raise ValueError(f"DriverSafety clearance_m must be a finite number >= 0, got {c!r}")
         self._start(self.q0, "waiting for the first command")
+
+    @staticmethod
+    def settings_from_table(table: MotorDriverConfig) -> dict[str, float]:
+        """The safety settings a deploy's ``[motor_driver]`` table gives, by keyword.
+
+        Parameters
+        ----------
+        table : MotorDriverConfig
+            The deploy's ``[motor_driver]``.
+
+        Returns
+        -------
+        dict
+            ``{keyword: value}`` of the speed (m/s, rad/s) and acceleration (m/s^2, rad/s^2)
+            limits, ``watchdog_s`` (s), ``clearance_m`` (m) and the following errors (m, rad):
+            the keywords of :class:`DriverSafety` (and of
+            :class:`ctr_common.hardware.driver.MotorDriver`).
+        """
+        return table_values(DriverSafety, table)
+
+    @classmethod
+    def from_table(cls, robot: Robot, q0: np.ndarray, table: MotorDriverConfig) -> DriverSafety:
+        """A driver's safety with the settings of a deploy's ``[motor_driver]`` table.
+
+        Parameters
+        ----------
+        robot : Robot
+            The robot whose limits (eq. 17, tip order) the set-points keep.
+        q0 : numpy.ndarray
+            Where the set-point starts, ``[beta (m), alpha (rad)]``.
+        table : MotorDriverConfig
+            The deploy's ``[motor_driver]``.
+
+        Returns
+        -------
+        DriverSafety
+        """
+        return cls(robot, q0, **cls.settings_from_table(table))
 
     # ------------------------------------------------------------------ parameters
     @property
@@ -316,3 +358,8 @@ class DriverSafety:
 
 def _joint_name(j: int, n: int) -> str:
     return f"beta_{j + 1}" if j < n else f"alpha_{j - n + 1}"
+
+
+#: the keywords of :class:`DriverSafety` that are settings (a deploy's ``[motor_driver]`` keys)
+SAFETY_SETTINGS: tuple[str, ...] = tuple(f.name for f in fields(DriverSafety)
+                                         if mirrored_key(f) is not None)
