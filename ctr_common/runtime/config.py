@@ -193,8 +193,24 @@ class DeployConfig:
 
 # ---------------------------------------------------------------------------------- loading
 def load_deploy(where: str | Path | None = None) -> DeployConfig:
-    """Load and validate a deploy file: a built-in name (``"sim"``, ``"hil"``,
-    ``"multihost"``; ``None`` is ``"sim"``) or a path."""
+    """Load and validate a deploy file, every table and key.
+
+    Parameters
+    ----------
+    where : str or Path, optional
+        A built-in name (``"sim"``, ``"hil"``, ``"multihost"``; None is ``"sim"``) or a path.
+
+    Returns
+    -------
+    DeployConfig
+        The validated deploy (``source`` names the file). The checks that need the layers
+        above the runtime are :func:`ctr_common.app.compose.check_deploy`'s.
+
+    Raises
+    ------
+    DeployError
+        Naming the file, the table, the key, the value and what it allows.
+    """
     if where is None or (isinstance(where, str) and where in BUILTIN_DEPLOYS):
         name = where or "sim"
         ref = resources.files("ctr_common.deploys") / f"{name}.toml"
@@ -212,7 +228,24 @@ def load_deploy(where: str | Path | None = None) -> DeployConfig:
 
 
 def parse_deploy(text: str, source: str = "<text>") -> DeployConfig:
-    """Validate the text of a deploy file (``source`` names it in errors)."""
+    """Validate the text of a deploy file.
+
+    Parameters
+    ----------
+    text : str
+        The TOML text.
+    source : str
+        What names it in errors (a path, or ``<...>``).
+
+    Returns
+    -------
+    DeployConfig
+
+    Raises
+    ------
+    DeployError
+        Naming ``source``, the table, the key, the value and what it allows.
+    """
     try:
         raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
@@ -400,9 +433,26 @@ def _check_across(cfg: DeployConfig) -> None:
 
 
 def check_against_robot(cfg: DeployConfig):
-    """The deploy's robot design loaded, and the start configuration checked against it
-    (right number of joints, eq. 17, tip order); returns ``(robot, q0)``. DeployError naming
-    the key otherwise."""
+    """The deploy's robot design loaded, and the start configuration checked against it.
+
+    Parameters
+    ----------
+    cfg : DeployConfig
+        A loaded deploy.
+
+    Returns
+    -------
+    robot : ctr_common.model.robot.Robot
+        The design of ``[robot] design``.
+    q0 : numpy.ndarray
+        The start ``[beta (m), alpha (rad)]``: right number of joints, within eq. 17 and the
+        tip order.
+
+    Raises
+    ------
+    DeployError
+        Naming the key (or the design's ``[start]``) that is wrong.
+    """
     from ctr_common.model.robot import RobotFileError
 
     try:

@@ -121,7 +121,18 @@ def mirror(table: type, key: str) -> Any:
 
 
 def mirrored_key(f: Field) -> tuple[type, str] | None:
-    """``(table, key)`` of the deploy key a library dataclass field mirrors, or None."""
+    """The deploy key a library dataclass field mirrors.
+
+    Parameters
+    ----------
+    f : dataclasses.Field
+        A field of a library dataclass.
+
+    Returns
+    -------
+    tuple or None
+        ``(table, key)`` as given to :func:`mirror`, or None for a field of its own.
+    """
     return f.metadata.get("deploy")
 
 
