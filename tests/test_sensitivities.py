@@ -86,9 +86,9 @@ def test_rows_solved_with_their_sensitivities_equal_a_solve_then_the_sensitiviti
         f = rng.normal(0.0, 0.15, 3) if k % 2 else np.zeros(3)
         sol = model.solve(q, f)
         assert sol.converged, sol.reason
-        sens = model.solution_sensitivities(sol)
+        sens = model._solution_sensitivities(sol)
         guess = replace(sol.guess, B=chord_scale * sens.B[0],
-                        z=model.loaded_unknowns(sol.guess))
+                        z=model._loaded_unknowns(sol.guess))
         D = rng.normal(size=(6, 6))
         Q = q[None, :] + offset * D / np.linalg.norm(D, axis=1)[:, None]
         F = np.tile(f, (6, 1))
@@ -97,7 +97,7 @@ def test_rows_solved_with_their_sensitivities_equal_a_solve_then_the_sensitiviti
         tips, J, C, ok, z_out = model.solve_sensitivities(Q, F, guess, grid=sol.grid,
                                                           starts=starts)
         _, ok_r, Z_r = model.solve_tips(Q, F, guess, grid=sol.grid, starts=starts)
-        ref = model.sensitivities(Q, F, Z_r, sol.grid)
+        ref = model._sensitivities(Q, F, Z_r, sol.grid)
         assert ok.all() and ok_r.all()
         assert np.array_equal(z_out, Z_r)
         assert np.array_equal(tips, ref.tips) and np.array_equal(J, ref.J)
@@ -245,7 +245,7 @@ def test_unconverged_rows_are_refused(model):
     with pytest.raises(KinematicsError, match="did not converge"):
         jacobians_at(model, sol, START[None, :] + 1e-5, rows=Failing())
     with pytest.raises(ValueError, match="unsolved configuration"):
-        model.solution_sensitivities(model.unsolved(START, np.zeros(3), "test"))
+        model._solution_sensitivities(model._unsolved(START, np.zeros(3), "test"))
 
 
 def test_invariants_hold_to_round_off(model):

@@ -29,171 +29,104 @@ from __future__ import annotations
 
 import itertools
 import math
-from collections.abc import Iterator, Sequence
-from dataclasses import dataclass, field, replace
+from collections.abc import Sequence
+from dataclasses import replace
 from typing import NamedTuple
 
 import numpy as np
 
 from ctr_common.model import shooting as _k
 from ctr_common.model.robot import Robot
+from ctr_common.model.solution import (
+    BatchSolution,
+    Guess,
+    Residuals,
+    Sensitivities,
+    SensitivityRows,
+    Solution,
+    TipRows,
+)
 
-__all__ = ["BatchSolution", "Guess", "Model", "Sensitivities", "Solution"]
+__all__ = [
+    "BatchSolution",
+    "Guess",
+    "Model",
+    "Residuals",
+    "Sensitivities",
+    "SensitivityRows",
+    "Solution",
+    "TipRows",
+]
 
 _NO_GRID = np.empty(0, dtype=np.int64)
 _NO_B = np.empty((0, 0))
-# the node bound as plain Python (the compiled one's own body: a compiled call from Python
-# costs 0.4 us, its arithmetic 0.05 us)
+# the node bound as plain Python (the compiled one's own body): a compiled call from Python
+# costs more than its arithmetic (docs/benchmarks.md, Mechanics)
 _max_points = _k.max_points.py_func
+#: continuity of a step: the margin may change by at most this factor either way, so that a
+#: step cannot hop to another branch or across two folds at once
+_MARGIN_JUMP = 4.0
+_MARGIN_DROP = 1.0 / _MARGIN_JUMP
+#: a row's sensitivities are usable when its largest residual is within this factor of the
+#: Newton tolerance (the rows are solved to the tolerance; the factor leaves room for round-off)
+_SENS_RESID_FACTOR = 100.0
+#: continuation steps (fractions of the way): a cold start's first, a warm start's first, the
+#: largest after growth, and the growth and cut factors
+_COLD_FIRST_STEP = 0.25
+_WARM_FIRST_STEP = 0.5
+_MAX_CONTINUATION_STEP = 0.5
+_STEP_GROWTH = 2.0
+_STEP_CUT = 0.5
 
 
-class _Row(NamedTuple):
-    """One configuration's result of a compiled solve: arrays of its own, cut to size."""
+class _Lost(NamedTuple):
+    """Where and why a continuation stopped."""
 
-    z: np.ndarray          # (n+2,) unknowns
-    s: np.ndarray          # (N,) arc length of the recorded nodes
-    r: np.ndarray          # (N, 3) backbone
-    x: np.ndarray          # (N, 2n+3) psi, uz, mb at the nodes
-    steps: np.ndarray      # (nseg,) RK4 steps per segment
-    R: np.ndarray          # (3, 3) tip frame
-    B: np.ndarray | None   # residual Jacobian at the solution (n or n+2 square; None: not computed)
-    info: list             # see shooting.I_*
-    ends: tuple[int, ...]  # node of each tube's tip
-    margin: float          # det B / det B_aligned (_margin of info)
+    reached: float                # fraction of the way reached (0..1)
+    why: str                      # a fold, a Newton failure or the budget
+    last_tip: np.ndarray | None   # the last stable state's tip (m), None if none was reached
+    last_margin: float            # its margin
 
 
-class _Out(NamedTuple):
-    """Buffers of one compiled batch call (row b is configuration b)."""
+class _Continued(NamedTuple):
+    """A continuation's end: the row reached (success) or why it stopped."""
 
-    Z: np.ndarray      # (B, n+2) unknowns
-    s: np.ndarray      # (B, N) arc length of the recorded nodes
-    r: np.ndarray      # (B, N, 3) backbone
-    x: np.ndarray      # (B, N, 2n+3) psi, uz, mb at the nodes
-    steps: np.ndarray  # (B, 2n+1) RK4 steps per segment
-    R: np.ndarray      # (B, 3, 3) tip frame
-    B: np.ndarray      # (B, n+2, n+2) residual Jacobian at the solution (NaN if not computed)
-    info: np.ndarray   # (B, N_INFO)
-
-    def row(self, b: int, n: int) -> _Row:
-        """Row b as a :class:`_Row` (views)."""
-        info = self.info[b].tolist()
-        npts = int(info[_k.I_NPTS])
-        return _Row(self.Z[b], self.s[b, :npts], self.r[b, :npts], self.x[b, :npts],
-                    self.steps[b, :int(info[_k.I_NSEG])], self.R[b], _filled_b(self.B[b], n),
-                    info, tuple([int(v) for v in info[_k.I_END0:_k.I_END0 + n]]),
-                    _margin(info))
-
-
-# Guess and Solution are read-only by convention, not frozen: a frozen dataclass's constructor
-# sets every field through object.__setattr__, 4 us per warm solve (docs/model.md §3.4), and
-# the arrays in them could be written to anyway.
-@dataclass(slots=True, eq=False)
-class Guess:
-    """Warm-start state: shooting unknowns and the configuration they solve (read-only).
-
-    ``z`` holds ``uz_1..n(0)`` (1/m) and ``(R^T m)_xy(0) / sum kb`` (1/m; zero when unloaded).
-    """
-
-    z: np.ndarray
-    q: np.ndarray
-    force: np.ndarray
-    tip: np.ndarray
-    margin: float = 1.0
-    B: np.ndarray | None = None   # residual Jacobian at the solution (chord steps reuse it)
-
-
-@dataclass(slots=True, eq=False)
-class Solution:
-    """An equilibrium of the robot (or the reason none was found); read-only.
-
-    Frames and units: world frame (origin at the entry point, z along insertion), metres,
-    radians, newtons, joules. ``backbone[k]`` is the centreline at arc length ``s[k]``; tube i's
-    exposed part is ``backbone[: tube_end_index[i] + 1]``.
-    """
-
-    converged: bool
-    reason: str
-    q: np.ndarray
-    force: np.ndarray
-    tip: np.ndarray
-    tip_rotation: np.ndarray
-    s: np.ndarray
-    backbone: np.ndarray
-    twist: np.ndarray          # psi_i(s), rad, (N, n)
-    torsion: np.ndarray        # uz_i(s), 1/m, (N, n)
-    moment_body: np.ndarray    # R^T m (s), N m, (N, 3)
-    tube_end_index: tuple[int, ...]
-    margin: float
-    energy: float              # elastic energy, J (includes the straightened parts behind s = 0)
-    potential: float           # energy - F . tip, J
-    iterations: int
-    residual: float
-    grid: np.ndarray           # RK4 steps per segment (pass back as grid= to reuse)
-    guess: Guess | None
-    snapped: bool = False
-    tip_jump: float = 0.0      # m, tip displacement of the snap
-    details: dict = field(default_factory=dict)
-
-    def tube_backbone(self, i: int) -> np.ndarray:
-        """Exposed centreline of tube ``i`` (0-based, 0 innermost), (M, 3) m."""
-        return self.backbone[: self.tube_end_index[i] + 1]
-
-    def summary(self) -> dict:
-        """JSON-ready summary (tip in mm)."""
-        return {
-            "converged": self.converged,
-            "reason": self.reason,
-            "q": [float(v) for v in self.q],
-            "force_n": [float(v) for v in self.force],
-            "tip_mm": [float(v) * 1e3 for v in self.tip],
-            "margin": float(self.margin),
-            "energy_j": float(self.energy),
-            "potential_j": float(self.potential),
-            "iterations": int(self.iterations),
-            "residual_per_m": float(self.residual),
-            "snapped": bool(self.snapped),
-            "tip_jump_mm": float(self.tip_jump) * 1e3,
-        }
-
-
-class Sensitivities(NamedTuple):
-    """Tips of solved rows with their exact first derivatives (world frame)."""
-
-    tips: np.ndarray   # (B, 3) m
-    J: np.ndarray      # (B, 3, 2n) dx/dq: m/m (beta), m/rad (alpha)
-    C: np.ndarray      # (B, 3, 3) dx/dF, m/N
-    ok: np.ndarray     # (B,) the row's residual is converged and its B regular
-    B: np.ndarray      # (B, n+2, n+2) residual Jacobian dr/dz (loaded form; chord steps)
-    dz: np.ndarray     # (B, n+2, 2n+3) dz/d[beta, alpha, F]: how the unknowns move
-
-
-class BatchSolution(Sequence):
-    """Solutions of a batch: a sequence of :class:`Solution` with stacked array views."""
-
-    def __init__(self, solutions: list[Solution]):
-        self._sols = solutions
-        self.tips = np.array([s.tip for s in solutions]).reshape(len(solutions), 3)
-        self.converged = np.array([s.converged for s in solutions], dtype=bool)
-        self.margins = np.array([s.margin for s in solutions], dtype=float)
-
-    def __len__(self) -> int:
-        return len(self._sols)
-
-    def __getitem__(self, i):  # type: ignore[override]
-        return self._sols[i]
-
-    def __iter__(self) -> Iterator[Solution]:
-        return iter(self._sols)
+    row: _k.Row | None
+    lost: _Lost | None
 
 
 class Model:
     """Shooting solver of the tip-loaded CTR model for one robot design.
 
-    Parameters: ``step_m`` the longest RK4 step (m; at the default the tip is within 1e-4 mm of
-    a 0.25 mm grid's, 8.3e-5 mm at worst on 60 seeded configurations with and without tip
-    forces), ``tol`` the Newton tolerance on the residuals (1/m), ``max_iter`` the Newton
-    iteration cap, ``recover`` whether a lost branch is followed to the equilibrium the robot
-    snaps to (else the solve reports the loss).
+    The public calls are :meth:`solve` and :meth:`solve_batch` (equilibria, with branch
+    following and snaps), :meth:`solve_tips` and :meth:`solve_sensitivities` (rows near one
+    equilibrium, for J and C: the :class:`~ctr_common.model.kinematics.RowSolver` protocol),
+    :meth:`chord_guess`, and the checks :meth:`check_q` and :meth:`check_force`.
+
+    Parameters
+    ----------
+    robot : Robot, optional
+        The design (default :meth:`Robot.default`).
+    step_m : float
+        The longest RK4 step, m (the default's discretisation error: docs/benchmarks.md,
+        Mechanics).
+    tol : float
+        Newton tolerance on the residuals, 1/m.
+    max_iter : int
+        Newton iteration cap.
+    recover : bool
+        Whether a lost branch is followed to the equilibrium the robot snaps to (else the
+        solve reports the loss).
+    max_step_per_m : float
+        Cap on a Newton step's largest entry, 1/m.
+    max_jump_per_m : float
+        Largest change of an unknown (1/m) that still counts as the same branch.
+    min_continuation_step : float
+        Smallest continuation step (fraction of the way) before a branch is declared lost.
+    continuation_iter : int
+        Newton iteration cap of one continuation step.
+    budget : int
+        Integrations one solve may spend on continuation and recovery.
     """
 
     def __init__(self, robot: Robot | None = None, *, step_m: float = 4e-3, tol: float = 1e-9,
@@ -223,14 +156,31 @@ class Model:
         self._kappa = r.kappa
         self._lc = r.curved_lengths
         self._chord_memo: tuple[Guess, np.ndarray, Guess] | None = None
-        self._layouts: dict[int, tuple[int, ...]] = {}  # shooting.row_layout per node count
+        self._layouts: dict[int, _k.RowLayout] = {}  # the single-row layout per node count
 
     # ------------------------------------------------------------------ validation
     def check_q(self, q) -> np.ndarray:
-        """Validate joint values; returns them as a float array or raises ValueError."""
+        """Validate joint values.
+
+        Parameters
+        ----------
+        q : array_like, shape (2n,)
+            ``[beta_1..n (m), alpha_1..n (rad)]``.
+
+        Returns
+        -------
+        ndarray, shape (2n,)
+            A float copy of q.
+
+        Raises
+        ------
+        ValueError
+            If q has the wrong size, non-finite values, a base past the entry point, no
+            exposed tube or tips out of order.
+        """
         n = self.n
         if type(q) is np.ndarray and q.dtype.char == "d":
-            qa = q.copy()  # (the common case; np.array(q, dtype=float) takes 1.7x as long)
+            qa = q.copy()  # (the common case, faster than np.array(q, dtype=float))
         else:
             try:
                 qa = np.array(q, dtype=float)
@@ -274,7 +224,23 @@ class Model:
 
     @staticmethod
     def check_force(force) -> np.ndarray:
-        """Validate a tip force (N, world frame); returns a float array or raises ValueError."""
+        """Validate a tip force.
+
+        Parameters
+        ----------
+        force : array_like, shape (3,)
+            Tip force, N, world frame.
+
+        Returns
+        -------
+        ndarray, shape (3,)
+            A float copy.
+
+        Raises
+        ------
+        ValueError
+            If it is not 3 finite numbers.
+        """
         if type(force) is np.ndarray and force.dtype.char == "d":
             f = force.copy()
         else:
@@ -295,13 +261,38 @@ class Model:
     def solve(self, q, force=(0.0, 0.0, 0.0), guess: Guess | None = None, *,
               recover: bool | None = None, grid: np.ndarray | None = None,
               newton_only: bool = False) -> Solution:
-        """Equilibrium at joint values q (m, rad) under a world-frame tip force (N).
+        """Equilibrium at joint values q under a tip force.
 
-        ``guess`` (a previous ``Solution.guess``) warm-starts and defines the branch followed;
-        ``grid`` (a previous ``Solution.grid``) reuses its integration grid. Never raises for a
-        configuration the model cannot solve: the result has ``converged=False`` and a reason.
-        ``newton_only`` (with a guess) runs Newton from the guess and nothing else: no
-        continuation and no stability checks, so that unstable equilibria can be studied.
+        Never raises for a configuration the model cannot solve: the result has
+        ``converged=False`` and a reason.
+
+        Parameters
+        ----------
+        q : array_like, shape (2n,)
+            ``[beta_1..n (m), alpha_1..n (rad)]``.
+        force : array_like, shape (3,)
+            Tip force, N, world frame.
+        guess : Guess, optional
+            A previous ``Solution.guess``: warm-starts and defines the branch followed
+            (without it the solve is cold: continued from the aligned configuration).
+        recover : bool, optional
+            Override of the model's ``recover`` for this solve.
+        grid : array_like of int, optional
+            A previous ``Solution.grid`` (RK4 steps per segment) to integrate on.
+        newton_only : bool
+            With a guess: Newton from the guess and nothing else (no continuation, no
+            stability checks), so that unstable equilibria can be studied.
+
+        Returns
+        -------
+        Solution
+            The equilibrium (world frame), or ``converged=False`` with the reason.
+
+        Raises
+        ------
+        ValueError
+            For invalid q, force or grid (see :meth:`check_q`), or ``newton_only`` without
+            a guess.
         """
         qa = self.check_q(q)
         f = self.check_force(force)
@@ -312,10 +303,9 @@ class Model:
             if guess is None:
                 raise ValueError("newton_only needs a guess")
             row = self._run_one(qa, f, self._z_from(guess), g)
-            info = row.info
-            if int(info[_k.I_STATUS]) != _k.CONVERGED:
-                return self._failed(qa, f, _k.STATUS_TEXT[int(info[_k.I_STATUS])], guess,
-                                    int(info[_k.I_ITERS]), float(info[_k.I_RESID]))
+            if row.status != _k.CONVERGED:
+                return self._failed(qa, f, _k.STATUS_TEXT[row.status], guess, row.iterations,
+                                    float(row.residual))
             return self._make(row, qa, f)
         if guess is not None:
             return self._solve_warm(qa, f, guess, rec, g)
@@ -323,12 +313,27 @@ class Model:
 
     def solve_batch(self, Q, forces=None, guess: Guess | Sequence[Guess] | None = None, *,
                     recover: bool | None = None, grid: np.ndarray | None = None) -> BatchSolution:
-        """Solve many configurations: Q (B, 2n) m/rad, forces None or (B, 3) N.
+        """Solve many configurations; equal to solving the rows one by one with :meth:`solve`.
 
-        All are warm-started from ``guess`` (one shared, or one per row) in one compiled call
-        per distinct guess;
-        any row whose direct Newton solve does not stay on its branch is finished like
-        :meth:`solve` (continuation, snap handling). Equal to solving the rows one by one.
+        With a guess, all rows are warm-started from it (one shared, or one per row) in one
+        compiled call per distinct guess; any row whose direct Newton solve does not stay on
+        its branch is finished like :meth:`solve` (continuation, snap handling).
+
+        Parameters
+        ----------
+        Q : array_like, shape (B, 2n)
+            Joint values per row, m (beta) and rad (alpha).
+        forces : array_like, shape (B, 3), optional
+            Tip forces, N, world frame (default zero).
+        guess : Guess or sequence of Guess, optional
+            Warm start(s); without, every row is solved cold.
+        recover, grid
+            As :meth:`solve`.
+
+        Returns
+        -------
+        BatchSolution
+            One :class:`Solution` per row, with stacked tips, converged flags and margins.
         """
         Q = np.asarray(Q, dtype=float)
         if Q.ndim != 2 or Q.shape[1] != 2 * self.n:
@@ -369,29 +374,41 @@ class Model:
         return BatchSolution(sols)
 
     def solve_tips(self, Q, forces, guess: Guess, *, grid: np.ndarray | None = None,
-                   starts: np.ndarray | None = None
-                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                   starts: np.ndarray | None = None) -> TipRows:
         """Tips of many configurations near one equilibrium, for finite differences.
 
-        Q (B, 2n) m/rad, forces (B, 3) N; every row is warm-started from ``guess`` and solved
-        in the n+2-unknown (loaded) formulation with chord steps that reuse the guess's exact
-        residual Jacobian, so that a row costs about three integrations without tangents; a row
-        whose chord steps do not converge falls back to full Newton. No continuation and no
-        margin: the rows must lie within a small step of the guess. ``starts`` (B, n+2)
-        optionally gives each row a closer starting point for its unknowns than the guess's.
-        Returns tips (B, 3) m, ok (B,) (converged, on the same branch) and the unknowns
-        (B, n+2), which can start the rows of a next, nearby batch.
+        Every row is warm-started from ``guess`` and solved in the n+2-unknown (loaded)
+        formulation with chord steps that reuse the guess's exact residual Jacobian, so that a
+        row costs a few integrations without tangents; a row whose chord steps do not converge
+        falls back to full Newton. No continuation and no margin: the rows must lie within a
+        small step of the guess.
+
+        Parameters
+        ----------
+        Q : array_like, shape (B, 2n)
+            Joint values per row, m (beta) and rad (alpha).
+        forces : array_like, shape (B, 3)
+            Tip forces, N, world frame.
+        guess : Guess
+            The nearby equilibrium's warm start (upgraded once by :meth:`chord_guess`).
+        grid : array_like of int, optional
+            The grid to integrate every row on (empty or None: each row's own).
+        starts : array_like, shape (B, n+2), optional
+            Per-row starting unknowns (1/m) closer than the guess's.
+
+        Returns
+        -------
+        TipRows
+            tips (B, 3) m, ok (B,) (converged, on the same branch) and the unknowns (B, n+2),
+            which can start the rows of a next, nearby batch.
         """
         Q, Fs, Z0, g, Bc = self._row_batch(Q, forces, guess, grid, starts)
-        nb = Q.shape[0]
         out = self._run(Q, Fs, Z0.copy(), g, loaded_form=True, chord=Bc, margin=False)
-        last = out.info[:, _k.I_NPTS].astype(np.int64) - 1
-        tips = out.r[np.arange(nb), last]
-        ok = (out.info[:, _k.I_STATUS] == _k.CONVERGED) & (
-            np.abs(out.Z - Z0).max(axis=1) <= self.max_jump)
-        return tips, ok, out.Z
+        tips = out.tips()
+        ok = out.converged() & (np.abs(out.Z - Z0).max(axis=1) <= self.max_jump)
+        return TipRows(tips, ok, out.Z)
 
-    def sensitivities(self, Q, forces, Z, grid: np.ndarray) -> Sensitivities:
+    def _sensitivities(self, Q, forces, Z, grid: np.ndarray) -> Sensitivities:
         """Tips and their exact sensitivities at rows already solved, one integration each.
 
         Q (B, 2n) m/rad, forces (B, 3) N, Z (B, n+2) each row's converged unknowns in the
@@ -409,55 +426,52 @@ class Model:
                 or Zs.shape != (nb, n + 2)):
             raise ValueError(f"Q must be (B, {2 * n}), forces (B, 3) and Z (B, {n + 2}); got "
                              f"{Q.shape}, {Fs.shape}, {Zs.shape}")
-        tips, J, C, Bo, dz, info = self._sens_buffers(nb)
-        _k.sensitivities_many(self._tubes, Q, Fs, Zs, self.step_m,
-                              _grid(grid), tips, J, C, Bo, dz,
-                              info)
-        return Sensitivities(tips, J, C, self._sens_ok(J, C, info), Bo, dz)
+        sb = _k.SensitivityBuffers.allocate(nb, n)
+        _k.sensitivities_many(self._tubes, Q, Fs, Zs, self.step_m, _grid(grid), *sb)
+        return Sensitivities(sb.tips, sb.J, sb.C, self._sens_ok(sb), sb.B, sb.dz)
 
-    def solution_sensitivities(self, sol: Solution) -> Sensitivities:
-        """:meth:`sensitivities` of a converged solution (one row, its own unknowns and grid,
-        no solve): its J, C, residual Jacobian and dz/dp."""
+    def _solution_sensitivities(self, sol: Solution) -> Sensitivities:
+        """:meth:`_sensitivities` of a converged solution (one row, its own unknowns and grid,
+        no solve): its J, C, residual Jacobian and dz/dp; ValueError if it is not converged.
+        (The public form is :func:`ctr_common.model.kinematics.solution_sensitivities`.)"""
         if not sol.converged or sol.guess is None:
             raise ValueError(f"no sensitivities at an unsolved configuration: {sol.reason}")
-        return self.sensitivities(sol.q[None, :], sol.force[None, :],
-                                  self._z_from(sol.guess)[None, :], sol.grid)
+        return self._sensitivities(sol.q[None, :], sol.force[None, :],
+                                   self._z_from(sol.guess)[None, :], sol.grid)
 
     def solve_sensitivities(self, Q, forces, guess: Guess, *, grid: np.ndarray | None = None,
-                            starts: np.ndarray | None = None
-                            ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray,
-                                       np.ndarray]:
-        """Rows solved as :meth:`solve_tips` solves them, each with its J and C
-        (:meth:`sensitivities`), in one compiled call that records no backbone.
+                            starts: np.ndarray | None = None) -> SensitivityRows:
+        """Rows solved as :meth:`solve_tips` solves them, each with its exact J and C, in one
+        compiled call that records no backbone.
 
-        The rows must lie within a small step of ``guess`` (same branch; see ``solve_tips``).
-        Returns tips (B, 3) m, J (B, 3, 2n), C (B, 3, 3) m/N, ok (B,) and the unknowns
-        (B, n+2). Without ``grid`` every row is integrated on its own grid.
+        Parameters
+        ----------
+        Q, forces, guess, grid, starts
+            As :meth:`solve_tips`; the rows must lie within a small step of ``guess`` (same
+            branch). Without ``grid`` every row is integrated on its own grid.
+
+        Returns
+        -------
+        SensitivityRows
+            tips (B, 3) m, J (B, 3, 2n) m/m | m/rad, C (B, 3, 3) m/N, ok (B,) and the
+            unknowns (B, n+2), world frame.
         """
         Q, Fs, Z0, g, Bc = self._row_batch(Q, forces, guess, grid, starts)
         nb = Q.shape[0]
-        tips, J, C, Bo, dz, info = self._sens_buffers(nb)
+        sb = _k.SensitivityBuffers.allocate(nb, self.n)
         Z = Z0.copy()
         status = np.empty(nb, dtype=np.int64)
         _k.solve_sensitivities_many(self._tubes, Q, Fs, Z, self.step_m, g, self.tol,
-                                    self.max_iter, self.max_step, Bc, tips, J, C, Bo, dz, info,
-                                    status)
+                                    self.max_iter, self.max_step, Bc, *sb, status)
         self._calls += nb
         ok = ((status == _k.CONVERGED) & (np.abs(Z - Z0).max(axis=1) <= self.max_jump)
-              & self._sens_ok(J, C, info))
-        return tips, J, C, ok, Z
+              & self._sens_ok(sb))
+        return SensitivityRows(sb.tips, sb.J, sb.C, ok, Z)
 
-    def _sens_buffers(self, nb: int):
-        n = self.n
-        return (np.full((nb, 3), np.nan), np.full((nb, 3, 2 * n), np.nan),
-                np.full((nb, 3, 3), np.nan), np.full((nb, n + 2, n + 2), np.nan),
-                np.full((nb, n + 2, 2 * n + 3), np.nan), np.full((nb, 3), np.nan))
+    def _sens_ok(self, sb: _k.SensitivityBuffers) -> np.ndarray:
+        return sb.usable(_SENS_RESID_FACTOR * self.tol)
 
-    def _sens_ok(self, J: np.ndarray, C: np.ndarray, info: np.ndarray) -> np.ndarray:
-        return ((info[:, 1] == 1.0) & (info[:, 0] <= 100.0 * self.tol)
-                & np.isfinite(J).all(axis=(1, 2)) & np.isfinite(C).all(axis=(1, 2)))
-
-    def residuals(self, Q, forces, Z, grid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _residuals(self, Q, forces, Z, grid: np.ndarray) -> Residuals:
         """Shooting residuals (B, n+2; 1/m) and tips (B, 3; m) of rows at given unknowns Z
         (B, n+2) in the loaded formulation on ``grid``, one integration each, no Newton: the
         pieces of a larger Newton system built on this model (the springs of docs/model.md
@@ -474,7 +488,7 @@ class Model:
         tips = np.empty((nb, 3))
         _k.residuals_many(self._tubes, Q, Fs, Zs, self.step_m,
                           _grid(grid), res, tips)
-        return res, tips
+        return Residuals(res, tips)
 
     def _row_batch(self, Q, forces, guess: Guess, grid, starts):
         """Checked inputs of a batch of rows near ``guess``: Q, forces, the rows' starting
@@ -500,11 +514,26 @@ class Model:
         return Q, Fs, Z0, g, Bc
 
     def chord_guess(self, guess: Guess, grid: np.ndarray | None = None) -> Guess:
-        """The guess with the exact residual Jacobian of the loaded (n+2-unknown)
-        formulation, which :meth:`solve_tips` reuses for its chord steps. A guess that has it
-        is returned as it is; otherwise one integration at the guess computes it (Newton
-        converges at iteration 0). The latest upgrade is remembered, so that the batches of
-        one control step share it."""
+        """The guess with the exact residual Jacobian of the loaded (n+2-unknown) formulation,
+        which :meth:`solve_tips` reuses for its chord steps.
+
+        A guess that has it is returned as it is; otherwise one integration at the guess
+        computes it (Newton converges at iteration 0). The latest upgrade is remembered, so
+        that the batches of one control step share it.
+
+        Parameters
+        ----------
+        guess : Guess
+            A solution's warm start.
+        grid : array_like of int, optional
+            The grid of that solution (RK4 steps per segment).
+
+        Returns
+        -------
+        Guess
+            The guess with ``B`` (n+2, n+2), or with ``B=None`` when it cannot be formed
+            there (the rows then take full Newton steps).
+        """
         if guess.B is not None and guess.B.shape == (self.n + 2, self.n + 2):
             return guess
         g = _grid(grid)
@@ -521,64 +550,47 @@ class Model:
         gf = np.asarray(guess.force, dtype=float)[None, :]
         c = self._run(gq, gf, z0[None, :].copy(), g, loaded_form=True, margin=False)
         B = c.B[0]
-        if int(c.info[0, _k.I_STATUS]) != _k.CONVERGED or not np.isfinite(B).all():
+        if not c.converged()[0] or not np.isfinite(B).all():
             return replace(guess, B=None)  # no chord steps: full Newton per row
         return replace(guess, B=B.copy())
 
     # ------------------------------------------------------------------ kernels
-    def _buffers(self, nb: int, Q: np.ndarray, grid: np.ndarray):
-        n = self.n
-        # an upper bound whatever the grid: a row whose segments differ from ``grid`` makes
-        # its own (the kernel also refuses to write past the buffer)
+    def _batch_points(self, Q: np.ndarray, grid: np.ndarray) -> int:
+        """Nodes a batch's buffers hold: an upper bound whatever the grid (a row whose
+        segments differ from ``grid`` makes its own; the kernel refuses to write past it)."""
+        nb = Q.shape[0]
         tip = (float(Q[0, 0]) if nb == 1 else float(Q[:, 0].max())) + self._lengths_list[0]
-        mp = max(_k.max_points(tip, self.step_m, n), sum(grid.tolist()) + 1)
-        B = np.empty((nb, n + 2, n + 2))
-        B.fill(math.nan)
-        return (np.empty((nb, mp)), np.empty((nb, mp, 3)), np.empty((nb, mp, 2 * n + 3)),
-                np.zeros((nb, 2 * n + 1), dtype=np.int64), np.empty((nb, 3, 3)), B,
-                np.empty((nb, _k.N_INFO)))
+        return max(_k.max_points(tip, self.step_m, self.n), sum(grid.tolist()) + 1)
 
     def _run(self, Q: np.ndarray, Fs: np.ndarray, Z: np.ndarray, grid: np.ndarray,
              max_iter: int | None = None, *, loaded_form: bool = False,
-             chord: np.ndarray = _NO_B, margin: bool = True) -> _Out:
+             chord: np.ndarray = _NO_B, margin: bool = True) -> _k.BatchBuffers:
         """One compiled call over the batch; Z (B, n+2) warm starts, updated in place."""
-        bufs = self._buffers(Q.shape[0], Q, grid)
+        out = _k.BatchBuffers.allocate(Z, self._batch_points(Q, grid))
         _k.solve_many(self._tubes, Q, Fs, Z, self.step_m, grid, self.tol,
                       self.max_iter if max_iter is None else max_iter, self.max_step,
-                      loaded_form, chord, margin, *bufs)
+                      loaded_form, chord, margin, *out.outputs())
         self._calls += Q.shape[0]
-        return _Out(Z, *bufs)
+        return out
 
     def _run_one(self, q: np.ndarray, f: np.ndarray, z: np.ndarray, grid: np.ndarray,
-                 max_iter: int | None = None, chord: np.ndarray = _NO_B) -> _Row:
+                 max_iter: int | None = None, chord: np.ndarray = _NO_B) -> _k.Row:
         """One compiled solve of one configuration from the unknowns z (not modified), its
         results views of one buffer of its own (shooting.solve_row)."""
-        n = self.n
-        mp = _max_points(float(q[0]) + self._lengths_list[0], self.step_m, n)
+        mp = _max_points(float(q[0]) + self._lengths_list[0], self.step_m, self.n)
         if grid.shape[0]:
             mp = max(mp, sum(grid.tolist()) + 1)
         lay = self._layouts.get(mp)
         if lay is None:
-            lay = self._layouts[mp] = _k.row_layout(n, mp)
-        _o, o_info, o_R, o_B, o_s, o_r, o_x, size = lay
-        buf = np.empty(size)
-        steps = np.zeros(3 * n + 1, dtype=np.int64)  # RK4 steps per segment, tube tip nodes
+            lay = self._layouts[mp] = _k.RowLayout.of(self.n, mp)
+        buf, steps = lay.buffers()
         _k.solve_row(self._tubes, q, f, z, self.step_m, grid, self.tol,
                      self.max_iter if max_iter is None else max_iter, self.max_step, False,
                      chord, True, mp, buf, steps)
         self._calls += 1
-        info = buf[o_info:o_R].tolist()
-        npts = int(info[_k.I_NPTS])
-        B = None
-        if not math.isnan(buf[o_B]):  # the block the kernel filled, NaN after it
-            kz = n if math.isnan(buf[o_B + n * n]) else n + 2
-            B = buf[o_B:o_B + kz * kz].reshape(kz, kz)
-        return _Row(buf[:n + 2], buf[o_s:o_s + npts], buf[o_r:o_r + 3 * npts].reshape(npts, 3),
-                    buf[o_x:o_x + (2 * n + 3) * npts].reshape(npts, 2 * n + 3),
-                    steps[:int(info[_k.I_NSEG])], buf[o_R:o_B].reshape(3, 3), B, info,
-                    tuple(steps[2 * n + 1:].tolist()), _margin(info))
+        return lay.decode(buf, steps)
 
-    def loaded_unknowns(self, guess: Guess) -> np.ndarray:
+    def _loaded_unknowns(self, guess: Guess) -> np.ndarray:
         """The guess's unknowns in the loaded (n+2) formulation (1/m; an unloaded guess's
         n torsions with a zero tip moment), a new array."""
         return self._z_from(guess).copy()
@@ -602,33 +614,31 @@ class Model:
             raise ValueError("guess.z has non-finite values")
         return z
 
-    def _ok(self, row: _Row, margin_start: float) -> bool:
+    def _ok(self, row: _k.Row, margin_start: float) -> bool:
         """Converged, on a stable branch (margin > 0), and continuous with the start.
 
         Continuity: the unknowns move by at most ``max_jump`` (1/m) and the margin by at most a
-        factor 4, so that a step cannot hop to another branch or across two folds at once.
+        factor ``_MARGIN_JUMP`` either way.
         """
-        info = row.info
-        if info[_k.I_STATUS] != _k.CONVERGED:
+        if row.status != _k.CONVERGED:
             return False
         m = row.margin
         if not (m > 0.0):
             return False
         if math.isfinite(margin_start) and margin_start > 0.0 and not (
-            0.25 * margin_start <= m <= 4.0 * margin_start
+            _MARGIN_DROP * margin_start <= m <= _MARGIN_JUMP * margin_start
         ):
             return False
-        return info[_k.I_JUMP] <= self.max_jump  # max |z - z_start|, from the kernel
+        return row.jump <= self.max_jump  # max |z - z_start|, from the kernel
 
-    def _make(self, row: _Row, q: np.ndarray, f: np.ndarray, *, snapped: bool = False,
+    def _make(self, row: _k.Row, q: np.ndarray, f: np.ndarray, *, snapped: bool = False,
               tip_jump: float = 0.0, details: dict | None = None) -> Solution:
         # the row's arrays belong to this solve only: nothing else writes to them
         n = self.n
-        info = row.info
         backbone = row.r
         x = row.x
         tip = backbone[-1]
-        energy = info[_k.I_ENERGY]
+        energy = row.energy
         margin = row.margin
         z = row.z  # (unloaded, the kernel left the tip moment entries zero)
         fx, fy, fz = f.tolist()
@@ -640,12 +650,12 @@ class Model:
             tube_end_index=row.ends,
             margin=margin, energy=energy,
             potential=energy - (fx * tx + fy * ty + fz * tz),
-            iterations=int(info[_k.I_ITERS]), residual=info[_k.I_RESID], grid=row.steps,
+            iterations=row.iterations, residual=row.residual, grid=row.steps,
             guess=Guess(z=z, q=q, force=f, tip=tip, margin=margin, B=row.B),
             snapped=snapped, tip_jump=tip_jump, details=details or {},
         )
 
-    def unsolved(self, q, force, reason: str, guess: Guess | None = None) -> Solution:
+    def _unsolved(self, q, force, reason: str, guess: Guess | None = None) -> Solution:
         """A ``converged=False`` solution at (q, force) saying ``reason`` (for solvers built on
         this one, such as the springs' :func:`~ctr_common.model.springs.solve_with_springs`)."""
         return self._failed(np.asarray(q, dtype=float), np.asarray(force, dtype=float), reason,
@@ -665,12 +675,12 @@ class Model:
 
     # ------------------------------------------------------------------ continuation
     def _continue(self, z: np.ndarray, q0: np.ndarray, f0: np.ndarray, q1: np.ndarray,
-                  f1: np.ndarray, grid: np.ndarray, dt0: float = 1.0, margin0: float = 1.0):
+                  f1: np.ndarray, grid: np.ndarray, dt0: float = 1.0,
+                  margin0: float = 1.0) -> _Continued:
         """Follow the branch through z at (q0, f0) to (q1, f1) in adaptive steps.
 
-        Returns (out, None) on success, or (None, info) with the fraction reached, the last
-        stable state's tip and why it stopped (a fold: margin -> 0, Newton failure, or the
-        solve's budget of integrations spent).
+        Returns the row reached on success, or how far it got and why it stopped (a fold:
+        margin -> 0, Newton failure, or the solve's budget of integrations spent).
         """
         t, dt = 0.0, min(1.0, dt0)
         z = z.copy()
@@ -691,29 +701,29 @@ class Model:
                 z = out.z.copy()
                 last_out = out
                 last_margin = out.margin
-                dt = min(2.0 * dt, 0.5)
+                dt = min(_STEP_GROWTH * dt, _MAX_CONTINUATION_STEP)
                 continue
-            info = out.info
-            st = int(info[_k.I_STATUS])
+            st = out.status
             m = out.margin
             if st != _k.CONVERGED:
                 why = _k.STATUS_TEXT[st]
             elif not (m > 0.0):
                 why = f"converged onto an unstable branch (margin {m:.3g})"
-            elif not (0.25 * last_margin <= m <= 4.0 * last_margin):
+            elif not (_MARGIN_DROP * last_margin <= m <= _MARGIN_JUMP * last_margin):
                 why = f"the margin jumped from {last_margin:.3g} to {m:.3g}"
             else:
                 why = "the unknowns jumped (another branch)"
-            dt *= 0.5
+            dt *= _STEP_CUT
             if dt < self.min_dt:
                 break
         else:
-            return last_out, None
+            return _Continued(last_out, None)
         tip = None if last_out is None else last_out.r[-1]
-        return None, {"reached": t, "why": why, "last_tip": tip, "last_margin": last_margin}
+        return _Continued(None, _Lost(t, why, tip, last_margin))
 
-    def _aligned_start(self, q: np.ndarray, f: np.ndarray, winding: Sequence[int]):
-        """Start and end of a cold continuation: aligned and unloaded -> q, f."""
+    def _aligned_start(self, q: np.ndarray, f: np.ndarray, winding: Sequence[int]
+                       ) -> tuple[np.ndarray, np.ndarray]:
+        """(q_start, q_end) of a cold continuation: aligned and unloaded -> q, f."""
         n = self.n
         alpha = q[n:]
         rel = np.array([_wrap(alpha[i] - alpha[0]) + 2.0 * math.pi * winding[i - 1]
@@ -725,11 +735,10 @@ class Model:
         return q_start, q_end
 
     def _from_aligned(self, q: np.ndarray, f: np.ndarray, winding: Sequence[int],
-                      grid: np.ndarray):
+                      grid: np.ndarray) -> _Continued:
         q_start, q_end = self._aligned_start(q, f, winding)
         z0 = np.zeros(self.n + 2)
-        out, fail = self._continue(z0, q_start, np.zeros(3), q_end, f, grid, dt0=0.25)
-        return out, fail
+        return self._continue(z0, q_start, np.zeros(3), q_end, f, grid, dt0=_COLD_FIRST_STEP)
 
     def _windings(self) -> list[tuple[int, ...]]:
         ws = list(itertools.product((0, -1, 1), repeat=self.n - 1))
@@ -743,7 +752,7 @@ class Model:
         for w in self._windings():
             if w in skip:
                 continue
-            out, _fail = self._from_aligned(q, f, w, grid)
+            out = self._from_aligned(q, f, w, grid).row
             if out is not None:
                 sol = self._make(out, q, f, details={"winding": list(w)})
                 if best is None or sol.potential < best.potential:
@@ -755,11 +764,12 @@ class Model:
         out, fail = self._from_aligned(q, f, w0, grid)
         if out is not None:
             return self._make(out, q, f, details={"winding": list(w0)})
+        assert fail is not None
         best = self._least_energy_stable(q, f, grid, skip=(w0,))
         if best is not None:
             return best
         return self._failed(q, f, "no stable equilibrium reached from the aligned configuration: "
-                            f"{fail['why']} at {100 * fail['reached']:.1f} % of the way", None)
+                            f"{fail.why} at {100 * fail.reached:.1f} % of the way", None)
 
     def _solve_warm(self, q: np.ndarray, f: np.ndarray, guess: Guess, recover: bool,
                     grid: np.ndarray, skip_direct: bool = False) -> Solution:
@@ -772,18 +782,20 @@ class Model:
         gf = np.asarray(guess.force, dtype=float)
         if gq.shape != q.shape or gf.shape != (3,):
             return self._solve_cold(q, f, grid)
-        out, fail = self._continue(z0, gq, gf, q, f, grid, dt0=0.5, margin0=guess.margin)
+        out, fail = self._continue(z0, gq, gf, q, f, grid, dt0=_WARM_FIRST_STEP,
+                                   margin0=guess.margin)
         if out is not None:
             return self._make(out, q, f)
-        reason = (f"lost the stable branch at {100 * fail['reached']:.1f} % of the step from the "
-                  f"previous configuration: {fail['why']} (last margin {fail['last_margin']:.3g})")
+        assert fail is not None
+        reason = (f"lost the stable branch at {100 * fail.reached:.1f} % of the step from the "
+                  f"previous configuration: {fail.why} (last margin {fail.last_margin:.3g})")
         if not recover:
             return self._failed(q, f, reason, guess)
         landed = self._least_energy_stable(q, f, grid)
         if landed is None:
             return self._failed(q, f, reason + "; no stable equilibrium found after the snap",
                                 guess)
-        before = fail["last_tip"] if fail["last_tip"] is not None else np.asarray(guess.tip)
+        before = fail.last_tip if fail.last_tip is not None else np.asarray(guess.tip)
         return replace(landed, snapped=True, tip_jump=float(np.linalg.norm(landed.tip - before)),
                        details={**landed.details, "snap": reason,
                                 "tip_before": np.asarray(before).tolist()})
@@ -805,23 +817,6 @@ def _quasi_from(guess: Guess) -> np.ndarray:
     """The matrix a warm solve's quasi-Newton starts from: the guess's exact B (the kernel
     uses it for the rows of its formulation, n or n + 2 unknowns, and Newton for the others)."""
     return guess.B if guess.B is not None else _NO_B
-
-
-def _margin(info) -> float:
-    """det B / det B_aligned from one row of a kernel's info (array or list); NaN when it
-    cannot be formed."""
-    det, ref = float(info[_k.I_DET]), float(info[_k.I_DETREF])
-    if not (math.isfinite(det) and math.isfinite(ref)) or ref == 0.0:
-        return math.nan
-    return det / ref
-
-
-def _filled_b(Bb: np.ndarray, n: int) -> np.ndarray | None:
-    """The filled block of a (n+2, n+2) B buffer: n+2 (loaded form), n, or None."""
-    if math.isnan(Bb[0, 0]):
-        return None
-    # contiguous, as the kernel's other matrices: a view would compile a second solve_many
-    return Bb if not math.isnan(Bb[n + 1, n + 1]) else np.ascontiguousarray(Bb[:n, :n])
 
 
 def _wrap(a: float) -> float:

@@ -190,7 +190,7 @@ class _Follow:
         """Residuals (rows, nz + 3) of the rows W (rows, nz + 3) at (q, s)."""
         nz = self.nz
         Q = np.tile(q, (W.shape[0], 1))
-        res, tips = self.model.residuals(Q, W[:, nz:], W[:, :nz], _NO_GRID)
+        res, tips = self.model._residuals(Q, W[:, nz:], W[:, :nz], _NO_GRID)
         self.integrations += W.shape[0]
         G = W[:, nz:] - self.f0 - s * self.ks * (self.abar - tips)
         return np.hstack([res, G])
@@ -343,7 +343,7 @@ class _Follow:
             if sol is not None:
                 return sol
             why = "the springs' equilibrium did not re-solve as a fixed-force equilibrium"
-        return self.model.unsolved(qb, w[nz:], why, cur.guess)
+        return self.model._unsolved(qb, w[nz:], why, cur.guess)
 
     def model_z(self, sol: Solution) -> np.ndarray:
         z = np.asarray(sol.guess.z, dtype=float)
