@@ -18,8 +18,8 @@ gets large residuals, so the trust region refuses it.
 Identifiability. An unloaded shape depends only on ratios of the stiffnesses: scaling every E
 and G by one factor leaves it unchanged, so the overall scale needs loaded samples. Without
 any, the fit runs in the directions orthogonal to that scale, which stays the design's (its
-difference quotients are not exactly flat: camera shapes gave it a relative singular value of
-5e-4, and the optimiser moved all six moduli 16 % along it). The fit reports the singular
+difference quotients are not exactly flat, so an unconstrained optimiser would drift along it;
+docs/benchmarks.md, Mechanics). The fit reports the singular
 values of its Jacobian; a further direction the data do not determine (relative singular
 value below 1e-4) is held at the design's value by a weak prior (1e-7 m per unit of ln), and
 every parameter taking part in one is reported ``identifiable: false`` with no value and no

@@ -268,7 +268,7 @@ class Robot:
         controller's clamp, the driver and the serial backend all ask it."""
         beta = np.asarray(beta, dtype=float)
         if beta.shape == (self.n,):  # one configuration (every command): the same test on
-            return np.bool_(self._within(beta.tolist()))  # floats, 10x faster than arrays
+            return np.bool_(self._within(beta.tolist()))  # floats: faster than arrays
         lo, hi = self.limits.bounds(beta)
         tips = beta + self.lengths
         return (np.all(lo <= beta, axis=-1) & np.all(beta <= hi, axis=-1)
