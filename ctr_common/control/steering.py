@@ -32,6 +32,8 @@ from ctr_common.model.kinematics import (
     DEFAULT_OUTER,
     DEFAULT_STEPS,
     METHODS,
+    DirectionalPairs,
+    KinematicsAt,
     KinematicsError,
     RowSolver,
     Steps,
@@ -232,10 +234,29 @@ class Steering:
             self._timings.clear()
         return True
 
-    def kinematics(self, sol: Solution, with_gradient: bool):
-        """J, C at q; with ``with_gradient`` also J and C at q +- dq_k d_k along the gradient's
-        directions d_k (``SteeringConfig.gradient``), via the row solver. Returns (J, C, None)
-        or (J, C, (J_plus, C_plus, J_minus, C_minus, q_plus, q_minus, dq, directions))."""
+    def kinematics(self, sol: Solution, with_gradient: bool) -> KinematicsAt:
+        """J and C at the nominal solution, and the pairs the cost's gradient needs.
+
+        Parameters
+        ----------
+        sol : Solution
+            The nominal equilibrium at q.
+        with_gradient : bool
+            Also J and C at q +- dq_k d_k along the gradient's directions d_k
+            (``SteeringConfig.gradient``: every joint, or the null space of J), via the row
+            solver.
+
+        Returns
+        -------
+        KinematicsAt
+            J (3, 2n) m/m | m/rad, C (3, 3) m/N (world frame) and the directional pairs
+            (None without ``with_gradient``).
+
+        Raises
+        ------
+        ControlStop
+            If a row of J or C does not solve.
+        """
         cfg = self.config
         try:
             sens = None
@@ -247,7 +268,7 @@ class Steering:
                                                   method=cfg.kinematics, steps=cfg.steps,
                                                   rows=self.rows)
             if not with_gradient:
-                return J, C, None
+                return KinematicsAt(J, C, None)
             m = sol.q.shape[0]
             kw = {"method": cfg.kinematics, "steps": cfg.steps, "rows": self.rows,
                   "sens": sens}
@@ -257,7 +278,8 @@ class Steering:
                 qp = sol.q[None, :] + dq[:, None] * D
                 qm = sol.q[None, :] - dq[:, None] * D
                 Js, Cs = jacobians_at(self.model, sol, np.vstack([qp, qm]), **kw)
-                return J, C, (Js[:m], Cs[:m], Js[m:], Cs[m:], qp, qm, dq, D)
+                return KinematicsAt(J, C, DirectionalPairs(Js[:m], Cs[:m], Js[m:], Cs[m:], qp,
+                                                           qm, dq, D))
             # central differences along the null space of J (unit directions mixing m and
             # rad; docs/model.md §5)
             D = um.null_directions(J)
@@ -265,8 +287,8 @@ class Steering:
             qp = sol.q[None, :] + NULL_SPACE_STEP * D
             qm = sol.q[None, :] - NULL_SPACE_STEP * D
             Js, Cs = jacobians_at(self.model, sol, np.vstack([qp, qm]), **kw)
-            return J, C, (Js[:k], Cs[:k], Js[k:], Cs[k:], qp, qm,
-                          np.full(k, NULL_SPACE_STEP), D)
+            return KinematicsAt(J, C, DirectionalPairs(Js[:k], Cs[:k], Js[k:], Cs[k:], qp, qm,
+                                                       np.full(k, NULL_SPACE_STEP), D))
         except KinematicsError as exc:
             raise ControlStop(str(exc)) from exc
 
@@ -372,7 +394,8 @@ class Steering:
             raise ControlStop(f"invalid joint state: {exc}") from exc
         t1 = time.perf_counter()
         reshaping = cfg.law == "reshaping"
-        J, C, grad_in = self.kinematics(sol, with_gradient=reshaping)
+        kin = self.kinematics(sol, with_gradient=reshaping)
+        J, C = kin.J, kin.C
         t2 = time.perf_counter()
         limits = (self.robot.translation_bounds if cfg.penalise_tip_order
                   else self.robot.limits)
@@ -388,17 +411,18 @@ class Steering:
         mu_r = mu + (MU_FLOOR * float(np.trace(mu)) / 3.0) * np.eye(3)
         try:
             grad = None
-            if grad_in is None:
+            if kin.pairs is None:
                 cost = um.cost(mu_r, mu_d)
             else:
-                Jp, Cp, Jm, Cm, qp, qm, dq, D = grad_in
-                dmu = um.ume_derivative(Jp, Cp, Jm, Cm, qp, qm, dq, limits,
-                                        cfg.stiffness_n_per_m, cfg.k_c, directions=D,
+                p = kin.pairs
+                dmu = um.ume_derivative(p.J_plus, p.C_plus, p.J_minus, p.C_minus, p.q_plus,
+                                        p.q_minus, p.dq, limits, cfg.stiffness_n_per_m, cfg.k_c,
+                                        directions=p.directions,
                                         check=False)  # built here from the model's rows
                 tr = np.trace(dmu, axis1=1, axis2=2)
                 dmu_r = dmu + (MU_FLOOR / 3.0) * tr[:, None, None] * np.eye(3)
                 cost, g = um.cost_and_gradient(mu_r, mu_d, dmu_r)
-                grad = D.T @ g
+                grad = p.directions.T @ g
         except ValueError as exc:
             raise ControlStop(f"manipulability cost undefined: {exc}") from exc
         t3 = time.perf_counter()
