@@ -60,6 +60,8 @@ __all__ = [
 
 _NO_GRID = np.empty(0, dtype=np.int64)
 _NO_B = np.empty((0, 0))
+#: round-off allowed in the tip order beta_i + L_i >= beta_{i+1} + L_{i+1} (m)
+_TIP_ORDER_SLACK_M = 1e-12
 # the node bound as plain Python (the compiled one's own body): a compiled call from Python
 # costs more than its arithmetic (docs/benchmarks.md, Mechanics)
 _max_points = _k.max_points.py_func
@@ -214,7 +216,7 @@ class Model:
                     f"tube 1's tip is at s = {tip:.6g} m, behind the entry point: "
                     "nothing is exposed"
                 )
-            if tip > before + 1e-12:
+            if tip > before + _TIP_ORDER_SLACK_M:
                 raise ValueError(
                     f"tips out of order: tube {i + 1}'s tip at s = {tip:.6g} m is beyond "
                     f"tube {i}'s tip at s = {before:.6g} m (need beta_i + L_i non-increasing)"

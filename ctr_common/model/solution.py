@@ -34,11 +34,11 @@ class Guess:
     ``z`` holds ``uz_1..n(0)`` (1/m) and ``(R^T m)_xy(0) / sum kb`` (1/m; zero when unloaded).
     """
 
-    z: np.ndarray
-    q: np.ndarray
-    force: np.ndarray
-    tip: np.ndarray
-    margin: float = 1.0
+    z: np.ndarray                 # (n,) or (n+2,) the unknowns, 1/m
+    q: np.ndarray                 # (2n,) the joint values they solve, m | rad
+    force: np.ndarray             # (3,) the tip force, N, world frame
+    tip: np.ndarray               # (3,) the tip there, m, world frame
+    margin: float = 1.0           # the stability margin there
     B: np.ndarray | None = None   # residual Jacobian at the solution (chord steps reuse it)
 
 
@@ -52,24 +52,24 @@ class Solution:
     """
 
     converged: bool
-    reason: str
-    q: np.ndarray
-    force: np.ndarray
-    tip: np.ndarray
-    tip_rotation: np.ndarray
-    s: np.ndarray
-    backbone: np.ndarray
+    reason: str                # "converged", or why no equilibrium was found
+    q: np.ndarray              # (2n,) joint values, m | rad
+    force: np.ndarray          # (3,) tip force, N
+    tip: np.ndarray            # (3,) m
+    tip_rotation: np.ndarray   # (3, 3) tip frame (tube 1's material frame)
+    s: np.ndarray              # (N,) arc length of the nodes, m
+    backbone: np.ndarray       # (N, 3) centreline at s, m
     twist: np.ndarray          # psi_i(s), rad, (N, n)
     torsion: np.ndarray        # uz_i(s), 1/m, (N, n)
     moment_body: np.ndarray    # R^T m (s), N m, (N, 3)
-    tube_end_index: tuple[int, ...]
-    margin: float
+    tube_end_index: tuple[int, ...]  # node of each tube's tip
+    margin: float              # det B / det B_aligned: > 0 on the stable branch
     energy: float              # elastic energy, J (includes the straightened parts behind s = 0)
     potential: float           # energy - F . tip, J
-    iterations: int
-    residual: float
+    iterations: int            # Newton iterations of the last solve
+    residual: float            # norm of its final residuals, 1/m
     grid: np.ndarray           # RK4 steps per segment (pass back as grid= to reuse)
-    guess: Guess | None
+    guess: Guess | None        # warm start for a next solve (None if unsolved)
     snapped: bool = False
     tip_jump: float = 0.0      # m, tip displacement of the snap
     details: dict = field(default_factory=dict)

@@ -15,22 +15,57 @@ from ctr_common.model.shooting.layout import CACHE, KAPPA, LCURVED, LEN
 
 #: segment bounds closer than this (m) are one bound
 MIN_SEGMENT_M = 1e-9
+#: RK4 steps a segment takes at least (a short segment still gets a midpoint node)
+MIN_STEPS = 2
+#: slack (in steps) of the step count's ceiling, so that a length that is a whole number of
+#: steps up to round-off does not take one more
+STEP_CEIL_SLACK = 1e-9
 
 
 @njit(cache=CACHE, nogil=True)
 def max_points(tip_m: float, step_m: float, n: int) -> int:
-    """Upper bound on the number of grid nodes of one integration (see ``segments``)."""
+    """Upper bound on the number of grid nodes of one integration (see :func:`segments`).
+
+    Parameters
+    ----------
+    tip_m : float
+        Arc length of the tip, beta_1 + L_1 (m).
+    step_m : float
+        The longest RK4 step (m).
+    n : int
+        Number of tubes (each adds at most two segments of at least two steps).
+
+    Returns
+    -------
+    int
+        Nodes, the base node included.
+    """
     return int(tip_m / step_m) + 4 * n + 4
 
 
 @njit(cache=CACHE, nogil=True)
 def segments(tubes, beta, step_m, steps_override, bounds, steps, present, keff):
-    """Cut [0, tip] at every transition point; returns the number of segments.
+    """Cut [0, tip] at every transition point (tube tips, starts of curved parts).
 
-    bounds (nseg+1,) arc lengths (m); steps (nseg,) RK4 steps per segment; present (nseg, n) and
-    keff (nseg, n) the tubes present and their active precurvature (1/m). If
-    ``steps_override`` has exactly nseg entries (a previous solution's grid) it is reused, so
-    that perturbed configurations are integrated on the same grid.
+    Parameters
+    ----------
+    tubes : ndarray, shape (n, 5)
+        The tube table (:func:`~ctr_common.model.shooting.layout.tube_table`).
+    beta : ndarray, shape (n,)
+        Translations (m).
+    step_m : float
+        The longest RK4 step (m).
+    steps_override : ndarray of int64
+        A previous solution's grid (RK4 steps per segment): reused if it has exactly nseg
+        entries, so that perturbed configurations are integrated on the same grid.
+    bounds, steps, present, keff : ndarray
+        Filled: bounds (nseg + 1,) arc lengths (m); steps (nseg,) RK4 steps per segment;
+        present (nseg, n) the tubes present; keff (nseg, n) their active precurvature (1/m).
+
+    Returns
+    -------
+    int
+        The number of segments nseg.
     """
     n = tubes.shape[0]
     pts = np.empty(2 * n + 1)
@@ -65,7 +100,7 @@ def segments(tubes, beta, step_m, steps_override, bounds, steps, present, keff):
         if use_override:
             steps[k] = max(1, steps_override[k])  # (Model refuses a grid entry < 1)
         else:
-            steps[k] = max(2, int(math.ceil((b - a) / step_m - 1e-9)))  # noqa: RUF046
+            steps[k] = max(MIN_STEPS, int(math.ceil((b - a) / step_m - STEP_CEIL_SLACK)))  # noqa: RUF046
         mid = 0.5 * (a + b)
         for i in range(n):
             tip = beta[i] + tubes[i, LEN]

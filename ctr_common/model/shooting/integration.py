@@ -503,10 +503,30 @@ def _aligned_b_n(n, tubes, beta, loaded, nz, nseg, bounds, steps, present, keff,
 
 @njit(cache=CACHE, nogil=True)
 def residuals_many(tubes, Q, Fs, Z, step_m, steps_override, res_out, tip_out):
-    """One integration per row at the given unknowns, no Newton and no tangents: the residuals
-    (B, n + 2; loaded formulation) and the tip (B, 3; world frame, m). Q (B, 2n), Fs (B, 3),
-    Z (B, n + 2). For Newton on a larger system built on this one (springs: docs/model.md
-    §3.8), whose Jacobian is formed by differences of these rows."""
+    """One integration per row at the given unknowns, no Newton and no tangents.
+
+    For Newton on a larger system built on this one (springs: docs/model.md §3.8), whose
+    Jacobian is formed by differences of these rows.
+
+    Parameters
+    ----------
+    tubes : ndarray, shape (n, 5)
+        The tube table.
+    Q : ndarray, shape (B, 2n)
+        Joint values, m (beta) and rad (alpha).
+    Fs : ndarray, shape (B, 3)
+        Tip forces, N, world frame.
+    Z : ndarray, shape (B, n + 2)
+        Unknowns in the loaded formulation (1/m).
+    step_m : float
+        The longest RK4 step (m).
+    steps_override : ndarray of int64
+        A grid to reuse (see :func:`segments`).
+    res_out : ndarray, shape (B, n + 2)
+        Filled: the shooting residuals (1/m).
+    tip_out : ndarray, shape (B, 3)
+        Filled: the tip (m, world frame).
+    """
     n = tubes.shape[0]
     nz = n + 2
     TD = 2 * n + 6

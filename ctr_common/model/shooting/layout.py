@@ -79,7 +79,22 @@ def row_layout(n, mp):
 
 def tube_table(kb: np.ndarray, kt: np.ndarray, kappa: np.ndarray, length: np.ndarray,
                curved: np.ndarray) -> np.ndarray:
-    """Pack tube parameters into the (n, 5) float table the kernels take."""
+    """Pack tube parameters into the float table the kernels take.
+
+    Parameters
+    ----------
+    kb, kt : ndarray, shape (n,)
+        Bending and torsional stiffness E I and G J (N m^2).
+    kappa : ndarray, shape (n,)
+        Precurvature of the curved parts (1/m).
+    length, curved : ndarray, shape (n,)
+        Overall and curved lengths (m).
+
+    Returns
+    -------
+    ndarray, shape (n, 5)
+        Columns KB, KT, KAPPA, LEN, LCURVED, C-contiguous.
+    """
     return np.ascontiguousarray(np.stack([kb, kt, kappa, length, curved], axis=1), dtype=float)
 
 

@@ -45,7 +45,21 @@ CHORD_MAX_ITER = 8
 def lu_solve(A, b, x, M):
     """Solve the m x m system A x = b by Gaussian elimination with partial pivoting.
 
-    A and b are left unchanged (copied into the scratch M (m, m+1)); returns det(A).
+    Parameters
+    ----------
+    A : ndarray, shape (m, m)
+        Left unchanged.
+    b : ndarray, shape (m,)
+        Left unchanged.
+    x : ndarray, shape (m,)
+        The solution, written (not when A is singular).
+    M : ndarray, shape (m, m + 1)
+        Scratch for the augmented matrix.
+
+    Returns
+    -------
+    float
+        det(A); 0.0 when a pivot is exactly zero (x not written).
     """
     m = b.shape[0]
     for i in range(m):
@@ -220,17 +234,56 @@ def _newton(tubes, alpha, beta, F, loaded, z, nz, ntan, Bfix, nseg, bounds, step
 @njit(cache=CACHE, nogil=True)
 def solve_one(tubes, q, F, z, step_m, steps_override, tol, max_iter, max_step, form_loaded,
               Bchord, want_margin, rec_s, rec_r, rec_x, steps_out, tip_R, B_out, info):
-    """Newton shooting for one configuration, warm-started from z (updated in place).
+    """Newton shooting for one configuration, warm-started from z.
 
-    q = [beta (n), alpha (n)] (m, rad); F (3,) world-frame tip force (N). ``form_loaded``
-    forces the loaded formulation (n + 2 unknowns) even at F = 0. With ``Bchord`` of the right
-    size (a nearby solution's residual Jacobian) chord steps are tried first, integrating no
-    tangents, and full Newton only if they fail. Fills info (see I_*), the recorded grid
-    (rec_*), the per-segment step counts, the tip frame, B_out (the exact residual Jacobian at
-    the solution, when computed) and, with ``want_margin``, the margin ingredients det(B) and
-    det(B) at the aligned, unloaded configuration of the same betas (same formulation, grid).
-    The energy (info[I_ENERGY]) comes with B: without ``want_margin`` it is NaN when no
-    tangents were integrated at the solution.
+    With ``Bchord`` of the right size (a nearby solution's residual Jacobian) chord steps are
+    tried first, integrating no tangents, and full Newton only if they fail. The energy
+    (info[I_ENERGY]) comes with B: without ``want_margin`` it is NaN when no tangents were
+    integrated at the solution.
+
+    Parameters
+    ----------
+    tubes : ndarray, shape (n, 5)
+        The tube table.
+    q : ndarray, shape (2n,)
+        ``[beta (m), alpha (rad)]``.
+    F : ndarray, shape (3,)
+        Tip force, N, world frame.
+    z : ndarray, shape (n + 2,)
+        Starting unknowns (1/m), updated in place to the last accepted iterate (the tip moment
+        entries zeroed when unloaded).
+    step_m : float
+        The longest RK4 step (m).
+    steps_override : ndarray of int64
+        A grid to reuse (see :func:`~ctr_common.model.shooting.grid.segments`).
+    tol : float
+        Tolerance on the largest residual (1/m).
+    max_iter : int
+        Newton iteration cap.
+    max_step : float
+        Cap on a step's largest entry (1/m).
+    form_loaded : bool
+        Use the loaded formulation (n + 2 unknowns) even at F = 0.
+    Bchord : ndarray
+        (nz, nz) matrix the quasi-Newton steps start from, or any other shape for none.
+    want_margin : bool
+        Also form the margin's ingredients: det(B), and det(B) at the aligned, unloaded
+        configuration of the same betas (same formulation, grid).
+    rec_s, rec_r, rec_x : ndarray
+        Filled: the recorded nodes' arc length (m), position (m, world frame) and psi, uz, mb.
+    steps_out : ndarray of int64, shape (2n + 1,)
+        Filled: RK4 steps per segment.
+    tip_R : ndarray, shape (3, 3)
+        Filled: the tip frame (world frame).
+    B_out : ndarray
+        Filled with the exact residual Jacobian at the solution, when computed.
+    info : ndarray, shape (N_INFO,)
+        Filled: status, iterations, residual, margin ingredients, energy, nodes, ... (I_*).
+
+    Returns
+    -------
+    int
+        The number of recorded nodes.
     """
     n = tubes.shape[0]
     beta = q[:n]
@@ -316,12 +369,26 @@ def solve_one(tubes, q, F, z, step_m, steps_override, tol, max_iter, max_step, f
 @njit(cache=CACHE, nogil=True)
 def solve_row(tubes, q, F, z0, step_m, steps_override, tol, max_iter, max_step, form_loaded,
               Bchord, want_margin, mp, buf, steps_out):
-    """:func:`solve_one` for one configuration into one buffer, laid out by
-    :func:`row_layout` for mp recorded nodes, so that one solve's results are views of one
-    array (every array a compiled call returns costs boxing; docs/benchmarks.md). z0 holds
-    the n or n + 2 starting unknowns (not modified); B's block is the formulation's
-    (nz, nz), contiguous, NaN when not computed; steps_out (3n + 1,) int64: the RK4 steps
-    per segment (2n + 1) and each tube's tip node (n, as info[I_END0:])."""
+    """:func:`solve_one` for one configuration into one buffer, so that one solve's results
+    are views of one array (every array a compiled call returns costs boxing;
+    docs/benchmarks.md). :class:`~ctr_common.model.shooting.layout.RowLayout` decodes it.
+
+    Parameters
+    ----------
+    tubes, q, F, step_m, steps_override, tol, max_iter, max_step, form_loaded, Bchord, want_margin
+        As :func:`solve_one`.
+    z0 : ndarray, shape (n,) or (n + 2,)
+        Starting unknowns (1/m), not modified.
+    mp : int
+        Recorded nodes the buffer holds.
+    buf : ndarray, shape (size,)
+        Filled, laid out by :func:`~ctr_common.model.shooting.layout.row_layout` for mp nodes:
+        z, info, the tip frame, B (the formulation's (nz, nz) block, contiguous, NaN when not
+        computed), s, r, x.
+    steps_out : ndarray of int64, shape (3n + 1,)
+        Filled: the RK4 steps per segment (2n + 1) and each tube's tip node (n, as
+        info[I_END0:]).
+    """
     n = tubes.shape[0]
     nz = n + 2
     loaded = form_loaded or F[0] != 0.0 or F[1] != 0.0 or F[2] != 0.0
@@ -345,7 +412,24 @@ def solve_row(tubes, q, F, z0, step_m, steps_override, tol, max_iter, max_step, 
 @njit(cache=CACHE, nogil=True)
 def solve_many(tubes, Q, Fs, Z, step_m, steps_override, tol, max_iter, max_step, form_loaded,
                Bchord, want_margin, rec_s, rec_r, rec_x, steps_out, tip_R, B_out, info):
-    """solve_one over a batch: Q (B, 2n), Fs (B, 3), Z (B, n + 2) warm starts (in place)."""
+    """:func:`solve_one` over a batch; row b of every array is configuration b.
+
+    Parameters
+    ----------
+    tubes : ndarray, shape (n, 5)
+        The tube table.
+    Q : ndarray, shape (B, 2n)
+        Joint values, m (beta) and rad (alpha).
+    Fs : ndarray, shape (B, 3)
+        Tip forces, N, world frame.
+    Z : ndarray, shape (B, n + 2)
+        Warm starts (1/m), updated in place to the solutions.
+    step_m, steps_override, tol, max_iter, max_step, form_loaded, Bchord, want_margin
+        As :func:`solve_one`, shared by the rows.
+    rec_s, rec_r, rec_x, steps_out, tip_R, B_out, info : ndarray
+        Stacked outputs of :func:`solve_one`, one row per configuration
+        (:class:`~ctr_common.model.shooting.layout.BatchBuffers`).
+    """
     for b in range(Q.shape[0]):
         solve_one(tubes, Q[b], Fs[b], Z[b], step_m, steps_override, tol, max_iter, max_step,
                   form_loaded, Bchord, want_margin, rec_s[b], rec_r[b], rec_x[b],

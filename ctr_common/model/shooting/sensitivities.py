@@ -115,9 +115,25 @@ def sensitivity_one(tubes, q, F, z, step_m, steps_override, tip, J, C, Bo, dz, i
 
 @njit(cache=CACHE, nogil=True)
 def sensitivities_many(tubes, Q, Fs, Z, step_m, steps_override, tips, J, C, Bo, dz, info):
-    """sensitivity_one over a batch: Q (B, 2n), Fs (B, 3), Z (B, n + 2) converged unknowns;
-    fills tips (B, 3), J (B, 3, 2n), C (B, 3, 3), Bo (B, n + 2, n + 2), dz (B, n + 2, 2n + 3),
-    info (B, 3)."""
+    """:func:`sensitivity_one` over a batch; row b of every array is configuration b.
+
+    Parameters
+    ----------
+    tubes : ndarray, shape (n, 5)
+        The tube table.
+    Q : ndarray, shape (B, 2n)
+        Joint values, m (beta) and rad (alpha).
+    Fs : ndarray, shape (B, 3)
+        Tip forces, N, world frame.
+    Z : ndarray, shape (B, n + 2)
+        Converged unknowns in the loaded formulation (1/m).
+    step_m, steps_override
+        As :func:`sensitivity_one`.
+    tips, J, C, Bo, dz, info : ndarray
+        Filled: tips (B, 3) m, J (B, 3, 2n) m/m | m/rad, C (B, 3, 3) m/N (world frame),
+        Bo (B, n + 2, n + 2) dr/dz, dz (B, n + 2, 2n + 3) dz/dp, info (B, N_SENS_INFO)
+        (:class:`~ctr_common.model.shooting.layout.SensitivityBuffers`).
+    """
     res = np.empty(tubes.shape[0] + 2)
     for b in range(Q.shape[0]):
         sensitivity_one(tubes, Q[b], Fs[b], Z[b], step_m, steps_override, tips[b], J[b], C[b],
