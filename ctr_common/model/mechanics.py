@@ -66,9 +66,9 @@ _TIP_ORDER_SLACK_M = 1e-12
 # costs more than its arithmetic (docs/benchmarks.md, Mechanics)
 _max_points = _k.max_points.py_func
 #: continuity of a step: the margin may change by at most this factor either way, so that a
-#: step cannot hop to another branch or across two folds at once
-_MARGIN_JUMP = 4.0
-_MARGIN_DROP = 1.0 / _MARGIN_JUMP
+#: step cannot hop to another branch or across two folds at once (the springs' path too)
+MARGIN_JUMP = 4.0
+MARGIN_DROP = 1.0 / MARGIN_JUMP
 #: a row's sensitivities are usable when its largest residual is within this factor of the
 #: Newton tolerance (the rows are solved to the tolerance; the factor leaves room for round-off)
 _SENS_RESID_FACTOR = 100.0
@@ -417,8 +417,8 @@ class Model:
         loaded formulation (``solve_tips`` returns them), on ``grid`` (the grid they were
         solved on; empty: each row's own). J = dx/dq and C = dx/dF are the implicit-function
         derivatives of the shooting problem (docs/model.md §4.2), world frame. A row is ``ok``
-        when its residual is below 100x the Newton tolerance and its residual Jacobian is
-        regular.
+        when its residual is below _SENS_RESID_FACTOR times the Newton tolerance and its
+        residual Jacobian is regular.
         """
         Q = np.ascontiguousarray(Q, dtype=float)
         Fs = np.ascontiguousarray(forces, dtype=float)
@@ -620,7 +620,7 @@ class Model:
         """Converged, on a stable branch (margin > 0), and continuous with the start.
 
         Continuity: the unknowns move by at most ``max_jump`` (1/m) and the margin by at most a
-        factor ``_MARGIN_JUMP`` either way.
+        factor ``MARGIN_JUMP`` either way.
         """
         if row.status != _k.CONVERGED:
             return False
@@ -628,7 +628,7 @@ class Model:
         if not (m > 0.0):
             return False
         if math.isfinite(margin_start) and margin_start > 0.0 and not (
-            _MARGIN_DROP * margin_start <= m <= _MARGIN_JUMP * margin_start
+            MARGIN_DROP * margin_start <= m <= MARGIN_JUMP * margin_start
         ):
             return False
         return row.jump <= self.max_jump  # max |z - z_start|, from the kernel
@@ -711,7 +711,7 @@ class Model:
                 why = _k.STATUS_TEXT[st]
             elif not (m > 0.0):
                 why = f"converged onto an unstable branch (margin {m:.3g})"
-            elif not (_MARGIN_DROP * last_margin <= m <= _MARGIN_JUMP * last_margin):
+            elif not (MARGIN_DROP * last_margin <= m <= MARGIN_JUMP * last_margin):
                 why = f"the margin jumped from {last_margin:.3g} to {m:.3g}"
             else:
                 why = "the unknowns jumped (another branch)"

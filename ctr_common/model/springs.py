@@ -18,7 +18,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from ctr_common.model.kinematics import jacobian_and_compliance
-from ctr_common.model.mechanics import Guess, Model, Solution
+from ctr_common.model.mechanics import MARGIN_DROP, MARGIN_JUMP, Guess, Model, Solution
 
 __all__ = ["Spring", "solve_with_springs", "spring_force", "spring_kinematics",
            "springs_from_config"]
@@ -33,6 +33,9 @@ _NEWTON_ITER = 30
 _HALVINGS = 12
 #: the shortest step of the path following (a fraction of the way) before a snap is called
 _MIN_STEP = 1.0 / 64
+#: the path's step grows by this factor after a step that holds, and is cut by it after one
+#: that does not
+_STEP_FACTOR = 2.0
 
 
 @dataclass(frozen=True)
@@ -302,13 +305,13 @@ class _Follow:
             got = self.newton(q, s, w)
             if got is not None and got[1] > 0.0 and (
                     not math.isfinite(self.margin)
-                    or 0.25 * self.margin <= got[1] <= 4.0 * self.margin):
+                    or MARGIN_DROP * self.margin <= got[1] <= MARGIN_JUMP * self.margin):
                 w, self.margin = got
                 self._J = self._J_new
                 t = tn
-                dt = min(2.0 * dt, 1.0)
+                dt = min(_STEP_FACTOR * dt, 1.0)
                 continue
-            dt *= 0.5
+            dt *= 1.0 / _STEP_FACTOR
             if dt >= _MIN_STEP:
                 continue
             # even a short step loses the branch: the spring-held robot snaps here
