@@ -166,7 +166,7 @@ def _simulate(args: argparse.Namespace) -> int:
 
     from ctr_common.control.laws import ControlGains
     from ctr_common.control.steering import SteeringConfig
-    from ctr_common.runtime.run_log import summarize
+    from ctr_common.sim.run_log import summarize
     from ctr_common.runtime.telemetry import RunRecorder
     from ctr_common.sim.closed_loop import Scenario, run_closed_loop, text_progress
 

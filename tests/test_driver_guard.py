@@ -608,7 +608,7 @@ def test_results_count_one_fault_per_latch_whatever_its_reason_says_later():
     board found again) is one FAULT with the later reason under ``then``; a new latch (its
     hold starts anew) is another, even when the statuses of the reset between were lost."""
     from ctr_common.runtime.messages import DriverStatus
-    from ctr_common.runtime.run_log import driver_faults
+    from ctr_common.sim.run_log import driver_faults
 
     def st(state, reason, hold):
         return DriverStatus(state=state, reason=reason, hold_since_s=hold)

@@ -12,7 +12,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from ctr_common.runtime.run_log import summarize
+from ctr_common.sim.run_log import summarize
 from ctr_common.runtime.telemetry import read_entities, read_timelines
 from ctr_common.sim.study import ROWS
 

@@ -2,6 +2,7 @@
 
 ``laws`` (eqs. 6, 7-8, 16 and their gains), ``limits`` (eq. 17 and the tip order made safe),
 ``trajectories`` (desired tip paths), ``manipulability`` (UME, penalty, log-det cost and its
-gradient), ``steering`` (one control step), ``setpoint`` (what a command integrates from),
-``worker_pool`` (a step's perturbed solves spread over model workers on the bus).
+gradient), ``steering`` (one control step), ``setpoint`` (what a command integrates from).
+A step's solves spread over model workers on the bus are
+:class:`ctr_common.runtime.worker_pool.WorkerPool`'s, a row solver the steering is handed.
 """

@@ -22,7 +22,7 @@ from ctr_common.control.trajectories import Trajectory
 from ctr_common.model.mechanics import Model
 from ctr_common.model.robot import Robot
 from ctr_common.model.springs import Spring
-from ctr_common.runtime.run_log import new_run_log
+from ctr_common.sim.run_log import new_run_log
 from ctr_common.sim.plant import SimulatedPlant, TipSensor
 
 __all__ = ["Scenario", "run_closed_loop", "text_progress"]
@@ -62,7 +62,7 @@ def run_closed_loop(scenario: Scenario, robot: Robot | None = None, *, recorder=
     With a ``recorder``, every ``record_every``-th step is recorded whole (shape, ellipsoid,
     scalars, joints), and the steps between only their events.
 
-    The log has the schema of :func:`ctr_common.runtime.run_log.new_run_log` (``q``: the
+    The log has the schema of :func:`ctr_common.sim.run_log.new_run_log` (``q``: the
     joints at the start of each period), plus ``true_robot`` (the plant's perturbed design).
     ValueError if neither the scenario nor the robot design gives a start configuration.
     """

@@ -1,10 +1,10 @@
 """A control step's batches of solves spread over the model workers on the bus.
 
 :class:`WorkerPool` is a row solver (:class:`ctr_common.model.kinematics.RowSolver`): the
-controller's :class:`~ctr_common.control.steering.Steering` hands it the batches of one step
-(rows to solve for their tips, or for their tips with J and C), and it sends each live model
-worker (found by its liveliness token ``alive/model_worker/<name>``) a share as a
-``model/<name>/solve`` query. A share whose worker dies or times out is re-sent to another
+controller's steering (:class:`ctr_common.control.steering.Steering`, which this module does
+not import) hands it the batches of one step (rows to solve for their tips, or for their tips
+with J and C), and it sends each live model worker (found by its liveliness token
+``alive/model_worker/<name>``) a share as a ``model/<name>/solve`` query. A share whose worker dies or times out is re-sent to another
 worker, and solved here as a last resort; a batch too small to be worth a round trip is
 solved here at once. docs/architecture.md, "Model workers".
 """
@@ -28,9 +28,17 @@ from ctr_common.runtime.messages import MessageError, SolveReply, SolveRequest, 
 
 __all__ = ["ROW_COST", "WorkerPool"]
 
-#: what one row costs a solver, in rows solved for their tip (about 15 us each on this
-#: machine): a row with its sensitivities is one more integration with 14 tangent rows
+#: what one row costs a solver, in rows solved for their tip: a row with its sensitivities is
+#: one more integration with 14 tangent rows (docs/benchmarks.md, "Worker pool")
 ROW_COST: dict[str, int] = {"tips": 1, "sensitivities": 8}
+
+#: shares' timings kept for :meth:`WorkerPool.summary` (the latest ones; a few minutes of steps)
+TRACE_ROWS = 10000
+
+#: cores the controller leaves to others before it takes a share itself: its own main loop and
+#: one more process (on a machine with no more cores, its share only adds contention:
+#: docs/benchmarks.md, "Worker pool")
+OWN_SHARE_SPARE_CORES = 2
 
 
 class WorkerPool:
@@ -50,8 +58,8 @@ class WorkerPool:
         # below this many tip rows' worth of work a round trip costs more than the solves
         self.min_rows_remote = min_remote_rows
         # (to worker, compute, back) ms of the latest shares
-        self.trace = FloatRing(10000, 3)
-        self.own_share = (os.cpu_count() or 1) > len(self.alive) + 2
+        self.trace = FloatRing(TRACE_ROWS, 3)
+        self.own_share = (os.cpu_count() or 1) > len(self.alive) + OWN_SHARE_SPARE_CORES
         self._sub = session.liveliness().declare_subscriber(
             self.prefix + "/**", self._on_token, history=True)
 
@@ -131,8 +139,7 @@ class WorkerPool:
 
         guess = self.model.chord_guess(guess, grid)  # once here, not in every worker
         B = guess.B if guess.B is not None else np.zeros((0, 0))
-        # with spare cores the controller takes a share too (on two cores it only adds
-        # contention: measured 91 % of 50 ms deadlines with, 97.5 % without)
+        # with spare cores the controller takes a share too (OWN_SHARE_SPARE_CORES)
         own = 1 if self.own_share else 0
         parts = np.array_split(np.arange(n_rows), len(names) + own)
         mine = parts[0] if own else np.zeros(0, dtype=np.int64)
