@@ -6,17 +6,17 @@ import cv2
 import numpy as np
 import pytest
 
-from ctr_common.vision.camera import (
+from ctr_common.vision.camera import two_orthogonal_cameras
+from ctr_common.vision.detect import MarkerDetector
+from ctr_common.vision.render import example_robot
+from ctr_common.vision.sources import (
     SOURCE_TYPES,
     DeviceSource,
     RenderedSource,
     SourceConfigError,
     StaleFrameError,
     make_source,
-    two_orthogonal_cameras,
 )
-from ctr_common.vision.detect import MarkerDetector
-from ctr_common.vision.render import example_robot
 
 CAMS = two_orthogonal_cameras()
 BACKBONES, DIAMETERS, TIP = example_robot()

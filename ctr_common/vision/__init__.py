@@ -1,14 +1,19 @@
 """Vision for closing the loop through two unsynchronised cameras (paper section VI).
 
 - :mod:`.camera`: :class:`CameraModel` (intrinsics, distortion, world-to-camera pose, JSON
-  files per camera id), the default rig :func:`two_orthogonal_cameras`, and frame sources
-  chosen by a ``type`` field (:func:`make_source`: ``device`` or ``rendered``).
+  files per camera id) and the default rig :func:`two_orthogonal_cameras`.
+- :mod:`.grid`: :class:`CircleGrid`, the calibration board's asymmetric circle grid.
 - :mod:`.render`: :func:`render_frame`, rendered frames that replace the cameras in simulation.
+- :mod:`.sources`: frame sources chosen by a ``type`` field (:func:`make_source`: ``device``
+  or ``rendered``).
 - :mod:`.detect`: :class:`MarkerDetector`, HSV tip-marker detection with explicit statuses.
-- :mod:`.calibrate`: asymmetric circle grid, intrinsics, start-up extrinsics (behind
+- :mod:`.calibrate`: grid detection, intrinsics, start-up extrinsics (behind
   ``ctr calibrate``).
 - :mod:`.triangulate`: two-view triangulation and :class:`UnsynchronisedTriangulator`.
 - :mod:`.backbone`: backbone point clouds from clicked pairs or from frames.
+
+Imports point down: camera and grid import no other vision module; render imports them;
+sources and calibrate import render; detect, triangulate and backbone sit beside them.
 
 World frame everywhere: origin at the robot's entry point, z along insertion, metres.
 """
@@ -24,7 +29,6 @@ from ctr_common.vision.backbone import (
 )
 from ctr_common.vision.calibrate import (
     CalibrationError,
-    CircleGrid,
     ExtrinsicsResult,
     IntrinsicsResult,
     average_rotations,
@@ -34,19 +38,12 @@ from ctr_common.vision.calibrate import (
     grid_pose_in_camera,
 )
 from ctr_common.vision.camera import (
-    SOURCE_TYPES,
     CameraFileError,
     CameraModel,
-    DeviceSource,
-    Frame,
-    FrameSource,
     Pose,
-    RenderedSource,
-    SourceConfigError,
-    StaleFrameError,
+    camera_from_info,
     default_grid_pose,
     load_camera,
-    make_source,
     save_camera,
     two_orthogonal_cameras,
 )
@@ -57,7 +54,18 @@ from ctr_common.vision.detect import (
     MarkerDetection,
     MarkerDetector,
 )
+from ctr_common.vision.grid import CircleGrid
 from ctr_common.vision.render import example_robot, render_frame, render_solution
+from ctr_common.vision.sources import (
+    SOURCE_TYPES,
+    DeviceSource,
+    Frame,
+    FrameSource,
+    RenderedSource,
+    SourceConfigError,
+    StaleFrameError,
+    make_source,
+)
 from ctr_common.vision.triangulate import (
     TipEstimate,
     TipStatus,
@@ -101,6 +109,7 @@ __all__ = [
     "base_frame_from_backbone",
     "calibrate_extrinsics",
     "calibrate_intrinsics",
+    "camera_from_info",
     "default_grid_pose",
     "detect_grid",
     "example_robot",

@@ -21,8 +21,8 @@ from typing import Any
 import cv2
 import numpy as np
 
-from ctr_common.vision.calibrate import CircleGrid
 from ctr_common.vision.camera import CameraModel, Pose
+from ctr_common.vision.grid import CircleGrid
 
 DEFAULT_MARKER_BGR = (40, 190, 40)          # saturated green
 TUBE_BGR = ((150, 150, 152), (172, 171, 170), (192, 190, 188), (205, 205, 205))
