@@ -166,9 +166,9 @@ def _simulate(args: argparse.Namespace) -> int:
 
     from ctr_common.control.laws import ControlGains
     from ctr_common.control.steering import SteeringConfig
-    from ctr_common.sim.run_log import summarize
     from ctr_common.runtime.telemetry import RunRecorder
     from ctr_common.sim.closed_loop import Scenario, run_closed_loop, text_progress
+    from ctr_common.sim.run_log import summarize
 
     if not (args.duration > 0 and args.period > 0 and args.noise_mm >= 0):
         raise ValueError("--duration and --period must be > 0, --noise-mm >= 0")
@@ -547,7 +547,7 @@ def _service(args: argparse.Namespace) -> int:
     mod = importlib.import_module(f"services.{args.service}")
     from ctr_common.runtime.service import main as service_main
 
-    return service_main(args.service, mod.run, args.rest)
+    return service_main(getattr(mod, "SERVICE", args.service), mod.run, args.rest)
 
 
 # ---------------------------------------------------------------------------- hardware

@@ -32,9 +32,9 @@ from ctr_common.runtime.bus import BusConfig, Sender, live_names, open_session, 
 from ctr_common.runtime.config import SERVICES, DeployConfig, check_against_robot, load_deploy
 from ctr_common.runtime.keys import Keys
 from ctr_common.runtime.messages import Message, RunControl
-from ctr_common.sim.run_log import RunCollector, driver_faults, save_run_log, summarize
 from ctr_common.runtime.security import RunSecrets
 from ctr_common.runtime.service import with_tls
+from ctr_common.sim.run_log import RunCollector, driver_faults, save_run_log, summarize
 
 # exit codes of ``ctr launch`` (docs/architecture.md, "Exit codes")
 EXIT_OK = 0          # every planned step ran; no FAULT, no watchdog hold

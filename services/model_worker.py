@@ -13,7 +13,16 @@ import numpy as np
 
 from ctr_common.model.mechanics import Guess, Model
 from ctr_common.runtime.messages import MessageError, SolveReply, SolveRequest, decode, encode
-from ctr_common.runtime.service import Context, main
+from ctr_common.runtime.service import Context, ServiceSpec, main
+
+#: announced where worker pools look for workers (alive/<run>/model_worker/<name>)
+SERVICE = ServiceSpec("model_worker", worker=True)
+
+#: s: how long the loop waits for a query before it looks at the stop event again
+QUERY_WAIT_S = 0.1
+#: ms: a batch that takes longer is logged (a share is worth sending only when it is fast
+#: against a control period)
+SLOW_BATCH_MS = 20.0
 
 
 def solve(model: Model, req: SolveRequest, worker: str) -> SolveReply:
@@ -52,7 +61,7 @@ def run(ctx: Context) -> int:
     served = 0
     while not ctx.stop.is_set():
         try:
-            query = pending.get(timeout=0.1)
+            query = pending.get(timeout=QUERY_WAIT_S)
         except queue.Empty:
             continue
         with query:
@@ -65,7 +74,7 @@ def run(ctx: Context) -> int:
                 continue
             rep = solve(model, req, ctx.name)
             rep.stamp = time.time()
-            if rep.compute_ms > 20.0:
+            if rep.compute_ms > SLOW_BATCH_MS:
                 ctx.log.warning("slow batch: %d rows in %.1f ms", req.Q.shape[0], rep.compute_ms)
             query.reply(key, encode(rep))
             served += 1
@@ -75,4 +84,4 @@ def run(ctx: Context) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main("model_worker", run))
+    sys.exit(main(SERVICE, run))

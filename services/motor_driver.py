@@ -14,7 +14,11 @@ import sys
 
 from ctr_common.hardware.driver import AxesError, MotorDriver
 from ctr_common.runtime.messages import DriverReset, JointCommand, TipMeasurement
-from ctr_common.runtime.service import Context, main
+from ctr_common.runtime.service import Context, ServiceSpec, main
+
+#: the driver holds its axes itself before it exits: when the launcher dies it is stopped,
+#: not killed
+SERVICE = ServiceSpec("motor_driver", holds_hardware=True)
 
 
 def _axes(ctx: Context):
@@ -116,4 +120,4 @@ def run(ctx: Context) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main("motor_driver", run))
+    sys.exit(main(SERVICE, run))

@@ -17,8 +17,11 @@ import numpy as np
 
 from ctr_common.runtime.clock import make_clock
 from ctr_common.runtime.messages import JointState, PlantTruth, TipMeasurement
-from ctr_common.runtime.service import Context, main
+from ctr_common.runtime.service import Context, ServiceSpec, main
 from ctr_common.sim.plant import SimulatedPlant, TipSensor
+
+#: what this process needs of runtime.service.main: nothing beyond its name
+SERVICE = ServiceSpec("plant")
 
 #: simulated time (s) a plant may fail every motion before it stops the run
 MAX_FAULT_S = 1.0
@@ -121,4 +124,4 @@ def run(ctx: Context) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main("plant", run))
+    sys.exit(main(SERVICE, run))

@@ -23,9 +23,13 @@ import numpy as np
 from ctr_common.model.calibration import SHAPES_FORMAT
 from ctr_common.model.springs import spring_force
 from ctr_common.runtime.messages import CameraCentreline, PoseReached
-from ctr_common.runtime.service import Context, main
+from ctr_common.runtime.service import Context, ServiceSpec, main
 from ctr_common.vision.backbone import backbone_from_views
+from ctr_common.vision.camera import camera_from_info
 from ctr_common.vision.triangulate import triangulate_points
+
+#: what this process needs of runtime.service.main: nothing beyond its name
+SERVICE = ServiceSpec("shape_collector")
 
 #: the backbone's last point and the triangulated marker must agree this well (m)
 TIP_MATCH_M = 1e-3
@@ -125,7 +129,8 @@ def run(ctx: Context) -> int:
                          on_message=on_line) for i in ids]
     pose_box = ctx.inbox(ctx.keys.pose_reached, PoseReached, single_source=True,
                          on_message=on_pose)
-    cams.extend(ctx.camera_models(ids))  # before the start: poses come after it
+    # the cameras' models before the start: the poses come after it
+    cams.extend(ctx.camera_infos(ids, parse=camera_from_info))
     with lock:
         save()
     if not ctx.wait_for_start():
@@ -145,4 +150,4 @@ def run(ctx: Context) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main("shape_collector", run))
+    sys.exit(main(SERVICE, run))

@@ -15,8 +15,16 @@ import sys
 import numpy as np
 
 from ctr_common.runtime.messages import CameraDetection, TipMeasurement, TipUnavailable
-from ctr_common.runtime.service import Context, main
+from ctr_common.runtime.service import Context, ServiceSpec, main
+from ctr_common.vision.camera import camera_from_info
 from ctr_common.vision.triangulate import UnsynchronisedTriangulator
+
+#: what this process needs of runtime.service.main: nothing beyond its name
+SERVICE = ServiceSpec("triangulation")
+
+#: a tip refused is logged once in this many (every refusal is counted, and in lockstep
+#: published as tip/unavailable): a camera that loses the marker would flood the log
+LOG_EVERY_REFUSAL = 30
 
 
 def run(ctx: Context) -> int:
@@ -38,7 +46,7 @@ def run(ctx: Context) -> int:
                 ctx.publish(ctx.keys.tip_unavailable, TipUnavailable(
                     tick=tick, capture_time=est.capture_time_s,
                     reason=f"{est.status.name}: {est.reason}"))
-            if state["refused"] % 30 == 1:
+            if state["refused"] % LOG_EVERY_REFUSAL == 1:
                 ctx.log.warning("no tip at t = %.3f: %s %s", est.capture_time_s,
                                 est.status.name, est.reason)
 
@@ -62,7 +70,7 @@ def run(ctx: Context) -> int:
             state["refused"] += 1
             ctx.publish(ctx.keys.tip_unavailable, TipUnavailable(
                 tick=det.tick, capture_time=det.capture_time, reason="; ".join(bad)))
-            if state["refused"] % 30 == 1:
+            if state["refused"] % LOG_EVERY_REFUSAL == 1:
                 ctx.log.warning("no tip at tick %d: %s", det.tick, "; ".join(bad))
             return
         tri.reset()  # lockstep: the two frames of this tick, nothing else
@@ -72,7 +80,7 @@ def run(ctx: Context) -> int:
 
     inboxes = [ctx.inbox(ctx.keys.detection(i), CameraDetection, on_reject=ctx.reject,
                      on_message=on_detection) for i in ids]
-    models = ctx.camera_models(ids)
+    models = ctx.camera_infos(ids, parse=camera_from_info)
     state["tri"] = UnsynchronisedTriangulator(models, max_age_s=cfg.max_age_s,
                                               interpolate=cfg.interpolate)
     if not ctx.wait_for_start():
@@ -85,4 +93,4 @@ def run(ctx: Context) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main("triangulation", run))
+    sys.exit(main(SERVICE, run))

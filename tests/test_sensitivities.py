@@ -16,8 +16,8 @@ from ctr_common.model.kinematics import (
 )
 from ctr_common.model.mechanics import Model
 from ctr_common.model.springs import Spring, solve_with_springs, spring_kinematics
-from ctr_common.sim.run_log import summarize
 from ctr_common.sim.closed_loop import Scenario, run_closed_loop
+from ctr_common.sim.run_log import summarize
 from ctr_common.sim.study import study_circle
 from tests.builders import KHADEM, robot_from_tubes, tube_dict
 

@@ -16,8 +16,8 @@ from ctr_common.control.steering import Steering, SteeringConfig
 from ctr_common.control.trajectories import Step
 from ctr_common.model.kinematics import jacobian_and_compliance
 from ctr_common.model.mechanics import Model
-from ctr_common.sim.run_log import summarize
 from ctr_common.sim.closed_loop import Scenario, run_closed_loop
+from ctr_common.sim.run_log import summarize
 from ctr_common.sim.study import study_circle
 from tests.builders import KHADEM
 

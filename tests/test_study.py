@@ -12,8 +12,8 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from ctr_common.sim.run_log import summarize
 from ctr_common.runtime.telemetry import read_entities, read_timelines
+from ctr_common.sim.run_log import summarize
 from ctr_common.sim.study import ROWS
 
 KEYS = ("rmse_mm", "max_error_mm", "isotropy_min", "isotropy_mean", "snaps", "limit_clamps",

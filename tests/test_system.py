@@ -19,9 +19,9 @@ import pytest
 from ctr_common.control.laws import ControlGains
 from ctr_common.control.steering import SteeringConfig
 from ctr_common.runtime.config import load_deploy
-from ctr_common.sim.run_log import summarize
 from ctr_common.runtime.telemetry import read_entities, read_timelines
 from ctr_common.sim.closed_loop import Scenario, run_closed_loop
+from ctr_common.sim.run_log import summarize
 from ctr_common.sim.study import study_circle
 from tests.builders import KHADEM
 

@@ -4,9 +4,10 @@
 controller's steering (:class:`ctr_common.control.steering.Steering`, which this module does
 not import) hands it the batches of one step (rows to solve for their tips, or for their tips
 with J and C), and it sends each live model worker (found by its liveliness token
-``alive/model_worker/<name>``) a share as a ``model/<name>/solve`` query. A share whose worker dies or times out is re-sent to another
-worker, and solved here as a last resort; a batch too small to be worth a round trip is
-solved here at once. docs/architecture.md, "Model workers".
+``alive/model_worker/<name>``) a share as a ``model/<name>/solve`` query. A share whose
+worker dies or times out is re-sent to another worker, and solved here as a last resort; a
+batch too small to be worth a round trip is solved here at once. docs/architecture.md, "Model
+workers".
 """
 
 from __future__ import annotations

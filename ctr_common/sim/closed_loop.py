@@ -22,8 +22,8 @@ from ctr_common.control.trajectories import Trajectory
 from ctr_common.model.mechanics import Model
 from ctr_common.model.robot import Robot
 from ctr_common.model.springs import Spring
-from ctr_common.sim.run_log import new_run_log
 from ctr_common.sim.plant import SimulatedPlant, TipSensor
+from ctr_common.sim.run_log import new_run_log
 
 __all__ = ["Scenario", "run_closed_loop", "text_progress"]
 

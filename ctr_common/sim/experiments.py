@@ -38,8 +38,8 @@ from ctr_common.control.steering import PAPER_METRIC, SteeringConfig
 from ctr_common.control.trajectories import Circle
 from ctr_common.model.mechanics import Model
 from ctr_common.model.robot import Robot
-from ctr_common.sim.run_log import summarize
 from ctr_common.sim.closed_loop import Scenario, run_closed_loop, text_progress
+from ctr_common.sim.run_log import summarize
 from ctr_common.sim.study import CONTROLLERS, ROWS, row_law
 
 __all__ = ["PAPER_SNAP_ISOTROPY", "run_snap_experiment", "snap_circle"]

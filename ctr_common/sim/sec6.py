@@ -59,8 +59,8 @@ from ctr_common.control.trajectories import Path as PathTrajectory
 from ctr_common.model.mechanics import Model
 from ctr_common.model.robot import Robot
 from ctr_common.model.springs import Spring
-from ctr_common.sim.run_log import summarize
 from ctr_common.sim.closed_loop import Scenario
+from ctr_common.sim.run_log import summarize
 from ctr_common.sim.study import json_default
 from ctr_common.sim.trials import Trial, reachable, run_trials, save_logs
 

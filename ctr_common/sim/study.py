@@ -34,8 +34,8 @@ from ctr_common.control.steering import SteeringConfig
 from ctr_common.control.trajectories import Circle
 from ctr_common.model.mechanics import Model
 from ctr_common.model.robot import Robot
-from ctr_common.sim.run_log import summarize
 from ctr_common.sim.closed_loop import Scenario, run_closed_loop, text_progress
+from ctr_common.sim.run_log import summarize
 
 __all__ = ["PAPER", "ROWS", "STUDY_LAP_S", "row_law", "run_study", "study_circle"]
 
