@@ -45,6 +45,21 @@ EXIT_INTERRUPTED = 130
 
 SERVICE_MODULES = {name: f"services.{name}" for name in SERVICES}
 
+# waits of a run (s unless said)
+ALIVE_QUERY_S = 0.5  # one liveliness query for the services' tokens
+ALIVE_POLL_S = 0.2  # between those queries while the services start
+WATCH_POLL_S = 0.25  # how often a running run is looked at (dead services, status line)
+LOCKSTEP_SLOWDOWN = 40.0  # a lockstep run may take this many times its simulated duration
+RUN_MARGIN_S = 60.0  # ... plus this, before the launcher calls it hung
+DEATH_SETTLE_S = 0.5  # after a service died: the survivors' safety reactions are heard
+STOP_SETTLE_S = 0.05  # after the stop: the services' last messages reach the collector
+STOP_GRACE_S = 5.0  # SIGTERM to SIGKILL
+KILL_WAIT_S = 5.0  # for a killed process to be reaped
+DRAIN_QUEUE = 100_000  # samples a router subscriber holds: far more than a drain pass meets
+DRAIN_IDLE_S = 0.005  # the drain thread's sleep when no sample waits
+DRAIN_JOIN_S = 5.0  # for the drain thread's last pass
+LOG_TAIL_LINES = 12  # of a dead service's log, in the launcher's message
+
 
 @dataclass
 class Child:
@@ -53,7 +68,7 @@ class Child:
     proc: subprocess.Popen
     log_path: Path
 
-    def tail(self, lines: int = 12) -> str:
+    def tail(self, lines: int = LOG_TAIL_LINES) -> str:
         try:
             text = self.log_path.read_text(errors="replace").splitlines()
         except OSError:
@@ -82,6 +97,7 @@ class Launcher:
         self.lost_workers: list[str] = []
         self.warnings: list[str] = []
         self.log: dict | None = None  # the run log, once the run has ended
+        self._started = None  # the run/started token while the run is started
 
     # ------------------------------------------------------------------ processes
     def _plan(self) -> list[tuple[str, str]]:
@@ -152,8 +168,8 @@ class Launcher:
         """In realtime runs, put the control path (controller, driver, workers) under the
         SCHED_FIFO policy at ``[run] realtime_priority`` so that the plant simulation and
         everything else on the machine cannot delay a control period; skipped (with a
-        warning) where the OS does not allow it. (The launcher's own router threads were
-        tried at FIFO too: no measurable change in latency, so they are left as they are.)"""
+        warning) where the OS does not allow it. The launcher's own router threads keep their
+        policy (docs/benchmarks.md, "Launcher")."""
         prio = self.deploy.run.realtime_priority
         if self.deploy.mode != "realtime" or prio <= 0 or not hasattr(os, "sched_setscheduler"):
             return
@@ -186,7 +202,7 @@ class Launcher:
             return c
         return None
 
-    def stop_all(self, grace_s: float = 5.0) -> None:
+    def stop_all(self, grace_s: float = STOP_GRACE_S) -> None:
         """SIGTERM (then SIGKILL after ``grace_s``) to every child; the emulated board goes
         last so that the driver does not see its port vanish while it is stopping."""
         services = [c for c in self.children if c.service != "firmware_emulator"]
@@ -202,7 +218,7 @@ class Launcher:
                     c.proc.wait(timeout=left)
                 except subprocess.TimeoutExpired:
                     c.proc.kill()
-                    c.proc.wait(timeout=5)
+                    c.proc.wait(timeout=KILL_WAIT_S)
                 if c.proc.stdout is not None:
                     c.proc.stdout.close()
 
@@ -247,20 +263,53 @@ class Launcher:
                 signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
     def _run(self, duration_s: float) -> tuple[int, dict]:
+        """The run's steps: its folder, its bus, the services started and alive, the start,
+        the watch until it ends (or fails), the stop, the results."""
+        self._prepare_folder()
+        plan = self._plan()
+        collector = RunCollector(n=self.robot.n)
+        with self._open_router(plan) as session:
+            drain = _Drain(session, ((self.keys.status("controller"), collector.on_status),
+                                     (self.keys.truth, collector.on_truth),
+                                     (self.keys.status("motor_driver"), collector.on_driver)))
+            # services stop when this token goes (this process died, or its session ended)
+            token = session.liveliness().declare_token(self.keys.launcher_alive)
+            self._started = None
+            try:
+                self._start_services(plan)
+                self._wait_alive(session, plan)
+                self._realtime_priorities()  # now that their threads exist
+                self._start_run(session)
+                rc, message = self._watch(collector, duration_s)
+            except _ServiceDiedError as exc:
+                rc, message = self._died(exc.child)
+            except KeyboardInterrupt as exc:
+                rc, message, self.interrupted = EXIT_INTERRUPTED, "interrupted", True
+                self.stopped_by = f"operator ({exc or 'Ctrl-C'})"
+            except (RuntimeError, OSError) as exc:
+                rc, message = EXIT_FAILED, str(exc)
+                self.stopped_by = f"launcher: {exc}"
+            finally:
+                self._stop_run(session, token, drain)
+        return self._results(collector, message, rc)
+
+    def _prepare_folder(self) -> None:
+        """The run folder, refused while an earlier run in it is alive, with the run's deploy
+        as it ran (``ctr driver reset --run-dir`` finds the bus in it) and its ids."""
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self._check_no_live_run()
-        # the run's deploy as it ran (``ctr driver reset --run-dir`` finds the bus in it)
         tls = self.deploy.tls_folder
         (self.run_dir / "deploy.toml").write_text(replace(  # its own paths, absolute
             self.deploy, bus=replace(self.deploy.bus, tls_dir=str(tls) if tls else "")
         ).to_toml())
         (self.run_dir / "run.json").write_text(json.dumps(
             {"run_id": self.run_id, "recording_id": self.recording_id}))
+
+    def _open_router(self, plan: list[tuple[str, str]]):
+        """The run's bus: this process's session as its router (with the deploy's TLS and,
+        with ``security = "password"``, the run's secrets generated for ``plan``'s services
+        and the remote workers). RuntimeError when it cannot listen."""
         bus = self.deploy.bus_config
-        collector = RunCollector(n=self.robot.n)
-        rc = 0
-        message = ""
-        plan = self._plan()
         router = with_tls(BusConfig(mode="router", listen=bus.listen, connect=bus.connect,
                                     multicast=bus.multicast), self.deploy)
         if self.deploy.bus.security == "password":
@@ -270,115 +319,97 @@ class Launcher:
                 plant_measures=not self.deploy.uses_cameras)
             router = router.with_settings(self.secrets.zenoh_settings("launcher"))
         try:
-            session_cm = open_session(router)
+            return open_session(router)
         except zenoh.ZError as exc:
             raise RuntimeError(f"cannot open the run's bus on {', '.join(bus.listen)} (is "
                                f"another run using it?): {str(exc).split(' at ')[0]}") from exc
-        with session_cm as session:
-            # This session routes everybody's traffic: its subscribers queue samples in
-            # channels drained by a Python thread, so that routing never waits for the GIL
-            # (a Python callback here delayed other services' messages by tens of ms).
-            subs = [(session.declare_subscriber(key, zenoh.handlers.FifoChannel(100_000)), fn)
-                    for key, fn in ((self.keys.status("controller"), collector.on_status),
-                                    (self.keys.truth, collector.on_truth),
-                                    (self.keys.status("motor_driver"), collector.on_driver))]
-            draining = threading.Event()
 
-            def drain() -> None:
-                while not draining.is_set():
-                    idle = True
-                    for sub, fn in subs:
-                        sample = sub.try_recv()
-                        while sample is not None:
-                            idle = False
-                            fn(sample)
-                            sample = sub.try_recv()
-                    if idle:
-                        time.sleep(0.005)
+    def _start_services(self, plan: list[tuple[str, str]]) -> None:
+        """Compile the kernels, start the emulated board (if any) and every service of
+        ``plan``, one at a time (a failed spawn stops the ones before it), their pids in
+        ``pids.json``."""
+        warm_compiled_code(self.robot, self.q0)
+        port = self._start_emulator()
+        env = {"CTR_MOTOR_PORT": port} if port else None
+        for n, s in plan:
+            self.children.append(self._spawn(n, s, env if s == "motor_driver" else None))
+            (self.run_dir / "pids.json").write_text(json.dumps(
+                {c.name: c.proc.pid for c in self.children}, indent=2))
 
-            drainer = threading.Thread(target=drain, daemon=True)
-            drainer.start()
-            # services stop when this token goes (this process died, or its session ended)
-            token = session.liveliness().declare_token(self.keys.launcher_alive)
-            started = None
-            try:
-                warm_compiled_code(self.robot, self.q0)
-                port = self._start_emulator()
-                env = {"CTR_MOTOR_PORT": port} if port else None
-                for n, s in plan:  # one at a time: a failed spawn stops the ones before it
-                    self.children.append(self._spawn(n, s, env if s == "motor_driver"
-                                                     else None))
-                    (self.run_dir / "pids.json").write_text(json.dumps(
-                        {c.name: c.proc.pid for c in self.children}, indent=2))
-                expected = {self._alive_name(n, s) for n, s in plan}
-                timeout = self.deploy.run.start_timeout_s
-                t_wait = time.monotonic()
-                while True:
-                    have = set(live_names(session, self.keys.alive_prefix, 0.5))
-                    if expected <= have:
-                        break
-                    d = self.dead()
-                    if d is not None:
-                        raise _ServiceDiedError(d)
-                    if time.monotonic() - t_wait > timeout:
-                        raise RuntimeError(f"services not alive after {timeout:.0f} s: "
-                                           f"{sorted(expected - have)}")
-                    time.sleep(0.2)
-                self._realtime_priorities()  # now that their threads exist
-                self._send(session, self.keys.run_control, RunControl(
-                    command="start", mode=self.deploy.mode, run_dir=str(self.run_dir),
-                    recording_id=self.recording_id))
-                # the start as a state, for a service that missed the message
-                started = session.liveliness().declare_token(self.keys.run_started)
-                t0 = time.monotonic()
-                limit = duration_s * (40.0 if self.deploy.mode == "lockstep" else 1.0) + 60.0
-                while not collector.done.wait(0.25):
-                    d = self.dead()
-                    if d is not None:
-                        raise _ServiceDiedError(d)
-                    if time.monotonic() - t0 > limit:
-                        raise RuntimeError(f"run did not finish within {limit:.0f} s")
-                    self._show(collector, duration_s)
-                if collector.final is not None and collector.final.state == "FAULT":
-                    rc, message = EXIT_FAILED, f"controller fault: {collector.final.reason}"
-                    self.stopped_by = "controller (FAULT)"
-                else:
-                    message = collector.final.reason if collector.final else ""
-            except _ServiceDiedError as exc:
-                c = exc.child
-                rc = EXIT_FAILED
-                self.stopped_by = f"launcher: service {c.name} died"
-                # let the survivors' own safety reactions (the driver's watchdog) happen and
-                # be heard before they are stopped
-                time.sleep(0.5)
-                message = (f"service {c.name} died (exit {c.proc.returncode}); its last log "
-                           f"lines:\n{c.tail()}")
-            except KeyboardInterrupt as exc:
-                rc, message, self.interrupted = EXIT_INTERRUPTED, "interrupted", True
-                self.stopped_by = f"operator ({exc or 'Ctrl-C'})"
-            except (RuntimeError, OSError) as exc:
-                rc, message = EXIT_FAILED, str(exc)
-                self.stopped_by = f"launcher: {exc}"
-            finally:
-                if self.status_line:
-                    sys.stderr.write("\n")
-                if started is not None:  # before the stop: nobody starts from it after
-                    started.undeclare()
-                with contextlib.suppress(Exception):  # the stop is also sent by signals below
-                    self._send(session, self.keys.run_control, RunControl(command="stop"))
-                self.stop_all()
-                token.undeclare()
-                time.sleep(0.05)
-                draining.set()
-                drainer.join(timeout=5)
-                for sub, _fn in subs:
-                    sub.undeclare()
-        return self._results(collector, message, rc)
+    def _wait_alive(self, session: zenoh.Session, plan: list[tuple[str, str]]) -> None:
+        """Wait until every service of ``plan`` has announced itself; _ServiceDiedError when
+        one dies first, RuntimeError naming the silent ones after ``[run] start_timeout_s``."""
+        expected = {self._alive_name(n, s) for n, s in plan}
+        timeout = self.deploy.run.start_timeout_s
+        t_wait = time.monotonic()
+        while True:
+            have = set(live_names(session, self.keys.alive_prefix, ALIVE_QUERY_S))
+            if expected <= have:
+                return
+            d = self.dead()
+            if d is not None:
+                raise _ServiceDiedError(d)
+            if time.monotonic() - t_wait > timeout:
+                raise RuntimeError(f"services not alive after {timeout:.0f} s: "
+                                   f"{sorted(expected - have)}")
+            time.sleep(ALIVE_POLL_S)
+
+    def _start_run(self, session: zenoh.Session) -> None:
+        """Send the start, and declare it as a state (``run/started``) for a service that
+        missed the message."""
+        self._send(session, self.keys.run_control, RunControl(
+            command="start", mode=self.deploy.mode, run_dir=str(self.run_dir),
+            recording_id=self.recording_id))
+        self._started = session.liveliness().declare_token(self.keys.run_started)
+
+    def _watch(self, collector: RunCollector, duration_s: float) -> tuple[int, str]:
+        """Watch the run until the controller's last status (a live status line meanwhile);
+        its exit status and message. _ServiceDiedError when a service dies, RuntimeError
+        when it runs longer than its time limit."""
+        t0 = time.monotonic()
+        slowdown = LOCKSTEP_SLOWDOWN if self.deploy.mode == "lockstep" else 1.0
+        limit = duration_s * slowdown + RUN_MARGIN_S
+        while not collector.done.wait(WATCH_POLL_S):
+            d = self.dead()
+            if d is not None:
+                raise _ServiceDiedError(d)
+            if time.monotonic() - t0 > limit:
+                raise RuntimeError(f"run did not finish within {limit:.0f} s")
+            self._show(collector, duration_s)
+        final = collector.final
+        if final is not None and final.state == "FAULT":
+            self.stopped_by = "controller (FAULT)"
+            return EXIT_FAILED, f"controller fault: {final.reason}"
+        return EXIT_OK, final.reason if final else ""
+
+    def _died(self, c: Child) -> tuple[int, str]:
+        """The exit status and message of a run a service ``c`` ended by dying."""
+        self.stopped_by = f"launcher: service {c.name} died"
+        # let the survivors' own safety reactions (the driver's watchdog) happen and be heard
+        # before they are stopped
+        time.sleep(DEATH_SETTLE_S)
+        return EXIT_FAILED, (f"service {c.name} died (exit {c.proc.returncode}); its last log "
+                             f"lines:\n{c.tail()}")
+
+    def _stop_run(self, session: zenoh.Session, token, drain: _Drain) -> None:
+        """End the run, whatever ended it: withdraw the start (before the stop: nobody starts
+        from it after), send the stop, stop every process, withdraw this launcher's token,
+        and stop collecting once the last messages are in."""
+        if self.status_line:
+            sys.stderr.write("\n")
+        if self._started is not None:
+            self._started.undeclare()
+        with contextlib.suppress(Exception):  # the stop is also sent by signals below
+            self._send(session, self.keys.run_control, RunControl(command="stop"))
+        self.stop_all()
+        token.undeclare()
+        time.sleep(STOP_SETTLE_S)
+        drain.close()
 
     def _alive_name(self, name: str, service: str) -> str:
-        if service == "model_worker":
-            return f"model_worker/{name}"
-        return name if service == "camera" else service
+        """The liveliness name (under ``alive/<run>/``) process ``name`` announces itself by
+        (runtime.service.ServiceSpec: workers under ``model_worker/``)."""
+        return f"model_worker/{name}" if service == "model_worker" else name
 
     def _show(self, col: RunCollector, duration_s: float) -> None:
         if not self.status_line:
@@ -453,6 +484,41 @@ def warm_compiled_code(robot, q0) -> None:
     model = Model(robot)
     jacobian_and_compliance(model, q0)
     model.solve(q0, (0.01, 0.0, 0.0))
+
+
+class _Drain:
+    """The router session's subscribers: they queue samples in FIFO channels drained by a
+    Python thread, so that routing never waits for the interpreter (a Python callback on the
+    router delays the other services' messages: docs/architecture.md, "Measured facts").
+
+    ``subs`` are ``(key, fn)`` pairs; each sample on ``key`` is handed to ``fn``, in order,
+    from the drain thread. :meth:`close` drains what is queued and ends."""
+
+    def __init__(self, session: zenoh.Session, subs) -> None:
+        self._subs = [(session.declare_subscriber(key, zenoh.handlers.FifoChannel(DRAIN_QUEUE)),
+                       fn) for key, fn in subs]
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._drain, daemon=True)
+        self._thread.start()
+
+    def _drain(self) -> None:
+        while not self._stop.is_set():
+            idle = True
+            for sub, fn in self._subs:
+                sample = sub.try_recv()
+                while sample is not None:
+                    idle = False
+                    fn(sample)
+                    sample = sub.try_recv()
+            if idle:
+                time.sleep(DRAIN_IDLE_S)
+
+    def close(self) -> None:
+        """Stop the thread (after the pass it is in) and the subscribers."""
+        self._stop.set()
+        self._thread.join(timeout=DRAIN_JOIN_S)
+        for sub, _fn in self._subs:
+            sub.undeclare()
 
 
 class _ServiceDiedError(Exception):

@@ -129,8 +129,7 @@ def run(ctx: Context) -> int:
                          on_message=on_line) for i in ids]
     pose_box = ctx.inbox(ctx.keys.pose_reached, PoseReached, single_source=True,
                          on_message=on_pose)
-    # the cameras' models before the start: the poses come after it
-    cams.extend(ctx.camera_infos(ids, parse=camera_from_info))
+    cams.extend(ctx.camera_infos(ids, parse=camera_from_info))  # before the poses come
     with lock:
         save()
     if not ctx.wait_for_start():
