@@ -1,4 +1,7 @@
-"""Rerun telemetry for one run: entity paths, timelines, default blueprint, recording per process.
+"""Rerun telemetry for one run: a recording per process, and reading recordings back.
+
+The entity paths and timelines are :mod:`ctr_common.runtime.telemetry_paths`'s and the default
+blueprint :mod:`ctr_common.runtime.telemetry_blueprint`'s; their names are importable from here.
 
 Frames and units
 ----------------
@@ -23,9 +26,9 @@ No global recording is used: each recorder owns an explicit :class:`rerun.Record
 
 Rows are sent in columns
 ------------------------
-A ``rr.log`` call costs about 0.12 ms here, and a control step logs some twenty items: row by
-row that was 3.5 ms a step, more than the reshaping step itself. :meth:`RunRecorder.log_step`
-therefore keeps each entity's rows and sends them as one column chunk
+A control step logs some twenty items, and one ``rr.log`` call each would cost more than the
+step itself (docs/benchmarks.md, "Telemetry"). :meth:`RunRecorder.log_step` therefore keeps
+each entity's rows and sends them as one column chunk
 (``RecordingStream.send_columns``) once the oldest is ``flush_s`` old. Each call sends at
 most ``flush_budget_s`` worth of due entities (at least one), so the cost is spread over the
 following steps instead of landing in one. :meth:`RunRecorder.flush` and
@@ -35,16 +38,14 @@ to ``flush_s`` late, and a process killed with SIGKILL loses up to ``flush_s`` o
 (besides the sink's last batch). Rows no later step sends (a process that logs rarely, or has
 stopped logging) are sent by the recorder's own thread once they are ``2 flush_s`` old.
 
-The SDK keeps about 1 kB per chunk sent until the file is closed (measured: a controller's
-twenty entities at 20 chunks a second grew 11 MB in 50 s, and 2.3 MB at 2 a second): the
-index of the file's chunks, which it writes as the file's footer. ``flush_s`` is therefore 5 s
-by default for a file alone, and 1 s when a live viewer is attached. Even so the controller
-grew 5 MB over a 10 min soak, so the services' recorders also start a new file every
-``segment_s`` (:data:`SEGMENT_S_FILE`, 120 s): ``<name>.rrd``, then ``<name>.part1.rrd``, ...,
-which the launcher merges with the rest (every ``*.rrd`` of the run folder; an in-process
-run's single recording, such as ``ctr study``'s, stays one file). Closing a file
-frees its index (measured: 120 000 chunks grew a stream 26 MB in one file, and at most 9 MB,
-back to 0 at each new file, in files of 10 000).
+The SDK keeps a little memory per chunk sent until the file is closed: the index of the
+file's chunks, which it writes as the file's footer. ``flush_s`` is therefore 5 s by default
+for a file alone (few, large chunks), and 1 s when a live viewer is attached. Closing a file
+frees its index, so the services' recorders also start a new file every ``segment_s``
+(:data:`SEGMENT_S_FILE`, 120 s): ``<name>.rrd``, then ``<name>.part1.rrd``, ..., which the
+launcher merges with the rest (every ``*.rrd`` of the run folder; an in-process run's single
+recording, such as ``ctr study``'s, stays one file). The growth figures behind these
+defaults are in docs/benchmarks.md, "Telemetry".
 
 Reading back
 ------------
@@ -67,8 +68,18 @@ from typing import Any
 
 import numpy as np
 import rerun as rr
-import rerun.blueprint as rrb
 from rerun.chunk import RrdReader
+
+from ctr_common.runtime.telemetry_blueprint import default_blueprint
+from ctr_common.runtime.telemetry_paths import (
+    ENTITY,
+    TIMELINE_SIM_TIME,
+    TIMELINE_TICK,
+    joint_entity,
+    joint_names,
+    scalar_entity,
+    tube_entity,
+)
 
 __all__ = [
     "DEFAULT_MU_SCALE_M",
@@ -91,11 +102,6 @@ __all__ = [
 
 _log = logging.getLogger(__name__)
 
-TIMELINE_TICK = "tick"
-"""Sequence timeline: control step index k."""
-TIMELINE_SIM_TIME = "sim_time"
-"""Duration timeline: step time in s (simulated clock in lockstep, wall clock in realtime)."""
-
 DEFAULT_MU_SCALE_M = 0.01
 """Default length (m) of the largest half-axis of the drawn manipulability ellipsoid."""
 
@@ -109,35 +115,6 @@ chunk index when the file is closed."""
 
 _N_TUBES_DEFAULT = 3
 _DEFAULT_GRPC_URL = "rerun+http://127.0.0.1:9876/proxy"  # where spawn() puts the viewer
-
-ENTITY: Mapping[str, str] = MappingProxyType(
-    {
-        # 3D scene, metres, robot base frame
-        "world": "world",
-        "tip_true": "world/tip/true",  # Points3D: plant truth tip position (m)
-        "tip_measured": "world/tip/measured",  # Points3D: triangulated tip (m)
-        "tip_desired": "world/tip/desired",  # Points3D: setpoint x_d(t) (m)
-        "desired_path": "world/desired_path",  # LineStrips3D, static: whole trajectory (m)
-        "tubes": "world/tubes",  # LineStrips3D per tube: world/tubes/1 .. /n (m)
-        "ume": "world/ume",  # Ellipsoids3D: unified manipulability ellipsoid at the tip
-        # time series
-        "plots": "plots",
-        "tip_error_mm": "plots/tip_error_mm",  # |x - x_d| (mm)
-        "isotropy": "plots/isotropy",  # sigma_min / sigma_max of J (-)
-        "cost": "plots/cost",  # manipulability reshaping cost (-)
-        "margin": "plots/margin",  # stability (snap) margin (-)
-        "joints": "plots/joints",  # plots/joints/beta_i (m), plots/joints/alpha_i (rad)
-        "step_ms": "plots/step_ms",  # control loop step duration (ms)
-        "tip_force_n": "plots/tip_force_n",  # |F| at the tip, springs included (N)
-        # text log: snaps, faults, limits, and skipped bad input
-        "events": "log/events",
-    }
-)
-"""Entity paths of a run (keys are short names, values are Rerun entity paths, no leading ``/``).
-
-Per-tube and per-joint paths are built with :func:`tube_entity` and :func:`joint_entity`:
-``world/tubes/1`` .. ``world/tubes/n`` and ``plots/joints/beta_1`` .. ``plots/joints/alpha_n``.
-"""
 
 _COLOR_TRUE = (40, 180, 60)
 _COLOR_MEASURED = (255, 140, 0)
@@ -158,89 +135,6 @@ _SCALAR_STYLE: Mapping[str, tuple[str, tuple[int, int, int]]] = MappingProxyType
         "tip_force_n": ("tip force [N]", (200, 120, 40)),
     }
 )
-
-
-def tube_entity(i: int) -> str:
-    """Entity path of tube ``i`` (1-based, 1 = innermost) backbone: ``world/tubes/<i>``."""
-    return f"{ENTITY['tubes']}/{i}"
-
-
-def scalar_entity(name: str) -> str:
-    """Entity path of scalar ``name`` (e.g. ``"tip_error_mm"``): ``plots/<name>``."""
-    return f"{ENTITY['plots']}/{name}"
-
-
-def joint_names(n_tubes: int) -> list[str]:
-    """Names of q's components in order: ``beta_1..beta_n`` (m) then ``alpha_1..alpha_n`` (rad)."""
-    return [f"beta_{i}" for i in range(1, n_tubes + 1)] + [
-        f"alpha_{i}" for i in range(1, n_tubes + 1)
-    ]
-
-
-def joint_entity(name: str) -> str:
-    """Entity path of joint ``name`` (``"beta_2"``, ``"alpha_3"``): ``plots/joints/<name>``."""
-    return f"{ENTITY['joints']}/{name}"
-
-
-def _frame(points_m: np.ndarray | None) -> rrb.EyeControls3D | None:
-    """A 3D eye that frames the robot and its path: looking at the middle of the box around
-    the entry point (the base, origin) and ``points_m`` (m, base frame), from a diagonal
-    above, far enough to see the whole box (None without points)."""
-    if points_m is None:
-        return None
-    pts = np.vstack([np.zeros((1, 3)), np.asarray(points_m, dtype=float).reshape(-1, 3)])
-    lo, hi = pts.min(axis=0), pts.max(axis=0)
-    centre = 0.5 * (lo + hi)
-    size = max(float(np.linalg.norm(hi - lo)), 0.05)
-    direction = np.array([1.0, -1.4, 0.8])
-    direction /= np.linalg.norm(direction)
-    return rrb.EyeControls3D(kind=rrb.Eye3DKind.Orbital, position=centre + 1.6 * size * direction,
-                             look_target=centre, eye_up=(0.0, 0.0, 1.0))
-
-
-def _default_blueprint(n_tubes: int, *, camera_ids: Sequence[str] = (),
-                       frame_points_m: np.ndarray | None = None) -> rrb.Blueprint:
-    """3D scene on the left (framed on the robot and its path when ``frame_points_m`` is
-    given), the camera images with their detections under it (``camera_ids``), time series
-    and the event log on the right."""
-    ids = range(1, n_tubes + 1)
-    betas = [f"/{joint_entity(f'beta_{i}')}" for i in ids]
-    alphas = [f"/{joint_entity(f'alpha_{i}')}" for i in ids]
-    scene = rrb.Spatial3DView(origin=f"/{ENTITY['world']}", name="Robot (m, base frame)",
-                              eye_controls=_frame(frame_points_m))
-    if camera_ids:
-        left = rrb.Vertical(scene, rrb.Horizontal(*[
-            rrb.Spatial2DView(origin=f"/cameras/{c}", name=f"Camera {c}") for c in camera_ids
-        ]), row_shares=[3, 1])
-    else:
-        left = scene
-    series = rrb.Vertical(
-        rrb.Horizontal(
-            rrb.TimeSeriesView(origin=f"/{ENTITY['tip_error_mm']}", name="Tip error (mm)"),
-            rrb.TimeSeriesView(origin=f"/{ENTITY['tip_force_n']}", name="Tip force (N)"),
-        ),
-        rrb.Horizontal(
-            rrb.TimeSeriesView(origin=f"/{ENTITY['isotropy']}", name="Isotropy index"),
-            rrb.TimeSeriesView(origin=f"/{ENTITY['cost']}", name="Cost"),
-            rrb.TimeSeriesView(origin=f"/{ENTITY['margin']}", name="Stability margin"),
-        ),
-        rrb.Horizontal(
-            rrb.TimeSeriesView(
-                origin=f"/{ENTITY['joints']}", contents=betas, name="Tube base beta (m)"
-            ),
-            rrb.TimeSeriesView(
-                origin=f"/{ENTITY['joints']}", contents=alphas, name="Tube rotation alpha (rad)"
-            ),
-        ),
-        rrb.Horizontal(
-            rrb.TimeSeriesView(origin=f"/{ENTITY['step_ms']}", name="Loop step (ms)"),
-            rrb.TextLogView(origin=f"/{ENTITY['events']}", name="Events"),
-        ),
-    )
-    return rrb.Blueprint(
-        rrb.Horizontal(left, series, column_shares=[3, 2]),
-        collapse_panels=False,
-    )
 
 
 def _as_point(value: Any) -> np.ndarray | None:
@@ -403,8 +297,8 @@ class RunRecorder:
         Also spawn a local Rerun viewer (port 9876) and stream to it.
     viewer_url:
         Also stream to a running viewer, e.g. ``"rerun+http://127.0.0.1:9876/proxy"``. An
-        unreachable viewer costs ~5 s here and ~10 s in :meth:`close` (logged, not raised);
-        the file is complete either way.
+        unreachable viewer delays the start and :meth:`close` by seconds (logged, not raised;
+        docs/benchmarks.md, "Telemetry"); the file is complete either way.
     send_blueprint:
         Send the default blueprint (give False in all but one process of a multi-process run).
     flush_s:
@@ -482,7 +376,7 @@ class RunRecorder:
             sinks.append(rr.GrpcSink(_DEFAULT_GRPC_URL))
         if viewer_url is not None and not (spawn_viewer and viewer_url == _DEFAULT_GRPC_URL):
             sinks.append(rr.GrpcSink(viewer_url))
-        blueprint = (_default_blueprint(self._n_tubes_bp, camera_ids=self._camera_ids)
+        blueprint = (default_blueprint(self._n_tubes_bp, camera_ids=self._camera_ids)
                      if send_blueprint else None)
         self.rec.set_sinks(*sinks, default_blueprint=blueprint)
         self._log_styles()
@@ -559,7 +453,7 @@ class RunRecorder:
                 ),
             )
             if self._send_blueprint:  # now the scene's extent is known: frame it
-                self._safe("blueprint", lambda: self.rec.send_blueprint(_default_blueprint(
+                self._safe("blueprint", lambda: self.rec.send_blueprint(default_blueprint(
                     self._n_tubes_bp, camera_ids=self._camera_ids, frame_points_m=pts)))
 
     def log_camera_frame(self, camera_id: str, tick: int, image_bgr: np.ndarray,
@@ -569,9 +463,8 @@ class RunRecorder:
         at ``jpeg_quality`` (1-100), on the ``tick`` timeline, with the detected marker
         (pixels of the full frame) if there is one. Returns the bytes recorded.
 
-        Frames are kept and sent in columns like a step's rows: one chunk per frame made a
-        camera's recording keep ~1 kB per frame in memory until the file closed (5 MB over a
-        10 min soak at 4.75 frames/s)."""
+        Frames are kept and sent in columns like a step's rows, not one chunk per frame: the
+        SDK keeps memory per chunk until the file closes (docs/benchmarks.md, "Telemetry")."""
         import cv2  # only the camera services log frames: the others need not load OpenCV
 
         self._check_open()
@@ -798,8 +691,8 @@ class RunRecorder:
     def _next_segment(self, now: float) -> None:
         """Go on in a new file; the SDK closes the old one (its footer written, its chunk
         index freed). From the sender thread, under the recorder's lock, so that no file is
-        started after :meth:`close` (a swap took 0.6 ms median, 1.3 ms at most, here: a step
-        that logs meanwhile waits that long, once every ``segment_s``)."""
+        started after :meth:`close`; a step that logs meanwhile waits for the swap, once every
+        ``segment_s`` (docs/benchmarks.md, "Telemetry")."""
         path = self.path.with_name(f"{self.path.stem}.part{len(self.paths)}.rrd")
         try:
             self.rec.set_sinks(rr.FileSink(str(path)))
