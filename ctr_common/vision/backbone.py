@@ -237,11 +237,9 @@ def match_epipolar(cam_a: CameraModel, line_a: np.ndarray, cam_b: CameraModel,
 
 
 # A view's centreline must end at the tip marker: within this many pixels of the disc cut out
-# around it. A whole robot's line ends 0-6 px from it. One that ends farther misses part of
-# the robot (50 px: about 13 mm at the simulated rig's 3.9 px/mm), and its arc-length
-# fractions then match the other view's line at the wrong crossings of the epipolar lines:
-# on the simulated rig, 3 of the 4 views beyond 50 px gave points 2.8-5.9 mm from the
-# backbone on average, where whole views give about 1 mm (README, model calibration).
+# around it (about 13 mm at the simulated rig's 3.9 px/mm). A line that ends farther misses
+# part of the robot, and its arc-length fractions then match the other view's line at the
+# wrong crossings of the epipolar lines (docs/benchmarks.md, "Vision").
 MAX_SHORT_PX = 50.0
 
 
