@@ -373,7 +373,7 @@ class ControllerStatus(Message):
 
     ``state``: a :class:`ControllerState`; ``limited``: one human-readable reason per limit
     applied to the command, and ``limit_kinds`` the kind of each
-    (:class:`ctr_common.control.limits.LimitKind` values: ``joint_limit``, ``speed``, ...).
+    (the control layer's ``limits.LimitKind`` values: ``joint_limit``, ``speed``, ...).
     """
 
     SCHEMA: ClassVar[str] = "ctr.controller_status"

@@ -153,7 +153,7 @@ class Context:
             The camera ids, in the order of the result.
         parse : callable, optional
             ``parse(camera_id, info)`` turns a camera's :class:`CameraInfo` into what the
-            caller needs (e.g. :func:`ctr_common.vision.camera.camera_from_info`); a
+            caller needs (e.g. the vision layer's ``camera.camera_from_info``); a
             ValueError from it rejects that answer (logged) and the camera is asked again.
             None: the messages themselves.
         timeout_s : float

@@ -1,8 +1,8 @@
 """A control step's batches of solves spread over the model workers on the bus.
 
 :class:`WorkerPool` is a row solver (:class:`ctr_common.model.kinematics.RowSolver`): the
-controller's steering (:class:`ctr_common.control.steering.Steering`, which this module does
-not import) hands it the batches of one step (rows to solve for their tips, or for their tips
+controller's steering (the control layer's ``steering.Steering``, which this module does not
+import) hands it the batches of one step (rows to solve for their tips, or for their tips
 with J and C), and it sends each live model worker (found by its liveliness token
 ``alive/model_worker/<name>``) a share as a ``model/<name>/solve`` query. A share whose
 worker dies or times out is re-sent to another worker, and solved here as a last resort; a
