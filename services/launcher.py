@@ -39,7 +39,7 @@ from ctr_common.sim.run_log import RunCollector, driver_faults, save_run_log, su
 # exit codes of ``ctr launch`` (docs/architecture.md, "Exit codes")
 EXIT_OK = 0          # every planned step ran; no FAULT, no watchdog hold
 EXIT_FAILED = 1      # a service died, a FAULT (controller or driver), a timeout
-# 2: bad deploy file, argument or run folder (services/cli.py, before a run starts)
+EXIT_BAD_INPUT = 2   # bad deploy file, argument or run folder (services/cli.py, before a run)
 EXIT_DEGRADED = 3    # stopped early, or more deadline misses than the deploy allows
 EXIT_INTERRUPTED = 130
 
@@ -631,7 +631,7 @@ def run_trials_through(deploy: DeployConfig, trials, robot, run_dir: Path, *,
         # what the services will read is what the launcher checks
         launcher = Launcher(load_deploy(path), folder, str(path), status_line=False)
         rc, res = launcher.run(spec.run.duration_s)
-        if launcher.interrupted or rc == 130:  # Ctrl-C / SIGTERM ends the experiment
+        if launcher.interrupted or rc == EXIT_INTERRUPTED:  # Ctrl-C / SIGTERM ends it all
             raise KeyboardInterrupt(f"stopped during trial {trial.name}")
         if spec.run.recording:
             try:
@@ -640,7 +640,8 @@ def run_trials_through(deploy: DeployConfig, trials, robot, run_dir: Path, *,
                 print(f"{trial.name}: could not merge the recordings: {exc}", file=sys.stderr)
         log = launcher.log or {}
         # a run that did every step is complete, even if degraded (deadline misses: exit 3)
-        if res.get("steps_run", 0) < res.get("steps_planned", 0) or rc in (1, 2):
+        if (res.get("steps_run", 0) < res.get("steps_planned", 0)
+                or rc in (EXIT_FAILED, EXIT_BAD_INPUT)):
             log["stopped"] = log.get("stopped") or res.get("message") or f"launch exit {rc}"
         logs[trial.name] = log
         if progress:
