@@ -142,8 +142,9 @@ class Context:
         return Inbox(self.session, key, kind,
                      guard=SenderGuard(self.run_id, single_source=single_source), **kw)
 
-    def camera_infos(self, ids: list[str], parse: Callable[[str, CameraInfo], object] | None
-                     = None, timeout_s: float = CAMERA_INFO_TIMEOUT_S) -> list:
+    def camera_infos(self, ids: list[str],
+                     parse: Callable[[str, CameraInfo], object] | None = None,
+                     timeout_s: float = CAMERA_INFO_TIMEOUT_S) -> list:
         """What each camera of ``ids`` serves on ``camera/<id>/info``, asked until all have
         answered.
 
