@@ -22,6 +22,14 @@ import numpy as np
 from ctr_common.vision.camera import CameraModel
 from ctr_common.vision.render import render_frame
 
+DEFAULT_WIDTH_PX, DEFAULT_HEIGHT_PX = 1920, 1080  # the paper's cameras: 1080p
+DEFAULT_FPS = 30.0  # frames/s, the paper's cameras
+DEFAULT_NOISE_STD = 2.0  # grey levels of a rendered frame's sensor noise
+#: a rendered frame's noise seed is seed * SEED_STRIDE + frame: two sources with different
+#: seeds never draw the same noise in runs of fewer frames than this
+SEED_STRIDE = 1_000_003
+CAPTURE_JOIN_S = 2.0  # s: for a device's capture thread to end at close()
+
 
 def put_newest(q: queue.Queue, item: Any) -> None:
     """Put into a 1-slot queue, dropping the older item: a consumer takes the newest frame."""
@@ -81,8 +89,9 @@ class DeviceSource(FrameSource):
     are ``t_start + seq / fps``; ``loop`` replays it.
     """
 
-    def __init__(self, camera_id: str, device: int | str, width: int = 1920, height: int = 1080,
-                 fps: float = 30.0, latency_s: float = 0.0, fourcc: str = "MJPG",
+    def __init__(self, camera_id: str, device: int | str, width: int = DEFAULT_WIDTH_PX,
+                 height: int = DEFAULT_HEIGHT_PX, fps: float = DEFAULT_FPS,
+                 latency_s: float = 0.0, fourcc: str = "MJPG",
                  loop: bool = False, clock: Any = None):
         self.camera_id = str(camera_id)
         self._clock = clock or time.monotonic
@@ -163,7 +172,7 @@ class DeviceSource(FrameSource):
     def close(self) -> None:
         self._stop.set()
         if self._thread.is_alive():
-            self._thread.join(timeout=2.0)
+            self._thread.join(timeout=CAPTURE_JOIN_S)
         self._cap.release()
 
 
@@ -179,8 +188,8 @@ class RenderedSource(FrameSource):
     frame at once (lockstep).
     """
 
-    def __init__(self, camera_id: str, camera: CameraModel, scene: Any, fps: float = 30.0,
-                 phase_s: float = 0.0, noise_std: float = 2.0, seed: int = 0,
+    def __init__(self, camera_id: str, camera: CameraModel, scene: Any, fps: float = DEFAULT_FPS,
+                 phase_s: float = 0.0, noise_std: float = DEFAULT_NOISE_STD, seed: int = 0,
                  clock: Any = None, **render_kwargs: Any):
         self.camera_id = str(camera_id)
         self.camera = camera
@@ -201,7 +210,7 @@ class RenderedSource(FrameSource):
         t = self._t0 + self.phase_s + seq / self.fps
         kwargs = {**self.render_kwargs, **self.scene(t)}
         image = render_frame(self.camera, noise_std=self.noise_std,
-                             rng=self.seed * 1_000_003 + seq, **kwargs)
+                             rng=self.seed * SEED_STRIDE + seq, **kwargs)
         self._latest = Frame(self.camera_id, seq, t, image)
         return self._latest
 
@@ -232,8 +241,10 @@ class RenderedSource(FrameSource):
 def _device_from_config(cfg: dict[str, Any], camera: CameraModel, scene: Any) -> FrameSource:
     _check_keys(cfg, {"type", "device", "width", "height", "fps", "latency_s", "fourcc",
                       "loop"}, {"device"})
-    return DeviceSource(camera.camera_id, cfg["device"], int(cfg.get("width", 1920)),
-                        int(cfg.get("height", 1080)), float(cfg.get("fps", 30.0)),
+    return DeviceSource(camera.camera_id, cfg["device"],
+                        int(cfg.get("width", DEFAULT_WIDTH_PX)),
+                        int(cfg.get("height", DEFAULT_HEIGHT_PX)),
+                        float(cfg.get("fps", DEFAULT_FPS)),
                         float(cfg.get("latency_s", 0.0)), str(cfg.get("fourcc", "MJPG")),
                         bool(cfg.get("loop", False)))
 
@@ -243,8 +254,9 @@ def _rendered_from_config(cfg: dict[str, Any], camera: CameraModel, scene: Any) 
     if scene is None:
         raise SourceConfigError(f"camera {camera.camera_id}: a rendered source needs a scene "
                                 "(the plant's truth)")
-    return RenderedSource(camera.camera_id, camera, scene, float(cfg.get("fps", 30.0)),
-                          float(cfg.get("phase_s", 0.0)), float(cfg.get("noise_std", 2.0)),
+    return RenderedSource(camera.camera_id, camera, scene, float(cfg.get("fps", DEFAULT_FPS)),
+                          float(cfg.get("phase_s", 0.0)),
+                          float(cfg.get("noise_std", DEFAULT_NOISE_STD)),
                           int(cfg.get("seed", 0)))
 
 
