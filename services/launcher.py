@@ -28,8 +28,9 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
+from ctr_common.app.compose import check_deploy, pose_schedule
 from ctr_common.runtime.bus import BusConfig, Sender, live_names, open_session, service_bus
-from ctr_common.runtime.config import SERVICES, DeployConfig, check_against_robot, load_deploy
+from ctr_common.runtime.config import SERVICES, DeployConfig, load_deploy
 from ctr_common.runtime.keys import Keys
 from ctr_common.runtime.messages import Message, RunControl
 from ctr_common.runtime.security import RunSecrets
@@ -84,7 +85,7 @@ class Launcher:
         self.deploy = deploy
         self.run_dir = run_dir
         self.deploy_path = deploy_path
-        self.robot, self.q0 = check_against_robot(deploy)
+        self.robot, self.q0 = check_deploy(deploy)
         self.run_id = uuid.uuid4().hex
         self.keys = Keys(deploy.run.robot_key, self.run_id)
         self.children: list[Child] = []
@@ -560,7 +561,7 @@ def collection_deploy(base: DeployConfig, count: int, seed: int,
                    controller=replace(base.controller, task="poses"),
                    poses=replace(base.poses, count=count, seed=seed),
                    services=replace(base.services, start=start))
-    sched = spec.pose_schedule()
+    sched = pose_schedule(spec)
     return replace(spec, run=replace(spec.run, duration_s=sched.duration_s,
                                      mode=mode or base.run.mode), source="<collect>")
 
