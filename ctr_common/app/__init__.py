@@ -1,0 +1,2 @@
+"""Composition: the pieces that make a run from a deploy file, above control, sim, vision and
+runtime."""
