@@ -220,12 +220,25 @@ class CameraLoop:
 
     def take_shape(self, image: np.ndarray, frame_no: int, tick: int, t_capture: float
                    ) -> CameraCentreline | None:
-        """The centreline for the pending pose, from a frame taken while it is held, published;
-        None when there is none to take.
+        """The centreline for the pending pose, from a frame taken while it is held.
 
         lockstep: a tick after its announcement, up to its end; realtime: the first frame
         captured after the announcement arrived and before the hold ends. A pose with no such
         frame is dropped, since a later frame would show the robot on its way to the next.
+
+        Parameters
+        ----------
+        image : np.ndarray
+            The frame (BGR).
+        frame_no, tick : int
+            Its number, and the plant tick it shows (lockstep) or came after (realtime).
+        t_capture : float
+            When it was captured (monotonic s; lockstep: simulated s).
+
+        Returns
+        -------
+        CameraCentreline or None
+            The centreline published (pixels of the full frame), or None when none is due.
         """
         with self._lock:
             req, since, until = self.pending, self.announced_at, self.held_until
@@ -274,8 +287,23 @@ class CameraLoop:
     def analyse(self, image: np.ndarray, frame_no: int, tick: int, t_capture: float
                 ) -> CameraDetection:
         """One frame: FROZEN if it repeats, else the held pose's shape (if due), the marker's
-        detection, published, and the frame recorded every ``record_every_n``. Returns the
-        detection (``centroid_px`` NaN when there is no marker)."""
+        detection, published, and the frame recorded every ``record_every_n``.
+
+        Parameters
+        ----------
+        image : np.ndarray
+            The frame (BGR).
+        frame_no, tick : int
+            Its number, and the plant tick it shows (lockstep) or came after (realtime).
+        t_capture : float
+            When it was captured (monotonic s; lockstep: simulated s).
+
+        Returns
+        -------
+        CameraDetection
+            The detection published (``centroid_px``: pixels of the full frame, NaN when
+            there is no marker).
+        """
         cfg = self.cfg
         if self.watch_freeze and self.freeze.update(image):
             # its detections would look fine and never move

@@ -46,8 +46,8 @@ from ctr_common.runtime.states import ControllerState, DriverState
 __all__ = [
     "LOCKSTEP_WAIT_S", "POSE_TOL_M", "POSE_TOL_RAD", "SLOW_STEP_FRACTION", "BusSink",
     "ControllerLoop", "ControllerSink", "Fault", "Hold", "Inputs", "LockstepInputs", "Outcome",
-    "Plan", "Poses", "RealtimeInputs", "RecordedStep", "Skip", "TickOutput", "TickTime",
-    "Tracking",
+    "Plan", "Poses", "Reading", "RealtimeInputs", "RecordedStep", "Skip", "TickOutput",
+    "TickTime", "Tracking",
 ]
 
 #: lockstep: a stage that has not answered tick k within this long (s) is gone, not slow
@@ -159,8 +159,20 @@ class LockstepInputs:
         return None
 
     def read(self, when: TickTime) -> Reading:
-        """The inputs of tick ``when.k``, a :class:`Hold` on a tip the cameras could not give,
-        or a :class:`Fault` (not announced) when one did not come within ``wait_s``."""
+        """Wait for tick ``when.k``'s inputs.
+
+        Parameters
+        ----------
+        when : TickTime
+            The tick.
+
+        Returns
+        -------
+        Inputs, Hold or Fault
+            The inputs; a :class:`Hold` on a tip the cameras could not give (unless the tip is
+            optional: then inputs without one); a :class:`Fault`, not announced, when one did
+            not come within ``wait_s``.
+        """
         k = when.k
         js = self.joints.wait(lambda m, k=k: m.tick >= k - 1, self.wait_s)
         js_recv = self.joints.received_at
@@ -209,18 +221,35 @@ class RealtimeInputs:
         self.blind_since: float | None = None  # when the tip went stale (monotonic s)
 
     def first_inputs(self) -> str | None:
-        """Wait until a tip and a joint state have come (tick 0 is due once both are in): None,
-        the name of the one that did not come within ``first_timeout_s``, or "" if stopped."""
+        """Wait until a tip and a joint state have come (tick 0 is due once both are in).
+
+        Returns
+        -------
+        str or None
+            None when both came; why not when one did not come within ``first_timeout_s``;
+            "" when stopped first.
+        """
         t0 = self.now()
         missing = wait_first({"tip measurement": self.tips, "joint state": self.joints},
                              self.first_timeout_s, self.stop)
         if missing is None:
             self.log.info("inputs live %.0f ms after the start", 1e3 * (self.now() - t0))
-        return missing
+            return None
+        return missing and f"no {missing} within {self.first_timeout_s:.0f} s of the start"
 
     def read(self, when: TickTime) -> Reading:
-        """The inputs of tick ``when.k``, or a :class:`Skip`, :class:`Hold` or :class:`Fault`
-        (policies in the class docstring)."""
+        """The newest inputs for tick ``when.k`` (policies in the class docstring).
+
+        Parameters
+        ----------
+        when : TickTime
+            The tick.
+
+        Returns
+        -------
+        Inputs, Skip, Hold or Fault
+            The inputs (with their arrival times, monotonic s), or why there are none.
+        """
         meas, recv = self.tips.fresh_with_arrival(self.max_age_s)
         js, js_recv = self.joints.fresh_with_arrival(self.max_age_s)
         if js is not None and meas is None and self.tip_optional:
@@ -373,8 +402,25 @@ class Tracking:
 
     def plan(self, k: int, inp: Inputs, last: JointCommand | None, last_sent: float,
              sink: ControllerSink) -> Plan | Fault:
-        """The law's command for tick k from the set-point rule, or a :class:`Fault` on a
-        :class:`~ctr_common.control.laws.ControlStop`."""
+        """The law's command for tick ``k``, integrated from the set-point rule's start.
+
+        Parameters
+        ----------
+        k : int
+            The tick.
+        inp : Inputs
+            Its joint state and tip measurement (m, base frame).
+        last : JointCommand or None
+            The newest command sent, and ``last_sent`` when (monotonic s): ``set_point``.
+        sink : ControllerSink
+            Unused (the tracking task announces nothing).
+
+        Returns
+        -------
+        Plan or Fault
+            The command (m, rad) with ``held_ms``; a :class:`Fault` on a
+            :class:`~ctr_common.control.laws.ControlStop`.
+        """
         js, meas, when = inp.js, inp.meas, inp.when
         xd, xd_dot = self.trajectory.at(when.t)
         t0 = time.perf_counter()
@@ -393,7 +439,8 @@ class Tracking:
         return Plan(t0, cmd, detail=(xd, rep))
 
     def outcome(self, k: int, inp: Inputs, plan: Plan) -> Outcome:
-        """The step's report from the Steering step's."""
+        """The step's report (:class:`Outcome`) from the Steering step's, once the command
+        is out: desired and measured tip (m, base frame), mu, isotropies, cost, limits."""
         xd, rep = plan.detail
         return Outcome(
             x_desired=xd, x_measured=inp.meas.tip, meas_tick=inp.meas.tick, error_m=rep.error_m,
@@ -465,8 +512,24 @@ class Poses:
 
     def plan(self, k: int, inp: Inputs, last: JointCommand | None, last_sent: float,
              sink: ControllerSink) -> Plan:
-        """The schedule's next row made safe (eq. 17, tip order, the driver's clearance); the
-        poses it announces go out through ``sink`` before the command."""
+        """The schedule's next row made safe (eq. 17, tip order, the driver's clearance).
+
+        Parameters
+        ----------
+        k : int
+            The tick.
+        inp : Inputs
+            Its joint state (the tip, if any, only for the report).
+        last, last_sent :
+            Unused (the schedule does not integrate).
+        sink : ControllerSink
+            The poses announced go out through it, before the command.
+
+        Returns
+        -------
+        Plan
+            The command (m, rad), the poses announced and the limits applied.
+        """
         t0 = time.perf_counter()
         js, meas, t = inp.js, inp.meas, inp.when.t
         p = self.progress
@@ -481,8 +544,9 @@ class Poses:
         return Plan(t0, cmd, announced, detail=[*events, *inside])
 
     def outcome(self, k: int, inp: Inputs, plan: Plan) -> Outcome:
-        """The model's tip at the measured joints against the measured tip: solved after the
-        command is out (for the report only)."""
+        """The step's report (:class:`Outcome`): the nominal model's tip at the measured
+        joints (m, base frame; NaN when it does not converge) against the measured tip, solved
+        after the command is out (for the report only)."""
         sol = solve_with_springs(self.model, inp.js.q, self.springs, self.guess)
         self.guess = sol.guess if sol.converged else None
         x_model = sol.tip if sol.converged else np.full(3, np.nan)
@@ -648,22 +712,32 @@ class ControllerLoop:
         return TickTime(k, c.time_of(k), c.wall_of(k), c.due_monotonic(k), free)
 
     def run(self, ticks: int) -> int:
-        """Run ticks 0 .. ``ticks`` - 1 (or until ``stop``): 0, or 1 on a fault.
+        """Run ticks 0 .. ``ticks`` - 1, or until ``stop``.
 
         The desired path is recorded, tick 0 waits for the first inputs (realtime), then each
-        tick is asked of the clock: ticks it is already too late for count as missed. Returns
-        with :attr:`ticks_done` and :attr:`misses` set; the DONE status is :meth:`done`'s.
+        tick is asked of the clock: ticks it is already too late for count as missed.
+
+        Parameters
+        ----------
+        ticks : int
+            The run's number of control periods.
+
+        Returns
+        -------
+        int
+            0, or 1 when the loop ended on a fault (its FAULT status sent, unless a lockstep
+            stage was lost). :attr:`ticks_done` and :attr:`misses` are set; the DONE status is
+            :meth:`done`'s.
         """
         path = self.task.path(self.clock, ticks)
         if path is not None:
             self.sink.path(path)
-        missing = self.reader.first_inputs()
-        if missing:
-            reason = f"no {missing} within {self.reader.first_timeout_s:.0f} s of the start"
-            self.log.error("controller stopped: %s", reason)
-            self.sink.status(ControllerStatus.without_step(ControllerState.FAULT, reason,
+        why = self.reader.first_inputs()
+        if why:
+            self.log.error("controller stopped: %s", why)
+            self.sink.status(ControllerStatus.without_step(ControllerState.FAULT, why,
                                                            tick=0, t_sim=0.0))
-        if missing is not None:
+        if why is not None:  # (stopped first: "")
             return 1
         self.clock.start()
         k = 0
@@ -685,8 +759,20 @@ class ControllerLoop:
         return 0
 
     def done(self, ticks: int, note: str) -> ControllerStatus:
-        """Publish the DONE status: the steps run of ``ticks``, the deadline misses, and
-        ``note`` (the service's figures), at the tick the loop stopped."""
+        """Publish the DONE status at the tick the loop stopped.
+
+        Parameters
+        ----------
+        ticks : int
+            The ticks planned (as given to :meth:`run`).
+        note : str
+            The service's figures, after the steps run and the deadline misses.
+
+        Returns
+        -------
+        ControllerStatus
+            The status sent.
+        """
         k = self.ticks_done
         early = "" if k >= ticks else " (stopped early: the run was stopped)"
         st = ControllerStatus.without_step(
