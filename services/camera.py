@@ -23,8 +23,9 @@ import cv2
 from ctr_common.app.camera_loop import BusCameraSink, CameraLoop, calibrated_model
 from ctr_common.runtime.messages import CameraInfo, PlantTruth, PoseReached, encode
 from ctr_common.runtime.service import Context, main
-from ctr_common.vision.camera import make_source, rig_camera, save_camera
+from ctr_common.vision.camera import rig_camera, save_camera
 from ctr_common.vision.detect import DetectorConfig, MarkerDetector
+from ctr_common.vision.sources import make_source
 
 
 def run(ctx: Context) -> int:

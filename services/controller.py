@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import sys
 
+from ctr_common.app.compose import desired_trajectory, pose_schedule
 from ctr_common.app.controller_loop import (
     BusSink,
     ControllerLoop,
@@ -23,14 +24,16 @@ from ctr_common.app.controller_loop import (
     RealtimeInputs,
     Tracking,
 )
-from ctr_common.control.laws import ControlGains
 from ctr_common.control.steering import Steering, SteeringConfig
-from ctr_common.control.worker_pool import WorkerPool
 from ctr_common.model.mechanics import Model
 from ctr_common.runtime.clock import make_clock
 from ctr_common.runtime.config import DeployConfig
 from ctr_common.runtime.messages import JointState, TipMeasurement, TipUnavailable
-from ctr_common.runtime.service import Context, main
+from ctr_common.runtime.service import Context, ServiceSpec, main
+from ctr_common.runtime.worker_pool import WorkerPool
+
+#: its recording sends the run's blueprint (runtime.service.ServiceSpec)
+SERVICE = ServiceSpec("controller", blueprint=True)
 
 #: s after the DONE status before the inboxes close: the launcher takes the last status
 DONE_LINGER_S = 2.0
@@ -39,26 +42,17 @@ DONE_LINGER_S = 2.0
 def _steering_config(deploy: DeployConfig) -> SteeringConfig:
     """The Steering settings of a deploy file (``[controller]``, the period, the driver's
     clearance: the driver then never clamps)."""
-    cfg = deploy.controller
-    return SteeringConfig(
-        law=cfg.law, period_s=deploy.run.control_period_s,
-        gains=ControlGains(K=cfg.K, upsilon=cfg.upsilon, dls_lambda=cfg.dls_lambda),
-        max_speed_beta_m_s=cfg.max_speed_beta_m_s,
-        max_speed_alpha_rad_s=cfg.max_speed_alpha_rad_s, min_margin=cfg.min_margin,
-        clearance_m=deploy.motor_driver.clearance_m,
-        metric=cfg.metric,
-        force_direction=tuple(cfg.force_direction) if cfg.force_direction else None,
-        nu=cfg.nu, stiffness_n_per_m=cfg.stiffness_n_per_m, kinematics=cfg.kinematics,
-        gradient=cfg.gradient)
+    return SteeringConfig.from_table(deploy.controller, period_s=deploy.run.control_period_s,
+                                     clearance_m=deploy.motor_driver.clearance_m)
 
 
 def _task(ctx: Context, model: Model, steering: Steering) -> Tracking | Poses:
     """The deploy's task: tracking its trajectory, or through its pose schedule."""
     period = ctx.deploy.run.control_period_s
-    traj = ctx.deploy.desired_trajectory(ctx.robot, ctx.q0)
+    traj = desired_trajectory(ctx.deploy, ctx.robot, ctx.q0)
     if ctx.deploy.controller.task != "poses":
         return Tracking(steering, traj, period)
-    poses = ctx.deploy.pose_schedule(ctx.robot, ctx.q0)
+    poses = pose_schedule(ctx.deploy, ctx.robot, ctx.q0)
     for i, why in poses.skipped.items():
         ctx.log.warning("pose %d skipped: %s", i, why)
     return Poses(poses, model, ctx.robot, ctx.deploy.plant.springs,
@@ -109,4 +103,4 @@ def run(ctx: Context) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main("controller", run))
+    sys.exit(main(SERVICE, run))

@@ -30,9 +30,9 @@ from ctr_common.runtime.messages import (
 )
 from ctr_common.vision.backbone import view_centreline
 from ctr_common.vision.calibrate import startup_extrinsics
-from ctr_common.vision.camera import RenderedSource, put_newest
 from ctr_common.vision.freeze import FreezeWatch
 from ctr_common.vision.render import MARKER_BGR, render_frame
+from ctr_common.vision.sources import RenderedSource, put_newest
 
 __all__ = ["BusCameraSink", "CameraLoop", "CameraSink", "calibrated_model", "frame_seed"]
 
