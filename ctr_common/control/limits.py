@@ -118,8 +118,8 @@ def _project_polytope(c: np.ndarray, A: np.ndarray, b: np.ndarray) -> np.ndarray
     active constraints (at most ``dim`` of them); project onto all those faces at once
     (:func:`_faces`) and keep the nearest feasible candidate (every candidate is a feasible
     point no nearer than the projection, so the nearest is the projection). ``None`` if none
-    is feasible (empty polytope). (Enumerated one solve at a time, this took ~2 ms, in 1 of 5
-    steps of the study's circle.)
+    is feasible (empty polytope). All faces are solved together rather than one at a time,
+    for speed (docs/benchmarks.md, "Control").
     """
     tol = 1e-14
     M, P = _faces(A)

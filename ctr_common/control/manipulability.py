@@ -514,7 +514,7 @@ def ume_derivative(
     ``dq`` is a scalar or shape (m,), in m for beta and rad for alpha (along e_k); a row pair
     that is not ``2 dq_k d_k`` apart raises ValueError. ``check=False`` skips these checks
     (shapes, finiteness, the pairs' spacing) for a caller that built the inputs itself from
-    checked ones, as a control step does (they cost ~50 us, 20x the arithmetic); ``dq`` must
+    checked ones, as a control step does (the checks cost more than the arithmetic); ``dq`` must
     then have shape (m,).
     """
     if not check:

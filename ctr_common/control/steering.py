@@ -67,10 +67,9 @@ PAPER_METRIC = "si"
 #: the cost is evaluated at mu + MU_FLOOR (tr(mu) / 3) I (docs/model.md §5)
 MU_FLOOR = 1e-6
 #: half-step of the central differences along a unit null-space direction (m and rad mixed).
-#: J and C are exact (analytic), so a small step costs no accuracy. Forward differences (half
-#: the rows) were tried and dropped: near the joint limits the cost is so stiff (gradients up
-#: to 1e6) that their truncation error reached 44 %, and the study circle's RMSE went from
-#: 0.94 to 5.0 mm
+#: J and C are exact (analytic), so a small step costs no accuracy; central, not forward,
+#: differences, because near the joint limits the cost is too stiff for a one-sided
+#: difference (docs/benchmarks.md, "Control")
 NULL_SPACE_STEP = 2e-5
 
 @dataclass(frozen=True)
@@ -254,9 +253,8 @@ class Steering:
     def prime(self, q0) -> bool:
         """Run one step at q0 towards q0's own tip and forget it, before the first real step:
         that step then starts warm (its solve is a Newton step from q0's equilibrium, not a
-        continuation from the aligned configuration) with every compiled kernel loaded.
-        Measured: the first realtime step took 163 ms unprimed (16 ticks of a 10 ms loop),
-        55 ms with only the model primed, 6.5 ms primed. The desired ellipsoid is still sized
+        continuation from the aligned configuration) with every compiled kernel loaded
+        (docs/benchmarks.md, "Control"). The desired ellipsoid is still sized
         by the first real step. Returns False (and primes nothing) where that step would
         stop: the first real step then reports why."""
         q0 = np.asarray(q0, dtype=float)

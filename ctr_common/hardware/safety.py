@@ -33,11 +33,11 @@ position in FAULT until it is explicitly reset. The rules, all in :class:`Driver
   (``dt / (due - now + dt)``). A stream of commands then moves the set-point at the
   stream's own speed, with no stop at each target, as long as stopping from that speed takes
   about a pass (``v <~ a dt``: 10 mm/s and 0.5 rad/s at 5 ms passes); a faster stream still
-  slows before each target, without stopping. Without the pace, each command was reached at
-  the acceleration limit and the set-point stood still until the next (pulses of 2-3x the
-  commanded speed at 20 Hz). A pass that comes after the next command was due is not paced:
-  the target is reached as fast as the limits allow. In lockstep a pass covers a whole
-  control period (no pace), and a command within the controller's speeds is reached in it.
+  slows before each target, without stopping (without the pace, the set-point would move in
+  pulses: docs/benchmarks.md, "Motor driver"). A pass that comes after the next command was
+  due is not paced: the target is reached as fast as the limits allow. In lockstep a pass
+  covers a whole control period (no pace), and a command within the controller's speeds is
+  reached in it.
 * **Reach.** A command farther from the current set-point, in any joint, than the speed limits
   cover in the watchdog time (``cap * watchdog_s``, 1 % tolerance) is no set-point a
   controller integrating from the driver's set-point can send: refused, FAULT. So are

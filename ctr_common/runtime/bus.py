@@ -1,6 +1,6 @@
 """Zenoh plumbing: sessions from config, the key space, typed inboxes, liveliness, queries.
 
-Facts this is built on (docs/architecture.md, measured here): loopback has no multicast, so every
+Facts this is built on (docs/architecture.md): loopback has no multicast, so every
 session gets explicit endpoints and multicast scouting is off unless asked for; one session
 listens (the launcher's, or a router) and the others connect. Queryables on one key all get
 every query, so work is split by the requester across per-worker keys found through

@@ -8,10 +8,8 @@ The JSON header carries ``schema`` (message type), ``v`` (its version), the scal
 (the base's ``seq``, ``stamp``, ``mono``, ``host``, ``run_id``, ``source`` among them) and a
 table of ``arrays`` (name, dtype, shape, offset); the arrays follow as raw little-endian
 bytes. Small control messages stay readable in a packet dump, and the 234-row solve batches
-of the controller travel without text conversion (``benchmarks/bench_messages.py``: a
-234-row solve request is 26.8 kB instead of 68.5 kB of JSON and encodes plus decodes in
-0.13 ms instead of 2.7 ms; a small control message costs 28 us with full validation, against
-10 us for unvalidated JSON).
+of the controller travel without text conversion (sizes and costs: docs/benchmarks.md,
+"Messages").
 
 Decoding validates everything: magic, format, schema and version, required fields and their
 types, array dtypes and shapes, finiteness. A bad payload raises :class:`MessageError` with the

@@ -46,11 +46,11 @@ __all__ = [
 #: the services a deploy file may start, in the order the launcher starts them
 SERVICES = ("model_worker", "motor_driver", "plant", "camera", "triangulation",
             "shape_collector", "controller")
-#: the control laws by name; ``ctr_common.control.laws.LAWS`` has exactly these keys
+#: the control laws by name; the control layer's law registry (``LAWS``) has exactly these keys
 LAW_CHOICES: tuple[str, ...] = ("reshaping", "jacobian", "dls")
-#: the laws' joint metrics; ``ctr_common.control.steering.METRICS`` is this tuple
+#: the laws' joint metrics; the steering step's ``METRICS`` is this tuple
 METRIC_CHOICES: tuple[str, ...] = ("si", "speed")
-#: the derivatives of the reshaping cost; ``ctr_common.control.steering.GRADIENTS`` is this
+#: the derivatives of the reshaping cost; the steering step's ``GRADIENTS`` is this
 GRADIENT_CHOICES: tuple[str, ...] = ("null_space", "joints")
 #: how J and C are computed: the model's methods (``ctr_common.model.kinematics.METHODS``)
 KINEMATICS_CHOICES: tuple[str, ...] = METHODS

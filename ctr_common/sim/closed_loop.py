@@ -22,6 +22,7 @@ from ctr_common.control.trajectories import Trajectory
 from ctr_common.model.mechanics import Model
 from ctr_common.model.robot import Robot
 from ctr_common.model.springs import Spring
+from ctr_common.runtime.settings import PlantConfig, RunConfig, mirror
 from ctr_common.sim.plant import SimulatedPlant, TipSensor
 from ctr_common.sim.run_log import new_run_log
 
@@ -34,13 +35,14 @@ class Scenario:
 
     trajectory: Trajectory
     controller: SteeringConfig = field(default_factory=SteeringConfig)
-    duration_s: float = 18.0
+    duration_s: float = mirror(RunConfig, "duration_s")
     q0: tuple[float, ...] | None = None   # None: the robot design's [start]
-    plant_seed: int = 1
-    perturbation: float = 0.10
-    noise_std_m: float = 0.0
-    sensor_seed: int = 2
-    springs: tuple[Spring, ...] = ()      # at the plant's tip (docs/model.md §3.8)
+    plant_seed: int = mirror(PlantConfig, "seed")
+    perturbation: float = mirror(PlantConfig, "perturbation")
+    noise_std_m: float = mirror(PlantConfig, "noise_std_m")
+    sensor_seed: int = mirror(PlantConfig, "sensor_seed")
+    # at the plant's tip (docs/model.md §3.8)
+    springs: tuple[Spring, ...] = mirror(PlantConfig, "springs")
 
     def with_law(self, law: str, safe: bool = True) -> Scenario:
         """The same run with another law: safe (speed limits, eq. 17, the controller's
