@@ -34,6 +34,7 @@ from ctr_common.runtime.settings import (
     BusTable,
     CamerasConfig,
     ControllerConfig,
+    EstimatorConfig,
     MotorDriverConfig,
     PlantConfig,
     PosesConfig,
@@ -52,6 +53,7 @@ __all__ = [
     "ControllerConfig",
     "DeployConfig",
     "DeployError",
+    "EstimatorConfig",
     "MotorDriverConfig",
     "PlantConfig",
     "PosesConfig",
@@ -100,6 +102,7 @@ class DeployConfig:
     trajectory: TrajectoryConfig = field(default_factory=TrajectoryConfig)
     motor_driver: MotorDriverConfig = field(default_factory=MotorDriverConfig)
     poses: PosesConfig = field(default_factory=PosesConfig)
+    estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
 
     def __post_init__(self) -> None:
         for name in _TABLES:

@@ -30,6 +30,7 @@ __all__ = [
     "BusTable",
     "CamerasConfig",
     "ControllerConfig",
+    "EstimatorConfig",
     "MotorDriverConfig",
     "PlantConfig",
     "PosesConfig",
@@ -405,9 +406,44 @@ class MotorDriverConfig:
     retries: int = _key(2, "serial: retransmissions of a request", lo=0, hi=20)
 
 
+@dataclass(frozen=True)
+class EstimatorConfig:
+    """``[estimator]``: the online estimate of the tubes' moduli (docs/model.md §9)."""
+
+    uncertainty: float = _key(0.15, "declared relative uncertainty of every E and G (uniform "
+                              "+- this fraction; prior std in log space u / sqrt 3)", lo=0.0,
+                              hi=0.5, lo_open=True)
+    max_deviation: float = _key(0.3, "the estimate stays within [ln(1 - this), ln(1 + this)] "
+                                "per log multiplier", lo=0.0, hi=0.9, lo_open=True)
+    noise_std_m: float = _key(5e-4, "tip measurement noise the filter assumes (std per axis, "
+                              "m)", lo=0.0, hi=0.01, lo_open=True)
+    process_std: float = _key(1e-4, "random walk of each log multiplier per update (std)",
+                              lo=0.0, hi=0.1)
+    step: float = _key(1e-3, "central-difference step of the sensitivities (log multiplier)",
+                       lo=0.0, hi=0.1, lo_open=True)
+    gate_nis: float = _key(16.27, "Mahalanobis gate on the innovation (NIS, 3 dof; 16.27: "
+                           "99.9 %)", lo=0.0, hi=1e6, lo_open=True)
+    jump_m: float = _key(0.01, "a tip jump beyond the model's motion by more than this is a "
+                         "glitch or a snap (m)", lo=0.0, hi=1.0, lo_open=True)
+    max_rejections: int = _key(20, "rejections in a row that reset the estimate to nominal",
+                               lo=1, hi=100000)
+    window: int = _key(20, "accepted updates over which the mean NIS is watched", lo=1,
+                       hi=100000)
+    diverged_nis: float = _key(12.0, "mean NIS over the window above which the estimate "
+                               "resets to nominal (expectation 3)", lo=0.0, hi=1e6,
+                               lo_open=True)
+    confident_std: float = _key(0.02, "a direction is determined when its std is below this "
+                                "(log multiplier)", lo=0.0, hi=1.0, lo_open=True)
+    confident_directions: int = _key(4, "confident when this many directions are determined "
+                                     "(the others keep the prior's covariance)", lo=1, hi=6)
+    hold_scale: bool = _key(True, "hold the uniform scale of all moduli at the design's "
+                            "(unobservable without a tip load)")
+
+
 #: the deploy tables by name, in the order a deploy file writes them
 TABLES: dict[str, type] = {
     "run": RunConfig, "bus": BusTable, "robot": RobotTable, "services": ServicesConfig,
     "plant": PlantConfig, "cameras": CamerasConfig, "controller": ControllerConfig,
     "trajectory": TrajectoryConfig, "motor_driver": MotorDriverConfig, "poses": PosesConfig,
+    "estimator": EstimatorConfig,
 }
