@@ -237,20 +237,23 @@ def _study(args: argparse.Namespace) -> int:
 def _experiment_args(p: argparse.ArgumentParser) -> None:
     from ctr_common.sim.study import ROWS
 
-    p.add_argument("which", choices=("step", "track", "force", "snap"),
+    p.add_argument("which", choices=("step", "track", "force", "snap", "estimate"),
                    help="step: 3D steps (Fig. 6); track: lines, sines, helices (Fig. 7); "
                         "force: springs at the tip (Fig. 9); snap: the snapping experiment "
-                        "(Fig. 8)")
+                        "(Fig. 8); estimate: the online estimate of the moduli converging "
+                        "over runs (docs/model.md §9)")
     p.add_argument("--run-dir", default=None, help="default: runs/<experiment>")
     p.add_argument("--trials", type=int, default=None,
-                   help="trials (track: per kind; snap: plants per row); default 10 (snap 3)")
+                   help="trials (track: per kind; snap: plants per row; estimate: plants); "
+                        "default 10 (snap 3)")
     p.add_argument("--seed", type=int, default=1, help="first seed (plants and draws)")
     p.add_argument("--controller", nargs="+", default=None,
                    help="step, track: the law (reshaping, jacobian, dls; default reshaping); "
                         "force: the law compared with the Jacobian one (reshaping); snap: "
                         f"rows among {', '.join(ROWS)} (default all)")
     p.add_argument("--duration", type=float, default=None, metavar="S",
-                   help="step, track: seconds per trial (default 5, 10)")
+                   help="step, track: seconds per trial (default 5, 10); estimate: per run "
+                        "(default 18 study, 40 snap)")
     p.add_argument("--levels", type=int, default=12, help="force: staircase levels (1 mm each)")
     p.add_argument("--hold", type=float, default=5.0, metavar="S",
                    help="force: seconds each level is held")
@@ -267,6 +270,10 @@ def _experiment_args(p: argparse.ArgumentParser) -> None:
                         "file with --mode realtime: on the hardware); default: in this process")
     p.add_argument("--mode", choices=("lockstep", "realtime"), default=None,
                    help="with --deploy: the deploy's timing mode (default: the file's)")
+    p.add_argument("--perturbation", type=float, default=0.10, metavar="F",
+                   help="estimate: the plants' E and G within +- this fraction")
+    p.add_argument("--trajectory", choices=("study", "snap"), default="study",
+                   help="estimate: the study circle (18 s) or the snap circle (2 laps)")
     p.add_argument("--no-record", action="store_true", help="skip the Rerun recordings")
     p.add_argument("--no-progress", action="store_true")
 
@@ -300,6 +307,14 @@ def _experiment(args: argparse.Namespace) -> int:
                                   progress=not args.no_progress, metric=args.metric,
                                   min_margin=args.min_margin)
         print(snap_markdown(res))
+    elif args.which == "estimate":
+        from ctr_common.sim.estimate_experiment import estimate_markdown, run_estimate_experiment
+
+        res = run_estimate_experiment(run_dir, plants=args.trials or 10, seed=args.seed,
+                                      perturbation=args.perturbation,
+                                      trajectory=args.trajectory, duration_s=args.duration,
+                                      progress=not args.no_progress)
+        print(estimate_markdown(res))
     else:
         from ctr_common.sim.sec6 import markdown, run_experiment
 

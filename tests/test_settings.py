@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from ctr_common.control.estimation import EstimatorConfig
 from ctr_common.control.laws import LAWS, ControlGains
 from ctr_common.control.steering import GRADIENTS, METRICS, SteeringConfig
 from ctr_common.hardware.driver import MotorDriver
@@ -40,7 +41,7 @@ ROOT = Path(__file__).resolve().parents[1]
 Q0 = np.array(KHADEM.start_q)
 
 #: the library dataclasses whose fields mirror deploy keys (with mirror())
-MIRRORING = (SteeringConfig, ControlGains, DriverSafety)
+MIRRORING = (SteeringConfig, ControlGains, DriverSafety, EstimatorConfig)
 
 
 def _default(f: dataclasses.Field):

@@ -249,6 +249,9 @@ class EstimateUpdate:
 
 
 _NAN3 = np.full(3, np.nan)
+#: the estimate is kept this far (log multiplier) inside its declared box, so that the round-off
+#: of theta = V z cannot put it outside
+_BOX_SLACK = 1e-9
 
 
 @dataclass
@@ -281,7 +284,8 @@ class ModuliEstimator:
     def __post_init__(self) -> None:
         n = self.robot_design.n
         self._V = (scale_free_basis(n) if self.config.hold_scale else np.eye(2 * n))
-        self._lo, self._hi = self.config.bounds
+        lo, hi = self.config.bounds
+        self._lo, self._hi = lo + _BOX_SLACK, hi - _BOX_SLACK
         self._reset()
         self._last_tick: object = None
         self._rejections = 0
@@ -456,7 +460,7 @@ class ModuliEstimator:
                 t = min(t, (self._hi - th[i]) / d[i])
             elif d[i] < 0 and th[i] + d[i] < self._lo:
                 t = min(t, (self._lo - th[i]) / d[i])
-        return max(0.0, t * (1.0 - 1e-12))
+        return max(0.0, t)
 
     def _diverging(self, nis: float) -> bool:
         w = self._nis_window

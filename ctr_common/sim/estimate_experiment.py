@@ -31,9 +31,14 @@ from ctr_common.control.steering import SteeringConfig
 from ctr_common.model.mechanics import Model
 from ctr_common.model.robot import Robot
 from ctr_common.sim.closed_loop import Scenario, run_closed_loop, text_progress
+from ctr_common.sim.experiments import snap_circle
 from ctr_common.sim.study import study_circle
 
-__all__ = ["estimate_markdown", "observability", "run_estimate_experiment", "true_theta"]
+__all__ = ["TRAJECTORIES", "estimate_markdown", "observability", "run_estimate_experiment",
+           "true_theta"]
+
+#: the trajectories the experiment runs on, and their default durations (s)
+TRAJECTORIES = {"study": 18.0, "snap": 40.0}
 
 #: the sensitivities' central-difference step (log multiplier)
 _STEP = 1e-3
@@ -134,13 +139,15 @@ def _estimate_run(robot: Robot, log: dict, cfg: EstimatorConfig, dirs: np.ndarra
             "accepted": int(accepted.sum()), "steps": K,
             "confident_from_s": None if first_conf is None else float(log["t"][first_conf]),
             "final_std": float(std[-1]), "warnings": [e for e in est.events if e[0] == "WARN"],
+            "snaps": len(log["snap_events"]),
         },
     }
 
 
 def run_estimate_experiment(run_dir: str | Path, *, robot: Robot | None = None,
                             plants: int = 10, seed: int = 1, perturbation: float = 0.10,
-                            duration_s: float = 18.0, noise_std_m: float | None = None,
+                            trajectory: str = "study", duration_s: float | None = None,
+                            noise_std_m: float | None = None,
                             config: EstimatorConfig | None = None, figures: bool = True,
                             progress: bool = True) -> dict:
     """Run the estimate experiment into ``run_dir``; returns what results.json holds.
@@ -157,8 +164,12 @@ def run_estimate_experiment(run_dir: str | Path, *, robot: Robot | None = None,
         First plant seed (the sensor seed is the plant's + 1000).
     perturbation : float
         The plants' E and G within +- this fraction.
-    duration_s : float
-        Seconds per run on the study circle (18 s: one lap).
+    trajectory : str
+        "study" (:func:`~ctr_common.sim.study.study_circle`) or "snap" (the snap
+        experiment's circle about the insertion axis).
+    duration_s : float, optional
+        Seconds per run (default: one lap of the study circle, 18 s; two of the snap
+        circle, 40 s).
     noise_std_m : float, optional
         The tip sensor's noise, m (default: the estimator's declared noise).
     config : EstimatorConfig, optional
@@ -166,6 +177,9 @@ def run_estimate_experiment(run_dir: str | Path, *, robot: Robot | None = None,
     figures, progress : bool
         Write ``estimate.png``; show progress bars.
     """
+    if trajectory not in TRAJECTORIES:
+        raise ValueError(f"trajectory must be one of {', '.join(TRAJECTORIES)}, got "
+                         f"{trajectory!r}")
     if plants < 1 or not 0.0 <= perturbation < 1.0:
         raise ValueError(f"plants must be >= 1 and perturbation in [0, 1), got {plants}, "
                          f"{perturbation}")
@@ -174,7 +188,10 @@ def run_estimate_experiment(run_dir: str | Path, *, robot: Robot | None = None,
     noise = cfg.noise_std_m if noise_std_m is None else noise_std_m
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
-    traj = study_circle(robot)
+    traj = study_circle(robot) if trajectory == "study" else snap_circle(robot)
+    duration_s = TRAJECTORIES[trajectory] if duration_s is None else float(duration_s)
+    if not duration_s > 0:
+        raise ValueError(f"duration_s must be > 0, got {duration_s}")
     base = Scenario(trajectory=traj, duration_s=duration_s, perturbation=perturbation,
                     noise_std_m=noise).with_law(SteeringConfig().law)
     per: dict[int, dict] = {}
@@ -188,6 +205,7 @@ def run_estimate_experiment(run_dir: str | Path, *, robot: Robot | None = None,
         dirs = np.array(obs["directions"])[: 2 * robot.n - (1 if cfg.hold_scale else 0)]
         per[s] = _estimate_run(robot, log, cfg, dirs)
     results = _results(robot, per, obs, cfg, perturbation, duration_s, noise, seed)
+    results["scenario"]["trajectory"] = trajectory
     if figures:
         _figure(per, run_dir / "estimate.png")
     (run_dir / "results.json").write_text(json.dumps(results, indent=2, default=str))
@@ -210,12 +228,13 @@ def _results(robot, per, obs, cfg, perturbation, duration_s, noise, seed) -> dic
     summary["warnings"] = int(sum(len(r["warnings"]) for r in rows.values()))
     summary["confident_runs"] = int(sum(r["confident_from_s"] is not None
                                         for r in rows.values()))
+    summary["snaps"] = int(sum(r["snaps"] for r in rows.values()))
     return {"experiment": "estimate", "summary": summary, "plants": rows,
             "observability": obs, "scenario": {
                 "robot": robot.name, "seeds": list(per), "first_seed": seed,
                 "perturbation": perturbation, "duration_s": duration_s,
                 "sensor_noise_m": noise, "law": SteeringConfig().law,
-                "trajectory": "study_circle", "estimator": {
+                "estimator": {
                     k: getattr(cfg, k) for k in cfg.__dataclass_fields__}}}
 
 
@@ -255,7 +274,8 @@ def estimate_markdown(results: dict) -> str:
     lines = [
         "# Online estimation of the moduli",
         "",
-        f"Robot {sc['robot']}, study circle, {sc['duration_s']:g} s, law {sc['law']} (safe), "
+        f"Robot {sc['robot']}, {sc['trajectory']} circle, {sc['duration_s']:g} s, law "
+        f"{sc['law']} (safe), "
         f"plants perturbed within +-{100 * sc['perturbation']:g} %, seeds {sc['seeds']}, tip "
         f"noise {1e3 * sc['sensor_noise_m']:g} mm. Second half of each run: median tip "
         "prediction error and median |model margin - plant margin|; |v_j . (theta_hat - "
@@ -282,6 +302,7 @@ def estimate_markdown(results: dict) -> str:
             f"{summ['margin_nominal_2nd_half'][agg]:.4f} | "
             f"{summ['margin_estimated_2nd_half'][agg]:.4f} | "
             f"{fmt(summ['comb_err_start'][agg])} | {fmt(summ['comb_err_final'][agg])} | |")
-    lines += ["", f"WARN events: {summ['warnings']}; runs confident: "
+    lines += ["", f"Plant snaps: {summ['snaps']}; estimator WARN events: {summ['warnings']}; "
+              "runs confident: "
               f"{summ['confident_runs']}/{len(results['plants'])}.", ""]
     return "\n".join(lines)
