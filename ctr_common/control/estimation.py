@@ -132,13 +132,18 @@ class SolveRows:
     theta : numpy.ndarray, shape (B, 2n)
         Log multipliers ``(ln e_1..n, ln g_1..n)`` of each row.
     guess : Guess
-        The warm start every row is solved from (its branch is the one followed).
+        The warm start every row is solved from (its branch is the one followed); with
+        ``margins`` False, carrying the loaded residual Jacobian (:meth:`Model.chord_guess`)
+        that the rows' chord steps reuse.
+    margins : bool
+        Solve each row by Newton with its stability margin (else tips only, chord steps).
     """
 
     robot: Robot
     q: np.ndarray
     theta: np.ndarray
     guess: Guess
+    margins: bool = False
 
 
 def solve_rows_in_process(rows: SolveRows) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -149,7 +154,7 @@ def solve_rows_in_process(rows: SolveRows) -> tuple[np.ndarray, np.ndarray, np.n
     tips : numpy.ndarray, shape (B, 3)
         Tips, m, world frame (NaN where a row did not converge).
     margins : numpy.ndarray, shape (B,)
-        Stability margins.
+        Stability margins (NaN unless ``rows.margins``).
     ok : numpy.ndarray of bool, shape (B,)
         Converged on the warm start's branch.
     """
@@ -157,11 +162,17 @@ def solve_rows_in_process(rows: SolveRows) -> tuple[np.ndarray, np.ndarray, np.n
     tips = np.full((nb, 3), np.nan)
     margins = np.full(nb, np.nan)
     ok = np.zeros(nb, dtype=bool)
+    q1, f1 = rows.q[None, :], np.zeros((1, 3))
     for b in range(nb):
-        sol = _model_at(rows.robot, rows.theta[b]).solve(rows.q, guess=rows.guess,
-                                                         newton_only=True)
-        if sol.converged:
-            tips[b], margins[b], ok[b] = sol.tip, sol.margin, True
+        model = _model_at(rows.robot, rows.theta[b])
+        if rows.margins:
+            sol = model.solve(rows.q, guess=rows.guess, newton_only=True)
+            if sol.converged:
+                tips[b], margins[b], ok[b] = sol.tip, sol.margin, True
+        else:
+            out = model.solve_tips(q1, f1, rows.guess)
+            if out.ok[0]:
+                tips[b], ok[b] = out.tips[0], True
     return tips, margins, ok
 
 
@@ -178,8 +189,8 @@ def scale_free_basis(n: int) -> np.ndarray:
 
 
 def tip_sensitivity(robot: Robot, q, theta, guess: Guess, directions: np.ndarray, step: float,
-                    solve_rows: Callable[[SolveRows], tuple] = solve_rows_in_process
-                    ) -> tuple[np.ndarray, np.ndarray, bool]:
+                    solve_rows: Callable[[SolveRows], tuple] = solve_rows_in_process, *,
+                    margins: bool = False) -> tuple[np.ndarray, np.ndarray, bool]:
     """Tip and margin sensitivities to moves of theta along given directions.
 
     Parameters
@@ -191,29 +202,32 @@ def tip_sensitivity(robot: Robot, q, theta, guess: Guess, directions: np.ndarray
     theta : array_like, shape (2n,)
         Log multipliers at which to differentiate.
     guess : Guess
-        The equilibrium at (q, theta) whose branch every row follows.
+        The equilibrium at (q, theta) whose branch every row follows (tips only: upgraded
+        with :meth:`Model.chord_guess` of the model at theta).
     directions : numpy.ndarray, shape (2n, r)
         Directions in theta (columns).
     step : float
         Central-difference step along each direction (log multiplier).
     solve_rows : callable
         Solves the 2r rows (:func:`solve_rows_in_process` or a pool's equivalent).
+    margins : bool
+        Also the margin's sensitivity (each row by Newton; else chord steps, tips only).
 
     Returns
     -------
     H : numpy.ndarray, shape (3, r)
         dx/d(direction), m per unit log multiplier.
     dmargin : numpy.ndarray, shape (r,)
-        d margin / d(direction), per unit log multiplier.
+        d margin / d(direction), per unit log multiplier (NaN unless ``margins``).
     ok : bool
         Every row converged on the branch.
     """
     theta = np.asarray(theta, float)
     r = directions.shape[1]
     rows = np.concatenate([theta + step * directions.T, theta - step * directions.T])
-    tips, margins, ok = solve_rows(SolveRows(robot, np.asarray(q, float), rows, guess))
+    tips, ms, ok = solve_rows(SolveRows(robot, np.asarray(q, float), rows, guess, margins))
     H = (tips[:r] - tips[r:]).T / (2.0 * step)
-    dm = (margins[:r] - margins[r:]) / (2.0 * step)
+    dm = (ms[:r] - ms[r:]) / (2.0 * step)
     return H, dm, bool(np.all(ok))
 
 
@@ -378,7 +392,8 @@ class ModuliEstimator:
         jump = self._jump(x, sol)
         if jump is not None:
             return jump
-        H, _, ok = tip_sensitivity(self.robot_design, q, self.theta, sol.guess, self._V,
+        H, _, ok = tip_sensitivity(self.robot_design, q, self.theta,
+                                   self._model.chord_guess(sol.guess, sol.grid), self._V,
                                    self.config.step, self.solve_rows)
         solves = 1 + 2 * r
         y = x - sol.tip

@@ -85,7 +85,8 @@ def observability(robot: Robot, Q: np.ndarray, every: int = 5) -> dict:
         guess = sol.guess
         if k % every:
             continue
-        H, dm, ok = tip_sensitivity(robot, q, np.zeros(p), sol.guess, np.eye(p), _STEP)
+        H, dm, ok = tip_sensitivity(robot, q, np.zeros(p), sol.guess, np.eye(p), _STEP,
+                                    margins=True)
         if ok:
             Hs.append(H)
             Ms.append(dm)
