@@ -4,6 +4,7 @@ the bounds, inconsistent data, malformed input)."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -16,6 +17,7 @@ from ctr_common.control.estimation import (
     solve_rows_in_process,
 )
 from ctr_common.model.mechanics import Model
+from ctr_common.runtime.settings import EstimatorTable
 from ctr_common.sim.closed_loop import Scenario, run_closed_loop
 from ctr_common.sim.estimate_experiment import observability, true_theta
 from ctr_common.sim.study import study_circle
@@ -206,3 +208,11 @@ def test_bad_input_raises_a_clear_error():
     with pytest.raises(ValueError, match="window must be >= 1"):
         EstimatorConfig(window=0)
     assert EstimatorConfig().prior_std == pytest.approx(0.15 / math.sqrt(3))
+
+
+def test_the_deploy_table_builds_the_settings():
+    assert EstimatorConfig.from_table(EstimatorTable()) == EstimatorConfig()
+    cfg = EstimatorConfig.from_table(dataclasses.replace(EstimatorTable(), uncertainty=0.05,
+                                                         max_rejections=3))
+    assert cfg.uncertainty == 0.05 and cfg.max_rejections == 3
+    assert cfg.bounds == pytest.approx((math.log(0.7), math.log(1.3)))

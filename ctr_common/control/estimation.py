@@ -26,8 +26,8 @@ import numpy as np
 
 from ctr_common.model.mechanics import Guess, Model, Solution
 from ctr_common.model.robot import Robot
-from ctr_common.runtime.settings import EstimatorConfig as _Table
-from ctr_common.runtime.settings import mirror
+from ctr_common.runtime.settings import EstimatorTable as _Table
+from ctr_common.runtime.settings import mirror, table_values
 
 __all__ = [
     "EstimateUpdate",
@@ -107,6 +107,21 @@ class EstimatorConfig:
         for name in ("max_rejections", "window", "confident_directions"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"estimator {name} must be >= 1, got {getattr(self, name)}")
+
+    @classmethod
+    def from_table(cls, table: _Table) -> EstimatorConfig:
+        """The settings of a deploy's ``[estimator]`` table.
+
+        Parameters
+        ----------
+        table : EstimatorTable
+            The deploy's table (``DeployConfig.estimator``).
+
+        Returns
+        -------
+        EstimatorConfig
+        """
+        return cls(**table_values(cls, table))
 
     @property
     def prior_std(self) -> float:
@@ -276,7 +291,7 @@ class _Track:
     x_pred: np.ndarray
 
 
-@dataclass
+@dataclass(eq=False)
 class ModuliEstimator:
     """Extended Kalman filter on the observable log multipliers of E and G.
 
@@ -293,7 +308,7 @@ class ModuliEstimator:
     robot_design: Robot
     config: EstimatorConfig = field(default_factory=EstimatorConfig)
     solve_rows: Callable[[SolveRows], tuple] = solve_rows_in_process
-    events: list[tuple[str, str]] = field(default_factory=list)
+    events: list[tuple[str, str]] = field(default_factory=list, repr=False)
 
     def __post_init__(self) -> None:
         n = self.robot_design.n

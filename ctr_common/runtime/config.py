@@ -34,7 +34,7 @@ from ctr_common.runtime.settings import (
     BusTable,
     CamerasConfig,
     ControllerConfig,
-    EstimatorConfig,
+    EstimatorTable,
     MotorDriverConfig,
     PlantConfig,
     PosesConfig,
@@ -53,7 +53,7 @@ __all__ = [
     "ControllerConfig",
     "DeployConfig",
     "DeployError",
-    "EstimatorConfig",
+    "EstimatorTable",
     "MotorDriverConfig",
     "PlantConfig",
     "PosesConfig",
@@ -102,7 +102,7 @@ class DeployConfig:
     trajectory: TrajectoryConfig = field(default_factory=TrajectoryConfig)
     motor_driver: MotorDriverConfig = field(default_factory=MotorDriverConfig)
     poses: PosesConfig = field(default_factory=PosesConfig)
-    estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
+    estimator: EstimatorTable = field(default_factory=EstimatorTable)
 
     def __post_init__(self) -> None:
         for name in _TABLES:

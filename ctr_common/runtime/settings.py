@@ -30,7 +30,7 @@ __all__ = [
     "BusTable",
     "CamerasConfig",
     "ControllerConfig",
-    "EstimatorConfig",
+    "EstimatorTable",
     "MotorDriverConfig",
     "PlantConfig",
     "PosesConfig",
@@ -407,7 +407,7 @@ class MotorDriverConfig:
 
 
 @dataclass(frozen=True)
-class EstimatorConfig:
+class EstimatorTable:
     """``[estimator]``: the online estimate of the tubes' moduli (docs/model.md §9)."""
 
     uncertainty: float = _key(0.15, "declared relative uncertainty of every E and G (uniform "
@@ -445,5 +445,5 @@ TABLES: dict[str, type] = {
     "run": RunConfig, "bus": BusTable, "robot": RobotTable, "services": ServicesConfig,
     "plant": PlantConfig, "cameras": CamerasConfig, "controller": ControllerConfig,
     "trajectory": TrajectoryConfig, "motor_driver": MotorDriverConfig, "poses": PosesConfig,
-    "estimator": EstimatorConfig,
+    "estimator": EstimatorTable,
 }
