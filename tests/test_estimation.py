@@ -5,7 +5,10 @@ the bounds, inconsistent data, malformed input)."""
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -216,3 +219,23 @@ def test_the_deploy_table_builds_the_settings():
                                                          max_rejections=3))
     assert cfg.uncertainty == 0.05 and cfg.max_rejections == 3
     assert cfg.bounds == pytest.approx((math.log(0.7), math.log(1.3)))
+
+
+def test_ctr_experiment_estimate_writes_its_results(tmp_path):
+    run = tmp_path / "estimate"
+    p = subprocess.run([sys.executable, "-m", "services.cli", "experiment", "estimate",
+                        "--trials", "1", "--duration", "2", "--run-dir", str(run),
+                        "--no-record", "--no-progress"],
+                       capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    res = json.loads((run / "results.json").read_text())
+    assert res["experiment"] == "estimate" and list(res["plants"]) == ["1"]
+    s = res["summary"]
+    assert s["tip_estimated_mm_2nd_half"]["median"] < s["tip_nominal_mm_2nd_half"]["median"]
+    assert len(res["observability"]["singular_mm"]) == 6
+    assert (run / "estimate.png").stat().st_size > 10_000
+    assert "| **median** |" in (run / "results.md").read_text()
+    p = subprocess.run([sys.executable, "-m", "services.cli", "experiment", "estimate",
+                        "--perturbation", "1.5", "--run-dir", str(tmp_path / "bad"),
+                        "--no-progress"], capture_output=True, text=True, timeout=300)
+    assert p.returncode == 2 and "perturbation in [0, 1)" in p.stderr
