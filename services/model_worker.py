@@ -50,9 +50,31 @@ def solve(model: Model, req: SolveRequest, worker: str) -> SolveReply:
                       worker=worker, compute_ms=1e3 * (time.perf_counter() - t0))
 
 
+#: tip forces (N) of the warm-up rows: one unloaded, one loaded (the loaded formulation has
+#: its own kernels)
+WARM_FORCES = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 1e-3]])
+
+
+def warm(model: Model, q0: np.ndarray) -> None:
+    """Load every compiled kernel a query can ask for, before the worker is announced: a
+    worker's first batch would otherwise load them while a control step waits for its share.
+
+    Parameters
+    ----------
+    model : Model
+        The worker's model.
+    q0 : numpy.ndarray
+        A configuration the model solves, [beta (m), alpha (rad)].
+    """
+    sol = model.solve(q0)
+    Q = np.repeat(np.asarray(q0, float)[None, :], len(WARM_FORCES), axis=0)
+    model.solve_tips(Q, WARM_FORCES, sol.guess)
+    model.solve_sensitivities(Q, WARM_FORCES, sol.guess)
+
+
 def run(ctx: Context) -> int:
     model = Model(ctx.robot)
-    model.solve(ctx.q0)  # load the compiled code now
+    warm(model, ctx.q0)
     key = ctx.keys.solve(ctx.name)
     pending: queue.Queue = queue.Queue()
     # the callback only queues the query; it is answered (and finalised) in this thread
