@@ -20,6 +20,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from ctr_common.control import manipulability as um
+from ctr_common.control.ensemble import MemberModels, MemberSolve, PlantEnsemble
 from ctr_common.control.laws import LAWS, ControlGains, ControlStop, reshaping_with_task
 from ctr_common.control.limits import (
     LimitEvent,
@@ -91,7 +92,10 @@ class SteeringConfig:
     ``min_margin``: beyond the paper, a safe law sees the model's stability margin: a command
     whose configuration the nominal model predicts below this margin (and below the margin
     now) is shortened to 1/2, 1/4, 1/8 of its step, or held, so the robot stops short of a
-    fold instead of snapping (0 turns it off; ignored by the literal laws). ``clearance_m``:
+    fold instead of snapping (0 turns it off; ignored by the literal laws). ``uncertainty``:
+    the moduli are known within +- this fraction, and the margin the filter sees is the least
+    over the nominal model and an ensemble of plausible plants (:class:`PlantEnsemble`; 0: the
+    nominal model's alone; docs/model.md §3.7). ``clearance_m``:
     a safe law keeps its commands this far inside eq. 17 and the tip order, never deeper into
     that band than the set-point already is (the motor driver's rule,
     :func:`ctr_common.control.limits.clearance_limits`); the controller service sets it to the
@@ -132,6 +136,7 @@ class SteeringConfig:
     max_speed_alpha_rad_s: float = mirror(ControllerConfig, "max_speed_alpha_rad_s")
     safe: bool = True
     min_margin: float = mirror(ControllerConfig, "min_margin")
+    uncertainty: float = mirror(ControllerConfig, "uncertainty")
     clearance_m: float = 0.0  # none; the controller service passes the driver's
     metric: str = mirror(ControllerConfig, "metric")
     kinematics: str = mirror(ControllerConfig, "kinematics")
@@ -183,6 +188,9 @@ class SteeringConfig:
                              "(the steering sets it from the speed limits)")
         if not (0.0 <= self.clearance_m <= 0.01):
             raise ValueError(f"clearance_m must be in [0, 0.01] m, got {self.clearance_m}")
+        if not (0.0 <= self.uncertainty <= 0.5):  # (NaN too)
+            raise ValueError(f"uncertainty must be a fraction in [0, 0.5], got "
+                             f"{self.uncertainty}")
         if not (0.0 <= self.min_margin < 1.0):
             raise ValueError(f"min_margin must be in [0, 1), got {self.min_margin}")
         if not (0.0 < self.nu < 1.0):
@@ -217,13 +225,21 @@ class StepReport:
     stability: list[LimitEvent]  # the step shortened or held for the stability margin
     predicted_margin: float    # the model's margin at the command (NaN: not predicted)
     timings_ms: dict[str, float]
+    # the least margin over the nominal model and the plausible plants at q_now (the
+    # nominal's when the ensemble is empty), the member that set it ("nominal" or its name),
+    # and the same at the command (NaN: not predicted)
+    robust_margin: float = float("nan")
+    robust_member: str = "nominal"
+    predicted_robust_margin: float = float("nan")
+    ensemble_solves: int = 0   # member model solves this step
+    ensemble_lost: tuple[str, ...] = ()  # members that lost their branch at q_now
 
 
 class Steering:
     """The controller's computations for one period; keeps the model's warm start and mu_d."""
 
     def __init__(self, model: Model, config: SteeringConfig | None = None,
-                 row_solver: RowSolver | None = None):
+                 row_solver: RowSolver | None = None, ensemble: PlantEnsemble | None = None):
         self.model = model
         self.robot = model.robot
         self.config = config or SteeringConfig()
@@ -238,6 +254,33 @@ class Steering:
         self._sol: Solution | None = None
         self.mu_desired: np.ndarray | None = None
         self._timings = FloatRing(2000, len(TIMING_PARTS))  # latest steps' parts (ms)
+        self._members: MemberModels | None = None
+        self.set_ensemble(ensemble if ensemble is not None else
+                          PlantEnsemble.from_uncertainty(n, self.config.uncertainty))
+
+    def set_ensemble(self, ensemble: PlantEnsemble) -> None:
+        """The plausible plants the robust margin is taken over, from now on.
+
+        Parameters
+        ----------
+        ensemble : PlantEnsemble
+            The members (log modulus multipliers of this robot's tubes); an empty one leaves
+            the nominal model's margin alone. A member keeps its warm start when the new
+            ensemble has as many members (an estimate that moved).
+        """
+        if ensemble.n != self.robot.n:
+            raise ValueError(f"the ensemble is for {ensemble.n} tubes, the robot has "
+                             f"{self.robot.n}")
+        old = self._members
+        self._members = MemberModels(self.robot, ensemble) if ensemble.size else None
+        if old is not None and self._members is not None:
+            self._members.keep_guesses(old)
+
+    @property
+    def ensemble(self) -> PlantEnsemble:
+        """The plausible plants of the robust margin (empty: the nominal model's alone)."""
+        return (self._members.ensemble if self._members is not None
+                else PlantEnsemble.empty(self.robot.n))
 
     # ------------------------------------------------------------------ pieces
     def nominal(self, q_now: np.ndarray) -> Solution:
@@ -355,38 +398,76 @@ class Steering:
         return q_task + s * q_null, [LimitEvent(
             LimitKind.SPEED, f"null-space motion scaled by {s:.3g}", requested=1.0, applied=s)]
 
-    def _stability_filter(self, sol: Solution, q_set: np.ndarray, q_cmd: np.ndarray
-                          ) -> tuple[np.ndarray, float, list[LimitEvent]]:
-        """The command, shortened or held so that the nominal model's predicted margin stays at
-        ``min_margin`` or above (or does not fall, when it is already below). Every candidate
-        lies between the set-point and the safe command, so it keeps eq. 17 and the tip order
-        (their polytope is convex). Returns (command, predicted margin, events)."""
-        floor = min(self.config.min_margin, sol.margin)
+    def _robust_now(self, sol: Solution, q_now: np.ndarray
+                    ) -> tuple[list[MemberSolve], float, str, list[str]]:
+        """Every member at q_now on its own branch, and the least margin over them and the
+        nominal model: (member solves, robust margin, the member that set it, members that
+        lost their branch here)."""
+        if self._members is None:
+            return [], float(sol.margin), "nominal", []
+        solves, lost = self._members.follow(q_now)
+        least, who = float(sol.margin), "nominal"
+        for k, ms in enumerate(solves):
+            if ms.solution is not None and ms.margin < least:
+                least, who = ms.margin, self._members.ensemble.names[k]
+        return solves, least, who, lost
 
-        def margin_at(q: np.ndarray) -> float:
-            try:
-                p = self.model.solve(q, guess=sol.guess)
-            except ValueError:  # a configuration the model refuses is no candidate
-                return -math.inf
-            return p.margin if p.converged and not p.snapped else -math.inf
+    def _predict(self, q: np.ndarray, sol: Solution, members: list[MemberSolve],
+                 order: list[int], floor: float) -> tuple[float, float, str]:
+        """The nominal margin and the robust one at a candidate, each model warm from its
+        solution at q_now: (nominal margin, robust margin, the member that set it). A model
+        that refuses q, loses its branch or snaps gives -inf; the members are not solved once
+        the margin is below ``floor`` (the candidate is rejected anyway)."""
+        try:
+            p = self.model.solve(q, guess=sol.guess)
+        except ValueError:  # a configuration the model refuses is no candidate
+            return -math.inf, -math.inf, "nominal"
+        m = p.margin if p.converged and not p.snapped else -math.inf
+        least, who = m, "nominal"
+        if self._members is None or not m >= floor:
+            return m, least, who
+        for k in order:
+            if members[k].solution is None:  # no branch at q_now either (reported)
+                continue
+            r = self._members.solve_at(k, q, members[k].solution.guess)
+            if r.margin < least:
+                least, who = r.margin, self._members.ensemble.names[k]
+            if not least >= floor:
+                break
+        return m, least, who
+
+    def _stability_filter(self, sol: Solution, q_set: np.ndarray, q_cmd: np.ndarray,
+                          members: list[MemberSolve], robust: float
+                          ) -> tuple[np.ndarray, float, float, str, list[LimitEvent]]:
+        """The command, shortened or held so that the predicted margin stays at ``min_margin``
+        or above (or does not fall, when it is already below): the least margin over the
+        nominal model and the ensemble's members (``robust``: that margin at q_now; the
+        nominal model's alone with no members). Every candidate lies between the set-point
+        and the safe command, so it keeps eq. 17 and the tip order (their polytope is convex).
+        Returns (command, predicted nominal margin, predicted robust margin, the member that
+        set it, events)."""
+        floor = min(self.config.min_margin, robust)
+        order = sorted(range(len(members)), key=lambda k: members[k].margin)
+        what = "the model predicts margin" if not members else "the least margin predicted"
 
         def safe(q: np.ndarray) -> np.ndarray:  # (convexity, checked: no round-off leaves)
             return enforce_limits(q, q_set, self._command_robot)[0]
 
-        m = margin_at(q_cmd)
-        if m >= floor:
-            return q_cmd, m, []
+        m, r, who = self._predict(q_cmd, sol, members, order, floor)
+        if m >= floor and r >= floor:
+            return q_cmd, m, r, who, []
+        by = "" if not members else f" ({who})"
         for frac in (0.5, 0.25, 0.125):
             q_try = safe(q_set + frac * (q_cmd - q_set))
-            m_try = margin_at(q_try)
-            if m_try >= floor:
-                return q_try, m_try, [LimitEvent(
-                    LimitKind.STABILITY, f"step shortened to {frac:g}: the model predicts "
-                    f"margin {m:.3f} for the full step (floor {floor:.3f})",
-                    requested=m, applied=m_try)]
-        return safe(q_set.copy()), float(sol.margin), [LimitEvent(
-            LimitKind.STABILITY, f"held: even 1/8 of the step drops the model's margin below "
-            f"{floor:.3f} (full step {m:.3f})", requested=m, applied=float(sol.margin))]
+            m_try, r_try, who_try = self._predict(q_try, sol, members, order, floor)
+            if m_try >= floor and r_try >= floor:
+                return q_try, m_try, r_try, who_try, [LimitEvent(
+                    LimitKind.STABILITY, f"step shortened to {frac:g}: {what} {r:.3f}{by} for "
+                    f"the full step (floor {floor:.3f})", requested=r, applied=r_try)]
+        held = "the model's margin" if not members else "the least margin"
+        return safe(q_set.copy()), float(sol.margin), robust, who, [LimitEvent(
+            LimitKind.STABILITY, f"held: even 1/8 of the step drops {held} below "
+            f"{floor:.3f} (full step {r:.3f}{by})", requested=r, applied=robust)]
 
     def _desired(self, mu: np.ndarray) -> np.ndarray:
         if self.mu_desired is None:
@@ -476,9 +557,13 @@ class Steering:
             clamped = [*clamped, *inside]
         t4 = time.perf_counter()
         stability: list[LimitEvent] = []
-        predicted = float("nan")
+        predicted = predicted_robust = float("nan")
+        solves0 = self._members.solves if self._members is not None else 0
+        members, robust, member, lost = self._robust_now(sol, q_now)
         if cfg.safe and cfg.min_margin > 0:
-            q_cmd, predicted, stability = self._stability_filter(sol, q_set, q_cmd)
+            q_cmd, predicted, predicted_robust, _, stability = self._stability_filter(
+                sol, q_set, q_cmd, members, robust)
+        solves = self._members.solves - solves0 if self._members is not None else 0
         t5 = time.perf_counter()
         iso, iso_mm, iso_ume = um.isotropies(J, Jc, C)  # reported, not used: not timed
         timings = {"model": 1e3 * (t1 - t0), "kinematics": 1e3 * (t2 - t1),
@@ -492,7 +577,9 @@ class Steering:
             margin=sol.margin,
             cost_grad=grad, clamped=clamped, speed_limited=speed, stability=stability,
             predicted_margin=predicted,
-            timings_ms=timings,
+            timings_ms=timings, robust_margin=robust, robust_member=member,
+            predicted_robust_margin=predicted_robust, ensemble_solves=solves,
+            ensemble_lost=tuple(lost),
         )
 
     def timing_summary(self) -> str:

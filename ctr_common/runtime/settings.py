@@ -303,6 +303,10 @@ class ControllerConfig:
                                         "(s)", lo=0.0, hi=3600.0, lo_open=True)
     min_margin: float = _key(0.1, "a step the model predicts below this stability margin is "
                              "shortened or held (0: off)", lo=0.0, hi=0.99)
+    uncertainty: float = _key(0.15, "relative uncertainty of the tubes' moduli (E and G within "
+                              "+- this fraction of the design's): the stability filter sees the "
+                              "least margin over plausible plants within it (0: the nominal "
+                              "model's margin only)", lo=0.0, hi=0.5)
     query_timeout_s: float = _key(2.0, "a worker's share is re-sent after this (s)", lo=0.0,
                                   hi=60.0, lo_open=True)
     max_workers: int = _key(0, "most model workers a step is spread over (0: all live)",

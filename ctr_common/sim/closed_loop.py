@@ -119,6 +119,7 @@ def run_closed_loop(scenario: Scenario, robot: Robot | None = None, *, recorder=
         log["cost"][k] = rep.cost
         log["margin"][k] = state.margin
         log["model_margin"][k] = rep.margin
+        log["robust_margin"][k] = rep.robust_margin
         log["error_m"][k] = float(np.linalg.norm(xd - state.tip))
         log["step_ms"][k] = rep.timings_ms["total"]
         log["clamps"][k] = len(rep.clamped)
@@ -131,6 +132,9 @@ def run_closed_loop(scenario: Scenario, robot: Robot | None = None, *, recorder=
             events.append(("INFO", f"speed: {r}"))
         for r in rep.stability:
             events.append(("WARN", f"stability: {r}"))
+        for name in rep.ensemble_lost:
+            events.append(("WARN", f"ensemble: plant {name} lost its branch at the measured "
+                                   f"joints (solved again from the aligned configuration)"))
         log["events"].extend((t, lvl, msg) for lvl, msg in events)
         if recorder is not None and k % record_every and events:
             recorder.log_step(k, t, events=events)
@@ -141,6 +145,7 @@ def run_closed_loop(scenario: Scenario, robot: Robot | None = None, *, recorder=
                 scalars={"tip_error_mm": 1e3 * log["error_m"][k], "isotropy": rep.isotropy,
                          "isotropy_mm": rep.isotropy_mm, "isotropy_ume": rep.isotropy_ume,
                          "cost": rep.cost, "margin": state.margin, "model_margin": rep.margin,
+                         "robust_margin": rep.robust_margin,
                          "limit_violation_mm": log["limit_violation_mm"][k],
                          "step_ms": rep.timings_ms["total"],
                          "tip_force_n": float(np.linalg.norm(state.force_n))},

@@ -10,6 +10,8 @@ A run log is a dict. Per control step (arrays of length K, SI units, world frame
     isotropy_mm  the same with lengths in mm              isotropy_ume  of C^T Jc (the UME's axes)
     limit_violation_mm  how far the joints at the step's start are outside eq. 17 (0 inside)
     margin       the plant's stability margin             model_margin  the nominal model's margin
+    robust_margin  the least margin over the nominal model and the plausible plants the
+                 stability filter sees (docs/model.md §3.7; NaN where the run does not report it)
     error_m      |x_desired - x_true| (m)                 step_ms       controller compute (ms)
     clamps       joint-limit clamps of the command        speed_limited velocity scaled to the caps
     stability_limited  the step shortened or held for the model's stability margin
@@ -81,6 +83,7 @@ def new_run_log(steps: int, n_joints: int) -> dict:
         "isotropy_mm": np.full(K, np.nan), "isotropy_ume": np.full(K, np.nan),
         "limit_violation_mm": np.zeros(K),
         "margin": np.full(K, np.nan), "model_margin": np.full(K, np.nan),
+        "robust_margin": np.full(K, np.nan),
         "error_m": np.full(K, np.nan), "step_ms": np.full(K, np.nan),
         "clamps": np.zeros(K, dtype=int), "speed_limited": np.zeros(K, dtype=bool),
         "stability_limited": np.zeros(K, dtype=bool),
@@ -119,6 +122,7 @@ def summarize(log: dict) -> dict:
         # the least stability margin of the plant's truth and of the controller's model
         "min_margin": stat("margin", np.nanmin),
         "min_model_margin": stat("model_margin", np.nanmin),
+        "min_robust_margin": stat("robust_margin", np.nanmin),
         # steps whose joints were outside eq. 17, and how far at most
         "limit_violations": int(np.sum(viol > 0)),
         "max_violation_mm": float(np.max(viol)) if done else 0.0,
