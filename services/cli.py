@@ -261,6 +261,12 @@ def _experiment_args(p: argparse.ArgumentParser) -> None:
                         "paper's laws as published, always run in si")
     p.add_argument("--min-margin", type=float, default=None, metavar="M",
                    help="the safe laws' stability filter (default 0.1; 0: off)")
+    p.add_argument("--perturbation", type=float, default=None, metavar="F",
+                   help="snap: the plants' E and G within +- F of the design's (default "
+                        "[plant] perturbation, 0.10)")
+    p.add_argument("--uncertainty", type=float, default=None, metavar="U",
+                   help="snap: the safe laws' robust margin over plants within +- U "
+                        "(default [controller] uncertainty, 0.15; 0: the nominal model's)")
     p.add_argument("--deploy", default=None, metavar="FILE",
                    help="step, track, force: run each trial as a launch of this deploy file "
                         "(sim: through the cameras; hil: through the serial emulator; a rig's "
@@ -298,7 +304,9 @@ def _experiment(args: argparse.Namespace) -> int:
         res = run_snap_experiment(run_dir, trials=args.trials or 3, seed=args.seed, rows=rows,
                                   laps=args.laps, record=not args.no_record,
                                   progress=not args.no_progress, metric=args.metric,
-                                  min_margin=args.min_margin)
+                                  min_margin=args.min_margin,
+                                  perturbation=args.perturbation,
+                                  uncertainty=args.uncertainty)
         print(snap_markdown(res))
     else:
         from ctr_common.sim.sec6 import markdown, run_experiment

@@ -64,15 +64,22 @@ def run_snap_experiment(run_dir: str | Path, *, robot: Robot | None = None, tria
                         seed: int = 1, rows=ROWS, laps: float = 2.0, period_s: float = 20.0,
                         control_period_s: float = 0.05, record: bool = True,
                         figures: bool = True, progress: bool = True, metric: str | None = None,
-                        min_margin: float | None = None) -> dict:
+                        min_margin: float | None = None, perturbation: float | None = None,
+                        uncertainty: float | None = None) -> dict:
     """Run the snap experiment into ``run_dir``; returns what results.json holds. ``metric``
-    (the safe rows'; the literal rows are the paper's laws as published, in its metric) and
-    ``min_margin`` go to the rows' :class:`SteeringConfig` (None: its default)."""
+    (the safe rows'; the literal rows are the paper's laws as published, in its metric),
+    ``min_margin`` and ``uncertainty`` (the robust margin's, docs/model.md §3.7) go to the
+    rows' :class:`SteeringConfig` (None: its default); ``perturbation``: the plants' E and G
+    lie within +- this fraction of the design's (None: the :class:`Scenario` default)."""
     from ctr_common.runtime.telemetry import RunRecorder
     from ctr_common.sim import figures as figs
 
     if trials < 1:
         raise ValueError(f"trials must be >= 1, got {trials}")
+    pert = Scenario.perturbation if perturbation is None else float(perturbation)
+    if not (0.0 <= pert <= 0.5):  # (NaN too)
+        raise ValueError(f"perturbation must be a fraction in [0, 0.5], got {perturbation}")
+    unc = SteeringConfig.uncertainty if uncertainty is None else float(uncertainty)
     robot = robot or Robot.default()
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -89,8 +96,9 @@ def run_snap_experiment(run_dir: str | Path, *, robot: Robot | None = None, tria
                                  metric=(metric or SteeringConfig().metric) if safe
                                  else PAPER_METRIC,
                                  min_margin=(SteeringConfig().min_margin if min_margin is None
-                                             else min_margin))
-            sc = Scenario(trajectory=traj, duration_s=duration, plant_seed=s, controller=cfg)
+                                             else min_margin), uncertainty=unc)
+            sc = Scenario(trajectory=traj, duration_s=duration, plant_seed=s, controller=cfg,
+                          perturbation=pert)
             recorder = (RunRecorder(run_dir / f"{name}-seed{s}.rrd",
                                     recording_id=f"{rec_id}-{name}-{s}",
                                     application_id="ctr-experiment-snap",
@@ -103,7 +111,8 @@ def run_snap_experiment(run_dir: str | Path, *, robot: Robot | None = None, tria
                 if recorder is not None:
                     recorder.close()
             runs[name][s] = log
-            per_run[name][str(s)] = summarize(log)
+            per_run[name][str(s)] = {**summarize(log),
+                                     "margin_gap_lap2": margin_gap(log, period_s)}
     rows_out = {name: _aggregate(list(per_run[name].values())) for name in rows}
     summary = {
         "jacobian_literal_snaps": rows_out.get("jacobian_literal", {}).get("snaps"),
@@ -121,6 +130,7 @@ def run_snap_experiment(run_dir: str | Path, *, robot: Robot | None = None, tria
             "control_period_s": control_period_s,
             "metric": {"safe": metric or SteeringConfig().metric, "literal": PAPER_METRIC},
             "min_margin": SteeringConfig().min_margin if min_margin is None else min_margin,
+            "perturbation": pert, "uncertainty": unc,
             "circle": {"center_mm": (1e3 * c.center).tolist(), "radius_mm": 1e3 * c.radius,
                        "period_s": c.period_s}},
     }
@@ -136,9 +146,34 @@ def run_snap_experiment(run_dir: str | Path, *, robot: Robot | None = None, tria
     return results
 
 
+def margin_gap(log: dict, period_s: float) -> float:
+    """The median gap between the controller's model and the plant, ``|model_margin -
+    margin|``, over the steps from ``t = period_s`` on (the second lap and after).
+
+    Parameters
+    ----------
+    log : dict
+        A run log (:func:`ctr_common.sim.run_log.new_run_log`).
+    period_s : float
+        The lap's period (s).
+
+    Returns
+    -------
+    float
+        The median gap (dimensionless), NaN when no step of the second lap has both margins.
+    """
+    done = log["steps_done"]
+    t = log["t"][:done]
+    gap = np.abs(log["model_margin"][:done] - log["margin"][:done])[t >= period_s]
+    gap = gap[np.isfinite(gap)]
+    return float(np.median(gap)) if gap.size else float("nan")
+
+
 def _aggregate(summaries: list[dict]) -> dict:
-    """One row over its trials: snaps and violations summed, RMSE over all steps, the least
-    margin, mean isotropies."""
+    """One row over its trials: snaps and violations summed, RMSE over all steps (and each
+    trial's), the least margins (the plant's, the model's, the robust one), mean isotropies,
+    the median model-plant margin gap over the second lap, the steps the filter held or
+    shortened."""
     steps = np.array([s["steps"] for s in summaries], dtype=float)
     rmse = np.array([s["rmse_mm"] for s in summaries])
     return {
@@ -150,6 +185,13 @@ def _aggregate(summaries: list[dict]) -> dict:
         "rmse_mm": float(np.sqrt(np.sum(steps * rmse**2) / np.sum(steps))),
         "max_error_mm": float(max(s["max_error_mm"] for s in summaries)),
         "min_margin": float(min(s["min_margin"] for s in summaries)),
+        "min_model_margin": float(min(s["min_model_margin"] for s in summaries)),
+        "min_robust_margin": float(min(s["min_robust_margin"] for s in summaries)),
+        "margin_gap_lap2": float(np.nanmedian([s["margin_gap_lap2"] for s in summaries]))
+        if any(np.isfinite(s["margin_gap_lap2"]) for s in summaries) else float("nan"),
+        "rmse_mm_trials": [float(r) for r in rmse],
+        "rmse_mm_median": float(np.median(rmse)),
+        "stability_limited_steps": int(sum(s["stability_limited_steps"] for s in summaries)),
         "limit_violations": int(sum(s["limit_violations"] for s in summaries)),
         "max_violation_mm": float(max(s["max_violation_mm"] for s in summaries)),
         "isotropy_mean": float(np.mean([s["isotropy_mean"] for s in summaries])),
@@ -168,18 +210,23 @@ def snap_markdown(results: dict) -> str:
         f"{sc['circle']['radius_mm']:.1f} mm about the z axis at z = "
         f"{sc['circle']['center_mm'][2]:.1f} mm, {sc['circle']['period_s']:.0f} s per lap, "
         f"{sc['laps']:g} laps, T = {1e3 * sc['control_period_s']:.0f} ms, plant seeds "
-        f"{sc['seeds']}.",
+        f"{sc['seeds']}, moduli within +-{sc.get('perturbation', 0.1):g}, the safe rows' "
+        f"uncertainty {sc.get('uncertainty', 0.0):g}.",
         "",
-        "| row | snaps (trials snapped) | first snap (s) | RMSE (mm) | max error (mm) | least "
-        "margin | eq. 17 violations (deepest mm) | isotropy mean (paper) |",
-        "|---|---|---|---|---|---|---|---|",
+        "| row | snaps (trials snapped) | first snap (s) | RMSE (mm; median of trials) | max "
+        "error (mm) | least margin: plant / model / robust | median model-plant gap, lap 2 | "
+        "steps held or shortened | eq. 17 violations (deepest mm) | isotropy mean (paper) |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name, r in results["rows"].items():
         paper = PAPER_SNAP_ISOTROPY.get(name)
         first = ", ".join("-" if t is None else f"{t:.1f}" for t in r["first_snap_s"])
         lines.append(
             f"| {name} | {r['snaps']} ({r['snapped_trials']}/{r['trials']}) | {first} | "
-            f"{r['rmse_mm']:.2f} | {r['max_error_mm']:.2f} | {r['min_margin']:.3f} | "
+            f"{r['rmse_mm']:.2f} ({r['rmse_mm_median']:.2f}) | {r['max_error_mm']:.2f} | "
+            f"{r['min_margin']:.3f} / {r['min_model_margin']:.3f} / "
+            f"{r['min_robust_margin']:.3f} | {r['margin_gap_lap2']:.3f} | "
+            f"{r['stability_limited_steps']} | "
             f"{r['limit_violations']} ({r['max_violation_mm']:.2f}) | "
             f"{r['isotropy_mean']:.4f}" + (f" ({paper})" if paper is not None else "") + " |")
     lines += ["", f"Summary: {json.dumps(summ)}", ""]
