@@ -62,6 +62,9 @@ class PlantEnsemble:
         th = np.array(self.thetas, dtype=float)
         if th.ndim != 2 or th.shape[1] % 2 or th.shape[1] == 0:
             raise ValueError(f"thetas must be (members, 2n), got shape {th.shape}")
+        if th.shape[0] == 0:
+            raise ValueError("an ensemble needs at least one member (no ensemble: the nominal "
+                             "model's margin alone)")
         if not np.all(np.isfinite(th)):
             raise ValueError("thetas must be finite")
         if len(self.names) != th.shape[0]:
@@ -100,13 +103,8 @@ class PlantEnsemble:
                 for k in range(self.size)]
 
     @classmethod
-    def empty(cls, n: int) -> PlantEnsemble:
-        """No members: the margin is the nominal model's alone."""
-        return cls(np.zeros((0, 2 * n)), ())
-
-    @classmethod
     def from_uncertainty(cls, n: int, uncertainty: float,
-                         directions: tuple[str, ...] = DIRECTIONS) -> PlantEnsemble:
+                         directions: tuple[str, ...] = DIRECTIONS) -> PlantEnsemble | None:
         """The default ensemble for moduli known within a relative uncertainty.
 
         Parameters
@@ -123,7 +121,8 @@ class PlantEnsemble:
 
         Returns
         -------
-        PlantEnsemble
+        PlantEnsemble or None
+            None for ``u = 0`` (no plausible plant but the nominal one).
         """
         u = _check_fraction(uncertainty, "uncertainty")
         bad = [d for d in directions if d not in DIRECTIONS]
@@ -131,7 +130,7 @@ class PlantEnsemble:
             raise ValueError(f"directions must be among {list(DIRECTIONS)}, got "
                              f"{list(directions)}")
         if u == 0.0:
-            return cls.empty(n)
+            return None
         up, down = math.log1p(u), math.log1p(-u)
         rows, names = [], []
         if "axes" in directions:

@@ -226,7 +226,7 @@ class StepReport:
     predicted_margin: float    # the model's margin at the command (NaN: not predicted)
     timings_ms: dict[str, float]
     # the least margin over the nominal model and the plausible plants at q_now (the
-    # nominal's when the ensemble is empty), the member that set it ("nominal" or its name),
+    # nominal's with no ensemble), the member that set it ("nominal" or its name),
     # and the same at the command (NaN: not predicted)
     robust_margin: float = float("nan")
     robust_member: str = "nominal"
@@ -258,29 +258,31 @@ class Steering:
         self.set_ensemble(ensemble if ensemble is not None else
                           PlantEnsemble.from_uncertainty(n, self.config.uncertainty))
 
-    def set_ensemble(self, ensemble: PlantEnsemble) -> None:
+    def set_ensemble(self, ensemble: PlantEnsemble | None) -> None:
         """The plausible plants the robust margin is taken over, from now on.
 
         Parameters
         ----------
-        ensemble : PlantEnsemble
-            The members (log modulus multipliers of this robot's tubes); an empty one leaves
-            the nominal model's margin alone. A member keeps its warm start when the new
+        ensemble : PlantEnsemble or None
+            The members (log modulus multipliers of this robot's tubes); None leaves the
+            nominal model's margin alone. A member keeps its warm start when the new
             ensemble has as many members (an estimate that moved).
         """
+        if ensemble is None:
+            self._members = None
+            return
         if ensemble.n != self.robot.n:
             raise ValueError(f"the ensemble is for {ensemble.n} tubes, the robot has "
                              f"{self.robot.n}")
         old = self._members
-        self._members = MemberModels(self.robot, ensemble) if ensemble.size else None
-        if old is not None and self._members is not None:
+        self._members = MemberModels(self.robot, ensemble)
+        if old is not None:
             self._members.keep_guesses(old)
 
     @property
-    def ensemble(self) -> PlantEnsemble:
-        """The plausible plants of the robust margin (empty: the nominal model's alone)."""
-        return (self._members.ensemble if self._members is not None
-                else PlantEnsemble.empty(self.robot.n))
+    def ensemble(self) -> PlantEnsemble | None:
+        """The plausible plants of the robust margin (None: the nominal model's alone)."""
+        return self._members.ensemble if self._members is not None else None
 
     # ------------------------------------------------------------------ pieces
     def nominal(self, q_now: np.ndarray) -> Solution:
