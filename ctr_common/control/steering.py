@@ -72,6 +72,10 @@ MU_FLOOR = 1e-6
 #: differences, because near the joint limits the cost is too stiff for a one-sided
 #: difference (docs/benchmarks.md, "Control")
 NULL_SPACE_STEP = 2e-5
+#: half-steps of the central differences of a margin along each joint (m, rad), for the step
+#: that slides along a fold (``Steering._slide``)
+SLIDE_STEP_M = 1e-5
+SLIDE_STEP_RAD = 1e-4
 
 @dataclass(frozen=True)
 class SteeringConfig:
@@ -459,6 +463,16 @@ class Steering:
         if m >= floor and r >= floor:
             return q_cmd, m, r, who, []
         by = "" if not members else f" ({who})"
+        q_slid = self._slide(sol, q_set, q_cmd, members, who) if members else None
+        if q_slid is not None:
+            for frac in (1.0, 0.5):
+                q_try = safe(q_set + frac * (q_slid - q_set))
+                m_try, r_try, who_try = self._predict(q_try, sol, members, order, floor)
+                if m_try >= floor and r_try >= floor:
+                    return q_try, m_try, r_try, who_try, [LimitEvent(
+                        LimitKind.STABILITY, f"step slid along the fold of {who} (scaled "
+                        f"{frac:g}): {what} {r:.3f}{by} for the full step (floor "
+                        f"{floor:.3f})", requested=r, applied=r_try)]
         for frac in (0.5, 0.25, 0.125):
             q_try = safe(q_set + frac * (q_cmd - q_set))
             m_try, r_try, who_try = self._predict(q_try, sol, members, order, floor)
@@ -470,6 +484,55 @@ class Steering:
         return safe(q_set.copy()), float(sol.margin), robust, who, [LimitEvent(
             LimitKind.STABILITY, f"held: even 1/8 of the step drops {held} below "
             f"{floor:.3f} (full step {r:.3f}{by})", requested=r, applied=robust)]
+
+    def _margin_gradient(self, sol: Solution, members: list[MemberSolve], who: str
+                         ) -> np.ndarray | None:
+        """d margin / d q (1/m | 1/rad) at q_now of the model that set the least margin (the
+        nominal one or a member), by central differences warm from its solution at q_now;
+        None where a neighbour does not solve."""
+        n = self.robot.n
+        h = np.array([SLIDE_STEP_M] * n + [SLIDE_STEP_RAD] * n)
+        names = self._members.ensemble.names if self._members is not None else ()
+        k = names.index(who) if who in names else None
+        if k is not None and members[k].solution is None:
+            return None
+        g = np.zeros(2 * n)
+        for j in range(2 * n):
+            pair = []
+            for sign in (1.0, -1.0):
+                q = sol.q.copy()
+                q[j] += sign * h[j]
+                if k is not None:
+                    r = self._members.solve_at(k, q, members[k].solution.guess).margin
+                else:
+                    try:
+                        p = self.model.solve(q, guess=sol.guess)
+                    except ValueError:
+                        return None
+                    r = p.margin if p.converged and not p.snapped else -math.inf
+                if not math.isfinite(r):
+                    return None
+                pair.append(r)
+            g[j] = (pair[0] - pair[1]) / (2 * h[j])
+        return g
+
+    def _slide(self, sol: Solution, q_set: np.ndarray, q_cmd: np.ndarray,
+               members: list[MemberSolve], who: str) -> np.ndarray | None:
+        """The step without its part that lowers the margin of ``who`` (the model that set the
+        least margin at the command) to first order: projected, in the metric of the speed
+        limits, onto the plane of that margin's level set. None when the step does not lower
+        it to first order or the gradient cannot be formed."""
+        g = self._margin_gradient(sol, members, who)
+        if g is None:
+            return None
+        n = self.robot.n
+        cap = np.array([self.config.max_speed_beta_m_s] * n
+                       + [self.config.max_speed_alpha_rad_s] * n)
+        gs, ds = g * cap, (q_cmd - q_set) / cap
+        gd, gg = float(gs @ ds), float(gs @ gs)
+        if gd >= 0.0 or gg == 0.0:
+            return None
+        return q_set + cap * (ds - (gd / gg) * gs)
 
     def _desired(self, mu: np.ndarray) -> np.ndarray:
         if self.mu_desired is None:
