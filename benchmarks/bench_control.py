@@ -9,7 +9,11 @@ for reshaping J and C around q for the derivative of mu), manipulability (mu, co
 gradient), the law (pseudo-inverse, limits) and the stability filter (one model solve).
 Reshaping runs three ways: analytic J and C with the gradient along J's null space (the
 default: 7 sensitivity rows), analytic along every joint (13 rows), and the central-difference
-reference along every joint (252 solves).
+reference along every joint (252 solves). Each law also runs without the robust margin
+(``/nominal``: ``uncertainty`` 0, the nominal model's margin alone); the stability part holds
+the ensemble's solves (members at q and at the candidates), counted per step.
+``--trajectory snap`` runs along the snap experiment's circle, near folds, where the filter
+shortens and slides steps.
 """
 
 from __future__ import annotations
@@ -22,23 +26,26 @@ import numpy as np
 from ctr_common.control.steering import Steering, SteeringConfig
 from ctr_common.model.robot import Robot
 from ctr_common.sim.closed_loop import Scenario, run_closed_loop
+from ctr_common.sim.experiments import snap_circle
 from ctr_common.sim.study import study_circle
 
 
-def run_case(robot: Robot, config: SteeringConfig, steps: int) -> list[dict]:
-    """The per-step timings of one closed-loop run along the study's circle."""
+def run_case(robot: Robot, config: SteeringConfig, steps: int,
+             trajectory: str = "study") -> list[dict]:
+    """The per-step timings (and member solves) of one closed-loop run along the study's
+    circle (or the snap experiment's)."""
     timings: list[dict] = []
     orig = Steering.step
 
     def timed(self, *a, _orig=orig, **kw):
         rep = _orig(self, *a, **kw)
-        timings.append(rep.timings_ms)
+        timings.append({**rep.timings_ms, "solves": rep.ensemble_solves})
         return rep
 
     Steering.step = timed  # collect the per-step breakdown of a real run
+    traj = study_circle(robot) if trajectory == "study" else snap_circle(robot)
     try:
-        sc = Scenario(trajectory=study_circle(robot), duration_s=steps * 0.05,
-                      controller=config)
+        sc = Scenario(trajectory=traj, duration_s=steps * 0.05, controller=config)
         run_closed_loop(sc, robot)
     finally:
         Steering.step = orig
@@ -52,6 +59,7 @@ def main() -> None:
                     help="the cases run in turn this many times (this VM's speed drifts over "
                          "tens of seconds; interleaving keeps the ratios honest)")
     ap.add_argument("--json", action="store_true")
+    ap.add_argument("--trajectory", choices=("study", "snap"), default="study")
     args = ap.parse_args()
     robot = Robot.default()
     cases = {
@@ -61,13 +69,16 @@ def main() -> None:
                                                 kinematics="differences"),
         "jacobian": SteeringConfig(law="jacobian"),
         "dls": SteeringConfig(law="dls"),
+        "reshaping/nominal": SteeringConfig(law="reshaping", uncertainty=0.0),
+        "jacobian/nominal": SteeringConfig(law="jacobian", uncertainty=0.0),
+        "dls/nominal": SteeringConfig(law="dls", uncertainty=0.0),
     }
     run_case(robot, cases["reshaping"], 20)  # warm-up: the first run of a process is slower
     timings: dict[str, list[dict]] = {name: [] for name in cases}
     ratios = []
     for _ in range(args.rounds):
         for name, config in cases.items():
-            timings[name] += run_case(robot, config, args.steps)
+            timings[name] += run_case(robot, config, args.steps, args.trajectory)
         last = {name: np.median([t["total"] for t in timings[name][-(args.steps - 10):]])
                 for name in ("reshaping", "reshaping/differences")}
         ratios.append(last["reshaping/differences"] / last["reshaping"])
@@ -85,7 +96,7 @@ def main() -> None:
         print(f"{law:<22} total {r['total']:6.2f} ms (p99 {r['total_p99']:6.2f})  = model "
               f"{r['model']:.2f} + kinematics {r['kinematics']:.2f} + manipulability "
               f"{r['manipulability']:.2f} + law {r['law']:.2f} + stability "
-              f"{r['stability']:.2f}")
+              f"{r['stability']:.2f} ({r['solves']:.0f} member solves)")
     print("reshaping: differences / default per round = "
           + ", ".join(f"{r:.2f}x" for r in ratios)
           + "; target: default <= 2.5 ms median and >= 3x faster")

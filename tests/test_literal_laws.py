@@ -175,7 +175,8 @@ def test_the_stability_filter_stops_the_safe_jacobian_law_short_of_the_snap():
 
 def test_the_stability_filter_only_ever_commands_within_eq17(model):
     """Shortened or held, the filtered command satisfies eq. 17, even when the set-point it
-    starts from does not."""
+    starts from does not: the nominal model's filter (uncertainty 0), and the robust one,
+    which also slides the step, and keeps the least margin over its plausible plants."""
     q_twisted = Q0 + np.array([0.0, 0.0, 0.0, 0.0, 2.6, 0.0])  # margin well below 1
     x = model.solve(q_twisted).tip
     xd = x + np.array([0.004, 0.004, 0.0])  # a step that would lower the margin
@@ -183,10 +184,16 @@ def test_the_stability_filter_only_ever_commands_within_eq17(model):
     bad_set[2] = bad_set[1] + 0.005  # tube 3's base only 5 mm from tube 2's: outside eq. 17
     reps = {}
     for name, q_set in (("held", q_twisted), ("bad set-point", bad_set)):
-        st = Steering(model, SteeringConfig(law="jacobian", min_margin=0.99, metric="si"))
+        st = Steering(model, SteeringConfig(law="jacobian", min_margin=0.99, metric="si",
+                                            uncertainty=0.0))
         reps[name] = rep = st.step(q_twisted, x, xd, np.zeros(3), q_set=q_set)
         assert KHADEM.within_limits(rep.q_cmd[:3]), name
         assert rep.predicted_margin >= min(0.99, rep.margin) - 1e-12, name
+        robust = Steering(model, SteeringConfig(law="jacobian", min_margin=0.99, metric="si"))
+        r = robust.step(q_twisted, x, xd, np.zeros(3), q_set=q_set)
+        assert KHADEM.within_limits(r.q_cmd[:3]), name
+        assert r.robust_margin < r.margin
+        assert r.predicted_robust_margin >= min(0.99, r.robust_margin) - 1e-12, name
     held = reps["held"]
     assert [e.kind.value for e in held.stability] == ["stability"]
     assert str(held.stability[0]).startswith("held") and np.array_equal(held.q_cmd, q_twisted)
@@ -248,7 +255,9 @@ def test_in_the_speed_metric_the_snap_circle_is_tracked_without_a_snap():
     """The snap experiment's circle (2 laps, plant seed 1), where the literal Jacobian law
     snaps in SI: in the speed metric the safe reshaping law (filter at 0.1) and the literal
     Jacobian law both go round within 2 mm and never snap (measured with this seed: 0.33 and
-    0.31 mm); the plant's margin comes down to 0.11 on the way (0.04-0.05 with seeds 2, 3)."""
+    0.31 mm); the plant's margin comes down to 0.11 on the way (0.04-0.05 with seeds 2, 3).
+    The safe law with the robust margin (the default uncertainty 0.15) keeps the plant's
+    margin above 0.2, sliding along the fold of its plausible plants (0.47 mm)."""
     from ctr_common.sim.experiments import snap_circle
 
     for law, safe in (("reshaping", True), ("jacobian", False)):
@@ -257,4 +266,7 @@ def test_in_the_speed_metric_the_snap_circle_is_tracked_without_a_snap():
                       controller=cfg)
         s = summarize(run_closed_loop(sc, KHADEM))
         assert s["snaps"] == 0 and s["rmse_mm"] < 2.0 and s["limit_violations"] == 0, (law, s)
-        assert s["min_margin"] < 0.2  # it did pass near a fold (the study circle: >= 0.98)
+        if safe:  # the robust margin kept it away from the fold
+            assert s["min_margin"] > 0.2 and s["stability_limited_steps"] > 0
+        else:  # it did pass near a fold (the study circle: >= 0.98)
+            assert s["min_margin"] < 0.2
