@@ -220,7 +220,10 @@ class MemberModels:
     """A model and a warm start per member of an ensemble, each following its own branch.
 
     Members never recover from a lost branch (``recover=False``): a member that cannot follow
-    its branch to a configuration reports margin ``-inf`` there.
+    its branch to a configuration reports margin ``-inf`` there. The solves of one step (at
+    q_now and at the candidates, each on the member's branch) are kept until the next
+    :meth:`follow`, which takes a member's solution at exactly its q from them instead of
+    solving again (the command of the last step is where the joints are in lockstep).
 
     Parameters
     ----------
@@ -234,10 +237,13 @@ class MemberModels:
         self.ensemble = ensemble
         self.models = [Model(r, recover=False) for r in ensemble.robots(robot)]
         self.guesses: list[Guess | None] = [None] * ensemble.size
-        self.solves = 0  # model solves since the last reset_count()
+        self.solves = 0  # model solves so far
+        self._recent: list[list[tuple[np.ndarray, MemberSolve]]] = [
+            [] for _ in range(ensemble.size)]
 
     def keep_guesses(self, other: MemberModels) -> None:
-        """Take another set's warm starts, member by member (an ensemble that moved)."""
+        """Take another set's warm starts, member by member (an ensemble that moved); its
+        solutions themselves are another model's, and are not reused."""
         if other.ensemble.size == self.ensemble.size:
             self.guesses = list(other.guesses)
 
@@ -250,7 +256,15 @@ class MemberModels:
             return MemberSolve(-math.inf, None)
         if not sol.converged or sol.snapped or not math.isfinite(sol.margin):
             return MemberSolve(-math.inf, None)
-        return MemberSolve(float(sol.margin), sol)
+        out = MemberSolve(float(sol.margin), sol)
+        self._recent[k].append((np.array(q, dtype=float), out))
+        return out
+
+    def _known(self, k: int, q: np.ndarray) -> MemberSolve | None:
+        for qk, s in self._recent[k]:
+            if np.array_equal(qk, q):
+                return s
+        return None
 
     def follow(self, q: np.ndarray) -> tuple[list[MemberSolve], list[str]]:
         """Every member at the measured joints q, warm from its previous solution; a member
@@ -264,7 +278,15 @@ class MemberModels:
             The names of the members that lost their branch here.
         """
         out, lost = [], []
+        q = np.asarray(q, dtype=float)
         for k in range(self.ensemble.size):
+            known = self._known(k, q) if self.guesses[k] is not None else None
+            self._recent[k] = []
+            if known is not None:
+                self._recent[k].append((q.copy(), known))
+                out.append(known)
+                self.guesses[k] = known.solution.guess
+                continue
             s = self.solve_at(k, q, self.guesses[k])
             if s.solution is None and self.guesses[k] is not None:
                 lost.append(self.ensemble.names[k])
