@@ -198,6 +198,31 @@ def test_a_member_that_loses_its_branch_rejects_the_candidate(snapping_runs):
     sol2 = alone.nominal(q_a)
     q2, *_, events2 = alone._stability_filter(sol2, q_a, q_b, [], sol2.margin)
     assert np.array_equal(q2, q_b) and events2 == []
+    # were the joints at q_b anyway (a service whose axes went on), the member is reported
+    # lost there and solved again from the aligned configuration
+    _, lost_b = st._members.follow(q_b)
+    assert lost_b == ["soft-bending"]
+
+
+def test_in_lockstep_each_member_is_solved_once_a_step():
+    """The members' solutions at the last command are their solutions at the joints now: after
+    the first step (every member at q_now and at the command, 36 solves) a step that keeps its
+    command solves each of the 18 members once; the robust margin is the least one."""
+    traj = study_circle(KHADEM)
+    st = Steering(Model(KHADEM), SteeringConfig(law="jacobian"))
+    q = np.array(KHADEM.start_q)
+    model = Model(KHADEM)
+    guess = None
+    counts = []
+    for k in range(6):
+        tip = model.solve(q, guess=guess)
+        guess = tip.guess
+        xd, xd_dot = traj.at(0.05 * k)
+        rep = st.step(q, tip.tip, xd, xd_dot)
+        counts.append(rep.ensemble_solves)
+        assert rep.robust_margin <= rep.margin and rep.stability == []
+        q = rep.q_cmd
+    assert counts[0] == 36 and counts[1:] == [18] * 5
 
 
 # ------------------------------------------------------------------------- settings

@@ -95,7 +95,18 @@ class PlantEnsemble:
         return f[:, :self.n], f[:, self.n:]
 
     def robots(self, robot: Robot) -> list[Robot]:
-        """The members as robot designs: ``robot`` with each member's moduli."""
+        """The members as robot designs.
+
+        Parameters
+        ----------
+        robot : Robot
+            The nominal design (``n`` tubes, as the ensemble).
+
+        Returns
+        -------
+        list of Robot
+            ``robot`` with each member's E and G (Pa), in member order.
+        """
         if robot.n != self.n:
             raise ValueError(f"the ensemble is for {self.n} tubes, the robot has {robot.n}")
         e, g = self.multipliers()
@@ -248,7 +259,23 @@ class MemberModels:
             self.guesses = list(other.guesses)
 
     def solve_at(self, k: int, q: np.ndarray, guess: Guess | None) -> MemberSolve:
-        """Member k at q, warm from ``guess`` (cold when None)."""
+        """Member k's equilibrium at q on its branch.
+
+        Parameters
+        ----------
+        k : int
+            The member's index.
+        q : ndarray, shape (2n,)
+            Joints ``[beta_1..n (m), alpha_1..n (rad)]``.
+        guess : Guess or None
+            Its solution nearby (warm start, and the branch followed); None: cold.
+
+        Returns
+        -------
+        MemberSolve
+            Its margin and solution, or margin ``-inf`` and no solution where it refuses q,
+            does not converge or loses the branch.
+        """
         self.solves += 1
         try:
             sol = self.models[k].solve(q, guess=guess)
