@@ -151,8 +151,9 @@ def test_a_tracking_step_commands_what_steering_computes(model, q0):
     assert np.array_equal(st.mu, rep.mu) and st.margin == rep.margin and st.meas_tick == 0
     assert not st.deadline_missed  # lockstep: time is simulated
     scalars = out.step.fields["scalars"]
+    assert st.robust_margin == rep.robust_margin <= rep.margin  # the robust margin, too
     assert list(scalars) == ["tip_error_mm", "isotropy", "isotropy_mm", "isotropy_ume", "cost",
-                             "model_margin", "step_ms", "lateness_ms"]
+                             "model_margin", "step_ms", "robust_margin", "lateness_ms"]
     assert sink.order == ["command", "status"] and sink.steps == [out.step]
 
 

@@ -237,3 +237,23 @@ def test_uncertainty_round_trips_through_the_deploy_file():
     assert DeployConfig().controller.uncertainty == 0.15
     with pytest.raises(ValueError, match=r"uncertainty = -0.1: must be in \[0, 0.5\]"):
         parse_deploy("[controller]\nuncertainty = -0.1\n")
+
+
+def test_the_multiprocess_run_log_carries_the_robust_margin():
+    """The controller's status carries the robust margin, and the run log a launch collects
+    (RunCollector) has it per step beside the model's margin."""
+    from types import SimpleNamespace
+
+    from ctr_common.runtime.messages import ControllerStatus, decode, encode
+    from ctr_common.sim.run_log import RunCollector
+
+    st = ControllerStatus(tick=3, t_sim=0.15, margin=0.61, robust_margin=0.42,
+                          x_desired=np.array([0.0, 0.01, 0.2]),
+                          x_measured=np.array([0.0, 0.011, 0.2]))
+    wire = encode(st)
+    assert decode(wire, ControllerStatus).robust_margin == 0.42
+    col = RunCollector(N)
+    col.on_status(SimpleNamespace(payload=SimpleNamespace(to_bytes=lambda: wire)))
+    log = col.log(KHADEM, realtime=False)
+    assert log["steps_done"] == 1 and col.rejected == 0
+    assert log["robust_margin"][0] == 0.42 and log["model_margin"][0] == 0.61

@@ -365,6 +365,7 @@ class Outcome:
     error_m: float
     margin: float
     limits: list = field(default_factory=list)
+    robust_margin: float = math.nan  # the least over the plausible plants (a law's step)
     reason: str = ""
     mu: np.ndarray | None = None
     isotropy: float = math.nan
@@ -445,6 +446,7 @@ class Tracking:
         return Outcome(
             x_desired=xd, x_measured=inp.meas.tip, meas_tick=inp.meas.tick, error_m=rep.error_m,
             margin=rep.margin, limits=rep.clamped + rep.speed_limited + rep.stability,
+            robust_margin=rep.robust_margin,
             mu=rep.mu, isotropy=rep.isotropy, isotropy_mm=rep.isotropy_mm,
             isotropy_ume=rep.isotropy_ume, cost=rep.cost,
             scalars={"isotropy": rep.isotropy, "isotropy_mm": rep.isotropy_mm,
@@ -689,12 +691,15 @@ class ControllerLoop:
             mu=o.mu if o.mu is not None else np.full((3, 3), np.nan), tick=k, t_sim=inp.when.t,
             state=ControllerState.ENABLED, error_m=o.error_m, isotropy=o.isotropy,
             isotropy_mm=o.isotropy_mm, isotropy_ume=o.isotropy_ume, cost=o.cost,
-            margin=o.margin, step_ms=step_ms, meas_tick=o.meas_tick, deadline_missed=missed,
+            margin=o.margin, robust_margin=o.robust_margin, step_ms=step_ms,
+            meas_tick=o.meas_tick, deadline_missed=missed,
             due_stamp=inp.when.due, lateness_ms=lateness_ms,
             limited=[str(e) for e in limits], limit_kinds=[str(e.kind) for e in limits],
             reason=o.reason)
         scalars = {"tip_error_mm": 1e3 * o.error_m, **o.scalars, "model_margin": o.margin,
                    "step_ms": step_ms}
+        if math.isfinite(o.robust_margin):
+            scalars["robust_margin"] = o.robust_margin
         if o.record_lateness:
             scalars["lateness_ms"] = lateness_ms
         fields = {"tip_measured": o.x_measured, "tip_desired": o.x_desired, "joints": inp.js.q,

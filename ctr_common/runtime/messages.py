@@ -375,8 +375,9 @@ class ControllerStatus(Message):
     """
 
     SCHEMA: ClassVar[str] = "ctr.controller_status"
-    # 2: due_stamp, lateness_ms; 3: limit_kinds, states enumerated; 4: isotropy_mm, isotropy_ume
-    VERSION: ClassVar[int] = 4
+    # 2: due_stamp, lateness_ms; 3: limit_kinds, states enumerated; 4: isotropy_mm, isotropy_ume;
+    # 5: robust_margin
+    VERSION: ClassVar[int] = 5
     FINITE: ClassVar[bool] = False
     ARRAYS: ClassVar[dict] = {"x_desired": ("f8", 1), "x_measured": ("f8", 1),
                               "mu": ("f8", 2)}
@@ -392,6 +393,7 @@ class ControllerStatus(Message):
     isotropy_ume: float = 0.0         # of C^T Jc
     cost: float = 0.0
     margin: float = 0.0               # the controller's model's stability margin
+    robust_margin: float = math.nan   # the least over it and the plausible plants (NaN: none)
     step_ms: float = 0.0
     meas_tick: int = 0                # the plant tick of the measurement used
     deadline_missed: bool = False     # no command, or published more than T after due_stamp

@@ -11,7 +11,7 @@ A run log is a dict. Per control step (arrays of length K, SI units, world frame
     limit_violation_mm  how far the joints at the step's start are outside eq. 17 (0 inside)
     margin       the plant's stability margin             model_margin  the nominal model's margin
     robust_margin  the least margin over the nominal model and the plausible plants the
-                 stability filter sees (docs/model.md §3.7; NaN where the run does not report it)
+                 stability filter sees (docs/model.md §3.7; NaN where no law ran)
     error_m      |x_desired - x_true| (m)                 step_ms       controller compute (ms)
     clamps       joint-limit clamps of the command        speed_limited velocity scaled to the caps
     stability_limited  the step shortened or held for the model's stability margin
@@ -156,7 +156,7 @@ def save_run_log(log: dict, path: str | Path) -> None:
 # the columns of one controller step as the collector keeps it (one float64 row)
 _STEP = ("t", "tick", "wall_stamp", "due_stamp", "lateness_ms", "deadline_missed",
          "isotropy", "isotropy_mm", "isotropy_ume", "cost", "model_margin", "step_ms",
-         "clamps", "speed_limited", "stability_limited", "meas_tick")
+         "clamps", "speed_limited", "stability_limited", "meas_tick", "robust_margin")
 # the plant's truth kept per tick: t_sim, margin, snapped, tip (3), q (2n)
 _TRUTH_KEEP = 4096  # plant ticks kept for joining (40 s at 100 Hz; statuses follow in ms)
 
@@ -166,7 +166,7 @@ class RunCollector:
     """What a multiprocess run publishes, aggregated into a run log as it arrives: one compact
     row per controller step (joined with the plant's truth of the tick it acted on), the snap
     events, and the driver's changes of state. Memory grows by one row per control step and
-    nothing else (22 + 9 + 2n floats in :class:`RowTable` blocks, 296 bytes a step for three
+    nothing else (23 + 9 + 2n floats in :class:`RowTable` blocks, 304 bytes a step for three
     tubes; one numpy array a step cost twice that); the truth is kept for the latest plant
     ticks only. ``n`` is the robot's number of tubes. The ``on_*`` methods take Zenoh samples
     and count the ones they cannot decode in ``rejected``."""
@@ -216,7 +216,7 @@ class RunCollector:
                     st.margin, st.step_ms,
                     sum(k in (LimitKind.JOINT_LIMIT, LimitKind.MEASURED_OUTSIDE) for k in kinds),
                     LimitKind.SPEED in kinds, LimitKind.STABILITY in kinds, st.meas_tick,
-                    *st.x_desired, *st.x_measured], dtype=float)
+                    st.robust_margin, *st.x_desired, *st.x_measured], dtype=float)
                 i = self.steps.append(row)
                 tr = self.truth.get(st.meas_tick)
                 self.truth_of.append(np.nan if tr is None else tr)
@@ -275,6 +275,7 @@ class RunCollector:
                 log["tick"][i] = int(st[c["tick"]])
                 log["deadline_missed"][i] = bool(st[c["deadline_missed"]])
                 log["model_margin"][i] = st[c["model_margin"]]
+                log["robust_margin"][i] = st[c["robust_margin"]]
                 log["clamps"][i] = int(st[c["clamps"]])
                 log["speed_limited"][i] = bool(st[c["speed_limited"]])
                 log["stability_limited"][i] = bool(st[c["stability_limited"]])
