@@ -309,6 +309,9 @@ def _experiment(args: argparse.Namespace) -> int:
                                   uncertainty=args.uncertainty)
         print(snap_markdown(res))
     else:
+        if args.perturbation is not None or args.uncertainty is not None:
+            raise ValueError("--perturbation and --uncertainty are options of the snap "
+                             "experiment")
         from ctr_common.sim.sec6 import markdown, run_experiment
 
         kw: dict = {}
