@@ -162,6 +162,11 @@ def test_a_plant_the_nominal_filter_lets_snap_is_held_by_the_robust_one(snapping
     assert np.nanmin(robust["robust_margin"][:done]) >= 0.1 - 1e-9
     assert np.all(robust["robust_margin"][:done] <= robust["model_margin"][:done] + 1e-12)
     assert np.nanmin(robust["margin"][:done]) > 0.1  # the plant stayed far from its fold
+    # slid, shortened or held, no step is faster than the speed limits
+    cfg = SteeringConfig()
+    cap = np.array([cfg.max_speed_beta_m_s] * N + [cfg.max_speed_alpha_rad_s] * N)
+    speed = np.abs(np.diff(robust["q"][:done], axis=0)) / cfg.period_s / cap
+    assert speed.max() <= 1.0 + 1e-9
 
 
 def test_a_member_that_loses_its_branch_rejects_the_candidate(snapping_runs):

@@ -520,8 +520,9 @@ class Steering:
                members: list[MemberSolve], who: str) -> np.ndarray | None:
         """The step without its part that lowers the margin of ``who`` (the model that set the
         least margin at the command) to first order: projected, in the metric of the speed
-        limits, onto the plane of that margin's level set. None when the step does not lower
-        it to first order or the gradient cannot be formed."""
+        limits, onto the plane of that margin's level set, and scaled down if a joint would
+        then move faster, as a share of its speed limit, than the step's fastest one. None
+        when the step does not lower it to first order or the gradient cannot be formed."""
         g = self._margin_gradient(sol, members, who)
         if g is None:
             return None
@@ -532,7 +533,12 @@ class Steering:
         gd, gg = float(gs @ ds), float(gs @ gs)
         if gd >= 0.0 or gg == 0.0:
             return None
-        return q_set + cap * (ds - (gd / gg) * gs)
+        slid = ds - (gd / gg) * gs
+        # no joint faster than the step's fastest share of its speed limit
+        top, top_slid = float(np.max(np.abs(ds))), float(np.max(np.abs(slid)))
+        if top_slid > top > 0.0:
+            slid *= top / top_slid
+        return q_set + cap * slid
 
     def _desired(self, mu: np.ndarray) -> np.ndarray:
         if self.mu_desired is None:
