@@ -264,14 +264,18 @@ def _experiment_args(p: argparse.ArgumentParser) -> None:
                         "paper's laws as published, always run in si")
     p.add_argument("--min-margin", type=float, default=None, metavar="M",
                    help="the safe laws' stability filter (default 0.1; 0: off)")
+    p.add_argument("--perturbation", type=float, default=None, metavar="F",
+                   help="snap, estimate: the plants' E and G within +- F of the design's "
+                        "(default [plant] perturbation, 0.10)")
+    p.add_argument("--uncertainty", type=float, default=None, metavar="U",
+                   help="snap: the safe laws' robust margin over plants within +- U "
+                        "(default [controller] uncertainty, 0.15; 0: the nominal model's)")
     p.add_argument("--deploy", default=None, metavar="FILE",
                    help="step, track, force: run each trial as a launch of this deploy file "
                         "(sim: through the cameras; hil: through the serial emulator; a rig's "
                         "file with --mode realtime: on the hardware); default: in this process")
     p.add_argument("--mode", choices=("lockstep", "realtime"), default=None,
                    help="with --deploy: the deploy's timing mode (default: the file's)")
-    p.add_argument("--perturbation", type=float, default=0.10, metavar="F",
-                   help="estimate: the plants' E and G within +- this fraction")
     p.add_argument("--trajectory", choices=("study", "snap"), default="study",
                    help="estimate: the study circle (18 s) or the snap circle (2 laps)")
     p.add_argument("--no-record", action="store_true", help="skip the Rerun recordings")
@@ -305,17 +309,28 @@ def _experiment(args: argparse.Namespace) -> int:
         res = run_snap_experiment(run_dir, trials=args.trials or 3, seed=args.seed, rows=rows,
                                   laps=args.laps, record=not args.no_record,
                                   progress=not args.no_progress, metric=args.metric,
-                                  min_margin=args.min_margin)
+                                  min_margin=args.min_margin,
+                                  perturbation=args.perturbation,
+                                  uncertainty=args.uncertainty)
         print(snap_markdown(res))
     elif args.which == "estimate":
         from ctr_common.sim.estimate_experiment import estimate_markdown, run_estimate_experiment
 
+        if args.uncertainty is not None:
+            raise ValueError("--uncertainty is an option of the snap experiment")
+        from ctr_common.runtime.settings import PlantConfig, declared_default
+
+        perturbation = (declared_default(PlantConfig, "perturbation")
+                        if args.perturbation is None else args.perturbation)
         res = run_estimate_experiment(run_dir, plants=args.trials or 10, seed=args.seed,
-                                      perturbation=args.perturbation,
+                                      perturbation=perturbation,
                                       trajectory=args.trajectory, duration_s=args.duration,
                                       progress=not args.no_progress)
         print(estimate_markdown(res))
     else:
+        if args.perturbation is not None or args.uncertainty is not None:
+            raise ValueError("--perturbation is an option of the snap and estimate "
+                             "experiments, --uncertainty of the snap experiment")
         from ctr_common.sim.sec6 import markdown, run_experiment
 
         kw: dict = {}

@@ -20,7 +20,7 @@ from ctr_common.control.estimation import (
     solve_rows_in_process,
 )
 from ctr_common.model.mechanics import Model
-from ctr_common.runtime.settings import EstimatorTable
+from ctr_common.runtime.settings import ControllerConfig, EstimatorTable
 from ctr_common.sim.closed_loop import Scenario, run_closed_loop
 from ctr_common.sim.estimate_experiment import observability, true_theta
 from ctr_common.sim.study import study_circle
@@ -215,8 +215,8 @@ def test_bad_input_raises_a_clear_error():
 
 def test_the_deploy_table_builds_the_settings():
     assert EstimatorConfig.from_table(EstimatorTable()) == EstimatorConfig()
-    cfg = EstimatorConfig.from_table(dataclasses.replace(EstimatorTable(), uncertainty=0.05,
-                                                         max_rejections=3))
+    cfg = EstimatorConfig.from_table(dataclasses.replace(EstimatorTable(), max_rejections=3),
+                                     dataclasses.replace(ControllerConfig(), uncertainty=0.05))
     assert cfg.uncertainty == 0.05 and cfg.max_rejections == 3
     assert cfg.bounds == pytest.approx((math.log(0.7), math.log(1.3)))
 

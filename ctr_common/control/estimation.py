@@ -26,8 +26,8 @@ import numpy as np
 
 from ctr_common.model.mechanics import Guess, Model, Solution
 from ctr_common.model.robot import Robot
+from ctr_common.runtime.settings import ControllerConfig, mirror, table_values
 from ctr_common.runtime.settings import EstimatorTable as _Table
-from ctr_common.runtime.settings import mirror, table_values
 
 __all__ = [
     "EstimateUpdate",
@@ -79,7 +79,7 @@ class EstimatorConfig:
         Hold the uniform scale of all moduli at the prior (unobservable without a tip load).
     """
 
-    uncertainty: float = mirror(_Table, "uncertainty")
+    uncertainty: float = mirror(ControllerConfig, "uncertainty")
     max_deviation: float = mirror(_Table, "max_deviation")
     noise_std_m: float = mirror(_Table, "noise_std_m")
     process_std: float = mirror(_Table, "process_std")
@@ -109,19 +109,26 @@ class EstimatorConfig:
                 raise ValueError(f"estimator {name} must be >= 1, got {getattr(self, name)}")
 
     @classmethod
-    def from_table(cls, table: _Table) -> EstimatorConfig:
+    def from_table(cls, table: _Table,
+                   controller: ControllerConfig | None = None) -> EstimatorConfig:
         """The settings of a deploy's ``[estimator]`` table.
 
         Parameters
         ----------
         table : EstimatorTable
             The deploy's table (``DeployConfig.estimator``).
+        controller : ControllerConfig, optional
+            The deploy's ``[controller]`` table: its ``uncertainty`` is the prior (default:
+            the declared default).
 
         Returns
         -------
         EstimatorConfig
         """
-        return cls(**table_values(cls, table))
+        values = table_values(cls, table)
+        if controller is not None:
+            values.update(table_values(cls, controller))
+        return cls(**values)
 
     @property
     def prior_std(self) -> float:

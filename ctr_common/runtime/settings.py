@@ -304,6 +304,11 @@ class ControllerConfig:
                                         "(s)", lo=0.0, hi=3600.0, lo_open=True)
     min_margin: float = _key(0.1, "a step the model predicts below this stability margin is "
                              "shortened or held (0: off)", lo=0.0, hi=0.99)
+    uncertainty: float = _key(0.15, "relative uncertainty of the tubes' moduli (E and G within "
+                              "+- this fraction of the design's): the stability filter sees the "
+                              "least margin over plausible plants within it (0: the nominal "
+                              "model's margin only); the estimator's prior (uniform +- this, "
+                              "std u / sqrt 3 in log space)", lo=0.0, hi=0.5)
     query_timeout_s: float = _key(2.0, "a worker's share is re-sent after this (s)", lo=0.0,
                                   hi=60.0, lo_open=True)
     max_workers: int = _key(0, "most model workers a step is spread over (0: all live)",
@@ -408,11 +413,9 @@ class MotorDriverConfig:
 
 @dataclass(frozen=True)
 class EstimatorTable:
-    """``[estimator]``: the online estimate of the tubes' moduli (docs/model.md §9)."""
+    """``[estimator]``: the online estimate of the tubes' moduli (docs/model.md §9); its prior
+    is ``[controller] uncertainty``."""
 
-    uncertainty: float = _key(0.15, "declared relative uncertainty of every E and G (uniform "
-                              "+- this fraction; prior std in log space u / sqrt 3)", lo=0.0,
-                              hi=0.5, lo_open=True)
     max_deviation: float = _key(0.3, "the estimate stays within [ln(1 - this), ln(1 + this)] "
                                 "per log multiplier", lo=0.0, hi=0.9, lo_open=True)
     noise_std_m: float = _key(5e-4, "tip measurement noise the filter assumes (std per axis, "
