@@ -551,16 +551,10 @@ class Steering:
         return self.mu_desired
 
     # ------------------------------------------------------------------ the step
-    def step(self, q_now, x_measured, xd, xd_dot, q_set=None,
-             dt_s: float | None = None) -> StepReport:
-        """Joint command for the end of this period. Raises ControlStop (never commands
-        motion) if a measurement is not finite or the model cannot be evaluated.
-
-        ``q_now``: where the joints are (the model, J and C are evaluated there); ``q_set``:
-        the set-point the axes are heading to, from which the command is integrated (default
-        ``q_now``: axes that reach every command within the period); ``dt_s``: the time the
-        command covers (default the period; more when the loop skipped ticks)."""
-        t0 = time.perf_counter()
+    def _checked_inputs(self, q_now, x_measured, xd, xd_dot, q_set, dt_s
+                        ) -> tuple[np.ndarray, np.ndarray, float, np.ndarray]:
+        """``step``'s inputs as float arrays: ``(q_now, q_set, dt, x_measured)``; ControlStop
+        naming a non-finite input, a mismatched ``q_set`` or a period that is not > 0."""
         q_now = np.asarray(q_now, dtype=float)
         q_set = q_now if q_set is None else np.asarray(q_set, dtype=float)
         dt = self.config.period_s if dt_s is None else float(dt_s)
@@ -573,7 +567,19 @@ class Steering:
             a = np.asarray(v, dtype=float)
             if not np.all(np.isfinite(a)):
                 raise ControlStop(f"non-finite {name}: {a.tolist()}")
-        x = np.asarray(x_measured, dtype=float)
+        return q_now, q_set, dt, np.asarray(x_measured, dtype=float)
+
+    def step(self, q_now, x_measured, xd, xd_dot, q_set=None,
+             dt_s: float | None = None) -> StepReport:
+        """Joint command for the end of this period. Raises ControlStop (never commands
+        motion) if a measurement is not finite or the model cannot be evaluated.
+
+        ``q_now``: where the joints are (the model, J and C are evaluated there); ``q_set``:
+        the set-point the axes are heading to, from which the command is integrated (default
+        ``q_now``: axes that reach every command within the period); ``dt_s``: the time the
+        command covers (default the period; more when the loop skipped ticks)."""
+        t0 = time.perf_counter()
+        q_now, q_set, dt, x = self._checked_inputs(q_now, x_measured, xd, xd_dot, q_set, dt_s)
         cfg = self.config
         try:
             sol = self.nominal(q_now)

@@ -57,6 +57,50 @@ class Scenario:
         return round(self.duration_s / self.controller.period_s)
 
 
+def _log_step(log: dict, k: int, t: float, robot: Robot, state, x_meas: np.ndarray,
+              xd: np.ndarray, q: np.ndarray, rep) -> None:
+    """Row ``k`` (at ``t``, s) of the run log: the plant's state, the measurement and the
+    step's report."""
+    log["t"][k] = t
+    log["x_desired"][k] = xd
+    log["x_true"][k] = state.tip
+    log["force"][k] = state.force_n
+    log["x_measured"][k] = x_meas
+    log["q"][k] = q
+    log["isotropy"][k] = rep.isotropy
+    log["isotropy_mm"][k] = rep.isotropy_mm
+    log["isotropy_ume"][k] = rep.isotropy_ume
+    log["limit_violation_mm"][k] = 1e3 * eq17_violation_m(robot, q[:robot.n])
+    log["cost"][k] = rep.cost
+    log["margin"][k] = state.margin
+    log["model_margin"][k] = rep.margin
+    log["robust_margin"][k] = rep.robust_margin
+    log["error_m"][k] = float(np.linalg.norm(xd - state.tip))
+    log["step_ms"][k] = rep.timings_ms["total"]
+    log["clamps"][k] = len(rep.clamped)
+    log["speed_limited"][k] = bool(rep.speed_limited)
+    log["stability_limited"][k] = bool(rep.stability)
+    log["snapped"][k] = state.snapped
+
+
+def _step_events(t: float, state, rep) -> list[tuple[str, str]]:
+    """The events of the step at ``t`` (s): the plant's snap or fault, then the limits the
+    step met, as (level, text)."""
+    events: list[tuple[str, str]] = []
+    if state.snapped:
+        events.append(("WARN", f"snap at t = {t:.2f} s: tip jumped "
+                               f"{1e3 * state.tip_jump_m:.2f} mm"))
+    if state.fault:
+        events.append(("ERROR", f"plant: {state.fault}"))
+    events.extend(("INFO", f"limit: {r}") for r in rep.clamped)
+    events.extend(("INFO", f"speed: {r}") for r in rep.speed_limited)
+    events.extend(("WARN", f"stability: {r}") for r in rep.stability)
+    events.extend(("WARN", f"ensemble: plant {name} lost its branch at the measured joints "
+                           "(solved again from the aligned configuration)")
+                  for name in rep.ensemble_lost)
+    return events
+
+
 def run_closed_loop(scenario: Scenario, robot: Robot | None = None, *, recorder=None,
                     progress: Callable[[int, int, dict], None] | None = None,
                     record_every: int = 1) -> dict:
@@ -92,12 +136,6 @@ def run_closed_loop(scenario: Scenario, robot: Robot | None = None, *, recorder=
         state = plant.state
         x_meas = sensor.measure(state)
         xd, xd_dot = scenario.trajectory.at(t)
-        events: list[tuple[str, str]] = []
-        if state.snapped:
-            msg = f"snap at t = {t:.2f} s: tip jumped {1e3 * state.tip_jump_m:.2f} mm"
-            events.append(("WARN", msg))
-        if state.fault:
-            events.append(("ERROR", f"plant: {state.fault}"))
         try:
             rep = steering.step(q, x_meas, xd, xd_dot)
         except ControlStop as exc:
@@ -106,35 +144,8 @@ def run_closed_loop(scenario: Scenario, robot: Robot | None = None, *, recorder=
             if recorder is not None:
                 recorder.log_step(k, t, events=[("ERROR", log["stopped"])])
             break
-        log["t"][k] = t
-        log["x_desired"][k] = xd
-        log["x_true"][k] = state.tip
-        log["force"][k] = state.force_n
-        log["x_measured"][k] = x_meas
-        log["q"][k] = q
-        log["isotropy"][k] = rep.isotropy
-        log["isotropy_mm"][k] = rep.isotropy_mm
-        log["isotropy_ume"][k] = rep.isotropy_ume
-        log["limit_violation_mm"][k] = 1e3 * eq17_violation_m(robot, q[:robot.n])
-        log["cost"][k] = rep.cost
-        log["margin"][k] = state.margin
-        log["model_margin"][k] = rep.margin
-        log["robust_margin"][k] = rep.robust_margin
-        log["error_m"][k] = float(np.linalg.norm(xd - state.tip))
-        log["step_ms"][k] = rep.timings_ms["total"]
-        log["clamps"][k] = len(rep.clamped)
-        log["speed_limited"][k] = bool(rep.speed_limited)
-        log["stability_limited"][k] = bool(rep.stability)
-        log["snapped"][k] = state.snapped
-        for r in rep.clamped:
-            events.append(("INFO", f"limit: {r}"))
-        for r in rep.speed_limited:
-            events.append(("INFO", f"speed: {r}"))
-        for r in rep.stability:
-            events.append(("WARN", f"stability: {r}"))
-        for name in rep.ensemble_lost:
-            events.append(("WARN", f"ensemble: plant {name} lost its branch at the measured "
-                                   f"joints (solved again from the aligned configuration)"))
+        _log_step(log, k, t, robot, state, x_meas, xd, q, rep)
+        events = _step_events(t, state, rep)
         log["events"].extend((t, lvl, msg) for lvl, msg in events)
         if recorder is not None and k % record_every and events:
             recorder.log_step(k, t, events=events)
